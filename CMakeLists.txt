@@ -1,0 +1,26 @@
+cmake_minimum_required(VERSION 3.18)
+project(${SKBUILD_PROJECT_NAME} VERSION ${SKBUILD_PROJECT_VERSION} LANGUAGES CXX)
+
+set(CMAKE_CXX_STANDARD 17)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+if(NOT CMAKE_BUILD_TYPE)
+  set(CMAKE_BUILD_TYPE Release)
+endif()
+
+set(PYBIND11_FINDPYTHON ON)
+find_package(Python REQUIRED COMPONENTS Interpreter Development.Module)
+find_package(pybind11 CONFIG REQUIRED)
+
+file(GLOB MATCHER_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/cpp/*.cpp)
+pybind11_add_module(_matcher ${MATCHER_SOURCES})
+target_include_directories(_matcher PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/cpp)
+# No -march=native: SIMD paths carry their own target attributes and are chosen at run time.
+# errno and FP traps are not used, which lets the normalisation loops vectorise.
+# (-Wno-maybe-uninitialized: GCC 12 warns about its own _mm512_undefined_* in avx512fintrin.h.)
+target_compile_options(_matcher PRIVATE -O3 -fno-math-errno -fno-trapping-math -Wall -Wextra
+                       -Wno-maybe-uninitialized)
+install(TARGETS _matcher DESTINATION fgam)
+
+# The shipped model becomes fgam/models inside the wheel.
+install(DIRECTORY ${CMAKE_CURRENT_SOURCE_DIR}/models/ DESTINATION fgam/models
+        PATTERN "README.md" EXCLUDE)

@@ -1,0 +1,122 @@
+// Python bindings of the matcher kernels (fgam._matcher). Inputs are validated in
+// fgam.matcher; the checks here only keep the interpreter safe.
+#include <pybind11/numpy.h>
+#include <pybind11/pybind11.h>
+#include <pybind11/stl.h>
+
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+#include "ncc.hpp"
+
+namespace py = pybind11;
+
+namespace {
+
+fgam::View to_view(const py::array& a, const char* what) {
+  if (a.ndim() != 2) throw std::invalid_argument(std::string(what) + " must be 2-D");
+  fgam::View v;
+  if (a.dtype().is(py::dtype::of<uint8_t>())) {
+    v.is_float = false;
+  } else if (a.dtype().is(py::dtype::of<float>())) {
+    v.is_float = true;
+  } else {
+    throw std::invalid_argument(std::string(what) + " must be uint8 or float32, got " +
+                                std::string(py::str(a.dtype())));
+  }
+  if (a.shape(0) <= 0 || a.shape(1) <= 0)
+    throw std::invalid_argument(std::string(what) + " is empty");
+  if (a.shape(0) > (1 << 30) || a.shape(1) > (1 << 30))
+    throw std::invalid_argument(std::string(what) + " is too large");
+  v.data = static_cast<const unsigned char*>(a.data());
+  v.rows = static_cast<int>(a.shape(0));
+  v.cols = static_cast<int>(a.shape(1));
+  v.stride_row = a.strides(0);
+  v.stride_col = a.strides(1);
+  return v;
+}
+
+int path_from_name(const std::string& name) {
+  if (name.empty()) return fgam::best_path();
+  for (int p = 0; p < fgam::kNumPaths; ++p)
+    if (name == fgam::path_name(p)) {
+      if (!fgam::path_supported(p))
+        throw std::invalid_argument("kernel path '" + name + "' is not supported on this CPU");
+      return p;
+    }
+  throw std::invalid_argument("unknown kernel path '" + name + "'");
+}
+
+py::array_t<float> match_template(const py::array& image, const py::array& templ,
+                                  const std::string& path) {
+  const fgam::View iv = to_view(image, "image");
+  const fgam::View tv = to_view(templ, "template");
+  const int p = path_from_name(path);
+  if (tv.rows > iv.rows || tv.cols > iv.cols)
+    throw std::invalid_argument("template is larger than the image");
+  py::array_t<float> out({iv.rows - tv.rows + 1, iv.cols - tv.cols + 1});
+  float* o = out.mutable_data();
+  {
+    py::gil_scoped_release release;
+    fgam::match_template(iv, tv, p, o);
+  }
+  return out;
+}
+
+py::tuple locate(const py::array& image, const std::vector<py::array>& templates,
+                 const py::array_t<int64_t, py::array::c_style>& rois, int pool, bool subpixel,
+                 double exclusion, const std::string& path) {
+  const fgam::View iv = to_view(image, "image");
+  std::vector<fgam::View> tv;
+  tv.reserve(templates.size());
+  for (const py::array& t : templates) tv.push_back(to_view(t, "template"));
+  if (rois.ndim() != 2 || rois.shape(1) != 4)
+    throw std::invalid_argument("rois must have shape (n, 4)");
+  fgam::LocateParams params;
+  params.pool = pool;
+  params.subpixel = subpixel;
+  params.exclusion = exclusion;
+  params.path = path_from_name(path);
+  const std::size_t n = static_cast<std::size_t>(rois.shape(0));
+  const int64_t* r = rois.data();
+  fgam::LocateOutput out;
+  {
+    py::gil_scoped_release release;
+    fgam::locate(iv, tv, r, n, params, out);
+  }
+  const py::ssize_t nn = static_cast<py::ssize_t>(n);
+  py::array_t<double> points({nn, py::ssize_t{2}});
+  py::array_t<double> scores(nn), second(nn);
+  py::array_t<int64_t> tindex(nn);
+  py::array_t<int8_t> status(nn);
+  std::copy(out.points.begin(), out.points.end(), points.mutable_data());
+  std::copy(out.scores.begin(), out.scores.end(), scores.mutable_data());
+  std::copy(out.second.begin(), out.second.end(), second.mutable_data());
+  std::copy(out.tindex.begin(), out.tindex.end(), tindex.mutable_data());
+  std::copy(out.status.begin(), out.status.end(), status.mutable_data());
+  return py::make_tuple(points, scores, tindex, second, status);
+}
+
+}  // namespace
+
+PYBIND11_MODULE(_matcher, m) {
+  m.doc() = "NCC template matching kernels of fgam (see fgam.matcher).";
+  m.def("kernel_path", []() { return std::string(fgam::path_name(fgam::best_path())); },
+        "Name of the fastest kernel path this CPU supports.");
+  m.def(
+      "available_paths",
+      []() {
+        std::vector<std::string> names;
+        for (int p = 0; p < fgam::kNumPaths; ++p)
+          if (fgam::path_supported(p)) names.emplace_back(fgam::path_name(p));
+        return names;
+      },
+      "Names of the kernel paths this CPU supports, slowest first.");
+  m.def("match_template", &match_template, py::arg("image"), py::arg("template"),
+        py::arg("path") = std::string(), "Full TM_CCOEFF_NORMED map (float32).");
+  m.def("locate", &locate, py::arg("image"), py::arg("templates"), py::arg("rois"),
+        py::arg("pool"), py::arg("subpixel"), py::arg("exclusion"),
+        py::arg("path") = std::string(),
+        "Per-ROI peak search; returns (points, scores, template_index, second_scores, status).");
+}

@@ -1,0 +1,37 @@
+"""Compiled NCC kernels of fgam (C++, pybind11). Call them through :mod:`fgam.matcher`."""
+
+import numpy as np
+import numpy.typing as npt
+
+def kernel_path() -> str:
+    """Name of the fastest kernel path this CPU supports."""
+
+def available_paths() -> list[str]:
+    """Names of the kernel paths this CPU supports, slowest first."""
+
+def match_template(
+    image: npt.NDArray[np.uint8] | npt.NDArray[np.float32],
+    template: npt.NDArray[np.uint8] | npt.NDArray[np.float32],
+    path: str = "",
+) -> npt.NDArray[np.float32]:
+    """Full TM_CCOEFF_NORMED map, float32 (H - h + 1, W - w + 1)."""
+
+def locate(
+    image: npt.NDArray[np.uint8] | npt.NDArray[np.float32],
+    templates: list[npt.NDArray[np.uint8] | npt.NDArray[np.float32]],
+    rois: npt.NDArray[np.int64],
+    pool: int,
+    subpixel: bool,
+    exclusion: float,
+    path: str = "",
+) -> tuple[
+    npt.NDArray[np.float64],
+    npt.NDArray[np.float64],
+    npt.NDArray[np.int64],
+    npt.NDArray[np.float64],
+    npt.NDArray[np.int8],
+]:
+    """Per-ROI peak search: (points, scores, template_index, second_scores, status).
+
+    `exclusion` < 0 means half the smaller side of the winning template.
+    """

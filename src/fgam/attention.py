@@ -1,0 +1,307 @@
+"""The attention stage: run the ONNX detector and turn its heads into ROIs."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import onnxruntime as ort
+
+from fgam.errors import InvalidModel
+from fgam.modeldir import ModelConfig
+
+__all__ = ["ROI", "AttentionModel", "decode_heads", "nms", "physical_cores", "preprocess"]
+
+_OPT_LEVELS = {
+    "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
+    "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
+    "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
+    "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
+}
+
+
+@dataclass(frozen=True)
+class ROI:
+    """A region of interest found by the detector, in full-image pixels.
+
+    Attributes
+    ----------
+    box : (x0, y0, x1, y1)
+        Corners in full-image pixel coordinates (not clipped to the image).
+    confidence : float
+        Objectness times class probability, in [0, 1].
+    """
+
+    box: tuple[float, float, float, float]
+    confidence: float
+
+    @property
+    def center(self) -> tuple[float, float]:
+        """Box centre ``(x, y)``."""
+        x0, y0, x1, y1 = self.box
+        return (0.5 * (x0 + x1), 0.5 * (y0 + y1))
+
+    @property
+    def size(self) -> tuple[float, float]:
+        """Box ``(width, height)``."""
+        x0, y0, x1, y1 = self.box
+        return (x1 - x0, y1 - y0)
+
+    def search_window(
+        self, margin: float, template_shape: tuple[int, int]
+    ) -> tuple[int, int, int, int]:
+        """The box widened so a template's centre can move `margin` px around the box centre.
+
+        Parameters
+        ----------
+        margin : float
+            Search radius around the box centre, in px.
+        template_shape : (int, int)
+            Largest ``(height, width)`` of the templates that will be tried.
+
+        Returns
+        -------
+        (x0, y0, x1, y1) : int
+            The union of the box and the centre's neighbourhood, with 2 px to spare for
+            pooling and the sub-pixel fit; x1, y1 exclusive. Not clipped to the image.
+        """
+        cx, cy = self.center
+        th, tw = template_shape
+        rx = margin + (tw - 1) / 2 + 2
+        ry = margin + (th - 1) / 2 + 2
+        x0, y0, x1, y1 = self.box
+        return (
+            int(np.floor(min(x0, cx - rx))),
+            int(np.floor(min(y0, cy - ry))),
+            int(np.ceil(max(x1, cx + rx))) + 1,
+            int(np.ceil(max(y1, cy + ry))) + 1,
+        )
+
+
+def physical_cores() -> int:
+    """Number of physical CPU cores available to this process (logical count if unknown)."""
+    try:
+        allowed = os.sched_getaffinity(0)
+    except AttributeError:
+        allowed = set(range(os.cpu_count() or 1))
+    cores = set()
+    try:
+        for cpu in allowed:
+            base = Path(f"/sys/devices/system/cpu/cpu{cpu}/topology")
+            cores.add(
+                (
+                    (base / "physical_package_id").read_text().strip(),
+                    (base / "core_id").read_text().strip(),
+                )
+            )
+    except OSError:
+        return max(1, len(allowed))
+    return max(1, len(cores))
+
+
+def preprocess(gray: np.ndarray, input_size: tuple[int, int]) -> np.ndarray:
+    """Resize a uint8 gray image to the network input and min-max normalise it.
+
+    Returns a float32 ``(1, 1, H, W)`` tensor with the paper's eq. (14), ``I / 255``
+    (fixed bounds 0 and 255), after an area-averaging resize.
+    """
+    h, w = input_size
+    if gray.shape != (h, w):
+        gray = cv2.resize(gray, (w, h), interpolation=cv2.INTER_AREA)
+    x = gray.astype(np.float32)
+    x *= 1.0 / 255.0
+    return x[None, None]
+
+
+def decode_heads(
+    outputs: list[np.ndarray],
+    strides: tuple[int, ...],
+    anchors: list[list[tuple[float, float]]],
+    num_classes: int,
+    min_confidence: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Decode raw head outputs into boxes and confidences in network-input pixels.
+
+    Parameters
+    ----------
+    outputs : list of ndarray
+        One ``(1, A * (5 + C), gh, gw)`` array per head (layout in :mod:`fgam.modeldir`).
+    strides, anchors, num_classes
+        As in :class:`~fgam.modeldir.ModelConfig`.
+    min_confidence : float
+        Boxes below this confidence are dropped.
+
+    Returns
+    -------
+    boxes : ndarray, shape (n, 4)
+        ``(x0, y0, x1, y1)`` float64.
+    scores : ndarray, shape (n,)
+        Best class confidence of each box.
+    """
+    nv = 5 + num_classes
+    # sigmoid(t_obj) >= conf is necessary for sigmoid(t_obj) * sigmoid(t_cls) >= conf.
+    c = min(max(min_confidence, 1e-6), 1 - 1e-6)
+    obj_logit_min = np.log(c / (1 - c))
+    all_boxes, all_scores = [], []
+    for out, stride, head_anchors in zip(outputs, strides, anchors, strict=True):
+        n_anchor = len(head_anchors)
+        if out.ndim != 4 or out.shape[1] != n_anchor * nv:
+            raise InvalidModel(
+                f"head output of shape {out.shape} does not match {n_anchor} anchors x {nv} values"
+            )
+        t = out[0].reshape(n_anchor, nv, out.shape[2], out.shape[3])
+        a_idx, rows, cols = np.nonzero(t[:, 4] >= obj_logit_min)
+        if a_idx.size == 0:
+            continue
+        v = t[a_idx, :, rows, cols].astype(np.float64)  # (n, nv)
+        sig = 1.0 / (1.0 + np.exp(-v))
+        score = sig[:, 4] * sig[:, 5:].max(axis=1)
+        keep = score >= min_confidence
+        if not keep.any():
+            continue
+        v, sig, score = v[keep], sig[keep], score[keep]
+        rows, cols, a_idx = rows[keep], cols[keep], a_idx[keep]
+        anc = np.asarray(head_anchors, dtype=np.float64)[a_idx]
+        cx = (sig[:, 0] + cols) * stride
+        cy = (sig[:, 1] + rows) * stride
+        bw = anc[:, 0] * np.exp(np.minimum(v[:, 2], 10.0))
+        bh = anc[:, 1] * np.exp(np.minimum(v[:, 3], 10.0))
+        all_boxes.append(np.stack([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2], axis=1))
+        all_scores.append(score)
+    if not all_boxes:
+        return np.zeros((0, 4)), np.zeros(0)
+    return np.concatenate(all_boxes), np.concatenate(all_scores)
+
+
+def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.ndarray:
+    """Greedy non-maximum suppression (section IV-A of the paper).
+
+    Returns the indices of the kept boxes, highest score first. A box is discarded when
+    its IoU with an already kept box is above `iou_threshold`.
+    """
+    order = np.argsort(-scores, kind="stable")
+    areas = np.maximum(boxes[:, 2] - boxes[:, 0], 0) * np.maximum(boxes[:, 3] - boxes[:, 1], 0)
+    keep = []
+    while order.size:
+        i = order[0]
+        keep.append(i)
+        rest = order[1:]
+        xx0 = np.maximum(boxes[i, 0], boxes[rest, 0])
+        yy0 = np.maximum(boxes[i, 1], boxes[rest, 1])
+        xx1 = np.minimum(boxes[i, 2], boxes[rest, 2])
+        yy1 = np.minimum(boxes[i, 3], boxes[rest, 3])
+        inter = np.maximum(xx1 - xx0, 0) * np.maximum(yy1 - yy0, 0)
+        iou = inter / np.maximum(areas[i] + areas[rest] - inter, 1e-12)
+        order = rest[iou <= iou_threshold]
+    return np.asarray(keep, dtype=np.int64)
+
+
+class AttentionModel:
+    """The ONNX detector of a model directory, with one onnxruntime session.
+
+    Parameters
+    ----------
+    onnx_path : path
+        The ``model.onnx`` file.
+    config : ModelConfig
+        Input size, strides, anchors and thresholds.
+    threads : int, optional
+        Intra-op threads of the session (default: the physical cores).
+    optimization : {"all", "extended", "basic", "disable"}
+        onnxruntime graph optimisation level.
+
+    Notes
+    -----
+    ``InferenceSession.run`` is thread-safe, so one model may serve several threads.
+    """
+
+    def __init__(
+        self,
+        onnx_path: str | os.PathLike,
+        config: ModelConfig,
+        threads: int | None = None,
+        optimization: str = "all",
+    ):
+        if optimization not in _OPT_LEVELS:
+            raise ValueError(
+                f"optimization must be one of {sorted(_OPT_LEVELS)}, got {optimization!r}"
+            )
+        if threads is not None and threads < 1:
+            raise ValueError(f"threads must be >= 1, got {threads}")
+        self.config = config
+        opts = ort.SessionOptions()
+        opts.graph_optimization_level = _OPT_LEVELS[optimization]
+        opts.intra_op_num_threads = threads or physical_cores()
+        opts.inter_op_num_threads = 1
+        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        opts.log_severity_level = 3
+        try:
+            self.session = ort.InferenceSession(
+                str(onnx_path), sess_options=opts, providers=["CPUExecutionProvider"]
+            )
+        except Exception as exc:  # onnxruntime raises its own untyped errors
+            raise InvalidModel(f"{onnx_path} could not be loaded by onnxruntime: {exc}") from exc
+        inputs = self.session.get_inputs()
+        h, w = config.input_size
+        if len(inputs) != 1 or list(inputs[0].shape) != [1, 1, h, w]:
+            raise InvalidModel(
+                f"{onnx_path} takes {[i.shape for i in inputs]}, "
+                f"expected one input [1, 1, {h}, {w}]"
+            )
+        if len(self.session.get_outputs()) != len(config.strides):
+            raise InvalidModel(
+                f"{onnx_path} has {len(self.session.get_outputs())} outputs, "
+                f"expected one per stride {config.strides}"
+            )
+        self._input_name = inputs[0].name
+
+    def forward(self, tensor: np.ndarray) -> list[np.ndarray]:
+        """Run the network on a preprocessed ``(1, 1, H, W)`` tensor; raw head outputs."""
+        return self.session.run(None, {self._input_name: tensor})
+
+    def detect(
+        self,
+        gray: np.ndarray,
+        confidence: float | None = None,
+        k: int | None = None,
+        nms_iou: float | None = None,
+    ) -> list[ROI]:
+        """Find ROIs in a full-resolution uint8 gray image.
+
+        Boxes with confidence below `confidence` are dropped, the rest go through NMS at
+        `nms_iou`, and at most `k` are kept, highest confidence first (defaults from the
+        model configuration: 0.85, 0.5 and 2 in the paper).
+        """
+        cfg = self.config
+        conf = cfg.confidence if confidence is None else confidence
+        k = cfg.k if k is None else k
+        iou = cfg.nms_iou if nms_iou is None else nms_iou
+        outputs = self.forward(preprocess(gray, cfg.input_size))
+        return self.rois_from_outputs(outputs, gray.shape, conf, k, iou)
+
+    def rois_from_outputs(
+        self,
+        outputs: list[np.ndarray],
+        image_shape: tuple[int, ...],
+        confidence: float,
+        k: int | None,
+        nms_iou: float,
+    ) -> list[ROI]:
+        """Decode, threshold, NMS and scale head outputs to full-image ROIs."""
+        cfg = self.config
+        boxes, scores = decode_heads(outputs, cfg.strides, cfg.anchors, cfg.num_classes, confidence)
+        if boxes.shape[0] == 0:
+            return []
+        keep = nms(boxes, scores, nms_iou)
+        if k is not None:
+            keep = keep[:k]
+        sy = image_shape[0] / cfg.input_size[0]
+        sx = image_shape[1] / cfg.input_size[1]
+        scale = np.array([sx, sy, sx, sy])
+        return [
+            ROI(box=tuple(float(v) for v in boxes[i] * scale), confidence=float(scores[i]))
+            for i in keep
+        ]

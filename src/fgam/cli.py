@@ -1,0 +1,259 @@
+"""The ``fgam`` command: one subcommand per task."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from fgam import __version__
+from fgam.errors import FgamError
+
+__all__ = ["main", "build_parser"]
+
+
+def _cmd_localize(args: argparse.Namespace) -> int:
+    from fgam.draw import write_overlay
+    from fgam.imageio import as_gray
+    from fgam.localizer import Localizer
+
+    from fgam.errors import InvalidImage
+
+    missing = [str(p) for p in args.images if not Path(p).is_file()]
+    if missing:
+        raise InvalidImage(f"image file(s) not found: {', '.join(missing)}")
+    loc = Localizer.load(args.model, threads=args.threads)
+    if args.draw and len(args.images) > 1:
+        raise FgamError("--draw takes one image; localize images one at a time to draw each")
+    status = 0
+    results = []
+    for image in args.images:
+        gray = as_gray(image)
+        result = loc.localize(gray)
+        if not result.ok:
+            status = 3
+        if args.json:
+            results.append({"image": str(image), **result.to_dict()})
+        else:
+            state = "ok" if result.ok else f"ALARM: {result.alarm}"
+            print(f"{image}: {state}")
+            for i, p in enumerate(result.points):
+                print(
+                    f"  point {i}: x={p.x:.2f} y={p.y:.2f} "
+                    f"ncc={p.score:.3f} conf={p.confidence:.3f}"
+                )
+            print(
+                "  timings (ms): " + " ".join(f"{k}={v:.2f}" for k, v in result.timings_ms.items())
+            )
+        if args.draw:
+            write_overlay(args.draw, gray, result)
+    if args.json:
+        print(json.dumps(results if len(results) > 1 else results[0], indent=2))
+    return status
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from fgam.draw import write_overlay
+    from fgam.imageio import as_gray
+    from fgam.localizer import Localizer
+    from fgam.synth import render_scene
+
+    if args.image:
+        gray, labels = as_gray(args.image), []
+        source = str(args.image)
+    else:
+        gray, objects = render_scene(np.random.default_rng(args.seed))
+        labels = [pt for _, pt in objects]
+        source = f"synthetic scene (seed {args.seed})"
+    loc = Localizer.load(args.model)
+    loc.localize(gray)  # the first call warms up onnxruntime; time the second
+    result = loc.localize(gray)
+    print(f"image: {source}, {gray.shape[1]}x{gray.shape[0]} px")
+    print("result: " + ("ok" if result.ok else f"ALARM: {result.alarm}"))
+    for i, p in enumerate(result.points):
+        line = f"  point {i}: x={p.x:.2f} y={p.y:.2f} ncc={p.score:.3f} conf={p.confidence:.3f}"
+        if labels:
+            err = min(float(np.hypot(p.x - lx, p.y - ly)) for lx, ly in labels)
+            line += f"  (label {err:.2f} px away)"
+        print(line)
+    print("timings (ms): " + " ".join(f"{k}={v:.2f}" for k, v in result.timings_ms.items()))
+    path = write_overlay(args.out, gray, result, labels)
+    print(f"overlay written to {path}")
+    return 0 if result.ok else 3
+
+
+def _cmd_synth(args: argparse.Namespace) -> int:
+    from fgam.synth import write_synthetic_dataset
+
+    path = write_synthetic_dataset(args.out, n=args.n, seed=args.seed)
+    print(f"wrote {args.n} images and {path}")
+    return 0
+
+
+def _cmd_split(args: argparse.Namespace) -> int:
+    from fgam.dataset import load_coco, save_coco, split_dataset
+
+    data = load_coco(args.data)
+    train, test = split_dataset(data, n_test=args.test, seed=args.seed)
+    stem = Path(args.data).with_suffix("")
+    out_train = Path(args.out_train or f"{stem}-train.json")
+    out_test = Path(args.out_test or f"{stem}-test.json")
+    save_coco(train, out_train)
+    save_coco(test, out_test)
+    print(f"{len(train.images)} training images -> {out_train}")
+    print(f"{len(test.images)} test images -> {out_test}")
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from fgam.evaluate import evaluate_command
+
+    return evaluate_command(args)
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from fgam.bench import bench_command
+
+    return bench_command(args)
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from fgam.train.cli import run_train
+
+    return run_train(args)
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from fgam.train.cli import run_export
+
+    return run_export(args)
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of the ``fgam`` command."""
+    from fgam.train.cli import add_export_arguments, add_train_arguments
+
+    parser = argparse.ArgumentParser(
+        prog="fgam",
+        description="Locate weld points in camera images with the Fine-Grained Attention Model.",
+    )
+    parser.add_argument("--version", action="version", version=f"fgam {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    p = sub.add_parser("localize", help="localize the points in images")
+    p.add_argument("images", nargs="+", metavar="IMAGE", help="BMP, PNG, TIFF or JPEG files")
+    p.add_argument("--model", type=Path, help="model directory (default: the bundled model)")
+    p.add_argument("--json", action="store_true", help="print the results as JSON")
+    p.add_argument("--draw", type=Path, metavar="OUT.png", help="write an overlay of the result")
+    p.add_argument("--threads", type=_positive_int, help="onnxruntime threads")
+    p.set_defaults(func=_cmd_localize)
+
+    p = sub.add_parser("demo", help="localize a sample image with the bundled model")
+    p.add_argument("--model", type=Path, help="model directory (default: the bundled model)")
+    p.add_argument("--image", type=Path, help="an image of your own instead of a synthetic one")
+    p.add_argument("--seed", type=int, default=2024, help="seed of the synthetic sample scene")
+    p.add_argument("--out", type=Path, default=Path("fgam-demo.png"), help="overlay PNG to write")
+    p.set_defaults(func=_cmd_demo)
+
+    p = sub.add_parser("synth", help="render a synthetic labelled dataset")
+    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--n", type=_positive_int, default=159, help="number of images")
+    p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.set_defaults(func=_cmd_synth)
+
+    p = sub.add_parser("split", help="split a COCO dataset into train and test files")
+    p.add_argument("data", type=Path, help="COCO keypoints JSON")
+    p.add_argument("--test", type=_positive_int, required=True, help="number of test images")
+    p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument("--out-train", type=Path, help="default: DATA-train.json")
+    p.add_argument("--out-test", type=Path, help="default: DATA-test.json")
+    p.set_defaults(func=_cmd_split)
+
+    p = sub.add_parser("train", help="train a model on a COCO dataset (needs the train extra)")
+    add_train_arguments(p)
+    p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser("export", help="export a checkpoint to a model directory")
+    add_export_arguments(p)
+    p.set_defaults(func=_cmd_export)
+
+    p = sub.add_parser("evaluate", help="precision and recall as in the paper's table I")
+    p.add_argument("--data", type=Path, required=True, help="COCO keypoints JSON of test images")
+    p.add_argument("--model", type=Path, help="model directory (default: the bundled model)")
+    p.add_argument(
+        "--baseline",
+        type=Path,
+        help="model directory of an original Tiny-YOLOv3 trained with "
+        "`fgam train --arch yolov3-tiny` (adds its row)",
+    )
+    p.add_argument("--tol", type=float, default=7.0, help="tolerance in px (default 7)")
+    p.add_argument("--report", type=Path, help="directory for the table and failure overlays")
+    p.add_argument("--no-references", action="store_true", help="evaluate FGAM alone")
+    p.add_argument("--json", action="store_true", help="print the table as JSON")
+    p.set_defaults(func=_cmd_evaluate)
+
+    p = sub.add_parser("bench", help="latency of localize on in-memory images")
+    p.add_argument("--model", type=Path, help="model directory (default: the bundled model)")
+    p.add_argument("--runs", type=_positive_int, default=300, help="calls per mode")
+    p.add_argument("--threads", type=_positive_int, help="onnxruntime threads")
+    p.add_argument("--pause-ms", type=float, default=33.0, help="frame period of the paced mode")
+    p.add_argument(
+        "--baseline",
+        type=Path,
+        help="ONNX file of the original Tiny-YOLOv3 at 416x416 to time "
+        "(default: built with the train extra)",
+    )
+    p.add_argument(
+        "--memory-calls",
+        type=int,
+        default=0,
+        help="also call localize this many times and report resident memory",
+    )
+    p.add_argument("--json", action="store_true", help="print the figures as JSON")
+    p.set_defaults(func=_cmd_bench)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``fgam`` command; returns the exit status.
+
+    0: success; 2: bad input or usage (one line on stderr); 3: an image gave an alarm.
+    """
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except FgamError as exc:
+        # One line; a dataset error adds one line per problem found.
+        print(f"fgam {args.command}: error: {str(exc).strip()}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as exc:
+        if exc.name in {"torch", "onnx", "onnxscript", "matplotlib"}:
+            print(
+                f"fgam {args.command}: error: needs {exc.name}; install the training extra "
+                "with `pip install 'fgam[train]'`",
+                file=sys.stderr,
+            )
+            return 2
+        raise
+    except (OSError, ValueError) as exc:
+        print(f"fgam {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"fgam {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,92 @@
+"""Overlays of results on images, for people to look at."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from fgam._atomic import atomic_write_with
+from fgam.localizer import Result
+
+__all__ = ["draw_result", "write_overlay"]
+
+_GREEN = (60, 220, 60)
+_RED = (40, 40, 235)
+_YELLOW = (0, 220, 255)
+_CYAN = (230, 200, 0)
+
+
+def _box(img: np.ndarray, box: Sequence[float], color: tuple[int, int, int], text: str) -> None:
+    x0, y0, x1, y1 = (int(round(v)) for v in box)
+    cv2.rectangle(img, (x0, y0), (x1, y1), color, 2, cv2.LINE_AA)
+    cv2.putText(
+        img, text, (x0, max(y0 - 6, 12)), cv2.FONT_HERSHEY_SIMPLEX, 0.5, color, 1, cv2.LINE_AA
+    )
+
+
+def _cross(img: np.ndarray, x: float, y: float, color: tuple[int, int, int], size: int = 9) -> None:
+    # Drawn with 4-bit sub-pixel precision so the cross sits on the sub-pixel point.
+    s = 16
+    cx, cy = int(round(x * s)), int(round(y * s))
+    cv2.line(img, (cx - size * s, cy), (cx + size * s, cy), color, 1, cv2.LINE_AA, 4)
+    cv2.line(img, (cx, cy - size * s), (cx, cy + size * s), color, 1, cv2.LINE_AA, 4)
+    cv2.circle(img, (cx, cy), 3 * s, color, 1, cv2.LINE_AA, 4)
+
+
+def draw_result(
+    gray: np.ndarray,
+    result: Result,
+    labels: Sequence[tuple[float, float]] = (),
+) -> np.ndarray:
+    """Draw ROIs, points and scores of `result` on a BGR copy of `gray`.
+
+    Accepted points and their ROIs are green, rejected candidates red with their reasons,
+    and optional ground-truth `labels` (x, y) yellow. A banner states OK or the alarm.
+    """
+    img = cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR) if gray.ndim == 2 else gray.copy()
+    for p in result.points:
+        _box(img, p.box, _GREEN, f"conf {p.confidence:.2f} ncc {p.score:.2f}")
+        _cross(img, p.x, p.y, _GREEN)
+    for r in result.rejected:
+        _box(img, r.box, _RED, f"conf {r.confidence:.2f}: {', '.join(r.reasons)}")
+        if np.isfinite(r.x) and np.isfinite(r.y):
+            _cross(img, r.x, r.y, _RED)
+    for x, y in labels:
+        cv2.circle(img, (int(round(x)), int(round(y))), 7, _YELLOW, 1, cv2.LINE_AA)
+    banner = "OK" if result.ok else f"ALARM: {result.alarm}"
+    color = _GREEN if result.ok else _RED
+    cv2.rectangle(img, (0, 0), (img.shape[1], 26), (0, 0, 0), -1)
+    cv2.putText(img, banner[:160], (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.55, color, 1, cv2.LINE_AA)
+    t = result.timings_ms.get("total")
+    if t is not None:
+        cv2.putText(
+            img,
+            f"{t:.1f} ms",
+            (img.shape[1] - 90, 18),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.55,
+            _CYAN,
+            1,
+            cv2.LINE_AA,
+        )
+    return img
+
+
+def write_overlay(
+    path: str | os.PathLike,
+    gray: np.ndarray,
+    result: Result,
+    labels: Sequence[tuple[float, float]] = (),
+) -> Path:
+    """Write :func:`draw_result` to `path` (PNG recommended) atomically."""
+    img = draw_result(gray, result, labels)
+
+    def _write(p: Path) -> None:
+        if not cv2.imwrite(str(p), img):
+            raise OSError(f"could not write {path}")
+
+    return atomic_write_with(path, _write)

@@ -1,0 +1,360 @@
+"""The FGAM pipeline: image -> attention (ROIs) -> matcher (points) -> checked result."""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from fgam.attention import ROI, AttentionModel, preprocess
+from fgam.errors import FgamError
+from fgam.imageio import ImageLike, as_gray
+from fgam.matcher import locate
+from fgam.modeldir import ModelConfig, default_model_dir, load_model_dir
+from fgam.safeguards import REASONS, PointEvidence, assess
+
+__all__ = ["Point", "Rejection", "Result", "Localizer", "LocalizationAlarm", "localize"]
+
+
+@dataclass(frozen=True)
+class Point:
+    """One localized point of interest.
+
+    Attributes
+    ----------
+    x, y : float
+        Full-image pixel coordinates (x = column, y = row, pixel centres at integers).
+    score : float
+        Pooled NCC score of the template at the point.
+    box : (x0, y0, x1, y1)
+        The detector's ROI in full-image pixels.
+    confidence : float
+        The detector's confidence for the ROI.
+    template : int
+        Index of the template (tip orientation) that matched.
+    """
+
+    x: float
+    y: float
+    score: float
+    box: tuple[float, float, float, float]
+    confidence: float
+    template: int
+
+
+@dataclass(frozen=True)
+class Rejection:
+    """A candidate point that a safeguard turned down, kept for diagnosis and drawing."""
+
+    box: tuple[float, float, float, float]
+    confidence: float
+    x: float
+    y: float
+    score: float
+    reasons: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class Result:
+    """The outcome of localizing one image.
+
+    Attributes
+    ----------
+    points : tuple of Point
+        Accepted points, ordered along the axis on which they spread most: left to right
+        when their x-range is at least their y-range, else top to bottom.
+    ok : bool
+        True when exactly ``k`` points were accepted.
+    alarm : str or None
+        Why not, when not ok (one line for a person); None when ok.
+    rejected : tuple of Rejection
+        Candidates turned down by a safeguard.
+    rois : tuple of ROI
+        The detector's ROIs (after NMS, confidence and k).
+    timings_ms : dict
+        Milliseconds per stage: ``read``, ``attention`` (resize, normalise, network),
+        ``decode`` (heads, NMS), ``match`` (NCC and checks) and ``total``.
+    image_size : (int, int)
+        ``(height, width)`` of the image.
+    k : int
+        Number of points expected.
+    """
+
+    points: tuple[Point, ...]
+    ok: bool
+    alarm: str | None
+    rejected: tuple[Rejection, ...]
+    rois: tuple[ROI, ...]
+    timings_ms: dict[str, float]
+    image_size: tuple[int, int]
+    k: int
+
+    def to_dict(self) -> dict[str, Any]:
+        """The result as plain JSON-compatible types."""
+        d = asdict(self)
+        d["rois"] = [{"box": list(r.box), "confidence": r.confidence} for r in self.rois]
+        return d
+
+    def to_json(self, **kwargs: Any) -> str:
+        """The result as a JSON string (keyword arguments go to :func:`json.dumps`)."""
+        return json.dumps(self.to_dict(), **kwargs)
+
+
+class LocalizationAlarm(FgamError):
+    """Raised by :func:`localize` when an image does not yield exactly k trusted points.
+
+    Attributes
+    ----------
+    result : Result
+        The full result, with ``alarm`` saying why.
+    """
+
+    def __init__(self, result: Result):
+        self.result = result
+        super().__init__(result.alarm)
+
+
+def _order(points: list[Point]) -> tuple[Point, ...]:
+    if len(points) < 2:
+        return tuple(points)
+    xs = [p.x for p in points]
+    ys = [p.y for p in points]
+    if max(xs) - min(xs) >= max(ys) - min(ys):
+        return tuple(sorted(points, key=lambda p: (p.x, p.y)))
+    return tuple(sorted(points, key=lambda p: (p.y, p.x)))
+
+
+@dataclass
+class Localizer:
+    """A loaded FGAM model: detector session, templates and safeguards.
+
+    Build one with :meth:`load`. Safe to share between threads: the onnxruntime session
+    is thread-safe and nothing else changes after loading.
+
+    Examples
+    --------
+    >>> loc = Localizer.load()                       # doctest: +SKIP
+    >>> result = loc.localize("image.bmp")           # doctest: +SKIP
+    >>> [(p.x, p.y) for p in result.points] if result.ok else result.alarm  # doctest: +SKIP
+    """
+
+    config: ModelConfig
+    attention: AttentionModel
+    templates: list[np.ndarray]
+    search_margin: float = field(default=-1.0)
+
+    def __post_init__(self) -> None:
+        if self.search_margin < 0:
+            self.search_margin = float(self.config.search_margin)
+        self._big = (
+            max(t.shape[0] for t in self.templates),
+            max(t.shape[1] for t in self.templates),
+        )
+        self._min_size = self._big
+
+    @classmethod
+    def load(
+        cls,
+        model_dir: str | os.PathLike | None = None,
+        threads: int | None = None,
+        optimization: str = "all",
+        search_margin: float | None = None,
+    ) -> Localizer:
+        """Load a model directory (None: the bundled model).
+
+        Parameters
+        ----------
+        model_dir : path, optional
+            A directory written by ``fgam train`` or ``fgam export``.
+        threads : int, optional
+            onnxruntime intra-op threads (default: the physical cores).
+        optimization : str
+            onnxruntime graph optimisation level (see :class:`~fgam.attention.AttentionModel`).
+        search_margin : float, optional
+            How far (px) the template may move around a box centre; default from the model.
+
+        Raises
+        ------
+        InvalidModel
+            A missing, corrupt or unknown model directory.
+        """
+        config, onnx_path, templates = load_model_dir(model_dir or default_model_dir())
+        attention = AttentionModel(onnx_path, config, threads=threads, optimization=optimization)
+        return cls(
+            config=config,
+            attention=attention,
+            templates=templates,
+            search_margin=-1.0 if search_margin is None else float(search_margin),
+        )
+
+    @property
+    def k(self) -> int:
+        """Number of points expected per image."""
+        return self.config.k
+
+    def detect(self, image: ImageLike) -> list[ROI]:
+        """The attention stage alone: the ROIs of an image, highest confidence first."""
+        return self.attention.detect(as_gray(image, self._min_size))
+
+    def localize(self, image: ImageLike) -> Result:
+        """Localize the points of interest in one image.
+
+        Parameters
+        ----------
+        image : path or ndarray
+            A file path (BMP, PNG, TIFF, JPEG; 8 or 16 bit), a 2-D uint8 array or an
+            ``(H, W, 3)`` BGR uint8 array. Any size; ROIs are mapped back to it.
+
+        Returns
+        -------
+        Result
+            ``ok`` only when exactly k points pass every safeguard; otherwise ``alarm`` says why.
+
+        Raises
+        ------
+        InvalidImage
+            If `image` is not an accepted image.
+        """
+        t0 = time.perf_counter()
+        gray = as_gray(image, self._min_size)
+        t1 = time.perf_counter()
+        cfg = self.config
+        outputs = self.attention.forward(preprocess(gray, cfg.input_size))
+        t2 = time.perf_counter()
+        rois = self.attention.rois_from_outputs(
+            outputs, gray.shape, cfg.confidence, cfg.k, cfg.nms_iou
+        )
+        t3 = time.perf_counter()
+        points, rejected = self._match(gray, rois)
+        t4 = time.perf_counter()
+        points = _order(points)
+        alarm = None
+        if len(points) != cfg.k:
+            parts = [f"{len(points)} of {cfg.k} points found"]
+            if len(rois) < cfg.k:
+                parts.append(
+                    f"the detector found {len(rois)} ROI(s) with confidence >= {cfg.confidence}"
+                )
+            for rej in rejected:
+                parts.append(
+                    f"ROI at ({rej.box[0]:.0f}, {rej.box[1]:.0f}) rejected: "
+                    + "; ".join(REASONS.get(r, r) for r in rej.reasons)
+                )
+            alarm = ", ".join(parts[:2]) + ("; " + "; ".join(parts[2:]) if len(parts) > 2 else "")
+        ms = 1000.0
+        timings = {
+            "read": (t1 - t0) * ms,
+            "attention": (t2 - t1) * ms,
+            "decode": (t3 - t2) * ms,
+            "match": (t4 - t3) * ms,
+            "total": (t4 - t0) * ms,
+        }
+        return Result(
+            points=points,
+            ok=alarm is None,
+            alarm=alarm,
+            rejected=tuple(rejected),
+            rois=tuple(rois),
+            timings_ms=timings,
+            image_size=(int(gray.shape[0]), int(gray.shape[1])),
+            k=cfg.k,
+        )
+
+    def _match(self, gray: np.ndarray, rois: list[ROI]) -> tuple[list[Point], list[Rejection]]:
+        if not rois:
+            return [], []
+        cfg = self.config
+        sg = cfg.safeguards
+        windows = [roi.search_window(self.search_margin, self._big) for roi in rois]
+        res = locate(
+            gray,
+            self.templates,
+            np.asarray(windows, dtype=np.float64),
+            pool=cfg.pool,
+            subpixel=True,
+            exclusion=sg.exclusion_px,
+        )
+        accepted: list[tuple[Point, Rejection]] = []
+        rejected: list[Rejection] = []
+        for i, roi in enumerate(rois):
+            if res.status[i] != 0:
+                reason = "no_fit"
+                rejected.append(
+                    Rejection(
+                        roi.box,
+                        roi.confidence,
+                        float("nan"),
+                        float("nan"),
+                        float("-inf"),
+                        (reason,),
+                    )
+                )
+                continue
+            x, y = (float(v) for v in res.points[i])
+            tidx = int(res.template_index[i])
+            h, w = gray.shape
+            wx0, wy0, wx1, wy1 = windows[i]
+            window = (max(wx0, 0), max(wy0, 0), min(wx1, w), min(wy1, h))
+            ev = PointEvidence(
+                point=(x, y),
+                score=float(res.scores[i]),
+                second_score=float(res.second_scores[i]),
+                template_shape=self.templates[tidx].shape,
+                window=window,
+            )
+            reasons = assess(ev, roi, gray, sg, cfg.pool)
+            rej = Rejection(roi.box, roi.confidence, x, y, ev.score, tuple(reasons))
+            if reasons:
+                rejected.append(rej)
+            else:
+                accepted.append((Point(x, y, ev.score, roi.box, roi.confidence, tidx), rej))
+        # Two ROIs on one tip: keep the better match, reject the other.
+        min_dist = 0.5 * min(min(t.shape) for t in self.templates)
+        accepted.sort(key=lambda pr: -pr[0].score)
+        points: list[Point] = []
+        for point, rej in accepted:
+            if any(np.hypot(point.x - q.x, point.y - q.y) < min_dist for q in points):
+                rejected.append(
+                    Rejection(rej.box, rej.confidence, rej.x, rej.y, rej.score, ("duplicate",))
+                )
+            else:
+                points.append(point)
+        return points, rejected
+
+
+@functools.lru_cache(maxsize=1)
+def _default_localizer() -> Localizer:
+    return Localizer.load()
+
+
+def localize(image: ImageLike) -> tuple[Point, ...]:
+    """Localize the points of interest in `image` with the bundled model.
+
+    The model is loaded on first use and kept for later calls.
+
+    Parameters
+    ----------
+    image : path or ndarray
+        See :meth:`Localizer.localize`.
+
+    Returns
+    -------
+    tuple of Point
+        Exactly k points (k = 2 for the bundled model), in the order of :class:`Result`.
+
+    Raises
+    ------
+    LocalizationAlarm
+        When the image does not yield exactly k trusted points; ``.result`` has the details.
+    InvalidImage
+        If `image` is not an accepted image.
+    """
+    result = _default_localizer().localize(image)
+    if not result.ok:
+        raise LocalizationAlarm(result)
+    return result.points

@@ -1,0 +1,306 @@
+"""Normalised cross-correlation template matching: the NCC map and the per-ROI peak search.
+
+This module validates its inputs and calls the compiled kernels of :mod:`fgam._matcher`.
+Scores are OpenCV's ``TM_CCOEFF_NORMED``::
+
+    R(u, v) = sum(T' * I'_uv) / sqrt(sum(T'^2) * sum(I'_uv^2))
+
+where ``T'`` is the template minus its mean and ``I'_uv`` the image window at ``(u, v)`` minus
+the window mean. A uint8 image against a uint8 template is computed with exact integer sums
+(error below 1e-6); any float32 input uses a double-accumulated path on centred values, so
+that images with a large offset and little contrast are scored correctly (where OpenCV, which
+correlates in float32, is not). A window whose standard deviation is at most 1e-6 times its
+mean absolute level (constant, up to float32 rounding) scores 0, as in OpenCV, and such a
+template is rejected.
+
+Coordinates follow OpenCV: ``x`` = column, ``y`` = row, pixel centres at integers. The
+kernel path is chosen at run time from the CPU (one build runs on any x86-64): ``amx``
+(Intel AMX tiles, templates up to 33 px wide, wider ones use VNNI), ``avx512_vnni``, ``avx2``
+or ``scalar``. The uint8 kernels differ only in speed; all are exact. Constant templates
+(std at most 1e-6 times the mean level) are rejected with a ValueError.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from fgam import _matcher
+from fgam.errors import InvalidImage
+
+__all__ = [
+    "STATUS_OK",
+    "STATUS_ROI_OUTSIDE",
+    "STATUS_ROI_TOO_SMALL",
+    "STATUS_ROI_FLAT",
+    "STATUS_REASONS",
+    "LocateResult",
+    "available_paths",
+    "kernel_path",
+    "locate",
+    "match_template",
+]
+
+STATUS_OK = 0
+STATUS_ROI_OUTSIDE = 1
+STATUS_ROI_TOO_SMALL = 2
+STATUS_ROI_FLAT = 3
+
+#: What each ``LocateResult.status`` code means.
+STATUS_REASONS: dict[int, str] = {
+    STATUS_OK: "ok",
+    STATUS_ROI_OUTSIDE: "the ROI clipped to the image is empty",
+    STATUS_ROI_TOO_SMALL: (
+        "the ROI clipped to the image cannot hold any template "
+        "(it needs template size + pool - 1 in both directions)"
+    ),
+    STATUS_ROI_FLAT: "the ROI has no texture: every window has zero variance",
+}
+
+# Dtypes converted to float32 without loss (at most 16 significant bits).
+_LOSSLESS_TO_FLOAT32 = (np.int8, np.uint16, np.int16, np.float16)
+
+
+@dataclass(frozen=True)
+class LocateResult:
+    """The best match in each ROI.
+
+    Attributes
+    ----------
+    points : numpy.ndarray
+        ``(n, 2)`` float64 ``(x, y)`` of the matched template's centre in full-image
+        coordinates; NaN where the ROI gave no point.
+    scores : numpy.ndarray
+        ``(n,)`` float64 pooled NCC at the peak; ``-inf`` where no point.
+    template_index : numpy.ndarray
+        ``(n,)`` int64 index of the best-scoring template; -1 where no point.
+    second_scores : numpy.ndarray
+        ``(n,)`` float64 score of the rival peak: the best local maximum (in its
+        8-neighbourhood) of any template's pooled NCC map whose template centre lies
+        farther than ``exclusion`` px from the peak; ``-inf`` if there is none. Being a
+        local maximum keeps the flank of the main peak from counting as a rival.
+    status : numpy.ndarray
+        ``(n,)`` int8, 0 for a point, otherwise a key of :data:`STATUS_REASONS`.
+    """
+
+    points: np.ndarray
+    scores: np.ndarray
+    template_index: np.ndarray
+    second_scores: np.ndarray
+    status: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.scores.shape[0])
+
+
+def kernel_path() -> str:
+    """Name of the kernel path used by default: the fastest this CPU supports.
+
+    Returns
+    -------
+    str
+        One of ``"amx"``, ``"avx512_vnni"``, ``"avx2"``, ``"scalar"``.
+    """
+    return _matcher.kernel_path()
+
+
+def available_paths() -> tuple[str, ...]:
+    """Names of every kernel path this CPU supports, slowest first (for tests and benchmarks)."""
+    return tuple(_matcher.available_paths())
+
+
+def _check_path(path: str | None) -> str:
+    if path is None:
+        return ""
+    if path not in available_paths():
+        raise ValueError(
+            f"kernel path {path!r} is not available here; choose from {available_paths()}"
+        )
+    return path
+
+
+def _as_plane(array: object, what: str) -> np.ndarray:
+    """Return `array` as a 2-D uint8 or float32 ndarray (any strides), or raise InvalidImage."""
+    a = np.asarray(array)
+    if a.ndim != 2:
+        raise InvalidImage(f"{what} must be a 2-D array, got shape {a.shape}")
+    if a.size == 0:
+        raise InvalidImage(f"{what} is empty (shape {a.shape})")
+    dt = a.dtype
+    if dt == np.bool_:
+        a = a.astype(np.uint8)
+    elif dt.kind == "f" and dt.itemsize == 4:
+        if not dt.isnative:
+            a = a.astype(np.float32)
+    elif dt == np.uint8:
+        pass
+    elif any(dt == d for d in _LOSSLESS_TO_FLOAT32):
+        a = a.astype(np.float32)
+    else:
+        raise InvalidImage(
+            f"{what} has dtype {dt}; expected uint8 or float32 "
+            "(bool, int8, int16, uint16 and float16 are converted; convert others explicitly)"
+        )
+    if a.dtype == np.float32 and not np.isfinite(a).all():
+        raise InvalidImage(f"{what} contains NaN or inf values")
+    return a
+
+
+def _templates(template: object) -> tuple[list[np.ndarray], bool]:
+    """Return the templates as a list and whether a single one was given."""
+    if isinstance(template, np.ndarray) and template.ndim == 2:
+        return [_as_plane(template, "template")], True
+    if isinstance(template, np.ndarray) and template.ndim == 3:
+        seq: Sequence[object] = list(template)
+    elif isinstance(template, Sequence) and not isinstance(template, (str, bytes)):
+        if len(template) and np.ndim(template[0]) == 1:  # nested lists: one 2-D template
+            return [_as_plane(template, "template")], True
+        seq = template
+    else:
+        return [_as_plane(template, "template")], True
+    if len(seq) == 0:
+        raise ValueError("no template given (empty sequence)")
+    return [_as_plane(t, f"template {i}") for i, t in enumerate(seq)], False
+
+
+def match_template(
+    image: np.ndarray, template: np.ndarray, *, path: str | None = None
+) -> np.ndarray:
+    """NCC map of `template` over every position of `image` (``cv2.TM_CCOEFF_NORMED``).
+
+    Parameters
+    ----------
+    image : numpy.ndarray
+        2-D ``(H, W)`` uint8 or float32, any strides (bool, int8, int16, uint16 and float16
+        are converted to float32 without loss).
+    template : numpy.ndarray
+        2-D ``(h, w)`` with ``h <= H`` and ``w <= W``, same dtypes; not constant.
+    path : str, optional
+        Kernel path to use (one of :func:`available_paths`); default the fastest.
+
+    Returns
+    -------
+    numpy.ndarray
+        float32 ``(H - h + 1, W - w + 1)``; element ``(v, u)`` scores the template with its
+        top-left pixel at column ``u``, row ``v``. Values lie in ``[-1, 1]``; windows with
+        (near) zero variance score 0.
+
+    Raises
+    ------
+    ValueError
+        (:class:`fgam.errors.InvalidImage` for the arrays) on a wrong dtype or shape, an empty
+        array, NaN or inf, a template larger than the image or a constant template.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> img = np.arange(64, dtype=np.uint8).reshape(8, 8) ** 2 % 251
+    >>> r = match_template(img, img[2:5, 3:7])
+    >>> r.shape, float(r[2, 3])
+    ((6, 5), 1.0)
+    """
+    img = _as_plane(image, "image")
+    tpl = _as_plane(template, "template")
+    if tpl.shape[0] > img.shape[0] or tpl.shape[1] > img.shape[1]:
+        raise InvalidImage(f"template {tpl.shape} is larger than the image {img.shape}")
+    return _matcher.match_template(img, tpl, _check_path(path))
+
+
+def _rois(rois: object) -> np.ndarray:
+    """ROIs as a C-contiguous int64 (n, 4) array; the compiled code checks x1 > x0, y1 > y0."""
+    r = rois if isinstance(rois, np.ndarray) else np.asarray(rois)
+    if r.ndim != 2 or r.shape[1] != 4:
+        raise ValueError(f"rois must have shape (n, 4) as (x0, y0, x1, y1), got {r.shape}")
+    if r.dtype == np.int64 and r.flags.c_contiguous:
+        return r
+    if r.dtype.kind not in "iuf":
+        raise ValueError(f"rois must be numbers, got dtype {r.dtype}")
+    if r.dtype.kind == "f":
+        finite = np.isfinite(r).all(axis=1)
+        if not finite.all():
+            bad = int(np.flatnonzero(~finite)[0])
+            raise ValueError(f"ROI {bad} has a NaN or inf coordinate: {r[bad].tolist()}")
+        # Rounded outwards, so the ROI covers every pixel it touches.
+        r = np.concatenate([np.floor(r[:, :2]), np.ceil(r[:, 2:])], axis=1)
+        r = np.clip(r, -(2.0**62), 2.0**62)
+    elif r.dtype == np.uint64:
+        r = np.minimum(r, np.uint64(2**62))
+    return np.ascontiguousarray(r, dtype=np.int64)
+
+
+def locate(
+    image: np.ndarray,
+    template: np.ndarray | Sequence[np.ndarray],
+    rois: np.ndarray | Sequence[Sequence[float]],
+    pool: int = 2,
+    subpixel: bool = True,
+    exclusion: float | None = None,
+    *,
+    path: str | None = None,
+) -> LocateResult:
+    """Find the best match of the template(s) in every ROI, in one C++ call without the GIL.
+
+    For each ROI: clip it to the image, compute the NCC map over it, average-pool the map
+    with a ``pool x pool`` window (stride 1; pooled element ``(i, j)`` is centred at NCC
+    position ``(i + (pool - 1) / 2, j + (pool - 1) / 2)``), take the arg-max (first in row
+    order on ties) and, if `subpixel`, refine it with a 2-D quadratic least-squares fit on
+    its 3x3 neighbourhood. Where the peak lies on the border of the pooled map, or the fit
+    has no maximum within one pixel, the integer peak is returned.
+
+    Parameters
+    ----------
+    image : numpy.ndarray
+        2-D uint8 or float32 image, any strides (see :func:`match_template`).
+    template : numpy.ndarray or sequence of numpy.ndarray
+        One template, or several (shapes may differ, e.g. one per orientation): each ROI
+        then keeps the best-scoring one. uint8 image and templates use the exact integer
+        kernel.
+    rois : array_like
+        ``(n, 4)`` boxes ``(x0, y0, x1, y1)``, ``x1`` and ``y1`` exclusive. Float boxes are
+        rounded outwards. Boxes may reach outside the image; they are clipped.
+    pool : int, default 2
+        Side of the average pooling window; 1 turns pooling off.
+    subpixel : bool, default True
+        Refine the peak to sub-pixel precision.
+    exclusion : float, optional
+        Radius in px around the peak that `LocateResult.second_scores` ignores; default
+        half the smaller side of the winning template.
+    path : str, optional
+        Kernel path (one of :func:`available_paths`); default the fastest.
+
+    Returns
+    -------
+    LocateResult
+        Template centres ``(u + (w - 1) / 2, v + (h - 1) / 2)`` (plus the ROI origin) for a
+        template placed with its top-left at ``(u, v)``; status codes per ROI.
+
+    Raises
+    ------
+    ValueError
+        On invalid arrays (as in :func:`match_template`; any template larger than the image
+        or constant), a malformed ROI array or ROI (``x1 <= x0`` or ``y1 <= y0``, NaN), or
+        invalid `pool` or `exclusion`.
+    """
+    img = _as_plane(image, "image")
+    templates, single = _templates(template)
+    for i, t in enumerate(templates):
+        what = "template" if single else f"template {i}"
+        if t.shape[0] > img.shape[0] or t.shape[1] > img.shape[1]:
+            raise InvalidImage(f"{what} {t.shape} is larger than the image {img.shape}")
+    if isinstance(pool, bool) or not isinstance(pool, (int, np.integer)) or pool < 1:
+        raise ValueError(f"pool must be an integer >= 1, got {pool!r}")
+    if exclusion is None:
+        excl = -1.0
+    else:
+        excl = float(exclusion)
+        if not np.isfinite(excl) or excl < 0:
+            raise ValueError(f"exclusion must be a finite number >= 0, got {exclusion!r}")
+    boxes = _rois(rois)
+    points, scores, index, second, status = _matcher.locate(
+        img, templates, boxes, int(pool), bool(subpixel), excl, _check_path(path)
+    )
+    return LocateResult(
+        points=points, scores=scores, template_index=index, second_scores=second, status=status
+    )

@@ -1,0 +1,257 @@
+"""The model directory: what the runtime loads and what training writes.
+
+A model directory holds
+
+``fgam.json``
+    :class:`ModelConfig` as JSON, written last (its presence marks a complete directory).
+``model.onnx``
+    The attention network. Input ``image``: float32 ``(1, 1, H, W)``, the image resized
+    with area averaging and min-max normalised with the fixed bounds of the paper's eq. 14
+    (``I / 255``, see :func:`fgam.attention.preprocess`). One output per detection head, in the order of ``ModelConfig.strides``:
+    raw float32 ``(1, A * (5 + C), H / s, W / s)`` where, for anchor ``a``, channels
+    ``a * (5 + C) + [0, 1, 2, 3, 4, 5...]`` hold ``tx, ty, tw, th, t_obj, t_cls...``.
+    A box decodes as ``cx = (sigmoid(tx) + col) * s``, ``cy = (sigmoid(ty) + row) * s``,
+    ``w = anchor_w * exp(tw)``, ``h = anchor_h * exp(th)`` (network-input pixels) with
+    confidence ``sigmoid(t_obj) * sigmoid(t_cls)``.
+``template_<i>.png``
+    The 8-bit grayscale templates (one per tip orientation), listed in ``templates``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from fgam._atomic import atomic_write_text, atomic_write_with
+from fgam.errors import InvalidModel
+
+__all__ = [
+    "FORMAT_VERSION",
+    "CONFIG_NAME",
+    "ModelConfig",
+    "Safeguards",
+    "default_model_dir",
+    "load_model_dir",
+    "save_model_dir",
+]
+
+FORMAT_VERSION = 1
+CONFIG_NAME = "fgam.json"
+ONNX_NAME = "model.onnx"
+
+
+@dataclass
+class Safeguards:
+    """Thresholds, fitted on the training data, that turn doubtful points into alarms.
+
+    Attributes
+    ----------
+    ncc_floor : float
+        A point whose pooled NCC score is below this is rejected.
+    offset_mean : tuple of float
+        Mean of ``((x - cx) / w, (y - cy) / h)`` over the training labels: where the
+        point sits in its box, in box units.
+    offset_radius : float
+        Largest accepted distance, in box units, of a point's offset from
+        `offset_mean` (the training spread with a margin).
+    ambiguity_ratio : float
+        A second NCC peak (farther than `exclusion_px` from the first) scoring at least
+        this fraction of the first makes the point ambiguous.
+    exclusion_px : float
+        Radius around the peak that the second peak must lie outside of.
+    saturation_level : int
+        Grey level counted as overexposed.
+    saturation_fraction : float
+        Largest accepted fraction of overexposed pixels under the matched template.
+    """
+
+    ncc_floor: float = 0.5
+    offset_mean: tuple[float, float] = (0.0, 0.0)
+    offset_radius: float = 0.5
+    ambiguity_ratio: float = 0.95
+    exclusion_px: float = 10.0
+    saturation_level: int = 250
+    saturation_fraction: float = 0.5
+
+
+@dataclass
+class ModelConfig:
+    """Everything the runtime needs besides the ONNX file and the templates.
+
+    Sizes are ``(height, width)``; anchors are ``(width, height)`` in network-input pixels,
+    one list of anchors per head in the order of `strides`.
+    """
+
+    arch: str
+    input_size: tuple[int, int]
+    strides: tuple[int, ...]
+    anchors: list[list[tuple[float, float]]]
+    templates: list[str]
+    image_size: tuple[int, int] = (1024, 1280)
+    num_classes: int = 1
+    width: float = 1.0
+    confidence: float = 0.85
+    nms_iou: float = 0.5
+    k: int = 2
+    template_size: tuple[int, int] = (40, 30)
+    pool: int = 2
+    search_margin: int = 20
+    safeguards: Safeguards = field(default_factory=Safeguards)
+    training: dict[str, Any] = field(default_factory=dict)
+    scores: dict[str, Any] = field(default_factory=dict)
+    format_version: int = FORMAT_VERSION
+    model: str = ONNX_NAME
+
+    def to_json(self) -> str:
+        """The configuration as indented JSON."""
+        return json.dumps(asdict(self), indent=2, sort_keys=False) + "\n"
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
+        """Build a configuration from parsed JSON, raising :class:`InvalidModel` on bad fields."""
+        if not isinstance(data, dict):
+            raise InvalidModel(f"{CONFIG_NAME} must hold a JSON object")
+        version = data.get("format_version")
+        if version != FORMAT_VERSION:
+            raise InvalidModel(
+                f"unknown model format version {version!r} (this fgam reads {FORMAT_VERSION})"
+            )
+        try:
+            d = dict(data)
+            d["input_size"] = tuple(int(v) for v in d["input_size"])
+            d["image_size"] = tuple(int(v) for v in d.get("image_size", (1024, 1280)))
+            d["strides"] = tuple(int(v) for v in d["strides"])
+            d["anchors"] = [[(float(a[0]), float(a[1])) for a in head] for head in d["anchors"]]
+            d["templates"] = [str(t) for t in d["templates"]]
+            d["template_size"] = tuple(int(v) for v in d.get("template_size", (40, 30)))
+            sg = dict(d.get("safeguards", {}))
+            if "offset_mean" in sg:
+                sg["offset_mean"] = tuple(float(v) for v in sg["offset_mean"])
+            d["safeguards"] = Safeguards(**sg)
+            config = cls(**d)
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            raise InvalidModel(f"{CONFIG_NAME} is malformed: {exc}") from exc
+        config.validate()
+        return config
+
+    def validate(self) -> None:
+        """Check internal consistency, raising :class:`InvalidModel`."""
+        if len(self.input_size) != 2 or min(self.input_size) <= 0:
+            raise InvalidModel(f"input_size must be two positive ints, got {self.input_size}")
+        if len(self.strides) == 0 or len(self.anchors) != len(self.strides):
+            raise InvalidModel("anchors must hold one list per stride")
+        for s in self.strides:
+            if s <= 0 or self.input_size[0] % s or self.input_size[1] % s:
+                raise InvalidModel(f"input_size {self.input_size} is not divisible by stride {s}")
+        if not self.templates:
+            raise InvalidModel("a model needs at least one template")
+        if not (0.0 <= self.confidence <= 1.0 and 0.0 <= self.nms_iou <= 1.0):
+            raise InvalidModel("confidence and nms_iou must lie in [0, 1]")
+        if self.k < 1 or self.pool < 1 or self.search_margin < 0 or self.num_classes < 1:
+            raise InvalidModel("k, pool and num_classes must be >= 1, search_margin >= 0")
+
+
+def default_model_dir() -> Path:
+    """The bundled model: ``fgam/models/default`` in an installed package, else the repository's."""
+    here = Path(__file__).resolve().parent
+    for candidate in (here / "models" / "default", here.parents[1] / "models" / "default"):
+        if (candidate / CONFIG_NAME).is_file():
+            return candidate
+    raise InvalidModel(
+        "no bundled model found (looked in fgam/models/default and the repository's models/default)"
+    )
+
+
+def load_model_dir(model_dir: str | os.PathLike) -> tuple[ModelConfig, Path, list[np.ndarray]]:
+    """Read and check a model directory.
+
+    Returns
+    -------
+    config : ModelConfig
+    onnx_path : Path
+    templates : list of ndarray
+        uint8 2-D templates in the order of ``config.templates``.
+
+    Raises
+    ------
+    InvalidModel
+        A missing, unreadable or inconsistent file, or an unknown format version.
+    """
+    root = Path(model_dir)
+    if not root.is_dir():
+        raise InvalidModel(f"model directory {str(root)!r} does not exist")
+    cfg_path = root / CONFIG_NAME
+    if not cfg_path.is_file():
+        raise InvalidModel(f"{str(root)!r} is not a model directory: {CONFIG_NAME} is missing")
+    try:
+        data = json.loads(cfg_path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InvalidModel(f"{cfg_path} is corrupt: {exc}") from exc
+    config = ModelConfig.from_dict(data)
+    onnx_path = root / config.model
+    if not onnx_path.is_file() or onnx_path.stat().st_size == 0:
+        raise InvalidModel(f"{onnx_path} is missing or empty")
+    templates = []
+    for name in config.templates:
+        path = root / name
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.is_file() else None
+        if img is None or img.ndim != 2 or img.dtype != np.uint8:
+            raise InvalidModel(f"template {path} is missing or not an 8-bit grayscale image")
+        templates.append(img)
+    return config, onnx_path, templates
+
+
+def save_model_dir(
+    out_dir: str | os.PathLike,
+    onnx_model: str | os.PathLike | bytes,
+    config: ModelConfig,
+    templates: list[np.ndarray],
+) -> Path:
+    """Write a complete model directory; every file atomically, ``fgam.json`` last.
+
+    Parameters
+    ----------
+    out_dir : path
+        Created if needed; other files in it (checkpoints, logs) are left alone.
+    onnx_model : path or bytes
+        The exported ONNX model.
+    config : ModelConfig
+        Its ``templates`` field is overwritten with the names written here.
+    templates : list of ndarray
+        uint8 2-D templates.
+    """
+    root = Path(out_dir)
+    root.mkdir(parents=True, exist_ok=True)
+    if not templates:
+        raise InvalidModel("a model needs at least one template")
+    names = []
+    for i, t in enumerate(templates):
+        t = np.asarray(t)
+        if t.ndim != 2 or t.dtype != np.uint8:
+            raise InvalidModel(f"template {i} must be a 2-D uint8 array, got {t.dtype} {t.shape}")
+        name = f"template_{i}.png"
+
+        def _write(p: Path, t: np.ndarray = t) -> None:
+            if not cv2.imwrite(str(p), t):
+                raise OSError(f"could not write {p}")
+
+        atomic_write_with(root / name, _write)
+        names.append(name)
+    config.templates = names
+    config.model = ONNX_NAME
+    config.validate()
+    if isinstance(onnx_model, bytes):
+        atomic_write_with(root / ONNX_NAME, lambda p: p.write_bytes(onnx_model))
+    else:
+        src = Path(onnx_model)
+        if src.resolve() != (root / ONNX_NAME).resolve():
+            atomic_write_with(root / ONNX_NAME, lambda p: shutil.copyfile(src, p))
+    atomic_write_text(root / CONFIG_NAME, config.to_json())
+    return root

@@ -1,0 +1,223 @@
+"""The checks that turn a doubtful point into an alarm, and their fit on training data.
+
+The paper keeps false positives away by keeping at most k ROIs, dropping ROIs under 0.85
+confidence and taking one point per ROI (section V-C). A wider search window, needed because
+people draw boxes loosely, lets NCC jump to a wrong peak, so here the two stages also check
+each other: a point must sit where the training labels put points in their boxes, must beat
+an NCC floor, must not have a rival peak nearly as high, must not lie on the edge of its
+search window, and must not be overexposed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from fgam.attention import ROI
+from fgam.modeldir import ModelConfig, Safeguards
+
+__all__ = [
+    "REASONS",
+    "PointEvidence",
+    "assess",
+    "assign_boxes",
+    "calibrate",
+    "saturated_fraction",
+]
+
+#: Why a point was rejected, by code.
+REASONS = {
+    "no_fit": "the search window cannot hold the template (ROI at the image border)",
+    "peak_at_edge": "the NCC peak lies on the edge of the search window",
+    "low_ncc": "the NCC score is under the floor fitted on the training data",
+    "ambiguous": "a second NCC peak is nearly as high as the first",
+    "off_box": "the point is not where the training labels put points in their boxes",
+    "overexposed": "the matched patch is overexposed",
+    "duplicate": "another ROI found the same point",
+}
+
+
+@dataclass(frozen=True)
+class PointEvidence:
+    """What the matcher found inside one search window."""
+
+    point: tuple[float, float]
+    score: float
+    second_score: float
+    template_shape: tuple[int, int]
+    window: tuple[int, int, int, int]
+
+
+def saturated_fraction(
+    gray: np.ndarray, point: tuple[float, float], shape: tuple[int, int], level: int
+) -> float:
+    """Fraction of pixels at or above `level` in the `shape` patch centred on `point`."""
+    h, w = shape
+    x, y = point
+    x0 = max(int(round(x - (w - 1) / 2)), 0)
+    y0 = max(int(round(y - (h - 1) / 2)), 0)
+    patch = gray[y0 : y0 + h, x0 : x0 + w]
+    if patch.size == 0:
+        return 1.0
+    return float(np.count_nonzero(patch >= level)) / patch.size
+
+
+def _normalized_offset(point: tuple[float, float], box: tuple[float, ...]) -> np.ndarray:
+    x0, y0, x1, y1 = box
+    w = max(x1 - x0, 1e-6)
+    h = max(y1 - y0, 1e-6)
+    return np.array([(point[0] - 0.5 * (x0 + x1)) / w, (point[1] - 0.5 * (y0 + y1)) / h])
+
+
+def assess(
+    evidence: PointEvidence,
+    roi: ROI,
+    gray: np.ndarray,
+    safeguards: Safeguards,
+    pool: int,
+) -> list[str]:
+    """Reasons (keys of :data:`REASONS`) to reject one matched point; empty if it passes."""
+    reasons = []
+    x, y = evidence.point
+    th, tw = evidence.template_shape
+    wx0, wy0, wx1, wy1 = evidence.window
+    shift = (pool - 1) / 2
+    lo_x, hi_x = wx0 + (tw - 1) / 2 + shift, wx1 - 1 - (tw - 1) / 2 - shift
+    lo_y, hi_y = wy0 + (th - 1) / 2 + shift, wy1 - 1 - (th - 1) / 2 - shift
+    if min(x - lo_x, hi_x - x, y - lo_y, hi_y - y) < 1.0:
+        reasons.append("peak_at_edge")
+    if evidence.score < safeguards.ncc_floor:
+        reasons.append("low_ncc")
+    if evidence.second_score >= safeguards.ambiguity_ratio * evidence.score:
+        reasons.append("ambiguous")
+    off = _normalized_offset(evidence.point, roi.box) - np.asarray(safeguards.offset_mean)
+    if float(np.hypot(*off)) > safeguards.offset_radius:
+        reasons.append("off_box")
+    frac = saturated_fraction(
+        gray, evidence.point, evidence.template_shape, safeguards.saturation_level
+    )
+    if frac > safeguards.saturation_fraction:
+        reasons.append("overexposed")
+    return reasons
+
+
+def assign_boxes(
+    labels: Sequence[tuple[float, float]], boxes: Sequence[tuple[float, float, float, float]]
+) -> list[tuple[float, float, float, float] | None]:
+    """For each label, the detected box whose centre is nearest, if the box holds the label."""
+    out: list[tuple[float, float, float, float] | None] = []
+    for x, y in labels:
+        best, best_d = None, np.inf
+        for b in boxes:
+            if b[0] <= x <= b[2] and b[1] <= y <= b[3]:
+                d = np.hypot(x - 0.5 * (b[0] + b[2]), y - 0.5 * (b[1] + b[3]))
+                if d < best_d:
+                    best, best_d = b, d
+        out.append(best)
+    return out
+
+
+def calibrate(
+    dataset,
+    templates: Sequence[np.ndarray],
+    config: ModelConfig,
+    tolerance: float = 7.0,
+    boxes: dict[int, Sequence[tuple[float, float, float, float]]] | None = None,
+) -> Safeguards:
+    """Fit the safeguard thresholds on a labelled training set.
+
+    Every labelled point is searched as the runtime searches a detected box (widened by
+    ``config.search_margin``, the same templates, pooling and sub-pixel fit), in the box
+    the detector found for it when `boxes` is given, else in its labelled box. From the
+    matches that land within `tolerance` px of their label:
+
+    - ``ncc_floor``: the 1st percentile of their scores less 0.1, at least 0.3;
+    - ``ambiguity_ratio``: the largest rival-to-peak ratio plus 0.03, within [0.8, 0.99];
+    - ``offset_mean`` / ``offset_radius``: the mean normalised offset of the labels in
+      their boxes, and 1.5 times the largest distance from it plus 0.05 box units;
+    - ``exclusion_px``: half the smaller template side.
+
+    Overexposure keeps the fixed default of :class:`~fgam.modeldir.Safeguards` (more than
+    half of the matched patch clipped).
+
+    Parameters
+    ----------
+    dataset : fgam.dataset.Dataset
+        The training set (images, boxes, points).
+    templates : sequence of ndarray
+        The uint8 templates the model will use.
+    config : ModelConfig
+        Supplies ``search_margin`` and ``pool``.
+    tolerance : float
+        Largest distance in px of a match from its label to count as a correct one.
+    boxes : dict, optional
+        Detected boxes ``(x0, y0, x1, y1)`` per image id, from the trained detector. A
+        label that no detected box holds is left out.
+
+    Raises
+    ------
+    ValueError
+        If the dataset holds no point, or no point's match lands within `tolerance`.
+    """
+    from fgam.matcher import locate
+
+    templates = [np.asarray(t) for t in templates]
+    big = (max(t.shape[0] for t in templates), max(t.shape[1] for t in templates))
+    exclusion = 0.5 * min(min(t.shape) for t in templates)
+    base = Safeguards()
+    scores, ratios, offsets = [], [], []
+    n_points = 0
+    for rec in dataset.images:
+        if not rec.annotations:
+            continue
+        labels = [ann.point for ann in rec.annotations]
+        n_points += len(labels)
+        if boxes is None:
+            rois = [(x, y, x + w, y + h) for x, y, w, h in (ann.bbox for ann in rec.annotations)]
+        else:
+            rois = assign_boxes(labels, boxes.get(rec.id, ()))
+        pairs = [(lab, box) for lab, box in zip(labels, rois, strict=True) if box is not None]
+        if not pairs:
+            continue
+        windows = []
+        for label, box in pairs:
+            roi = ROI(box=tuple(float(v) for v in box), confidence=1.0)
+            windows.append(roi.search_window(config.search_margin, big))
+            offsets.append(_normalized_offset(label, roi.box))
+        res = locate(
+            dataset.read(rec),
+            templates,
+            np.asarray(windows, dtype=np.float64),
+            pool=config.pool,
+            subpixel=True,
+            exclusion=exclusion,
+        )
+        for i, (label, _) in enumerate(pairs):
+            if res.status[i] != 0:
+                continue
+            err = float(np.hypot(*(res.points[i] - np.asarray(label))))
+            if err <= tolerance:
+                scores.append(float(res.scores[i]))
+                second = float(res.second_scores[i])
+                ratios.append(second / res.scores[i] if np.isfinite(second) else 0.0)
+    if n_points == 0:
+        raise ValueError("cannot fit safeguards: the dataset holds no labelled point")
+    if not scores:
+        raise ValueError(
+            f"cannot fit safeguards: none of the {n_points} labelled points is matched within "
+            f"{tolerance} px by the templates (are the templates from this dataset?)"
+        )
+    offsets_arr = np.asarray(offsets)
+    mean = offsets_arr.mean(axis=0)
+    radius = float(np.hypot(*(offsets_arr - mean).T).max())
+    return Safeguards(
+        ncc_floor=float(max(0.3, np.quantile(scores, 0.01) - 0.1)),
+        offset_mean=(float(mean[0]), float(mean[1])),
+        offset_radius=1.5 * radius + 0.05,
+        ambiguity_ratio=float(np.clip(max(ratios) + 0.03, 0.8, 0.99)),
+        exclusion_px=float(exclusion),
+        saturation_level=base.saturation_level,
+        saturation_fraction=base.saturation_fraction,
+    )

@@ -1,0 +1,300 @@
+"""Tip templates from labelled images, one per tip orientation.
+
+The paper's template is the average of the ``40 x 30`` (H x W) patches centred on the
+labelled points. Real lines show tips in several orientations (rods arriving from the
+left, right, top or bottom of a sleeve), and one average of all of them is a blur, so
+:func:`find_orientations` discovers the orientations without extra labels:
+
+1. Cut a square ``S x S`` patch (``S = max(size)``) centred on every point with bilinear
+   sub-pixel interpolation (``cv2.getRectSubPix``: patch pixel ``(j, i)`` samples
+   ``(x - (S - 1) / 2 + j, y - (S - 1) / 2 + i)``, so the patch centre is the point).
+2. Take as reference the medoid: the patch that, allowing each other patch its best
+   right-angle rotation or flip (the 8 transforms of the square), correlates best with
+   all the others.
+3. Align every patch to the reference: it gets the transform ``t`` for which
+   ``t(reference)`` has the highest normalized cross-correlation with it. Average the
+   aligned patches into a new reference and repeat until no assignment changes.
+4. Patches with the same transform form one orientation. Orientations whose image-frame
+   means correlate at ``merge_ncc`` or more are merged (a tip symmetric about its rod's
+   axis matches the reference equally well under two transforms).
+   Members that correlate with their orientation's mean below ``min_member_ncc`` (a tip
+   drowned in glare, say) are left out of the mean.
+5. Orientations with fewer than ``max(min_count, ceil(min_fraction * n))`` members are
+   dropped as too small to trust (with the defaults, at least 3 patches and 5 % of
+   them); if none is that large, the largest is kept.
+6. Each template is the mean of its members cut to ``size`` in the reference frame, then
+   mapped into the orientation's frame, so a quarter-turned orientation has shape
+   ``(w, h)``. A tip is nearly mirror-symmetric about its rod's axis; in the reference
+   frame the crop is ``size`` or its transpose, whichever puts the long side across that
+   axis (the axis is horizontal when the reference correlates better with its up-down
+   flip than with its left-right flip). So ``size = (40, 30)`` gives ``40 x 30`` templates
+   for rods arriving from the left or right and ``30 x 40`` ones for rods from the top
+   or bottom, as in the paper, where the rods are horizontal.
+
+Mirror images are different orientations unless their means correlate at ``merge_ncc``:
+the two rods ending against one side of a sleeve touch it at mirrored places, so a
+scene with rods from four sides typically yields eight templates.
+
+Results are ordered by decreasing number of members, ties by transform index.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+__all__ = [
+    "DIHEDRAL_NAMES",
+    "OrientationTemplate",
+    "cut_patch",
+    "find_orientations",
+    "build_templates",
+]
+
+DIHEDRAL_NAMES = (
+    "identity",
+    "rot90",
+    "rot180",
+    "rot270",
+    "flip",
+    "flip+rot90",
+    "flip+rot180",
+    "flip+rot270",
+)
+"""The 8 transforms: ``t < 4`` is ``np.rot90(a, t)``, else ``np.rot90(a[:, ::-1], t - 4)``."""
+
+
+@dataclass(frozen=True)
+class OrientationTemplate:
+    """One discovered tip orientation.
+
+    Attributes
+    ----------
+    template : numpy.ndarray
+        uint8 template, ``size`` or its transpose.
+    transform : int
+        Index into :data:`DIHEDRAL_NAMES` of the transform from the reference frame to
+        this orientation.
+    members : tuple of tuple of int
+        ``(image_index, point_index)`` of the patches averaged into the template.
+    mean_ncc : float
+        Mean NCC of the members with the template (how consistent they are).
+    """
+
+    template: np.ndarray
+    transform: int
+    members: tuple[tuple[int, int], ...]
+    mean_ncc: float
+
+
+def _dihedral(a: np.ndarray, t: int) -> np.ndarray:
+    return np.rot90(a if t < 4 else a[:, ::-1], t % 4)
+
+
+def _inverse(t: int) -> int:
+    probe = np.arange(6).reshape(2, 3)
+    target = _dihedral(probe, t)
+    for u in range(8):
+        back = _dihedral(target, u)
+        if back.shape == probe.shape and np.array_equal(back, probe):
+            return u
+    raise AssertionError("the dihedral group is closed")  # pragma: no cover
+
+
+def cut_patch(image: np.ndarray, point: Sequence[float], size: tuple[int, int]) -> np.ndarray:
+    """Cut a float32 ``size`` (h, w) patch centred on `point` (x, y) with bilinear interpolation.
+
+    The patch pixel ``(i, j)`` samples the image at ``(x - (w - 1) / 2 + j, y - (h - 1) / 2 + i)``;
+    outside the image the border is replicated.
+    """
+    h, w = size
+    src = image if image.dtype == np.float32 else image.astype(np.float32)
+    return cv2.getRectSubPix(src, (int(w), int(h)), (float(point[0]), float(point[1])))
+
+
+def _normalized(stack: np.ndarray) -> np.ndarray:
+    """Rows of `stack` (n, ...) flattened, zero-mean and unit-norm (zero rows stay zero)."""
+    flat = stack.reshape(len(stack), -1).astype(np.float64)
+    flat = flat - flat.mean(axis=1, keepdims=True)
+    norm = np.linalg.norm(flat, axis=1, keepdims=True)
+    return np.divide(flat, norm, out=np.zeros_like(flat), where=norm > 1e-9)
+
+
+def _ncc(a: np.ndarray, b: np.ndarray) -> float:
+    return float(_normalized(a[None])[0] @ _normalized(b[None])[0])
+
+
+def _crop_centre(a: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    top, left = (a.shape[0] - shape[0]) // 2, (a.shape[1] - shape[1]) // 2
+    return a[top : top + shape[0], left : left + shape[1]]
+
+
+def _check_inputs(
+    images, points, size
+) -> tuple[list[np.ndarray], list[np.ndarray], tuple[int, int]]:
+    if len(images) != len(points):
+        raise ValueError(f"got {len(images)} images but {len(points)} point arrays")
+    if (
+        len(size) != 2
+        or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in size)
+        or min(size) < 3
+    ):
+        raise ValueError(f"size must be two integers >= 3 (height, width), got {size!r}")
+    imgs, pts = [], []
+    for k, (img, p) in enumerate(zip(images, points, strict=True)):
+        img = np.asarray(img)
+        if img.ndim != 2 or img.dtype != np.uint8 or img.size == 0:
+            raise ValueError(
+                f"image {k}: expected a non-empty uint8 2-D array, got {img.dtype} {img.shape}"
+            )
+        p = np.asarray(p, dtype=np.float64)
+        if p.size == 0:
+            p = p.reshape(0, 2)
+        if p.ndim != 2 or p.shape[1] != 2 or not np.all(np.isfinite(p)):
+            raise ValueError(f"points {k}: expected a finite (m, 2) array of (x, y), got {p.shape}")
+        imgs.append(img)
+        pts.append(p)
+    if sum(len(p) for p in pts) == 0:
+        raise ValueError("no points: at least one labelled point is needed to build a template")
+    return imgs, pts, (int(size[0]), int(size[1]))
+
+
+def find_orientations(
+    images: Sequence[np.ndarray],
+    points: Sequence[np.ndarray],
+    size: tuple[int, int] = (40, 30),
+    *,
+    merge_ncc: float = 0.8,
+    min_member_ncc: float = 0.3,
+    min_count: int = 3,
+    min_fraction: float = 0.05,
+    max_iter: int = 10,
+) -> list[OrientationTemplate]:
+    """Discover the tip orientations present and build one template for each.
+
+    Parameters
+    ----------
+    images : sequence of numpy.ndarray
+        uint8 2-D images.
+    points : sequence of array_like
+        For each image, an ``(m_i, 2)`` array of labelled ``(x, y)`` points.
+    size : tuple of int
+        ``(h, w)`` of a template in the reference frame.
+    merge_ncc, min_member_ncc, min_count, min_fraction, max_iter
+        The rules of the module docstring.
+
+    Returns
+    -------
+    list of OrientationTemplate
+        Ordered by decreasing number of members, ties by transform index.
+
+    Raises
+    ------
+    ValueError
+        If the inputs are malformed or hold no point.
+    """
+    imgs, pts, size = _check_inputs(images, points, size)
+    s = max(size)
+    patches, owners = [], []
+    for k, (img, p) in enumerate(zip(imgs, pts, strict=True)):
+        src = img.astype(np.float32)
+        for j, xy in enumerate(p):
+            patches.append(cut_patch(src, xy, (s, s)))
+            owners.append((k, j))
+    stack = np.stack(patches).astype(np.float64)  # (n, s, s)
+    n = len(stack)
+    z = _normalized(stack)  # (n, s*s)
+    variants = np.stack([_normalized(np.stack([_dihedral(q, t) for q in stack])) for t in range(8)])
+
+    # Medoid over at most 256 evenly spaced candidates.
+    cand = np.unique(np.linspace(0, n - 1, min(n, 256)).round().astype(int))
+    sims = np.einsum("tcd,nd->tcn", variants[:, cand], z).max(axis=0)
+    reference = stack[cand[int(np.argmax(sims.sum(axis=1)))]]
+
+    inverse = [_inverse(t) for t in range(8)]
+    assign = np.full(n, -1)
+    for _ in range(max_iter):
+        refs = _normalized(np.stack([_dihedral(reference, t) for t in range(8)]))
+        new = np.argmax(z @ refs.T, axis=1)
+        if np.array_equal(new, assign):
+            break
+        assign = new
+        aligned = np.stack([_dihedral(stack[i], inverse[assign[i]]) for i in range(n)])
+        reference = aligned.mean(axis=0)
+
+    # Crop shape in the reference frame: the long side runs across the tips' mirror axis.
+    axis_horizontal = _ncc(reference, reference[::-1]) >= _ncc(reference, reference[:, ::-1])
+    ref_shape = size if (size[0] >= size[1]) == axis_horizontal else (size[1], size[0])
+
+    groups = {int(t): list(np.flatnonzero(assign == t)) for t in np.unique(assign)}
+    order = sorted(groups, key=lambda t: (-len(groups[t]), t))
+    merged: list[tuple[int, list[int]]] = []
+    for t in order:
+        mean = stack[groups[t]].mean(axis=0)
+        for entry in merged:
+            if _ncc(stack[entry[1]].mean(axis=0), mean) >= merge_ncc:
+                entry[1].extend(groups[t])
+                break
+        else:
+            merged.append((t, list(groups[t])))
+
+    threshold = max(int(min_count), math.ceil(min_fraction * n))
+    results = []
+    for t, members in merged:
+        mean = stack[members].mean(axis=0)
+        member_ncc = _normalized(stack[members]) @ _normalized(mean[None])[0]
+        kept = [m for m, c in zip(members, member_ncc, strict=True) if c >= min_member_ncc]
+        kept = kept or members
+        if len(kept) < threshold:
+            continue
+        mean = stack[kept].mean(axis=0)
+        shape = _dihedral(np.empty(ref_shape), t).shape
+        template = _crop_centre(mean, shape)
+        tmpl_u8 = np.clip(np.rint(template), 0, 255).astype(np.uint8)
+        cuts = np.stack([_crop_centre(stack[m], shape) for m in kept])
+        score = float(np.mean(_normalized(cuts) @ _normalized(template[None])[0]))
+        results.append((len(kept), t, tmpl_u8, tuple(owners[m] for m in sorted(kept)), score))
+    if not results:
+        t, members = max(merged, key=lambda e: len(e[1]))
+        mean = stack[members].mean(axis=0)
+        template = _crop_centre(mean, _dihedral(np.empty(ref_shape), t).shape)
+        cuts = np.stack([_crop_centre(stack[m], template.shape) for m in members])
+        score = float(np.mean(_normalized(cuts) @ _normalized(template[None])[0]))
+        tmpl_u8 = np.clip(np.rint(template), 0, 255).astype(np.uint8)
+        results.append((len(members), t, tmpl_u8, tuple(owners[m] for m in sorted(members)), score))
+    results.sort(key=lambda r: (-r[0], r[1]))
+    return [OrientationTemplate(np.ascontiguousarray(r[2]), int(r[1]), r[3], r[4]) for r in results]
+
+
+def build_templates(
+    images: Sequence[np.ndarray], points: Sequence[np.ndarray], size: tuple[int, int] = (40, 30)
+) -> list[np.ndarray]:
+    """Average the labelled tips into uint8 templates, one per orientation present.
+
+    Parameters
+    ----------
+    images : sequence of numpy.ndarray
+        uint8 2-D images.
+    points : sequence of array_like
+        For each image, an ``(m_i, 2)`` float array of labelled ``(x, y)`` points.
+    size : tuple of int
+        ``(h, w)`` of the template; a quarter-turned orientation gets ``(w, h)``.
+
+    Returns
+    -------
+    list of numpy.ndarray
+        The templates, most frequent orientation first (see :func:`find_orientations`).
+        The labelled point is the template centre ``((w - 1) / 2, (h - 1) / 2)``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> img = np.zeros((64, 64), np.uint8); img[16:48, 10:33] = 200
+    >>> [t.shape for t in build_templates([img] * 3, [[(32.5, 31.5)]] * 3)]
+    [(40, 30)]
+    """
+    return [o.template for o in find_orientations(images, points, size)]

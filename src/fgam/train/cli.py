@@ -1,0 +1,126 @@
+"""Arguments and entry points of ``fgam train`` and ``fgam export`` (torch loads on use).
+
+The ``fgam`` command registers these: ``add_*_arguments(parser)`` fills a sub-parser and
+``run_*(args)`` runs the command and returns its exit status. Errors (DatasetError,
+InvalidModel, ValueError) propagate for the caller to report.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from fgam.train.options import ARCHS, DEFAULT_INPUT, DEFAULT_WIDTH, ExportOptions, TrainOptions
+
+__all__ = ["add_train_arguments", "run_train", "add_export_arguments", "run_export"]
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected HEIGHTxWIDTH, e.g. 256x320, got {text!r}"
+        ) from None
+    return h, w
+
+
+def add_train_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the options of ``fgam train`` to `parser`."""
+    d = TrainOptions(data=Path(), out=Path())
+    parser.add_argument("--data", required=True, type=Path, help="COCO keypoints JSON to train on")
+    parser.add_argument("--out", required=True, type=Path, help="model directory to write")
+    parser.add_argument("--arch", choices=ARCHS, default=d.arch, help="network (default: fgam)")
+    parser.add_argument(
+        "--width",
+        type=float,
+        default=None,
+        help="channel width multiplier (default: "
+        + ", ".join(f"{a} {w}" for a, w in DEFAULT_WIDTH.items())
+        + ")",
+    )
+    parser.add_argument(
+        "--input-size",
+        type=_size,
+        default=None,
+        metavar="HxW",
+        help="network input (default: "
+        + ", ".join(f"{a} {h}x{w}" for a, (h, w) in DEFAULT_INPUT.items())
+        + ")",
+    )
+    parser.add_argument(
+        "--init", type=Path, default=None, help="darknet yolov3-tiny.weights for the front"
+    )
+    parser.add_argument(
+        "--epochs-frozen", type=int, default=d.epochs_frozen, help="epochs of stage 1 (lr --lr)"
+    )
+    parser.add_argument(
+        "--epochs", type=int, default=d.epochs, help="epochs of stage 2 (lr --lr-finetune)"
+    )
+    parser.add_argument("--batch-size", type=int, default=d.batch_size)
+    parser.add_argument("--lr", type=float, default=d.lr)
+    parser.add_argument("--lr-finetune", type=float, default=d.lr_finetune)
+    parser.add_argument("--val-fraction", type=float, default=d.val_fraction)
+    parser.add_argument("--seed", type=int, default=d.seed)
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from OUT/last.pt (its architecture, split, anchors and templates)",
+    )
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default 2)")
+    parser.add_argument(
+        "--crop", type=_size, default=None, metavar="HxW", help="train on random crops"
+    )
+    parser.add_argument("--no-augment", action="store_true", help="train without augmentation")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def options_from_args(args: argparse.Namespace) -> TrainOptions:
+    """The :class:`TrainOptions` of parsed ``fgam train`` arguments."""
+    return TrainOptions(
+        data=args.data,
+        out=args.out,
+        arch=args.arch,
+        width=args.width,
+        input_size=args.input_size,
+        init=args.init,
+        epochs_frozen=args.epochs_frozen,
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        lr_finetune=args.lr_finetune,
+        val_fraction=args.val_fraction,
+        seed=args.seed,
+        resume=args.resume,
+        threads=args.threads,
+        crop=args.crop,
+        augment=not args.no_augment,
+        progress=not args.quiet,
+    )
+
+
+def run_train(args: argparse.Namespace) -> int:
+    """Run ``fgam train``; prints the model directory written."""
+    from fgam.train.pipeline import train_model
+
+    out = train_model(options_from_args(args))
+    print(out)
+    return 0
+
+
+def add_export_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the options of ``fgam export`` to `parser`."""
+    parser.add_argument("--checkpoint", required=True, type=Path, help="best.pt or last.pt")
+    parser.add_argument("--out", required=True, type=Path, help="model directory to write")
+    parser.add_argument(
+        "--no-cv2-check", action="store_true", help="skip the OpenCV dnn cross-check"
+    )
+
+
+def run_export(args: argparse.Namespace) -> int:
+    """Run ``fgam export``; prints the model directory written."""
+    from fgam.train.export import export_checkpoint
+
+    opts = ExportOptions(args.checkpoint, args.out, check_cv2=not args.no_cv2_check)
+    print(export_checkpoint(opts.checkpoint, opts.out, check_cv2=opts.check_cv2))
+    return 0

@@ -1,0 +1,163 @@
+"""Options of ``fgam train`` and ``fgam export`` as plain dataclasses (no torch needed)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+__all__ = [
+    "ARCHS",
+    "DEFAULT_CROP",
+    "DEFAULT_INPUT",
+    "DEFAULT_WIDTH",
+    "SIZE_MULTIPLE",
+    "TrainOptions",
+    "ExportOptions",
+]
+
+#: Architectures ``fgam train --arch`` accepts.
+ARCHS = ("fgam", "yolov3-tiny")
+#: Default network input ``(height, width)`` per architecture: the FGAM model keeps the
+#: camera's 4:5 aspect ratio, the original Tiny-YOLOv3 uses darknet's 416 x 416.
+DEFAULT_INPUT = {"fgam": (256, 320), "yolov3-tiny": (416, 416)}
+#: Default width multiplier per architecture.
+DEFAULT_WIDTH = {"fgam": 0.5, "yolov3-tiny": 1.0}
+#: Default training crop per architecture (the whole input for yolov3-tiny).
+DEFAULT_CROP = {"fgam": (128, 160), "yolov3-tiny": (416, 416)}
+#: Input sides must be multiples of this (the deepest pooling of the architecture).
+SIZE_MULTIPLE = {"fgam": 8, "yolov3-tiny": 32}
+
+
+@dataclass
+class TrainOptions:
+    """Everything ``fgam train`` needs.
+
+    Attributes
+    ----------
+    data : Path
+        COCO keypoints JSON of the training images.
+    out : Path
+        Model directory to write (checkpoints and logs go beside the model files).
+    arch : str
+        One of :data:`ARCHS`.
+    width : float or None
+        Channel width multiplier; None takes :data:`DEFAULT_WIDTH`.
+    input_size : tuple of int or None
+        Network input ``(height, width)``; None takes :data:`DEFAULT_INPUT`.
+    init : Path or None
+        Darknet ``yolov3-tiny.weights`` for a pretrained front; None trains from scratch.
+    epochs_frozen : int
+        Epochs of the first stage (lr `lr`; pretrained front frozen when `init` is given).
+    epochs : int
+        Epochs of the second stage (lr `lr_finetune`, everything trainable).
+    batch_size, lr, lr_finetune : int, float, float
+        Mini-batch size and the learning rates of the two stages (Adam 0.9, 0.999, 1e-8).
+    val_fraction : float
+        Fraction of the images held out for validation (at least one image).
+    seed : int
+        Seeds the split, the initialisation, the augmentation and the batch order.
+    resume : bool
+        Continue from ``out/last.pt`` if it exists.
+    threads : int or None
+        Torch CPU threads; None means 2.
+    lambda_coord, lambda_noobj : float
+        Weights of the coordinate and no-object confidence terms of the YOLO loss.
+    assign_iou : float
+        A box is also a positive for every anchor whose shape IoU with it is at least
+        this (1.0: the best anchor only).
+    gradient : str
+        How the loss's squared errors of sigmoid outputs are differentiated:
+        ``"darknet"`` (darknet's delta ``2 (sigmoid - target)`` per logit, without the
+        sigmoid's derivative, which learns the confidences many times faster) or
+        ``"squared"`` (the plain derivative).
+    augment : bool
+        Random shear, zoom, flips, brightness and noise on training batches.
+    crop : tuple of int or None
+        Train on random crops of this ``(height, width)`` of the (augmented) network
+        input, centred near a box 4 times in 5: cheaper steps, so more of them in the
+        same time. None takes :data:`DEFAULT_CROP` (clipped to the input); the input
+        size itself trains on whole images. Validation and export always see the
+        whole input.
+    progress : bool
+        Draw a progress bar on stderr.
+    """
+
+    data: Path
+    out: Path
+    arch: str = "fgam"
+    width: float | None = None
+    input_size: tuple[int, int] | None = None
+    init: Path | None = None
+    epochs_frozen: int = 150
+    epochs: int = 100
+    batch_size: int = 32
+    lr: float = 1e-3
+    lr_finetune: float = 1e-4
+    val_fraction: float = 0.15
+    seed: int = 0
+    resume: bool = False
+    threads: int | None = None
+    lambda_coord: float = 5.0
+    lambda_noobj: float = 0.5
+    assign_iou: float = 0.5
+    gradient: str = "darknet"
+    augment: bool = True
+    crop: tuple[int, int] | None = None
+    progress: bool = True
+
+    def resolved_width(self) -> float:
+        """The width multiplier, with the architecture's default filled in."""
+        return float(self.width if self.width is not None else DEFAULT_WIDTH[self.arch])
+
+    def resolved_input(self) -> tuple[int, int]:
+        """The network input size, with the architecture's default filled in."""
+        size = self.input_size if self.input_size is not None else DEFAULT_INPUT[self.arch]
+        return (int(size[0]), int(size[1]))
+
+    def resolved_crop(self) -> tuple[int, int] | None:
+        """The training crop, or None for whole images."""
+        h, w = self.resolved_input()
+        crop = self.crop if self.crop is not None else DEFAULT_CROP[self.arch]
+        crop = (min(int(crop[0]), h), min(int(crop[1]), w))
+        return None if crop == (h, w) else crop
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first bad option."""
+        if self.arch not in ARCHS:
+            raise ValueError(f"unknown architecture {self.arch!r}; choose one of {ARCHS}")
+        if self.resolved_width() <= 0:
+            raise ValueError(f"width must be positive, got {self.width}")
+        m = SIZE_MULTIPLE[self.arch]
+        h, w = self.resolved_input()
+        if h <= 0 or w <= 0 or h % m or w % m:
+            raise ValueError(
+                f"input size of {self.arch} must be positive multiples of {m}, got {h}x{w}"
+            )
+        if self.crop is not None:
+            ch, cw = self.crop
+            if ch <= 0 or cw <= 0 or ch % m or cw % m or ch > h or cw > w:
+                raise ValueError(
+                    f"crop must be positive multiples of {m} within the input {h}x{w}, "
+                    f"got {ch}x{cw}"
+                )
+        if self.epochs_frozen < 0 or self.epochs < 0 or self.epochs_frozen + self.epochs == 0:
+            raise ValueError("epoch counts must be >= 0 and not both 0")
+        if self.batch_size < 1:
+            raise ValueError(f"batch size must be >= 1, got {self.batch_size}")
+        if self.lr <= 0 or self.lr_finetune <= 0:
+            raise ValueError("learning rates must be positive")
+        if not 0.0 < self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction must lie in (0, 1), got {self.val_fraction}")
+        if self.gradient not in ("darknet", "squared"):
+            raise ValueError(f"gradient must be 'darknet' or 'squared', got {self.gradient!r}")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"threads must be >= 1, got {self.threads}")
+
+
+@dataclass
+class ExportOptions:
+    """Options of ``fgam export``: a checkpoint in, a complete model directory out."""
+
+    checkpoint: Path
+    out: Path
+    check_cv2: bool = True

@@ -1,0 +1,254 @@
+"""``fgam train``: dataset -> templates -> safeguards -> anchors -> network -> model directory.
+
+:func:`train_model` runs the whole of Algorithm 1 of the paper and ends by exporting, so
+its output directory is a complete model directory (``fgam.json``, ``model.onnx``,
+``template_<i>.png``) with the run's ``best.pt``, ``last.pt``, ``loss.csv`` and
+``loss.png`` beside it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from collections import Counter
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from fgam.dataset import load_coco, split_dataset
+from fgam.errors import DatasetError
+from fgam.modeldir import ModelConfig
+from fgam.train.anchors import kmeans_anchors, split_anchors
+from fgam.train.checkpoint import load_checkpoint, save_checkpoint
+from fgam.train.darknet import load_pretrained, read_darknet_weights
+from fgam.train.data import samples_from_dataset
+from fgam.train.export import export_checkpoint
+from fgam.train.loss import YoloLoss
+from fgam.train.metrics import detection_scores
+from fgam.train.model import ArchConfig, build_model
+from fgam.train.options import TrainOptions
+from fgam.train.trainer import BEST, LAST, train_network
+
+__all__ = ["train_model"]
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str, Any]:
+    """Templates, safeguards, split and anchors of a fresh run."""
+    from fgam.safeguards import calibrate
+    from fgam.templates import build_templates
+
+    n = len(dataset.images)
+    if n < 2:
+        raise DatasetError([f"training needs at least 2 images (one for validation), got {n}"])
+    n_points = sum(len(r.annotations) for r in dataset.images)
+    if n_points == 0:
+        raise DatasetError(["the training set holds no labelled point"])
+    images = [dataset.read(r) for r in dataset.images]
+    points = [
+        np.array([a.point for a in r.annotations], np.float64).reshape(-1, 2)
+        for r in dataset.images
+    ]
+    templates = [np.ascontiguousarray(t, np.uint8) for t in build_templates(images, points)]
+    image_size = Counter(im.shape for im in images).most_common(1)[0][0]
+    n_val = min(n - 1, max(1, int(round(n * options.val_fraction))))
+    train_set, val_set = split_dataset(dataset, n_val, options.seed)
+    # anchors from the training boxes in network-input pixels
+    h, w = arch.input_size
+    wh = []
+    for rec in train_set.images:
+        for a in rec.annotations:
+            wh.append((a.bbox[2] * w / rec.width, a.bbox[3] * h / rec.height))
+    if not wh:
+        raise DatasetError(["the training split holds no box"])
+    anchors = kmeans_anchors(np.array(wh), len(arch.strides) * arch.num_anchors, options.seed)
+    heads = split_anchors(anchors, arch.strides, arch.num_anchors)
+    config = ModelConfig(
+        arch=arch.arch,
+        input_size=arch.input_size,
+        strides=arch.strides,
+        anchors=heads,
+        templates=[f"template_{i}.png" for i in range(len(templates))],
+        image_size=tuple(int(v) for v in image_size),
+        width=arch.width,
+    )
+    safeguards = calibrate(dataset, templates, config)
+    data = Path(options.data)
+    return {
+        "anchors": heads,
+        "image_size": tuple(int(v) for v in image_size),
+        "templates": templates,
+        "safeguards": asdict(safeguards),
+        "val_ids": [r.id for r in val_set.images],
+        "training": {
+            "data_file": data.name,
+            "data_sha256": _sha256(data),
+            "n_images": n,
+            "n_train": len(train_set.images),
+            "n_val": len(val_set.images),
+            "n_points": n_points,
+            "image_size": list(image_size),
+            "seed": options.seed,
+            "init": Path(options.init).name if options.init else None,
+            "epochs_frozen": options.epochs_frozen,
+            "epochs": options.epochs,
+            "batch_size": options.batch_size,
+            "lr": options.lr,
+            "lr_finetune": options.lr_finetune,
+            "crop": list(c) if (c := options.resolved_crop()) else None,
+        },
+        "scores": {},
+    }
+
+
+def _fit_safeguards_on_detections(
+    model, dataset, meta: dict[str, Any], arch: ArchConfig, threads: int
+) -> tuple[dict[str, Any], str] | None:
+    """Refit the safeguards in the boxes the trained detector finds, as the runtime will.
+
+    People draw boxes loosely, the detector less so: fitting the point-in-box prior and
+    the NCC statistics on the detector's own boxes makes them match what the runtime
+    sees. Returns None (keep the fit on labelled boxes) when the detector holds fewer
+    than half of the labelled points in its boxes.
+    """
+    import tempfile
+
+    from fgam.attention import AttentionModel
+    from fgam.safeguards import assign_boxes, calibrate
+    from fgam.train.export import onnx_bytes
+
+    config = ModelConfig(
+        arch=arch.arch,
+        input_size=arch.input_size,
+        strides=arch.strides,
+        anchors=meta["anchors"],
+        templates=[f"template_{i}.png" for i in range(len(meta["templates"]))],
+        image_size=tuple(meta["image_size"]),
+        num_classes=arch.num_classes,
+        width=arch.width,
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "model.onnx"
+        path.write_bytes(onnx_bytes(model))
+        detector = AttentionModel(path, config, threads=threads)
+        boxes = {
+            rec.id: [r.box for r in detector.detect(dataset.read(rec))] for rec in dataset.images
+        }
+    held = sum(
+        b is not None
+        for rec in dataset.images
+        for b in assign_boxes([a.point for a in rec.annotations], boxes[rec.id])
+    )
+    n_points = sum(len(r.annotations) for r in dataset.images)
+    if held < 0.5 * n_points:
+        return None
+    try:
+        safeguards = calibrate(dataset, meta["templates"], config, boxes=boxes)
+    except ValueError:
+        return None
+    return asdict(safeguards), f"detector boxes ({held} of {n_points} points)"
+
+
+def train_model(options: TrainOptions) -> Path:
+    """Train the attention network on ``options.data`` and write ``options.out``.
+
+    Returns
+    -------
+    Path
+        The complete model directory (``options.out``).
+
+    Raises
+    ------
+    DatasetError
+        The dataset is invalid or too small.
+    InvalidModel
+        ``--init`` is not a yolov3-tiny weights file, or a resumed checkpoint is unreadable.
+    ValueError
+        Inconsistent options.
+    """
+    options.validate()
+    out = Path(options.out)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(options.threads or 2)
+    try:
+        return _train(options, out)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train(options: TrainOptions, out: Path) -> Path:
+    t_start = time.perf_counter()
+    dataset = load_coco(options.data)
+    resume_state = None
+    if options.resume and (out / LAST).is_file():
+        resume_state = load_checkpoint(out / LAST)
+        arch = ArchConfig.from_dict(resume_state["arch"])
+        meta = resume_state["meta"]
+    else:
+        arch = ArchConfig(
+            arch=options.arch, width=options.resolved_width(), input_size=options.resolved_input()
+        )
+        meta = _prepare_meta(dataset, options, arch)
+    val_ids = set(meta["val_ids"])
+    missing = val_ids - {r.id for r in dataset.images}
+    if missing:
+        raise DatasetError([f"validation images {sorted(missing)} of the run are not in the data"])
+    train_recs = [r for r in dataset.images if r.id not in val_ids]
+    val_recs = [r for r in dataset.images if r.id in val_ids]
+    train = samples_from_dataset(dataset, arch.input_size, train_recs)
+    val = samples_from_dataset(dataset, arch.input_size, val_recs)
+
+    torch.manual_seed(options.seed)
+    model = build_model(arch)
+    pretrained = False
+    if options.init is not None:
+        load_pretrained(model, read_darknet_weights(options.init))
+        pretrained = True
+    loss_fn = YoloLoss(
+        meta["anchors"],
+        arch.strides,
+        arch.num_classes,
+        lambda_coord=options.lambda_coord,
+        lambda_noobj=options.lambda_noobj,
+        gradient=options.gradient,
+        assign_iou=options.assign_iou,
+    )
+    result = train_network(model, train, val, loss_fn, options, meta, pretrained, resume_state)
+
+    best = load_checkpoint(result.best_path)
+    model.load_state_dict(best["model"])
+    last = result.history[-1]
+    meta = dict(best["meta"])
+    meta["training"] = {
+        **meta["training"],
+        "epochs_frozen": options.epochs_frozen,
+        "epochs": options.epochs,
+        "best_epoch": result.best_epoch,
+        "train_seconds": round(result.elapsed, 1),
+        "wall_seconds": round(time.perf_counter() - t_start, 1),
+        "final_train_loss": last["train_loss"],
+        "final_val_loss": last["val_loss"],
+        "best_val_loss": result.best_val,
+    }
+    meta["scores"] = {
+        "val_detection": detection_scores(model, val, meta["anchors"]),
+        "train_detection": detection_scores(model, train, meta["anchors"]),
+    }
+    fitted = _fit_safeguards_on_detections(model, dataset, meta, arch, options.threads or 2)
+    if fitted is not None:
+        meta["safeguards"], meta["scores"]["safeguards_fit"] = fitted
+    else:
+        meta["scores"]["safeguards_fit"] = "labelled boxes (the detector found too few)"
+    best["meta"] = meta
+    save_checkpoint(out / BEST, {k: v for k, v in best.items() if k != "format"})
+    return export_checkpoint(best, out)

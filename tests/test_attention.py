@@ -1,0 +1,76 @@
+import numpy as np
+import pytest
+
+from fgam.attention import ROI, decode_heads, nms, physical_cores, preprocess
+
+
+def _head(grid, anchors, cells, nv=6):
+    """A raw head output with strong objects at the given (anchor, row, col, tx, ty, tw, th)."""
+    gh, gw = grid
+    out = np.full((len(anchors), nv, gh, gw), -12.0, dtype=np.float32)
+    for a, r, c, tx, ty, tw, th in cells:
+        out[a, :, r, c] = [tx, ty, tw, th, 8.0, 8.0]
+    return out.reshape(1, len(anchors) * nv, gh, gw)
+
+
+def test_decode_places_boxes_as_documented():
+    anchors = [[(10.0, 20.0), (30.0, 30.0), (40.0, 12.0)]]
+    out = _head((4, 5), anchors[0], [(1, 2, 3, 0.0, 0.0, np.log(2.0), 0.0)])
+    boxes, scores = decode_heads([out], (8,), anchors, 1, 0.85)
+    assert boxes.shape == (1, 4)
+    # cx = (sigmoid(0) + col) * stride, w = anchor_w * exp(tw)
+    cx, cy, w, h = (0.5 + 3) * 8, (0.5 + 2) * 8, 60.0, 30.0
+    np.testing.assert_allclose(boxes[0], [cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2])
+    expected = (1 / (1 + np.exp(-8.0))) ** 2
+    np.testing.assert_allclose(scores, [expected])
+
+
+def test_decode_drops_low_confidence_and_reads_all_heads():
+    anchors = [[(10.0, 10.0)] * 3, [(5.0, 5.0)] * 3]
+    h8 = _head((4, 4), anchors[0], [(0, 0, 0, 0, 0, 0, 0)])
+    h4 = _head((8, 8), anchors[1], [(2, 7, 7, 0, 0, 0, 0)])
+    h4_weak = h4.copy().reshape(3, 6, 8, 8)
+    h4_weak[2, 4, 7, 7] = 1.0  # sigmoid(1) = 0.73 < 0.85
+    boxes, _ = decode_heads([h8, h4_weak.reshape(1, 18, 8, 8)], (8, 4), anchors, 1, 0.85)
+    assert len(boxes) == 1
+    boxes, _ = decode_heads([h8, h4], (8, 4), anchors, 1, 0.85)
+    assert len(boxes) == 2
+
+
+def test_decode_rejects_wrong_channel_count():
+    from fgam.errors import InvalidModel
+
+    with pytest.raises(InvalidModel, match="does not match"):
+        decode_heads([np.zeros((1, 17, 2, 2), np.float32)], (8,), [[(1, 1)] * 3], 1, 0.5)
+
+
+def test_nms_keeps_best_of_overlapping_boxes():
+    boxes = np.array([[0, 0, 10, 10], [1, 1, 11, 11], [50, 50, 60, 60], [0, 0, 10, 9.0]])
+    scores = np.array([0.9, 0.95, 0.8, 0.5])
+    keep = nms(boxes, scores, 0.5)
+    assert keep.tolist() == [1, 2]
+    # Nothing overlaps above IoU 0.99 except the near-identical pair.
+    assert sorted(nms(boxes, scores, 0.99).tolist()) == [0, 1, 2, 3]
+
+
+def test_preprocess_resizes_and_normalises():
+    img = np.full((100, 125), 255, np.uint8)
+    img[:50] = 0
+    x = preprocess(img, (40, 50))
+    assert x.shape == (1, 1, 40, 50) and x.dtype == np.float32
+    assert x.min() == 0.0 and x.max() == 1.0
+
+
+def test_search_window_lets_the_template_move_around_the_centre():
+    roi = ROI(box=(100.0, 200.0, 140.0, 230.0), confidence=0.9)
+    x0, y0, x1, y1 = roi.search_window(20, (40, 30))
+    cx, cy = roi.center
+    # the template centre can reach cx +- 20 and cy +- 20
+    assert x0 + 14.5 <= cx - 20 and x1 - 1 - 14.5 >= cx + 20
+    assert y0 + 19.5 <= cy - 20 and y1 - 1 - 19.5 >= cy + 20
+    # and the window still holds the whole box
+    assert x0 <= 100 and y0 <= 200 and x1 >= 140 and y1 >= 230
+
+
+def test_physical_cores_is_positive():
+    assert physical_cores() >= 1

@@ -1,0 +1,38 @@
+"""The commands that use the bundled model."""
+
+import json
+
+import cv2
+
+from fgam.cli import main
+
+
+def test_localize_json_and_draw(tmp_path, scenes, capsys):
+    png = tmp_path / "s.png"
+    cv2.imwrite(str(png), scenes[0].image)
+    overlay = tmp_path / "overlay.png"
+    code = main(["localize", str(png), "--json", "--draw", str(overlay)])
+    out = json.loads(capsys.readouterr().out)
+    assert code == 0
+    assert out["ok"] is True and len(out["points"]) == 2 and out["image"] == str(png)
+    img = cv2.imread(str(overlay))
+    assert img is not None and img.shape == (1024, 1280, 3)
+
+
+def test_localize_alarm_exit_status(tmp_path, capsys):
+    import numpy as np
+
+    png = tmp_path / "blank.png"
+    cv2.imwrite(str(png), np.full((1024, 1280), 80, np.uint8))
+    code = main(["localize", str(png)])
+    assert code == 3
+    assert "ALARM" in capsys.readouterr().out
+
+
+def test_demo_prints_points_and_writes_overlay(tmp_path, capsys):
+    out_png = tmp_path / "demo.png"
+    code = main(["demo", "--out", str(out_png)])
+    text = capsys.readouterr().out
+    assert code == 0, text
+    assert "point 0" in text and "point 1" in text and "timings" in text
+    assert cv2.imread(str(out_png)) is not None

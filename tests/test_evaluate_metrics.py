@@ -1,0 +1,62 @@
+import numpy as np
+
+from fgam.evaluate import match_points, score_image, score_rows
+
+
+def test_exact_and_near_points_are_true_positives():
+    labels = np.array([[100.0, 100.0], [300.0, 100.0]])
+    preds = np.array([[103.0, 104.0], [300.0, 100.0]])  # 5 px and 0 px off
+    pairs, fps, fns = match_points(preds, labels, 7)
+    assert len(pairs) == 2 and fps == [] and fns == []
+    assert sorted(round(d, 6) for _, _, d in pairs) == [0.0, 5.0]
+
+
+def test_tolerance_is_inclusive():
+    pairs, fps, fns = match_points([[107.0, 100.0]], [[100.0, 100.0]], 7)
+    assert len(pairs) == 1
+
+
+def test_misplaced_prediction_is_one_fp_and_one_fn():
+    s = score_image(np.array([[120.0, 100.0]]), np.array([[100.0, 100.0]]), 7, 1.0)
+    assert (s.tp, s.fp, s.fn) == (0, 1, 1)
+
+
+def test_several_wrong_predictions_are_several_fps_and_one_fn():
+    s = score_image(
+        np.array([[120.0, 100.0], [80.0, 100.0], [100, 140]]), np.array([[100.0, 100.0]]), 7, 1.0
+    )
+    assert (s.tp, s.fp, s.fn) == (0, 3, 1)
+
+
+def test_two_predictions_on_one_label_give_one_tp_one_fp():
+    s = score_image(np.array([[101.0, 100.0], [98.0, 100.0]]), np.array([[100.0, 100.0]]), 7, 1.0)
+    assert (s.tp, s.fp, s.fn) == (1, 1, 0)
+    assert s.errors == [1.0]
+
+
+def test_missing_prediction_is_a_false_negative():
+    s = score_image(np.zeros((0, 2)), np.array([[1.0, 1.0], [50.0, 50.0]]), 7, 1.0)
+    assert (s.tp, s.fp, s.fn) == (0, 0, 2)
+
+
+def test_matching_is_one_to_one_nearest_first():
+    labels = np.array([[0.0, 0.0], [10.0, 0.0]])
+    preds = np.array([[5.5, 0.0], [9.0, 0.0]])  # the second is nearer to label 1
+    pairs, fps, fns = match_points(preds, labels, 7)
+    assert {(i, j) for i, j, _ in pairs} == {(1, 1), (0, 0)}
+
+
+def test_rows_aggregate_like_the_paper():
+    labels = np.array([[0.0, 0.0], [100.0, 0.0]])
+    scores = [
+        score_image(labels + 1, labels, 7, 5.0),  # 2 TP
+        score_image(np.array([[0.0, 0.0]]), labels, 7, 6.0),  # 1 TP, 1 FN
+        score_image(np.array([[0.0, 0.0], [150.0, 0.0]]), labels, 7, 7.0),  # 1 TP, 1 FP, 1 FN
+    ]
+    row = score_rows("m", scores, ["a", "b", "c"])
+    assert (row.tp, row.fp, row.fn) == (4, 1, 2)
+    assert row.precision == 4 / 5 and row.recall == 4 / 6
+    assert row.images_all_correct == 1 / 3
+    assert row.failures == ["b", "c"]
+    assert row.time_ms_median == 6.0
+    np.testing.assert_allclose(row.mean_error_px, (np.sqrt(2) * 2 + 0 + 0) / 4)

@@ -1,0 +1,97 @@
+import cv2
+import numpy as np
+import pytest
+
+from fgam.errors import InvalidImage
+from fgam.imageio import as_gray, read_image, to_uint8
+
+
+@pytest.fixture
+def gray():
+    rng = np.random.default_rng(0)
+    return rng.integers(0, 256, (48, 64), dtype=np.uint8)
+
+
+@pytest.mark.parametrize("suffix", [".png", ".bmp", ".tif", ".tiff"])
+def test_lossless_formats_round_trip(tmp_path, gray, suffix):
+    path = tmp_path / f"img{suffix}"
+    assert cv2.imwrite(str(path), gray)
+    np.testing.assert_array_equal(read_image(path), gray)
+    np.testing.assert_array_equal(as_gray(path), gray)
+
+
+def test_jpeg_is_read_close(tmp_path):
+    img = np.tile(np.linspace(0, 255, 64, dtype=np.uint8), (48, 1))
+    path = tmp_path / "img.jpg"
+    assert cv2.imwrite(str(path), img, [cv2.IMWRITE_JPEG_QUALITY, 98])
+    out = read_image(path)
+    assert out.shape == img.shape and out.dtype == np.uint8
+    assert np.abs(out.astype(int) - img).mean() < 2
+
+
+def test_16_bit_png_is_scaled_by_its_bit_depth(tmp_path, gray):
+    twelve_bit = gray.astype(np.uint16) << 4  # a 12-bit camera
+    twelve_bit[0, 0] = 4095
+    path = tmp_path / "img16.png"
+    assert cv2.imwrite(str(path), twelve_bit)
+    out = read_image(path)
+    np.testing.assert_array_equal(out, np.rint(twelve_bit * (255 / 4095)).astype(np.uint8))
+    assert out[0, 0] == 255
+    assert np.abs(out.astype(int) - gray)[1:].max() <= 1
+
+
+def test_colour_file_becomes_gray(tmp_path, gray):
+    bgr = np.dstack([gray, gray, gray])
+    path = tmp_path / "c.png"
+    cv2.imwrite(str(path), bgr)
+    np.testing.assert_array_equal(read_image(path), gray)
+
+
+def test_bgr_array_becomes_gray(gray):
+    bgr = np.dstack([gray, gray, gray])
+    np.testing.assert_array_equal(as_gray(bgr), gray)
+
+
+def test_non_contiguous_array_is_accepted(gray):
+    view = gray[:, ::2]
+    out = as_gray(view)
+    assert out.flags.c_contiguous
+    np.testing.assert_array_equal(out, view)
+
+
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        (np.zeros((4, 4), np.float32), "uint8"),
+        (np.zeros((4, 4, 4), np.uint8), "shape"),
+        (np.zeros((4,), np.uint8), "shape"),
+        ([[1, 2], [3, 4]], "list"),
+        (None, "NoneType"),
+    ],
+)
+def test_bad_arrays_are_rejected(bad, match):
+    with pytest.raises(InvalidImage, match=match):
+        as_gray(bad)
+
+
+def test_too_small_is_rejected(gray):
+    with pytest.raises(InvalidImage, match="smaller than"):
+        as_gray(gray, min_size=(100, 100))
+
+
+def test_missing_and_corrupt_files(tmp_path):
+    with pytest.raises(InvalidImage, match="does not exist"):
+        read_image(tmp_path / "nope.png")
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(b"not an image at all")
+    with pytest.raises(InvalidImage, match="could not be decoded"):
+        read_image(bad)
+    txt = tmp_path / "notes.txt"
+    txt.write_text("x")
+    with pytest.raises(InvalidImage, match="could not be decoded"):
+        read_image(txt)
+
+
+def test_to_uint8_rejects_other_dtypes():
+    with pytest.raises(InvalidImage, match="float64 is not supported"):
+        to_uint8(np.zeros((2, 2)))

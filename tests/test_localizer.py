@@ -1,0 +1,158 @@
+"""The localizer with the bundled model, on synthetic scenes it was not trained on."""
+
+import json
+import subprocess
+import sys
+import threading
+
+import cv2
+import numpy as np
+import pytest
+
+import fgam
+from fgam.errors import InvalidImage
+from fgam.localizer import LocalizationAlarm, Result
+
+
+def _errors(result, scene):
+    labels = np.array([lab.point for lab in scene.labels])
+    pts = np.array([(p.x, p.y) for p in result.points]).reshape(-1, 2)
+    d = np.hypot(*(pts[:, None, :] - labels[None]).transpose(2, 0, 1))
+    return d.min(axis=1)
+
+
+def test_points_on_unseen_scenes(localizer, scenes):
+    found = 0
+    for scene in scenes:
+        result = localizer.localize(scene.image)
+        # Never a wrong point: every point given lies on a labelled tip.
+        assert np.all(_errors(result, scene) <= 2.0), result
+        if not scene.overexposed:
+            assert result.ok, result.alarm
+        found += len(result.points)
+    assert found >= 2 * len(scenes) - 1
+
+
+def test_result_fields_and_json(localizer, scenes):
+    result = localizer.localize(scenes[0].image)
+    assert isinstance(result, Result) and result.ok and result.alarm is None
+    assert result.k == 2 and len(result.points) == 2 and result.image_size == (1024, 1280)
+    for p in result.points:
+        x0, y0, x1, y1 = p.box
+        assert 0.85 <= p.confidence <= 1.0
+        assert x0 - 40 <= p.x <= x1 + 40 and y0 - 40 <= p.y <= y1 + 40
+        assert -1.0 <= p.score <= 1.0
+    assert set(result.timings_ms) == {"read", "attention", "decode", "match", "total"}
+    data = json.loads(result.to_json())
+    assert data["ok"] is True and len(data["points"]) == 2
+    assert data["points"][0]["x"] == pytest.approx(result.points[0].x)
+
+
+def test_points_are_ordered_along_their_spread(localizer, scenes):
+    for scene in scenes[:3]:
+        pts = localizer.localize(scene.image).points
+        if len(pts) == 2:
+            dx, dy = abs(pts[1].x - pts[0].x), abs(pts[1].y - pts[0].y)
+            key = "x" if dx >= dy else "y"
+            assert getattr(pts[0], key) <= getattr(pts[1], key)
+
+
+def test_blank_and_noise_images_raise_an_alarm_not_a_point(localizer, rng):
+    for img in (
+        np.full((1024, 1280), 90, np.uint8),
+        rng.integers(0, 256, (1024, 1280), dtype=np.uint8),
+    ):
+        result = localizer.localize(img)
+        assert not result.ok and result.points == ()
+        assert "0 of 2 points" in result.alarm
+
+
+def test_overexposed_tip_is_an_alarm(localizer, scenes):
+    scene = next(s for s in scenes if not s.overexposed)
+    img = scene.image.copy()
+    x, y = scene.labels[0].point
+    cv2.circle(img, (int(x), int(y)), 45, 255, -1)
+    result = localizer.localize(img)
+    assert not result.ok
+    assert np.all(_errors(result, scene) <= 2.0)
+    assert "1 of 2 points" in result.alarm or "0 of 2 points" in result.alarm
+
+
+def test_other_image_sizes_map_back(localizer, scenes):
+    scene = scenes[1]
+    padded = cv2.copyMakeBorder(scene.image, 0, 96, 0, 120, cv2.BORDER_REFLECT)
+    base = localizer.localize(scene.image)
+    result = localizer.localize(padded)
+    assert result.image_size == (1120, 1400)
+    assert result.ok, result.alarm
+    for a, b in zip(base.points, result.points, strict=True):
+        assert abs(a.x - b.x) < 0.5 and abs(a.y - b.y) < 0.5
+
+
+def test_paths_and_colour_arrays_give_the_same_points(localizer, scenes, tmp_path):
+    img = scenes[2].image
+    base = localizer.localize(img)
+    png = tmp_path / "s.png"
+    cv2.imwrite(str(png), img)
+    tif = tmp_path / "s16.tif"
+    cv2.imwrite(str(tif), img.astype(np.uint16) << 8)
+    bmp = tmp_path / "s.bmp"
+    cv2.imwrite(str(bmp), img)
+    for source in (png, str(tif), bmp, cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)):
+        other = localizer.localize(source)
+        assert [(p.x, p.y) for p in other.points] == [(p.x, p.y) for p in base.points]
+
+
+def test_bad_inputs_raise_invalid_image(localizer, tmp_path):
+    for bad in (
+        np.zeros((1024, 1280), np.float32),
+        np.zeros((10, 10), np.uint8),
+        np.zeros((1024, 1280, 2), np.uint8),
+        tmp_path / "missing.png",
+        42,
+    ):
+        with pytest.raises(InvalidImage):
+            localizer.localize(bad)
+
+
+def test_shared_between_threads(localizer, scenes):
+    expected = [[(p.x, p.y) for p in localizer.localize(s.image).points] for s in scenes]
+    got: dict[int, list] = {}
+    errors = []
+
+    def work(t):
+        try:
+            got[t] = [[(p.x, p.y) for p in localizer.localize(s.image).points] for s in scenes]
+        except Exception as exc:  # pragma: no cover - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=work, args=(t,)) for t in range(4)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    assert not errors
+    assert all(v == expected for v in got.values())
+
+
+def test_module_level_localize(scenes, rng):
+    pts = fgam.localize(scenes[0].image)
+    assert len(pts) == 2 and all(isinstance(p, fgam.Point) for p in pts)
+    with pytest.raises(LocalizationAlarm) as exc:
+        fgam.localize(np.full((1024, 1280), 90, np.uint8))
+    assert exc.value.result.ok is False and exc.value.result.alarm
+
+
+def test_runtime_never_imports_torch(tmp_path, scenes):
+    png = tmp_path / "s.png"
+    cv2.imwrite(str(png), scenes[0].image)
+    code = (
+        "import sys, fgam; pts = fgam.localize(sys.argv[1]); "
+        "import fgam.evaluate, fgam.bench, fgam.cli; "
+        "assert 'torch' not in sys.modules, 'torch was imported'; print(len(pts))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code, str(png)], capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "2"

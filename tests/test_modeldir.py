@@ -1,0 +1,106 @@
+import json
+
+import numpy as np
+import pytest
+
+from fgam.errors import InvalidModel
+from fgam.modeldir import (
+    CONFIG_NAME,
+    FORMAT_VERSION,
+    ModelConfig,
+    Safeguards,
+    load_model_dir,
+    save_model_dir,
+)
+
+
+def _config():
+    return ModelConfig(
+        arch="fgam",
+        input_size=(256, 320),
+        strides=(8, 4),
+        anchors=[
+            [(30.0, 31.0), (33.0, 30.0), (35.0, 36.0)],
+            [(20.0, 21.0), (24.0, 22.0), (26.0, 27.0)],
+        ],
+        templates=[],
+        safeguards=Safeguards(ncc_floor=0.61, offset_mean=(0.01, -0.02)),
+        training={"images": 3},
+    )
+
+
+def _templates():
+    rng = np.random.default_rng(1)
+    return [
+        rng.integers(0, 256, (40, 30), dtype=np.uint8),
+        rng.integers(0, 256, (30, 40), dtype=np.uint8),
+    ]
+
+
+def test_round_trip(tmp_path):
+    out = save_model_dir(tmp_path / "m", b"onnx-bytes", _config(), _templates())
+    config, onnx_path, templates = load_model_dir(out)
+    assert config.templates == ["template_0.png", "template_1.png"]
+    assert config.anchors[1][2] == (26.0, 27.0)
+    assert config.safeguards.ncc_floor == 0.61
+    assert config.safeguards.offset_mean == (0.01, -0.02)
+    assert config.training == {"images": 3}
+    assert (config.confidence, config.nms_iou, config.k, config.pool) == (0.85, 0.5, 2, 2)
+    assert onnx_path.read_bytes() == b"onnx-bytes"
+    for a, b in zip(templates, _templates(), strict=True):
+        np.testing.assert_array_equal(a, b)
+    data = json.loads((out / CONFIG_NAME).read_text())
+    assert data["format_version"] == FORMAT_VERSION
+
+
+def test_saving_leaves_other_files_and_no_temporaries(tmp_path):
+    (tmp_path / "last.pt").write_bytes(b"checkpoint")
+    save_model_dir(tmp_path, b"x", _config(), _templates())
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == ["fgam.json", "last.pt", "model.onnx", "template_0.png", "template_1.png"]
+
+
+@pytest.mark.parametrize(
+    "damage, match",
+    [
+        (lambda d: (d / CONFIG_NAME).unlink(), "fgam.json is missing"),
+        (lambda d: (d / CONFIG_NAME).write_text("{not json"), "corrupt"),
+        (lambda d: (d / "model.onnx").unlink(), "missing or empty"),
+        (lambda d: (d / "template_1.png").write_bytes(b"junk"), "template"),
+        (lambda d: _edit(d, format_version=99), "unknown model format version 99"),
+        (lambda d: _edit(d, strides=[8]), "one list per stride"),
+        (lambda d: _edit(d, input_size=[250, 320]), "not divisible"),
+        (lambda d: _edit(d, anchors="x"), "malformed"),
+    ],
+)
+def test_damaged_directories_raise_clear_errors(tmp_path, damage, match):
+    out = save_model_dir(tmp_path / "m", b"x", _config(), _templates())
+    damage(out)
+    with pytest.raises(InvalidModel, match=match):
+        load_model_dir(out)
+
+
+def _edit(d, **fields):
+    path = d / CONFIG_NAME
+    data = json.loads(path.read_text())
+    data.update(fields)
+    path.write_text(json.dumps(data))
+
+
+def test_missing_directory(tmp_path):
+    with pytest.raises(InvalidModel, match="does not exist"):
+        load_model_dir(tmp_path / "absent")
+
+
+def test_bad_templates_are_refused(tmp_path):
+    with pytest.raises(InvalidModel, match="uint8"):
+        save_model_dir(tmp_path, b"x", _config(), [np.zeros((4, 4), np.float32)])
+    assert not (tmp_path / CONFIG_NAME).exists()
+
+
+def test_corrupt_onnx_is_an_invalid_model(tmp_path):
+    from fgam.localizer import Localizer
+
+    out = save_model_dir(tmp_path / "m", b"definitely not onnx", _config(), _templates())
+    with pytest.raises(InvalidModel, match="onnxruntime"):
+        Localizer.load(out)

@@ -1,0 +1,62 @@
+import numpy as np
+import pytest
+
+from fgam.attention import ROI
+from fgam.modeldir import Safeguards
+from fgam.safeguards import REASONS, PointEvidence, assess, saturated_fraction
+
+SG = Safeguards(
+    ncc_floor=0.6,
+    offset_mean=(0.0, 0.0),
+    offset_radius=0.3,
+    ambiguity_ratio=0.9,
+    exclusion_px=15,
+    saturation_level=250,
+    saturation_fraction=0.2,
+)
+ROI_ = ROI(box=(100.0, 100.0, 200.0, 200.0), confidence=0.95)
+
+
+def _evidence(point=(150.0, 150.0), score=0.9, second=0.3, window=(80, 80, 221, 221)):
+    return PointEvidence(
+        point=point, score=score, second_score=second, template_shape=(40, 30), window=window
+    )
+
+
+@pytest.fixture
+def gray():
+    return np.full((400, 400), 120, np.uint8)
+
+
+def test_a_good_point_passes(gray):
+    assert assess(_evidence(), ROI_, gray, SG, pool=2) == []
+
+
+@pytest.mark.parametrize(
+    "kwargs, reason",
+    [
+        ({"score": 0.5}, "low_ncc"),
+        ({"second": 0.85}, "ambiguous"),
+        ({"point": (150.0 + 0.35 * 100, 150.0)}, "off_box"),
+        # the template centre can reach x in [80 + 14.5 + 0.5, 220 - 14.5 - 0.5] = [95, 205]
+        ({"point": (95.2, 150.0), "window": (80, 80, 221, 221)}, "peak_at_edge"),
+    ],
+)
+def test_each_safeguard_fires(gray, kwargs, reason):
+    sg = SG if reason != "peak_at_edge" else Safeguards(**{**SG.__dict__, "offset_radius": 1.0})
+    reasons = assess(_evidence(**kwargs), ROI_, gray, sg, pool=2)
+    assert reason in reasons
+    assert reason in REASONS
+
+
+def test_overexposure_fires(gray):
+    gray[130:170, 135:165] = 255  # the whole template patch
+    assert "overexposed" in assess(_evidence(), ROI_, gray, SG, pool=2)
+
+
+def test_saturated_fraction_counts_the_patch():
+    img = np.zeros((100, 100), np.uint8)
+    img[:, 50:] = 255
+    # a 40x30 patch centred on x=49.5 straddles the edge half and half
+    assert saturated_fraction(img, (49.5, 50.0), (40, 30), 250) == pytest.approx(0.5)
+    assert saturated_fraction(img, (20.0, 50.0), (40, 30), 250) == 0.0

@@ -1,0 +1,146 @@
+"""``fgam train`` / ``fgam export`` end to end on a few synthetic scenes, and their CLI."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("fgam.templates")
+
+from fgam.errors import DatasetError  # noqa: E402
+from fgam.modeldir import load_model_dir  # noqa: E402
+from fgam.synth import write_synthetic_dataset  # noqa: E402
+from fgam.train.cli import (  # noqa: E402
+    add_export_arguments,
+    add_train_arguments,
+    options_from_args,
+    run_export,
+    run_train,
+)
+from fgam.train.options import TrainOptions  # noqa: E402
+
+
+def _parse(add, argv):
+    parser = argparse.ArgumentParser()
+    add(parser)
+    return parser.parse_args(argv)
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory):
+    return write_synthetic_dataset(tmp_path_factory.mktemp("synth"), 5, seed=11)
+
+
+def test_train_writes_a_complete_model_dir_and_export_rebuilds_it(tmp_path, scenes, capsys):
+    out = tmp_path / "model"
+    argv = ["--data", str(scenes), "--out", str(out), "--width", "0.25", "--input-size",
+            "128x160", "--epochs-frozen", "1", "--epochs", "1", "--quiet",
+            "--seed", "4"]  # fmt: skip
+    assert run_train(_parse(add_train_arguments, argv)) == 0
+    assert capsys.readouterr().out.strip() == str(out)
+    config, onnx_path, templates = load_model_dir(out)
+    assert config.arch == "fgam" and config.input_size == (128, 160)
+    assert config.image_size == (1024, 1280)
+    assert (config.confidence, config.nms_iou, config.k) == (0.85, 0.5, 2)
+    assert len(config.anchors) == 2 and all(len(a) == 3 for a in config.anchors)
+    assert config.training["n_images"] == 5 and config.training["seed"] == 4
+    assert config.training["n_train"] + config.training["n_val"] == 5
+    assert config.training["data_file"] == scenes.name
+    assert len(config.training["data_sha256"]) == 64
+    assert "recall" in config.scores["val_detection"]
+    assert templates and all(t.shape == (40, 30) for t in templates)
+    for name in ("best.pt", "last.pt", "loss.csv", "loss.png"):
+        assert (out / name).is_file()
+
+    from fgam.localizer import Localizer
+
+    Localizer.load(out)
+
+    again = tmp_path / "again"
+    args = _parse(add_export_arguments, ["--checkpoint", str(out / "best.pt"), "--out", str(again)])
+    assert run_export(args) == 0
+    a = json.loads((out / "fgam.json").read_text())
+    b = json.loads((again / "fgam.json").read_text())
+    assert a == b
+    assert (out / "model.onnx").read_bytes() == (again / "model.onnx").read_bytes()
+
+
+def test_resume_adds_epochs_to_a_finished_run(tmp_path, scenes):
+    out = tmp_path / "model"
+    argv = ["--data", str(scenes), "--out", str(out), "--width", "0.25", "--input-size",
+            "64x80", "--epochs-frozen", "1", "--epochs", "0", "--quiet"]  # fmt: skip
+    run_train(_parse(add_train_arguments, argv))
+    first = (out / "loss.csv").read_text()
+    run_train(_parse(add_train_arguments, [*argv[:-2], "1", "--resume", "--quiet"]))
+    assert (out / "loss.csv").read_text().splitlines()[:2] == first.splitlines()[:2]
+    assert len((out / "loss.csv").read_text().splitlines()) == 3  # header + 2 epochs
+
+
+def test_cli_options_and_errors(tmp_path):
+    args = _parse(
+        add_train_arguments,
+        ["--data", "d.json", "--out", "m", "--arch", "yolov3-tiny", "--crop", "128x160"],
+    )
+    opts = options_from_args(args)
+    assert opts.arch == "yolov3-tiny" and opts.crop == (128, 160)
+    assert opts.resolved_input() == (416, 416) and opts.batch_size == 32
+    with pytest.raises(SystemExit):
+        _parse(add_train_arguments, ["--data", "d", "--out", "m", "--input-size", "big"])
+    with pytest.raises(ValueError, match="multiples of 32"):
+        TrainOptions(data="d", out="m", arch="yolov3-tiny", input_size=(256, 336)).validate()
+    with pytest.raises(ValueError, match="crop"):
+        TrainOptions(data="d", out="m", crop=(512, 160)).validate()
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    with pytest.raises(DatasetError):
+        run_train(_parse(add_train_arguments, ["--data", str(bad), "--out", str(tmp_path / "m")]))
+
+
+def test_crop_defaults_per_architecture():
+    assert TrainOptions(data="d", out="m").resolved_crop() == (128, 160)
+    assert TrainOptions(data="d", out="m", arch="yolov3-tiny").resolved_crop() is None
+    # a crop larger than the input is clipped to it: whole images
+    assert TrainOptions(data="d", out="m", input_size=(64, 80)).resolved_crop() is None
+    assert TrainOptions(data="d", out="m", crop=(256, 320)).resolved_crop() is None
+
+
+def test_init_loads_darknet_weights_and_stage_one_keeps_them(tmp_path, scenes):
+    import numpy as np
+
+    from fgam.train.checkpoint import load_checkpoint
+    from fgam.train.darknet import (
+        YOLOV3_TINY_CONVS,
+        DarknetConv,
+        DarknetWeights,
+        write_darknet_weights,
+    )
+
+    rng = np.random.default_rng(0)
+    convs = []
+    for s in YOLOV3_TINY_CONVS:
+        w = rng.normal(0, 0.1, (s.filters, s.channels, s.size, s.size)).astype(np.float32)
+        bn = (
+            [rng.random(s.filters).astype(np.float32) + 0.5 for _ in range(3)]
+            if s.batch_norm
+            else [None] * 3
+        )
+        convs.append(DarknetConv(w, rng.normal(size=s.filters).astype(np.float32), *bn))
+    weights = tmp_path / "yolov3-tiny.weights"
+    write_darknet_weights(weights, DarknetWeights(0, 2, 0, 1000, convs))
+    out = tmp_path / "model"
+    argv = ["--data", str(scenes), "--out", str(out), "--input-size", "64x80", "--init",
+            str(weights), "--epochs-frozen", "1", "--epochs", "0", "--quiet"]  # fmt: skip
+    run_train(_parse(add_train_arguments, argv))
+    state = load_checkpoint(out / "best.pt")
+    np.testing.assert_allclose(
+        state["model"]["front4.0.0.weight"].numpy(),
+        convs[0].weight.sum(axis=1, keepdims=True)[:8],
+        rtol=1e-6,
+    )
+    np.testing.assert_array_equal(
+        state["model"]["front8.3.1.running_var"].numpy(), convs[4].running_var[:128]
+    )
+    assert state["meta"]["training"]["init"] == "yolov3-tiny.weights"
