@@ -17,9 +17,12 @@ namespace {
 fgam::View to_view(const py::array& a, const char* what) {
   if (a.ndim() != 2) throw std::invalid_argument(std::string(what) + " must be 2-D");
   fgam::View v;
-  if (a.dtype().is(py::dtype::of<uint8_t>())) {
+  // Compare by kind and size, not identity: an unpickled array carries an equal dtype
+  // object that is not numpy's singleton.
+  const py::dtype dt = a.dtype();
+  if (dt.kind() == 'u' && dt.itemsize() == 1) {
     v.is_float = false;
-  } else if (a.dtype().is(py::dtype::of<float>())) {
+  } else if (dt.kind() == 'f' && dt.itemsize() == 4 && dt.byteorder() != '>') {
     v.is_float = true;
   } else {
     throw std::invalid_argument(std::string(what) + " must be uint8 or float32, got " +

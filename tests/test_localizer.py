@@ -98,9 +98,14 @@ def test_paths_and_colour_arrays_give_the_same_points(localizer, scenes, tmp_pat
     cv2.imwrite(str(tif), img.astype(np.uint16) << 8)
     bmp = tmp_path / "s.bmp"
     cv2.imwrite(str(bmp), img)
-    for source in (png, str(tif), bmp, cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)):
+    for source in (png, bmp, cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)):
         other = localizer.localize(source)
         assert [(p.x, p.y) for p in other.points] == [(p.x, p.y) for p in base.points]
+    # 16 bit is scaled back to 8 with rounding: grey levels may move by one.
+    other = localizer.localize(str(tif))
+    assert len(other.points) == len(base.points)
+    for a, b in zip(other.points, base.points, strict=True):
+        assert abs(a.x - b.x) < 0.05 and abs(a.y - b.y) < 0.05
 
 
 def test_bad_inputs_raise_invalid_image(localizer, tmp_path):

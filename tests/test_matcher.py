@@ -488,3 +488,16 @@ def test_nested_lists_are_one_template():
         match_template(img, tpl.tolist())
     with pytest.raises(ValueError, match="template has dtype int64"):
         locate(img, tpl.tolist(), [[0, 0, 20, 20]])
+
+
+def test_unpickled_arrays_are_accepted():
+    import pickle
+
+    rng = np.random.default_rng(5)
+    img = rng.integers(0, 256, (60, 70), dtype=np.uint8)
+    tpl = img[10:50, 20:50].copy()
+    direct = locate(img, [tpl], [[0, 0, 70, 60]])
+    img2, tpl2 = pickle.loads(pickle.dumps((img, tpl)))
+    again = locate(img2, [tpl2], [[0, 0, 70, 60]])
+    np.testing.assert_array_equal(direct.points, again.points)
+    np.testing.assert_array_equal(match_template(img2, tpl2), match_template(img, tpl))

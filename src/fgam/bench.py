@@ -136,10 +136,9 @@ def _baseline_onnx(path: Path | None, workdir: Path) -> Path:
 
 def sample_images(n: int = 8, seed: int = 7) -> list[np.ndarray]:
     """`n` synthetic 1024x1280 scenes to time on."""
-    from fgam.synth import render_scene
+    from fgam.synth import render_scene, scene_rng
 
-    rng = np.random.default_rng(seed)
-    return [render_scene(rng)[0] for _ in range(n)]
+    return [render_scene(scene_rng(seed, i)).image for i in range(n)]
 
 
 def _print_block(title: str, block: dict[str, object]) -> None:

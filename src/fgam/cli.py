@@ -16,10 +16,9 @@ __all__ = ["main", "build_parser"]
 
 def _cmd_localize(args: argparse.Namespace) -> int:
     from fgam.draw import write_overlay
+    from fgam.errors import InvalidImage
     from fgam.imageio import as_gray
     from fgam.localizer import Localizer
-
-    from fgam.errors import InvalidImage
 
     missing = [str(p) for p in args.images if not Path(p).is_file()]
     if missing:
@@ -60,14 +59,14 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from fgam.draw import write_overlay
     from fgam.imageio import as_gray
     from fgam.localizer import Localizer
-    from fgam.synth import render_scene
+    from fgam.synth import render_scene, scene_rng
 
     if args.image:
         gray, labels = as_gray(args.image), []
         source = str(args.image)
     else:
-        gray, objects = render_scene(np.random.default_rng(args.seed))
-        labels = [pt for _, pt in objects]
+        scene = render_scene(scene_rng(args.seed, 0))
+        gray, labels = scene.image, [lab.point for lab in scene.labels]
         source = f"synthetic scene (seed {args.seed})"
     loc = Localizer.load(args.model)
     loc.localize(gray)  # the first call warms up onnxruntime; time the second

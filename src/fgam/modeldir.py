@@ -7,9 +7,10 @@ A model directory holds
 ``model.onnx``
     The attention network. Input ``image``: float32 ``(1, 1, H, W)``, the image resized
     with area averaging and min-max normalised with the fixed bounds of the paper's eq. 14
-    (``I / 255``, see :func:`fgam.attention.preprocess`). One output per detection head, in the order of ``ModelConfig.strides``:
-    raw float32 ``(1, A * (5 + C), H / s, W / s)`` where, for anchor ``a``, channels
-    ``a * (5 + C) + [0, 1, 2, 3, 4, 5...]`` hold ``tx, ty, tw, th, t_obj, t_cls...``.
+    (``I / 255``, see :func:`fgam.attention.preprocess`). One output per detection head,
+    in the order of ``ModelConfig.strides``: raw float32 ``(1, A * (5 + C), H / s, W / s)``
+    where, for anchor ``a``, channels ``a * (5 + C) + [0, 1, 2, 3, 4, 5...]`` hold
+    ``tx, ty, tw, th, t_obj, t_cls...``.
     A box decodes as ``cx = (sigmoid(tx) + col) * s``, ``cy = (sigmoid(ty) + row) * s``,
     ``w = anchor_w * exp(tw)``, ``h = anchor_h * exp(th)`` (network-input pixels) with
     confidence ``sigmoid(t_obj) * sigmoid(t_cls)``.

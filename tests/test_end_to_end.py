@@ -1,0 +1,68 @@
+"""The whole user path on fresh synthetic data: synth -> split -> train -> evaluate -> localize."""
+
+import json
+
+import pytest
+
+from fgam.cli import main
+
+
+@pytest.mark.slow
+def test_synth_split_train_evaluate_localize(tmp_path, capsys):
+    data = tmp_path / "synth"
+    assert main(["synth", "--out", str(data), "--n", "64", "--seed", "77"]) == 0
+    ann = data / "annotations.json"
+    assert main(["split", str(ann), "--test", "20", "--seed", "1"]) == 0
+    train_json, test_json = data / "annotations-train.json", data / "annotations-test.json"
+    model = tmp_path / "model"
+    code = main(
+        [
+            "train",
+            "--data",
+            str(train_json),
+            "--out",
+            str(model),
+            "--epochs-frozen",
+            "90",
+            "--epochs",
+            "40",
+            "--quiet",
+        ]
+    )
+    assert code == 0
+    for name in ("fgam.json", "model.onnx", "template_0.png", "best.pt", "loss.csv", "loss.png"):
+        assert (model / name).is_file(), name
+    capsys.readouterr()
+
+    report = tmp_path / "report"
+    assert (
+        main(
+            [
+                "evaluate",
+                "--data",
+                str(test_json),
+                "--model",
+                str(model),
+                "--report",
+                str(report),
+                "--json",
+            ]
+        )
+        == 0
+    )
+    rows = {r["model"]: r for r in json.loads(capsys.readouterr().out)}
+    fgam_row = rows["FGAM"]
+    box_row = rows["Modified Tiny-YOLOv3 (box centre)"]
+    # Never a wrong point, most points found, and far closer than the box centres.
+    assert fgam_row["fp"] == 0
+    assert fgam_row["recall"] >= 0.8
+    assert fgam_row["mean_error_px"] < 1.5
+    assert fgam_row["recall"] > box_row["recall"]
+    assert (report / "table.md").is_file() and (report / "table.json").is_file()
+    for name in fgam_row["failures"]:
+        assert (report / "failures" / (name.split("/")[-1].rsplit(".", 1)[0] + ".png")).is_file()
+
+    image = data / "images" / "0000.png"
+    assert main(["localize", str(image), "--model", str(model), "--json"]) in (0, 3)
+    out = json.loads(capsys.readouterr().out)
+    assert out["k"] == 2
