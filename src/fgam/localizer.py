@@ -6,7 +6,7 @@ import functools
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -146,16 +146,16 @@ class Localizer:
     config: ModelConfig
     attention: AttentionModel
     templates: list[np.ndarray]
-    search_margin: float = field(default=-1.0)
+    search_margin: float | None = None
 
     def __post_init__(self) -> None:
-        if self.search_margin < 0:
+        if self.search_margin is None:
             self.search_margin = float(self.config.search_margin)
+        # The largest template extent: search windows hold it, images must too.
         self._big = (
             max(t.shape[0] for t in self.templates),
             max(t.shape[1] for t in self.templates),
         )
-        self._min_size = self._big
 
     @classmethod
     def load(
@@ -189,7 +189,7 @@ class Localizer:
             config=config,
             attention=attention,
             templates=templates,
-            search_margin=-1.0 if search_margin is None else float(search_margin),
+            search_margin=search_margin,
         )
 
     @property
@@ -199,7 +199,7 @@ class Localizer:
 
     def detect(self, image: ImageLike) -> list[ROI]:
         """The attention stage alone: the ROIs of an image, highest confidence first."""
-        return self.attention.detect(as_gray(image, self._min_size))
+        return self.attention.detect(as_gray(image, self._big))
 
     def localize(self, image: ImageLike) -> Result:
         """Localize the points of interest in one image.
@@ -221,7 +221,7 @@ class Localizer:
             If `image` is not an accepted image.
         """
         t0 = time.perf_counter()
-        gray = as_gray(image, self._min_size)
+        gray = as_gray(image, self._big)
         t1 = time.perf_counter()
         cfg = self.config
         outputs = self.attention.forward(preprocess(gray, cfg.input_size))
@@ -281,6 +281,7 @@ class Localizer:
         )
         accepted: list[tuple[Point, Rejection]] = []
         rejected: list[Rejection] = []
+        h, w = gray.shape
         for i, roi in enumerate(rois):
             if res.status[i] != 0:
                 reason = "no_fit"
@@ -297,7 +298,6 @@ class Localizer:
                 continue
             x, y = (float(v) for v in res.points[i])
             tidx = int(res.template_index[i])
-            h, w = gray.shape
             wx0, wy0, wx1, wy1 = windows[i]
             window = (max(wx0, 0), max(wy0, 0), min(wx1, w), min(wy1, h))
             ev = PointEvidence(
