@@ -8,7 +8,6 @@ import json
 import pytest
 
 torch = pytest.importorskip("torch")
-pytest.importorskip("fgam.templates")
 
 from fgam.errors import DatasetError  # noqa: E402
 from fgam.modeldir import load_model_dir  # noqa: E402
@@ -144,3 +143,21 @@ def test_init_loads_darknet_weights_and_stage_one_keeps_them(tmp_path, scenes):
         state["model"]["front8.3.1.running_var"].numpy(), convs[4].running_var[:128]
     )
     assert state["meta"]["training"]["init"] == "yolov3-tiny.weights"
+
+
+def test_k_is_the_number_of_points_the_images_show(tmp_path, scenes):
+    from fgam.dataset import load_coco, save_coco
+
+    data = load_coco(scenes)
+    one = [
+        type(rec)(rec.id, rec.file_name, rec.height, rec.width, rec.annotations[:1])
+        for rec in data.images
+    ]
+    path = save_coco(type(data)(data.root, one, data.categories), tmp_path / "one.json")
+    out = tmp_path / "model"
+    argv = ["--data", str(path), "--out", str(out), "--width", "0.25", "--input-size",
+            "128x160", "--epochs-frozen", "1", "--epochs", "1", "--quiet"]  # fmt: skip
+    assert run_train(_parse(add_train_arguments, argv)) == 0
+    config, _, _ = load_model_dir(out)
+    assert config.k == 1
+    assert config.scores["val_detection"]["k"] == 1

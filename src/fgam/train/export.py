@@ -140,6 +140,7 @@ def config_from_checkpoint(state: dict[str, Any]) -> ModelConfig:
             image_size=tuple(int(v) for v in meta["image_size"]),
             num_classes=arch.num_classes,
             width=arch.width,
+            k=int(meta.get("k", 2)),
             safeguards=Safeguards(**meta.get("safeguards", {})),
             training=dict(meta.get("training", {})),
             scores=dict(meta.get("scores", {})),

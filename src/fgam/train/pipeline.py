@@ -61,6 +61,8 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
     ]
     templates = [np.ascontiguousarray(t, np.uint8) for t in build_templates(images, points)]
     image_size = Counter(im.shape for im in images).most_common(1)[0][0]
+    # k: the number of points an image of this line shows (the most common count).
+    k = Counter(len(r.annotations) for r in dataset.images if r.annotations).most_common(1)[0][0]
     n_val = min(n - 1, max(1, int(round(n * options.val_fraction))))
     train_set, val_set = split_dataset(dataset, n_val, options.seed)
     # anchors from the training boxes in network-input pixels
@@ -81,11 +83,13 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
         templates=[f"template_{i}.png" for i in range(len(templates))],
         image_size=tuple(int(v) for v in image_size),
         width=arch.width,
+        k=k,
     )
     safeguards = calibrate(dataset, templates, config)
     data = Path(options.data)
     return {
         "anchors": heads,
+        "k": int(k),
         "image_size": tuple(int(v) for v in image_size),
         "templates": templates,
         "safeguards": asdict(safeguards),
@@ -136,6 +140,7 @@ def _fit_safeguards_on_detections(
         image_size=tuple(meta["image_size"]),
         num_classes=arch.num_classes,
         width=arch.width,
+        k=int(meta.get("k", 2)),
     )
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "model.onnx"
@@ -241,8 +246,8 @@ def _train(options: TrainOptions, out: Path) -> Path:
         "best_val_loss": result.best_val,
     }
     meta["scores"] = {
-        "val_detection": detection_scores(model, val, meta["anchors"]),
-        "train_detection": detection_scores(model, train, meta["anchors"]),
+        "val_detection": detection_scores(model, val, meta["anchors"], k=int(meta.get("k", 2))),
+        "train_detection": detection_scores(model, train, meta["anchors"], k=int(meta.get("k", 2))),
     }
     fitted = _fit_safeguards_on_detections(model, dataset, meta, arch, options.threads or 2)
     if fitted is not None:
