@@ -129,19 +129,9 @@ def _fit_safeguards_on_detections(
 
     from fgam.attention import AttentionModel
     from fgam.safeguards import assign_boxes, calibrate
-    from fgam.train.export import onnx_bytes
+    from fgam.train.export import config_from_checkpoint, onnx_bytes
 
-    config = ModelConfig(
-        arch=arch.arch,
-        input_size=arch.input_size,
-        strides=arch.strides,
-        anchors=meta["anchors"],
-        templates=[f"template_{i}.png" for i in range(len(meta["templates"]))],
-        image_size=tuple(meta["image_size"]),
-        num_classes=arch.num_classes,
-        width=arch.width,
-        k=int(meta.get("k", 2)),
-    )
+    config = config_from_checkpoint({"arch": arch.to_dict(), "meta": meta})
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "model.onnx"
         path.write_bytes(onnx_bytes(model))
@@ -245,9 +235,10 @@ def _train(options: TrainOptions, out: Path) -> Path:
         "final_val_loss": last["val_loss"],
         "best_val_loss": result.best_val,
     }
+    k = int(meta.get("k", 2))
     meta["scores"] = {
-        "val_detection": detection_scores(model, val, meta["anchors"], k=int(meta.get("k", 2))),
-        "train_detection": detection_scores(model, train, meta["anchors"], k=int(meta.get("k", 2))),
+        "val_detection": detection_scores(model, val, meta["anchors"], k=k),
+        "train_detection": detection_scores(model, train, meta["anchors"], k=k),
     }
     fitted = _fit_safeguards_on_detections(model, dataset, meta, arch, options.threads or 2)
     if fitted is not None:
