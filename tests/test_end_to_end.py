@@ -32,6 +32,9 @@ def test_synth_split_train_evaluate_localize(tmp_path, capsys):
     assert code == 0
     for name in ("fgam.json", "model.onnx", "template_0.png", "best.pt", "loss.csv", "loss.png"):
         assert (model / name).is_file(), name
+    fit = json.loads((model / "fgam.json").read_text())["scores"]["refine"]
+    assert fit["used"] and (model / "refine.npz").is_file()
+    assert fit["refined_error_px"] < fit["ncc_error_px"]
     capsys.readouterr()
 
     report = tmp_path / "report"
@@ -58,6 +61,8 @@ def test_synth_split_train_evaluate_localize(tmp_path, capsys):
     assert fgam_row["recall"] >= 0.8
     assert fgam_row["mean_error_px"] < 1.5
     assert fgam_row["recall"] > box_row["recall"]
+    # The learned sub-pixel refiner brings FGAM closer than template matching alone.
+    assert fgam_row["mean_error_px"] < rows["Template matching (ITMM) alone"]["mean_error_px"]
     assert (report / "table.md").is_file() and (report / "table.json").is_file()
     for name in fgam_row["failures"]:
         assert (report / "failures" / (name.split("/")[-1].rsplit(".", 1)[0] + ".png")).is_file()

@@ -39,7 +39,7 @@ def _templates():
 
 def test_round_trip(tmp_path):
     out = save_model_dir(tmp_path / "m", b"onnx-bytes", _config(), _templates())
-    config, onnx_path, templates = load_model_dir(out)
+    config, onnx_path, templates, refiner = load_model_dir(out)
     assert config.templates == ["template_0.png", "template_1.png"]
     assert config.anchors[1][2] == (26.0, 27.0)
     assert config.safeguards.ncc_floor == 0.61
@@ -104,3 +104,55 @@ def test_corrupt_onnx_is_an_invalid_model(tmp_path):
     out = save_model_dir(tmp_path / "m", b"definitely not onnx", _config(), _templates())
     with pytest.raises(InvalidModel, match="onnxruntime"):
         Localizer.load(out)
+
+
+def _refiner(shapes, step=2.0):
+    from fgam.refine import Refiner
+
+    rng = np.random.default_rng(5)
+    stages = 2
+    weights = tuple(
+        tuple(rng.normal(0, 1e-3, (2, *s)).astype(np.float32) for s in shapes)
+        for _ in range(stages)
+    )
+    biases = tuple(rng.normal(0, 0.1, (len(shapes), 2)).astype(np.float32) for _ in range(stages))
+    return Refiner(weights, biases, max_step=step)
+
+
+def test_refiner_round_trip(tmp_path):
+    templates = _templates()
+    config = _config()
+    config.safeguards.refine_max_step = 2.5
+    refiner = _refiner([t.shape for t in templates])
+    out = save_model_dir(tmp_path / "m", b"x", config, templates, refiner)
+    assert (out / "refine.npz").is_file()
+    config, _, _, back = load_model_dir(out)
+    assert config.refiner == "refine.npz" and config.safeguards.refine_max_step == 2.5
+    image = np.random.default_rng(0).integers(0, 256, (90, 90), dtype=np.uint8)
+    assert back.refine(image, (45.2, 44.7), 1) == refiner.refine(image, (45.2, 44.7), 1)
+
+
+def test_refiner_must_fit_the_templates(tmp_path):
+    with pytest.raises(InvalidModel, match="refiner"):
+        save_model_dir(tmp_path, b"x", _config(), _templates(), _refiner([(40, 30)]))
+    assert not (tmp_path / CONFIG_NAME).exists()
+    refiner = _refiner([(40, 30), (30, 40)])
+    out = save_model_dir(tmp_path / "m", b"x", _config(), _templates(), refiner)
+    (out / "refine.npz").write_bytes(b"junk")
+    with pytest.raises(InvalidModel, match="refine.npz"):
+        load_model_dir(out)
+    (out / "refine.npz").unlink()
+    with pytest.raises(InvalidModel, match="refine.npz is missing"):
+        load_model_dir(out)
+
+
+def test_format_1_directories_still_load(tmp_path):
+    out = save_model_dir(tmp_path / "m", b"x", _config(), _templates())
+    data = json.loads((out / CONFIG_NAME).read_text())
+    del data["refiner"]
+    del data["safeguards"]["refine_max_step"]
+    data["format_version"] = 1
+    (out / CONFIG_NAME).write_text(json.dumps(data))
+    config, _, _, refiner = load_model_dir(out)
+    assert refiner is None and config.refiner is None
+    assert config.safeguards.refine_max_step is None

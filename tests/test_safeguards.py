@@ -60,3 +60,25 @@ def test_saturated_fraction_counts_the_patch():
     # a 40x30 patch centred on x=49.5 straddles the edge half and half
     assert saturated_fraction(img, (49.5, 50.0), (40, 30), 250) == pytest.approx(0.5)
     assert saturated_fraction(img, (20.0, 50.0), (40, 30), 250) == 0.0
+
+
+def test_refinement_checks(gray):
+    from dataclasses import replace
+
+    sg = replace(SG, refine_max_step=1.5)
+    near = replace(_evidence(), refined=(150.8, 150.6), step=1.0)
+    assert assess(near, ROI_, gray, sg, pool=2) == []
+    far = replace(_evidence(), refined=(151.5, 151.5), step=2.1)
+    assert assess(far, ROI_, gray, sg, pool=2) == ["refine_far"]
+    assert assess(far, ROI_, gray, SG, pool=2) == []  # no bound without a fitted refiner
+    failed = replace(_evidence(), refine_failed=True)
+    assert assess(failed, ROI_, gray, sg, pool=2) == ["refine_failed"]
+    assert {"refine_far", "refine_failed"} <= set(REASONS)
+
+
+def test_box_prior_judges_the_refined_point(gray):
+    from dataclasses import replace
+
+    moved = replace(_evidence(), refined=(150.0 + 0.35 * 100, 150.0), step=1.0)
+    assert "off_box" in assess(moved, ROI_, gray, SG, pool=2)
+    assert moved.final == (185.0, 150.0) and _evidence().final == (150.0, 150.0)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
+import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
@@ -40,7 +41,7 @@ def test_train_writes_a_complete_model_dir_and_export_rebuilds_it(tmp_path, scen
             "--seed", "4"]  # fmt: skip
     assert run_train(_parse(add_train_arguments, argv)) == 0
     assert capsys.readouterr().out.strip() == str(out)
-    config, onnx_path, templates = load_model_dir(out)
+    config, onnx_path, templates, refiner = load_model_dir(out)
     assert config.arch == "fgam" and config.input_size == (128, 160)
     assert config.image_size == (1024, 1280)
     assert (config.confidence, config.nms_iou, config.k) == (0.85, 0.5, 2)
@@ -51,6 +52,15 @@ def test_train_writes_a_complete_model_dir_and_export_rebuilds_it(tmp_path, scen
     assert len(config.training["data_sha256"]) == 64
     assert "recall" in config.scores["val_detection"]
     assert templates and all(t.shape == (40, 30) for t in templates)
+    fit = config.scores["refine"]
+    assert fit["used"] == (refiner is not None) == (config.refiner is not None)
+    assert fit["n_points"] > 0 and fit["ncc_error_px"] > 0
+    if refiner is not None:
+        assert (
+            config.safeguards.refine_max_step
+            == fit["max_step_px"]
+            == pytest.approx(refiner.max_step, abs=1e-4)
+        )
     for name in ("best.pt", "last.pt", "loss.csv", "loss.png"):
         assert (out / name).is_file()
 
@@ -65,6 +75,10 @@ def test_train_writes_a_complete_model_dir_and_export_rebuilds_it(tmp_path, scen
     b = json.loads((again / "fgam.json").read_text())
     assert a == b
     assert (out / "model.onnx").read_bytes() == (again / "model.onnx").read_bytes()
+    if refiner is not None:
+        rebuilt = load_model_dir(again)[3]
+        for u, v in zip(refiner.weights[0], rebuilt.weights[0], strict=True):
+            np.testing.assert_array_equal(u, v)
 
 
 def test_resume_adds_epochs_to_a_finished_run(tmp_path, scenes):
@@ -158,6 +172,6 @@ def test_k_is_the_number_of_points_the_images_show(tmp_path, scenes):
     argv = ["--data", str(path), "--out", str(out), "--width", "0.25", "--input-size",
             "128x160", "--epochs-frozen", "1", "--epochs", "1", "--quiet"]  # fmt: skip
     assert run_train(_parse(add_train_arguments, argv)) == 0
-    config, _, _ = load_model_dir(out)
+    config, _, _, _ = load_model_dir(out)
     assert config.k == 1
     assert config.scores["val_detection"]["k"] == 1

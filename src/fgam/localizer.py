@@ -12,10 +12,11 @@ from typing import Any
 import numpy as np
 
 from fgam.attention import ROI, AttentionModel, preprocess
-from fgam.errors import FgamError
+from fgam.errors import FgamError, InvalidModel
 from fgam.imageio import ImageLike, as_gray
 from fgam.matcher import locate
 from fgam.modeldir import ModelConfig, default_model_dir, load_model_dir
+from fgam.refine import Refiner
 from fgam.safeguards import REASONS, PointEvidence, assess
 
 __all__ = ["Point", "Rejection", "Result", "Localizer", "LocalizationAlarm", "localize"]
@@ -28,9 +29,10 @@ class Point:
     Attributes
     ----------
     x, y : float
-        Full-image pixel coordinates (x = column, y = row, pixel centres at integers).
+        Full-image pixel coordinates (x = column, y = row, pixel centres at integers),
+        after the model's sub-pixel refiner when it has one.
     score : float
-        Pooled NCC score of the template at the point.
+        Pooled NCC score of the template at its peak.
     box : (x0, y0, x1, y1)
         The detector's ROI in full-image pixels.
     confidence : float
@@ -131,7 +133,7 @@ def _order(points: list[Point]) -> tuple[Point, ...]:
 
 @dataclass
 class Localizer:
-    """A loaded FGAM model: detector session, templates and safeguards.
+    """A loaded FGAM model: detector session, templates, sub-pixel refiner and safeguards.
 
     Build one with :meth:`load`. Safe to share between threads: the onnxruntime session
     is thread-safe and nothing else changes after loading.
@@ -147,10 +149,14 @@ class Localizer:
     attention: AttentionModel
     templates: list[np.ndarray]
     search_margin: float | None = None
+    refiner: Refiner | None = None
 
     def __post_init__(self) -> None:
         if self.search_margin is None:
             self.search_margin = float(self.config.search_margin)
+        shapes = tuple(t.shape for t in self.templates)
+        if self.refiner is not None and self.refiner.shapes != shapes:
+            raise InvalidModel("the refiner does not fit the templates' shapes")
         # The largest template extent: search windows hold it, images must too.
         self._big = (
             max(t.shape[0] for t in self.templates),
@@ -183,13 +189,14 @@ class Localizer:
         InvalidModel
             A missing, corrupt or unknown model directory.
         """
-        config, onnx_path, templates = load_model_dir(model_dir or default_model_dir())
+        config, onnx_path, templates, refiner = load_model_dir(model_dir or default_model_dir())
         attention = AttentionModel(onnx_path, config, threads=threads, optimization=optimization)
         return cls(
             config=config,
             attention=attention,
             templates=templates,
             search_margin=search_margin,
+            refiner=refiner,
         )
 
     @property
@@ -300,14 +307,21 @@ class Localizer:
             tidx = int(res.template_index[i])
             wx0, wy0, wx1, wy1 = windows[i]
             window = (max(wx0, 0), max(wy0, 0), min(wx1, w), min(wy1, h))
+            refined, step = None, 0.0
+            if self.refiner is not None and (out := self.refiner.refine(gray, (x, y), tidx)):
+                refined, step = out
             ev = PointEvidence(
                 point=(x, y),
                 score=float(res.scores[i]),
                 second_score=float(res.second_scores[i]),
                 template_shape=self.templates[tidx].shape,
                 window=window,
+                refined=refined,
+                step=step,
+                refine_failed=self.refiner is not None and refined is None,
             )
             reasons = assess(ev, roi, gray, sg, cfg.pool)
+            x, y = ev.final
             rej = Rejection(roi.box, roi.confidence, x, y, ev.score, tuple(reasons))
             if reasons:
                 rejected.append(rej)

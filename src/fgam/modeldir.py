@@ -16,6 +16,10 @@ A model directory holds
     confidence ``sigmoid(t_obj) * sigmoid(t_cls)``.
 ``template_<i>.png``
     The 8-bit grayscale templates (one per tip orientation), listed in ``templates``.
+``refine.npz`` (optional, named by ``refiner``)
+    The learned sub-pixel refiner of :mod:`fgam.refine`, for these templates.
+
+Format 2 added ``refiner``; format 1 directories (no refiner) are still read.
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ import numpy as np
 
 from fgam._atomic import atomic_write_text, atomic_write_with
 from fgam.errors import InvalidModel
+from fgam.refine import Refiner, load_refiner, save_refiner
 
 __all__ = [
     "FORMAT_VERSION",
@@ -43,9 +48,11 @@ __all__ = [
     "save_model_dir",
 ]
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 CONFIG_NAME = "fgam.json"
 ONNX_NAME = "model.onnx"
+REFINER_NAME = "refine.npz"
 
 
 @dataclass
@@ -71,6 +78,8 @@ class Safeguards:
         Grey level counted as overexposed.
     saturation_fraction : float
         Largest accepted fraction of overexposed pixels under the matched template.
+    refine_max_step : float or None
+        Longest sub-pixel refinement step in px that is trusted (None: no bound).
     """
 
     ncc_floor: float = 0.5
@@ -80,6 +89,7 @@ class Safeguards:
     exclusion_px: float = 10.0
     saturation_level: int = 250
     saturation_fraction: float = 0.5
+    refine_max_step: float | None = None
 
 
 @dataclass
@@ -109,6 +119,7 @@ class ModelConfig:
     scores: dict[str, Any] = field(default_factory=dict)
     format_version: int = FORMAT_VERSION
     model: str = ONNX_NAME
+    refiner: str | None = None
 
     def to_json(self) -> str:
         """The configuration as indented JSON."""
@@ -120,9 +131,10 @@ class ModelConfig:
         if not isinstance(data, dict):
             raise InvalidModel(f"{CONFIG_NAME} must hold a JSON object")
         version = data.get("format_version")
-        if version != FORMAT_VERSION:
+        if version not in READABLE_VERSIONS:
             raise InvalidModel(
-                f"unknown model format version {version!r} (this fgam reads {FORMAT_VERSION})"
+                f"unknown model format version {version!r} "
+                f"(this fgam reads {', '.join(map(str, READABLE_VERSIONS))})"
             )
         try:
             d = dict(data)
@@ -132,7 +144,10 @@ class ModelConfig:
             d["anchors"] = [[(float(a[0]), float(a[1])) for a in head] for head in d["anchors"]]
             d["templates"] = [str(t) for t in d["templates"]]
             d["template_size"] = tuple(int(v) for v in d.get("template_size", (40, 30)))
+            d["format_version"] = FORMAT_VERSION
             sg = dict(d.get("safeguards", {}))
+            if sg.get("refine_max_step") is not None:
+                sg["refine_max_step"] = float(sg["refine_max_step"])
             if "offset_mean" in sg:
                 sg["offset_mean"] = tuple(float(v) for v in sg["offset_mean"])
             d["safeguards"] = Safeguards(**sg)
@@ -170,7 +185,9 @@ def default_model_dir() -> Path:
     )
 
 
-def load_model_dir(model_dir: str | os.PathLike) -> tuple[ModelConfig, Path, list[np.ndarray]]:
+def load_model_dir(
+    model_dir: str | os.PathLike,
+) -> tuple[ModelConfig, Path, list[np.ndarray], Refiner | None]:
     """Read and check a model directory.
 
     Returns
@@ -179,6 +196,8 @@ def load_model_dir(model_dir: str | os.PathLike) -> tuple[ModelConfig, Path, lis
     onnx_path : Path
     templates : list of ndarray
         uint8 2-D templates in the order of ``config.templates``.
+    refiner : Refiner or None
+        The sub-pixel refiner, when the model has one.
 
     Raises
     ------
@@ -206,7 +225,13 @@ def load_model_dir(model_dir: str | os.PathLike) -> tuple[ModelConfig, Path, lis
         if img is None or img.ndim != 2 or img.dtype != np.uint8:
             raise InvalidModel(f"template {path} is missing or not an 8-bit grayscale image")
         templates.append(img)
-    return config, onnx_path, templates
+    refiner = None
+    if config.refiner is not None:
+        path = root / config.refiner
+        if not path.is_file():
+            raise InvalidModel(f"refiner {path} is missing")
+        refiner = load_refiner(path, [t.shape for t in templates])
+    return config, onnx_path, templates, refiner
 
 
 def save_model_dir(
@@ -214,6 +239,7 @@ def save_model_dir(
     onnx_model: str | os.PathLike | bytes,
     config: ModelConfig,
     templates: list[np.ndarray],
+    refiner: Refiner | None = None,
 ) -> Path:
     """Write a complete model directory; every file atomically, ``fgam.json`` last.
 
@@ -227,6 +253,8 @@ def save_model_dir(
         Its ``templates`` field is overwritten with the names written here.
     templates : list of ndarray
         uint8 2-D templates.
+    refiner : Refiner, optional
+        The sub-pixel refiner for these templates; ``config.refiner`` is set to match.
     """
     root = Path(out_dir)
     root.mkdir(parents=True, exist_ok=True)
@@ -247,6 +275,12 @@ def save_model_dir(
         names.append(name)
     config.templates = names
     config.model = ONNX_NAME
+    config.refiner = None
+    if refiner is not None:
+        if refiner.shapes != tuple(np.asarray(t).shape for t in templates):
+            raise InvalidModel("the refiner does not fit the templates' shapes")
+        save_refiner(root / REFINER_NAME, refiner)
+        config.refiner = REFINER_NAME
     config.validate()
     if isinstance(onnx_model, bytes):
         atomic_write_with(root / ONNX_NAME, lambda p: p.write_bytes(onnx_model))

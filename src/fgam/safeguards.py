@@ -5,7 +5,8 @@ confidence and taking one point per ROI (section V-C). A wider search window, ne
 people draw boxes loosely, lets NCC jump to a wrong peak, so here the two stages also check
 each other: a point must sit where the training labels put points in their boxes, must beat
 an NCC floor, must not have a rival peak nearly as high, must not lie on the edge of its
-search window, and must not be overexposed.
+search window, must not be overexposed, and the learned sub-pixel refiner must not move it
+farther than 1.5 times its longest step on held-out training tips.
 """
 
 from __future__ import annotations
@@ -36,18 +37,32 @@ REASONS = {
     "off_box": "the point is not where the training labels put points in their boxes",
     "overexposed": "the matched patch is overexposed",
     "duplicate": "another ROI found the same point",
+    "refine_far": "the sub-pixel refiner moves the point farther than it learned to trust",
+    "refine_failed": "the patch at the point is flat, so the sub-pixel refiner cannot run",
 }
 
 
 @dataclass(frozen=True)
 class PointEvidence:
-    """What the matcher found inside one search window."""
+    """What the matcher found inside one search window.
+
+    `point` is the NCC peak; `refined` is where the sub-pixel refiner moved it (None when
+    there is no refiner, or it could not run) and `step` how far, in px.
+    """
 
     point: tuple[float, float]
     score: float
     second_score: float
     template_shape: tuple[int, int]
     window: tuple[int, int, int, int]
+    refined: tuple[float, float] | None = None
+    step: float = 0.0
+    refine_failed: bool = False
+
+    @property
+    def final(self) -> tuple[float, float]:
+        """The point reported: the refined one when there is one, else the NCC peak."""
+        return self.refined if self.refined is not None else self.point
 
 
 def saturated_fraction(
@@ -92,14 +107,18 @@ def assess(
         reasons.append("low_ncc")
     if evidence.second_score >= safeguards.ambiguity_ratio * evidence.score:
         reasons.append("ambiguous")
-    off = _normalized_offset(evidence.point, roi.box) - np.asarray(safeguards.offset_mean)
+    off = _normalized_offset(evidence.final, roi.box) - np.asarray(safeguards.offset_mean)
     if float(np.hypot(*off)) > safeguards.offset_radius:
         reasons.append("off_box")
     frac = saturated_fraction(
-        gray, evidence.point, evidence.template_shape, safeguards.saturation_level
+        gray, evidence.final, evidence.template_shape, safeguards.saturation_level
     )
     if frac > safeguards.saturation_fraction:
         reasons.append("overexposed")
+    if evidence.refine_failed:
+        reasons.append("refine_failed")
+    elif safeguards.refine_max_step is not None and evidence.step > safeguards.refine_max_step:
+        reasons.append("refine_far")
     return reasons
 
 

@@ -22,6 +22,7 @@ import torch
 
 from fgam.errors import InvalidModel
 from fgam.modeldir import ModelConfig, Safeguards, save_model_dir
+from fgam.refine import Refiner
 from fgam.train.checkpoint import load_checkpoint
 from fgam.train.model import ArchConfig, YoloNet, build_model
 
@@ -181,4 +182,6 @@ def export_checkpoint(
         "cv2_vs_torch_max_abs": check.cv2_max_abs,
     }
     templates = [np.ascontiguousarray(t, np.uint8) for t in state["meta"]["templates"]]
-    return save_model_dir(out_dir, data, config, templates)
+    arrays = state["meta"].get("refiner")
+    refiner = None if arrays is None else Refiner.from_arrays(arrays, [t.shape for t in templates])
+    return save_model_dir(out_dir, data, config, templates, refiner)

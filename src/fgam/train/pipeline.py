@@ -1,8 +1,9 @@
-"""``fgam train``: dataset -> templates -> safeguards -> anchors -> network -> model directory.
+"""``fgam train``: dataset -> templates -> refiner -> safeguards -> anchors -> network -> model dir.
 
 :func:`train_model` runs the whole of Algorithm 1 of the paper and ends by exporting, so
 its output directory is a complete model directory (``fgam.json``, ``model.onnx``,
-``template_<i>.png``) with the run's ``best.pt``, ``last.pt``, ``loss.csv`` and
+``template_<i>.png`` and, when it helps on the training folds, the sub-pixel refiner
+``refine.npz``) with the run's ``best.pt``, ``last.pt``, ``loss.csv`` and
 ``loss.png`` beside it.
 """
 
@@ -11,7 +12,7 @@ from __future__ import annotations
 import hashlib
 import time
 from collections import Counter
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -44,9 +45,10 @@ def _sha256(path: Path) -> str:
 
 
 def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str, Any]:
-    """Templates, safeguards, split and anchors of a fresh run."""
+    """Templates, sub-pixel refiner, safeguards, split and anchors of a fresh run."""
+    from fgam.refine import fit_refiner
     from fgam.safeguards import calibrate
-    from fgam.templates import build_templates
+    from fgam.templates import find_orientations
 
     n = len(dataset.images)
     if n < 2:
@@ -59,7 +61,8 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
         np.array([a.point for a in r.annotations], np.float64).reshape(-1, 2)
         for r in dataset.images
     ]
-    templates = [np.ascontiguousarray(t, np.uint8) for t in build_templates(images, points)]
+    orientations = find_orientations(images, points)
+    templates = [np.ascontiguousarray(o.template, np.uint8) for o in orientations]
     image_size = Counter(im.shape for im in images).most_common(1)[0][0]
     # k: the number of points an image of this line shows (the most common count).
     k = Counter(len(r.annotations) for r in dataset.images if r.annotations).most_common(1)[0][0]
@@ -85,13 +88,24 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
         width=arch.width,
         k=k,
     )
-    safeguards = calibrate(dataset, templates, config)
+    refine = fit_refiner(
+        images,
+        points,
+        orientations,
+        search_margin=config.search_margin,
+        pool=config.pool,
+        seed=options.seed,
+    )
+    max_step = refine.refiner.max_step if refine.refiner is not None else None
+    safeguards = replace(calibrate(dataset, templates, config), refine_max_step=max_step)
     data = Path(options.data)
     return {
         "anchors": heads,
         "k": int(k),
         "image_size": tuple(int(v) for v in image_size),
         "templates": templates,
+        "refiner": refine.refiner.to_arrays() if refine.refiner is not None else None,
+        "refine_fit": refine.summary(),
         "safeguards": asdict(safeguards),
         "val_ids": [r.id for r in val_set.images],
         "training": {
@@ -151,6 +165,7 @@ def _fit_safeguards_on_detections(
         safeguards = calibrate(dataset, meta["templates"], config, boxes=boxes)
     except ValueError:
         return None
+    safeguards = replace(safeguards, refine_max_step=config.safeguards.refine_max_step)
     return asdict(safeguards), f"detector boxes ({held} of {n_points} points)"
 
 
@@ -237,6 +252,7 @@ def _train(options: TrainOptions, out: Path) -> Path:
     }
     k = int(meta.get("k", 2))
     meta["scores"] = {
+        "refine": meta.get("refine_fit"),
         "val_detection": detection_scores(model, val, meta["anchors"], k=k),
         "train_detection": detection_scores(model, train, meta["anchors"], k=k),
     }

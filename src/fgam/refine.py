@@ -1,0 +1,498 @@
+"""Learned sub-pixel refinement of a matched point.
+
+NCC against an averaged template finds a tip to within about a pixel, but what is left is
+not noise: light from one side shifts a rod's shading, a slightly turned rod moves its
+edges, and the averaged template cannot follow either. The labels say where the point
+really is, so the refiner learns the correction from them: a linear predictor (ridge
+regression) from the patch around a matched point to the offset of the label, as in the
+linear predictors of template tracking (Jurie and Dhome, 2002) and the supervised descent
+method (Xiong and De la Torre, 2013).
+
+Training (:func:`fit_refiner`) cuts, for every labelled tip, patches of the template's
+shape at the label moved by random offsets and regresses the offset back from the patch,
+each patch normalised to zero mean and unit variance so that the predictor sees what NCC
+sees. The patches of all orientations are mapped into one reference frame (the transforms
+of :func:`fgam.templates.find_orientations`), so every tip teaches every orientation. Two
+stages run in cascade: the first trained on offsets up to ``steps[0]`` px, the second on
+smaller ones. The ridge penalty of each stage is chosen by cross-validation over whole
+images. The refiner is kept only if, on the same folds, it brings the points NCC finds
+on the training images measurably closer to their labels than NCC alone.
+
+At run time (:meth:`Refiner.refine`) each stage costs one bilinear patch cut and one dot
+product per point (tens of microseconds).
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from fgam._atomic import atomic_write_with
+from fgam.errors import InvalidModel
+from fgam.templates import OrientationTemplate, _dihedral, _inverse
+
+__all__ = ["Refiner", "RefinerFit", "fit_refiner", "load_refiner", "save_refiner"]
+
+_FILE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class Refiner:
+    """A cascade of linear predictors of the offset from a matched point to the true point.
+
+    Attributes
+    ----------
+    weights : tuple of tuple of numpy.ndarray
+        ``weights[s][t]``: float32 ``(2, h_t, w_t)`` weights of stage ``s`` for template
+        ``t`` (the template's own shape and frame); the predicted ``(dx, dy)`` is the dot
+        product of the normalised patch with ``weights[s][t][0]`` and ``[1]``, plus
+        ``biases[s][t]``.
+    biases : tuple of numpy.ndarray
+        ``biases[s]``: float32 ``(n_templates, 2)``.
+    max_step : float
+        Longest total correction in px that is trusted; a longer one means the patch does
+        not look like the tips the refiner learned from.
+    """
+
+    weights: tuple[tuple[np.ndarray, ...], ...]
+    biases: tuple[np.ndarray, ...]
+    max_step: float
+
+    def __post_init__(self) -> None:
+        if not self.weights or len(self.weights) != len(self.biases):
+            raise ValueError("a refiner needs at least one stage, with one bias array per stage")
+        shapes = self.shapes
+        for s, (ws, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            if tuple(w.shape[1:] for w in ws) != shapes or any(w.shape[0] != 2 for w in ws):
+                raise ValueError(f"stage {s}: weights must be (2, h_t, w_t) for every template")
+            if b.shape != (len(shapes), 2):
+                raise ValueError(f"stage {s}: biases must be ({len(shapes)}, 2), got {b.shape}")
+        arrays = [a for ws in self.weights for a in ws] + list(self.biases)
+        if not all(np.all(np.isfinite(a)) for a in arrays):
+            raise ValueError("refiner weights and biases must be finite")
+        if not (self.max_step > 0):
+            raise ValueError(f"max_step must be positive, got {self.max_step}")
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The refiner as named arrays (the ``.npz`` layout; also kept in checkpoints)."""
+        arrays: dict[str, np.ndarray] = {
+            "version": np.array(_FILE_VERSION),
+            "max_step": np.array(self.max_step, dtype=np.float64),
+            "stages": np.array(len(self.weights)),
+            "templates": np.array(len(self.shapes)),
+        }
+        for s, (ws, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            arrays[f"bias_{s}"] = np.asarray(b, np.float32)
+            for t, w in enumerate(ws):
+                arrays[f"weight_{s}_{t}"] = np.asarray(w, np.float32)
+        return arrays
+
+    @classmethod
+    def from_arrays(
+        cls, arrays: Mapping[str, np.ndarray], shapes: Sequence[tuple[int, int]] | None = None
+    ) -> Refiner:
+        """Rebuild a refiner from :meth:`to_arrays`, checked against template `shapes`.
+
+        Raises
+        ------
+        InvalidModel
+            A missing or malformed array, another version, or shapes that do not match.
+        """
+        try:
+            version = int(arrays["version"])
+            if version != _FILE_VERSION:
+                raise InvalidModel(f"unknown refiner version {version}")
+            n_stages, n_templates = int(arrays["stages"]), int(arrays["templates"])
+            weights = tuple(
+                tuple(
+                    np.ascontiguousarray(arrays[f"weight_{s}_{t}"], np.float32)
+                    for t in range(n_templates)
+                )
+                for s in range(n_stages)
+            )
+            biases = tuple(
+                np.ascontiguousarray(arrays[f"bias_{s}"], np.float32) for s in range(n_stages)
+            )
+            refiner = cls(weights, biases, float(arrays["max_step"]))
+        except InvalidModel:
+            raise
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InvalidModel(f"malformed refiner: {exc}") from exc
+        if shapes is not None and refiner.shapes != tuple(tuple(map(int, s)) for s in shapes):
+            raise InvalidModel(
+                f"the refiner is for templates of shapes {refiner.shapes}, "
+                f"not {tuple(tuple(map(int, s)) for s in shapes)}"
+            )
+        return refiner
+
+    @property
+    def shapes(self) -> tuple[tuple[int, int], ...]:
+        """``(h, w)`` of each template the refiner serves."""
+        return tuple((int(w.shape[1]), int(w.shape[2])) for w in self.weights[0])
+
+    def refine(
+        self, image: np.ndarray, point: tuple[float, float], template: int
+    ) -> tuple[tuple[float, float], float] | None:
+        """Refine one matched point.
+
+        Parameters
+        ----------
+        image : numpy.ndarray
+            The uint8 2-D image the point was matched in.
+        point : (x, y)
+            The matched point (the template centre), full-image pixels.
+        template : int
+            Index of the template that matched.
+
+        Returns
+        -------
+        ((x, y), step) or None
+            The refined point and the length in px of the total correction; None when a
+            patch is flat (nothing to learn from).
+        """
+        h, w = self.shapes[template]
+        x, y = float(point[0]), float(point[1])
+        for ws, b in zip(self.weights, self.biases, strict=True):
+            f = _features(_cut(image, (x, y), (h, w)))
+            if f is None:
+                return None
+            dx, dy = ws[template].reshape(2, -1) @ f.ravel() + b[template]
+            x += float(dx)
+            y += float(dy)
+        return (x, y), math.hypot(x - float(point[0]), y - float(point[1]))
+
+
+@dataclass(frozen=True)
+class RefinerFit:
+    """What :func:`fit_refiner` found.
+
+    Attributes
+    ----------
+    refiner : Refiner or None
+        None when refining did not beat NCC alone on the training folds.
+    ncc_error_px, refined_error_px : float
+        Mean distance to the label of the training points NCC finds within the tolerance,
+        before and after refinement by predictors fitted without their image (NaN where
+        there was nothing to measure).
+    n_points : int
+        Training points that entered the comparison.
+    penalties : tuple of float
+        Ridge penalty chosen for each stage.
+    """
+
+    refiner: Refiner | None
+    ncc_error_px: float
+    refined_error_px: float
+    n_points: int
+    penalties: tuple[float, ...]
+
+    def summary(self) -> dict[str, object]:
+        """The figures as plain JSON types."""
+        return {
+            "used": self.refiner is not None,
+            "ncc_error_px": _rounded(self.ncc_error_px),
+            "refined_error_px": _rounded(self.refined_error_px),
+            "n_points": self.n_points,
+            "penalties": list(self.penalties),
+            "max_step_px": _rounded(self.refiner.max_step) if self.refiner else None,
+        }
+
+
+def _rounded(v: float) -> float | None:
+    return None if not math.isfinite(v) else round(float(v), 4)
+
+
+def _cut(image: np.ndarray, point: tuple[float, float], shape: tuple[int, int]) -> np.ndarray:
+    h, w = shape
+    return cv2.getRectSubPix(image, (int(w), int(h)), point, patchType=cv2.CV_32F)
+
+
+def _features(patch: np.ndarray) -> np.ndarray | None:
+    """The patch with zero mean and unit variance (float64), or None if it is flat."""
+    p = patch.astype(np.float64)
+    p -= p.mean()
+    sd = float(np.sqrt(np.mean(p * p)))
+    if sd < 1e-3:
+        return None
+    return p / sd
+
+
+def _offset_map(t: int) -> np.ndarray:
+    """The 2x2 matrix taking an (x, y) offset in the reference frame to orientation `t`'s frame."""
+    cols = []
+    for vx, vy in ((1, 0), (0, 1)):
+        probe = np.zeros((5, 5))
+        probe[2 + vy, 2 + vx] = 1.0
+        i, j = np.argwhere(_dihedral(probe, t) == 1.0)[0]
+        cols.append((j - 2, i - 2))
+    return np.array(cols, dtype=np.float64).T
+
+
+@dataclass(frozen=True)
+class _Tip:
+    image: int
+    point: np.ndarray
+    template: int
+    transform: int
+
+
+def _samples(
+    images: Sequence[np.ndarray],
+    tips: Sequence[_Tip],
+    shapes: Sequence[tuple[int, int]],
+    amplitude: float,
+    per_tip: int,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Reference-frame features and offsets of patches cut around the labels."""
+    feats, targets, owners = [], [], []
+    for n, tip in enumerate(tips):
+        back = np.linalg.inv(_offset_map(tip.transform))
+        inv = _inverse(tip.transform)
+        for delta in rng.uniform(-amplitude, amplitude, (per_tip, 2)):
+            p = tip.point + delta
+            f = _features(_cut(images[tip.image], (float(p[0]), float(p[1])), shapes[tip.template]))
+            if f is None:
+                continue
+            feats.append(_dihedral(f, inv).ravel())
+            targets.append(back @ -delta)
+            owners.append(n)
+    return np.asarray(feats), np.asarray(targets), np.asarray(owners)
+
+
+def _ridge(gram: np.ndarray, cross: np.ndarray, sums: tuple, count: int, penalty: float):
+    """Ridge solution with an unpenalised intercept from accumulated moments."""
+    sx, sy = sums
+    mx, my = sx / count, sy / count
+    c = gram - count * np.outer(mx, mx)
+    xy = cross - count * np.outer(mx, my)
+    w = np.linalg.solve(c + penalty * np.eye(len(c)), xy)
+    return w, my - mx @ w
+
+
+class _Moments:
+    """Sufficient statistics of a ridge fit, per fold, so that folds can be left out."""
+
+    def __init__(self, x: np.ndarray, y: np.ndarray, fold: np.ndarray, n_folds: int):
+        self.parts = []
+        for f in range(n_folds):
+            m = fold == f
+            xf, yf = x[m], y[m]
+            self.parts.append((xf.T @ xf, xf.T @ yf, xf.sum(0), yf.sum(0), int(m.sum())))
+
+    def without(self, f: int | None):
+        keep = [p for i, p in enumerate(self.parts) if i != f]
+        return (
+            sum(p[0] for p in keep),
+            sum(p[1] for p in keep),
+            (sum(p[2] for p in keep), sum(p[3] for p in keep)),
+            sum(p[4] for p in keep),
+        )
+
+
+def _to_template_frames(
+    w: np.ndarray, b: np.ndarray, ref_shape: tuple[int, int], transforms: Sequence[int]
+) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
+    """Reference-frame weights ``(d, 2)`` and bias as per-template weights and biases."""
+    ws, bs = [], []
+    for t in transforms:
+        m = _offset_map(t)
+        planes = np.stack([_dihedral(w[:, c].reshape(ref_shape), t) for c in range(2)])
+        ws.append(np.ascontiguousarray(np.tensordot(m, planes, axes=1), dtype=np.float32))
+        bs.append(m @ b)
+    return tuple(ws), np.asarray(bs, dtype=np.float32)
+
+
+def fit_refiner(
+    images: Sequence[np.ndarray],
+    points: Sequence[np.ndarray],
+    orientations: Sequence[OrientationTemplate],
+    *,
+    steps: Sequence[float] = (1.5, 0.5),
+    samples_per_tip: int = 40,
+    max_samples: int = 8000,
+    penalties: Sequence[float] = (10.0, 30.0, 100.0, 300.0, 1000.0, 3000.0),
+    folds: int = 5,
+    search_margin: int = 20,
+    pool: int = 2,
+    tolerance: float = 7.0,
+    min_gain: float = 0.05,
+    seed: int = 0,
+) -> RefinerFit:
+    """Learn the sub-pixel refiner from labelled tips, and keep it only if it helps.
+
+    Parameters
+    ----------
+    images : sequence of numpy.ndarray
+        uint8 2-D training images.
+    points : sequence of array_like
+        ``(m_i, 2)`` labelled ``(x, y)`` points per image.
+    orientations : sequence of OrientationTemplate
+        From :func:`fgam.templates.find_orientations` on the same images and points; their
+        templates, in this order, are the ones the refiner will serve.
+    steps : sequence of float
+        Half-width in px of the square of training offsets of each stage.
+    samples_per_tip : int
+        Training patches per labelled tip and stage, fewer (at least 4) where that would
+        exceed `max_samples` per stage.
+    max_samples : int
+        Bound on the training patches of a stage (memory and time).
+    penalties : sequence of float
+        Ridge penalties tried; the one with the lowest cross-validated error is kept.
+    folds : int
+        Cross-validation folds, over whole images.
+    search_margin, pool, tolerance : int, int, float
+        How NCC searches each training point for the comparison: a window around the label
+        moved by `search_margin` px at most, `pool` as at run time, and matches farther
+        than `tolerance` px from their label left out.
+    min_gain : float
+        Fraction by which the refined mean error must undercut NCC's to keep the refiner.
+    seed : int
+        Seed of the training offsets and of the folds.
+
+    Returns
+    -------
+    RefinerFit
+
+    Raises
+    ------
+    ValueError
+        If the orientations hold no member or the templates disagree with each other.
+    """
+    from fgam.matcher import locate
+
+    if folds < 2:
+        raise ValueError(f"folds must be at least 2, got {folds}")
+    if not steps or min(steps) <= 0:
+        raise ValueError(f"steps must be positive, got {steps!r}")
+    templates = [np.ascontiguousarray(o.template) for o in orientations]
+    shapes = [t.shape for t in templates]
+    transforms = [o.transform for o in orientations]
+    ref_shapes = {
+        _dihedral(np.empty(s), _inverse(t)).shape for s, t in zip(shapes, transforms, strict=True)
+    }
+    if len(ref_shapes) != 1:
+        raise ValueError("the templates do not share one reference frame")
+    ref_shape = ref_shapes.pop()
+    imgs = [np.ascontiguousarray(im) for im in images]
+    pts = [np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in points]
+    tips = [
+        _Tip(i, pts[i][j], ti, o.transform)
+        for ti, o in enumerate(orientations)
+        for i, j in o.members
+    ]
+    if not tips:
+        raise ValueError("the orientations hold no member tip to learn from")
+    per_tip = max(4, min(int(samples_per_tip), int(max_samples) // len(tips)))
+    rng = np.random.default_rng(seed)
+    image_ids = sorted({tip.image for tip in tips})
+    fold_of_image = dict(zip(image_ids, rng.permutation(len(image_ids)) % folds, strict=True))
+    n_folds = min(folds, len(image_ids))
+    if n_folds < 2:
+        return RefinerFit(None, math.nan, math.nan, 0, ())
+
+    # Stage data and the penalty of each stage by leave-one-fold-out error.
+    stages = []
+    chosen = []
+    for amplitude in steps:
+        x, y, owner = _samples(imgs, tips, shapes, float(amplitude), per_tip, rng)
+        fold = np.array([fold_of_image[tips[n].image] for n in owner])
+        moments = _Moments(x, y, fold, n_folds)
+        best = (math.inf, penalties[0])
+        for lam in penalties:
+            err = 0.0
+            for f in range(n_folds):
+                m = fold == f
+                if not m.any():
+                    continue
+                w, b = _ridge(*moments.without(f), lam)
+                err += float(np.linalg.norm(x[m] @ w + b - y[m], axis=1).sum())
+            best = min(best, (err, lam))
+        stages.append(moments)
+        chosen.append(float(best[1]))
+
+    def predictor(f: int | None) -> Refiner:
+        ws, bs = [], []
+        for moments, lam in zip(stages, chosen, strict=True):
+            w, b = _ridge(*moments.without(f), lam)
+            tw, tb = _to_template_frames(w, b, ref_shape, transforms)
+            ws.append(tw)
+            bs.append(tb)
+        return Refiner(tuple(ws), tuple(bs), max_step=math.inf)
+
+    # NCC's own matches on the training images, as the runtime would search them.
+    big = (max(s[0] for s in shapes), max(s[1] for s in shapes))
+    found: list[tuple[int, np.ndarray, np.ndarray, int]] = []
+    for i in image_ids:
+        if len(pts[i]) == 0:
+            continue
+        windows = [
+            (
+                x - big[1] / 2 - search_margin,
+                y - big[0] / 2 - search_margin,
+                x + big[1] / 2 + search_margin,
+                y + big[0] / 2 + search_margin,
+            )
+            for x, y in pts[i]
+        ]
+        res = locate(imgs[i], templates, np.asarray(windows), pool=pool, subpixel=True)
+        for j, label in enumerate(pts[i]):
+            if res.status[j] == 0 and np.hypot(*(res.points[j] - label)) <= tolerance:
+                found.append((i, label, res.points[j].copy(), int(res.template_index[j])))
+    if not found:
+        return RefinerFit(None, math.nan, math.nan, 0, tuple(chosen))
+
+    before, after, moves = [], [], []
+    for f in range(n_folds):
+        refiner = predictor(f)
+        for i, label, p, t in found:
+            if fold_of_image[i] != f:
+                continue
+            out = refiner.refine(imgs[i], (float(p[0]), float(p[1])), t)
+            if out is None:
+                continue
+            (rx, ry), step = out
+            before.append(float(np.hypot(*(p - label))))
+            after.append(float(np.hypot(rx - label[0], ry - label[1])))
+            moves.append(step)
+    if not before:
+        return RefinerFit(None, math.nan, math.nan, 0, tuple(chosen))
+    ncc_err, refined_err = float(np.mean(before)), float(np.mean(after))
+    final = None
+    if refined_err <= (1.0 - min_gain) * ncc_err:
+        # Trust corrections up to half again the longest seen on held-out images.
+        full = predictor(None)
+        final = Refiner(full.weights, full.biases, max_step=max(1.0, 1.5 * max(moves)))
+    return RefinerFit(final, ncc_err, refined_err, len(before), tuple(chosen))
+
+
+def save_refiner(path: str | os.PathLike, refiner: Refiner) -> Path:
+    """Write `refiner` as an ``.npz`` file, atomically."""
+    buf = io.BytesIO()
+    np.savez(buf, **refiner.to_arrays())
+    return atomic_write_with(path, lambda p: p.write_bytes(buf.getvalue()))
+
+
+def load_refiner(path: str | os.PathLike, shapes: Sequence[tuple[int, int]]) -> Refiner:
+    """Read a refiner written by :func:`save_refiner` for templates of the given shapes.
+
+    Raises
+    ------
+    InvalidModel
+        The file is missing, corrupt, of another version, or does not fit the templates.
+    """
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return Refiner.from_arrays(z, shapes)
+    except InvalidModel as exc:
+        raise InvalidModel(f"{path}: {exc}") from exc
+    except (OSError, ValueError, EOFError) as exc:
+        raise InvalidModel(f"{path} is not a readable refiner: {exc}") from exc
