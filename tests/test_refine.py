@@ -133,7 +133,7 @@ def test_offset_map_follows_the_pixels():
 
 def test_refiner_is_dropped_when_it_does_not_beat_ncc(fitted):
     images, points, orientations, _ = fitted
-    fit = fit_refiner(images, points, orientations, min_gain=1.0, penalties=(300.0,))
+    fit = fit_refiner(images, points, orientations, min_t=1e9, penalties=(300.0,))
     assert fit.refiner is None
     assert fit.ncc_error_px > 0 and fit.refined_error_px < fit.ncc_error_px
     summary = fit.summary()
@@ -195,3 +195,21 @@ def test_fit_rejects_bad_arguments(fitted):
         fit_refiner(images, points, orientations, folds=1)
     with pytest.raises(ValueError, match="steps"):
         fit_refiner(images, points, orientations, steps=(1.0, 0.0))
+
+
+def test_noisy_labels_still_teach_it_the_true_point():
+    """Labels clicked by people scatter by a pixel or so; the refiner still pays off."""
+    images, exact = _scenes(48, seed=0)
+    rng = np.random.default_rng(9)
+    noisy = [p + rng.normal(0.0, 0.7, p.shape) for p in exact]
+    orientations = find_orientations(images, noisy)
+    fit = fit_refiner(images, noisy, orientations, penalties=(100.0, 300.0, 1000.0))
+    assert fit.refiner is not None and fit.t_statistic >= 2.0
+    new_images, new_points = _scenes(24, seed=1)
+    ncc = _ncc_points(new_images, new_points, orientations)
+    before = [np.hypot(*np.subtract(p, q[0])) for (p, _), q in zip(ncc, new_points, strict=True)]
+    after = []
+    for img, (p, t), q in zip(new_images, ncc, new_points, strict=True):
+        (x, y), _ = fit.refiner.refine(img, p, t)
+        after.append(np.hypot(x - q[0][0], y - q[0][1]))
+    assert np.mean(after) < 0.8 * np.mean(before)

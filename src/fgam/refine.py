@@ -16,7 +16,8 @@ of :func:`fgam.templates.find_orientations`), so every tip teaches every orienta
 stages run in cascade: the first trained on offsets up to ``steps[0]`` px, the second on
 smaller ones. The ridge penalty of each stage is chosen by cross-validation over whole
 images. The refiner is kept only if, on the same folds, it brings the points NCC finds
-on the training images measurably closer to their labels than NCC alone.
+on the training images closer to their labels than NCC alone, by a paired t test on the
+squared errors (robust to label noise, which adds equally to both sides).
 
 At run time (:meth:`Refiner.refine`) each stage costs one bilinear patch cut and one dot
 product per point (tens of microseconds).
@@ -185,6 +186,9 @@ class RefinerFit:
         Training points that entered the comparison.
     penalties : tuple of float
         Ridge penalty chosen for each stage.
+    t_statistic : float
+        Paired t statistic of the held-out squared errors, NCC's less the refined ones
+        (NaN where there was nothing to measure).
     """
 
     refiner: Refiner | None
@@ -192,6 +196,7 @@ class RefinerFit:
     refined_error_px: float
     n_points: int
     penalties: tuple[float, ...]
+    t_statistic: float = math.nan
 
     def summary(self) -> dict[str, object]:
         """The figures as plain JSON types."""
@@ -201,6 +206,7 @@ class RefinerFit:
             "refined_error_px": _rounded(self.refined_error_px),
             "n_points": self.n_points,
             "penalties": list(self.penalties),
+            "t_statistic": _rounded(self.t_statistic),
             "max_step_px": _rounded(self.refiner.max_step) if self.refiner else None,
         }
 
@@ -323,7 +329,7 @@ def fit_refiner(
     search_margin: int = 20,
     pool: int = 2,
     tolerance: float = 7.0,
-    min_gain: float = 0.05,
+    min_t: float = 2.0,
     seed: int = 0,
 ) -> RefinerFit:
     """Learn the sub-pixel refiner from labelled tips, and keep it only if it helps.
@@ -352,8 +358,11 @@ def fit_refiner(
         How NCC searches each training point for the comparison: a window around the label
         moved by `search_margin` px at most, `pool` as at run time, and matches farther
         than `tolerance` px from their label left out.
-    min_gain : float
-        Fraction by which the refined mean error must undercut NCC's to keep the refiner.
+    min_t : float
+        The refiner is kept when the paired t statistic of the held-out squared errors,
+        NCC's less the refined ones, reaches this. Squared errors are compared because
+        independent label noise adds the same to both on average, so noisy labels widen
+        the test but do not hide a real gain as a ratio of mean errors would.
     seed : int
         Seed of the training offsets and of the folds.
 
@@ -465,12 +474,18 @@ def fit_refiner(
     if not before:
         return RefinerFit(None, math.nan, math.nan, 0, tuple(chosen))
     ncc_err, refined_err = float(np.mean(before)), float(np.mean(after))
+    gain = np.square(before) - np.square(after)
+    spread = float(np.std(gain, ddof=1)) if len(gain) > 1 else 0.0
+    if spread > 0:
+        t_stat = float(np.mean(gain)) / (spread / math.sqrt(len(gain)))
+    else:
+        t_stat = math.inf if float(np.mean(gain)) > 0 else 0.0
     final = None
-    if refined_err <= (1.0 - min_gain) * ncc_err:
+    if t_stat >= min_t:
         # Trust corrections up to half again the longest seen on held-out images.
         full = predictor(None)
         final = Refiner(full.weights, full.biases, max_step=max(1.0, 1.5 * max(moves)))
-    return RefinerFit(final, ncc_err, refined_err, len(before), tuple(chosen))
+    return RefinerFit(final, ncc_err, refined_err, len(before), tuple(chosen), t_stat)
 
 
 def save_refiner(path: str | os.PathLike, refiner: Refiner) -> Path:
