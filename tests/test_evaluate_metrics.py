@@ -60,3 +60,23 @@ def test_rows_aggregate_like_the_paper():
     assert row.failures == ["b", "c"]
     assert row.time_ms_median == 6.0
     np.testing.assert_allclose(row.mean_error_px, (np.sqrt(2) * 2 + 0 + 0) / 4)
+
+
+def test_misses_under_overexposure_are_counted_and_reported():
+    from fgam.evaluate import format_table
+
+    labels = np.array([[0.0, 0.0], [100.0, 0.0]])
+    over = np.array([False, True])
+    scores = [
+        score_image(np.array([[0.0, 0.0]]), labels, 7, 5.0, over),  # misses the glared label
+        score_image(np.array([[100.0, 0.0]]), labels, 7, 5.0, over),  # misses the clear one
+    ]
+    assert (scores[0].overexposed, scores[0].fn_overexposed) == (1, 1)
+    assert (scores[1].overexposed, scores[1].fn_overexposed) == (1, 0)
+    row = score_rows("FGAM", scores, ["a", "b"])
+    assert (row.overexposed_labels, row.fn_overexposed, row.fn) == (2, 1, 2)
+    table = format_table([row])
+    assert "2 of 4 labelled points lie under an overexposed patch" in table
+    assert "1 of FGAM's 2 misses are among them" in table
+    clear = score_rows("FGAM", [score_image(labels, labels, 7, 5.0)], ["a"])
+    assert "overexposed" not in format_table([clear])

@@ -82,3 +82,15 @@ def test_box_prior_judges_the_refined_point(gray):
     moved = replace(_evidence(), refined=(150.0 + 0.35 * 100, 150.0), step=1.0)
     assert "off_box" in assess(moved, ROI_, gray, SG, pool=2)
     assert moved.final == (185.0, 150.0) and _evidence().final == (150.0, 150.0)
+
+
+def test_overexposed_labels_judge_the_patch_of_the_best_template():
+    from fgam.safeguards import overexposed_labels
+
+    rng = np.random.default_rng(0)
+    img = rng.integers(60, 140, (200, 300), dtype=np.uint8)
+    img[60:140, 150:260] = 255  # a glare over the second label
+    templates = [rng.integers(0, 256, (40, 30), dtype=np.uint8)]
+    got = overexposed_labels(img, [(60.0, 100.0), (205.0, 100.0)], templates, SG)
+    assert got.tolist() == [False, True]
+    assert overexposed_labels(img, np.zeros((0, 2)), templates, SG).shape == (0,)

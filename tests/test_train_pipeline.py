@@ -106,6 +106,8 @@ def test_cli_options_and_errors(tmp_path):
         TrainOptions(data="d", out="m", arch="yolov3-tiny", input_size=(256, 336)).validate()
     with pytest.raises(ValueError, match="crop"):
         TrainOptions(data="d", out="m", crop=(512, 160)).validate()
+    with pytest.raises(ValueError, match="template sides"):
+        TrainOptions(data="d", out="m", template_size=(40, 4)).validate()
     bad = tmp_path / "bad.json"
     bad.write_text("{}")
     with pytest.raises(DatasetError):
@@ -175,3 +177,17 @@ def test_k_is_the_number_of_points_the_images_show(tmp_path, scenes):
     config, _, _, _ = load_model_dir(out)
     assert config.k == 1
     assert config.scores["val_detection"]["k"] == 1
+
+
+def test_template_size_option_sets_the_templates(tmp_path, scenes):
+    out = tmp_path / "model"
+    argv = ["--data", str(scenes), "--out", str(out), "--width", "0.25", "--input-size",
+            "64x80", "--epochs-frozen", "1", "--epochs", "0", "--quiet",
+            "--template-size", "24x18"]  # fmt: skip
+    assert run_train(_parse(add_train_arguments, argv)) == 0
+    config, _, templates, refiner = load_model_dir(out)
+    assert config.template_size == (24, 18)
+    assert config.training["template_size"] == [24, 18]
+    assert all(t.shape in ((24, 18), (18, 24)) for t in templates)
+    if refiner is not None:
+        assert refiner.shapes == tuple(t.shape for t in templates)

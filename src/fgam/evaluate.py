@@ -16,6 +16,7 @@ from fgam._atomic import atomic_write_text
 from fgam._progress import progress
 from fgam.localizer import Localizer, Result
 from fgam.matcher import locate
+from fgam.safeguards import overexposed_labels
 
 __all__ = [
     "ImageScore",
@@ -38,6 +39,8 @@ class ImageScore:
     fn: int
     errors: list[float]
     time_ms: float
+    overexposed: int = 0
+    fn_overexposed: int = 0
 
     @property
     def all_correct(self) -> bool:
@@ -61,6 +64,8 @@ class Row:
     time_ms_median: float
     n_images: int
     failures: list[str] = field(default_factory=list)
+    overexposed_labels: int = 0
+    fn_overexposed: int = 0
 
 
 def match_points(
@@ -104,11 +109,28 @@ def match_points(
 
 
 def score_image(
-    predictions: np.ndarray, labels: np.ndarray, tol: float, time_ms: float
+    predictions: np.ndarray,
+    labels: np.ndarray,
+    tol: float,
+    time_ms: float,
+    overexposed: np.ndarray | None = None,
 ) -> ImageScore:
-    """TP, FP, FN and the TP errors of one image."""
+    """TP, FP, FN and the TP errors of one image.
+
+    `overexposed` marks the labels under an overexposed patch (see
+    :func:`fgam.safeguards.overexposed_labels`), to count how many misses fall on them.
+    """
     pairs, fps, fns = match_points(predictions, labels, tol)
-    return ImageScore(len(pairs), len(fps), len(fns), [d for _, _, d in pairs], time_ms)
+    over = np.zeros(len(labels), bool) if overexposed is None else np.asarray(overexposed, bool)
+    return ImageScore(
+        len(pairs),
+        len(fps),
+        len(fns),
+        [d for _, _, d in pairs],
+        time_ms,
+        overexposed=int(over.sum()),
+        fn_overexposed=int(sum(over[j] for j in fns)),
+    )
 
 
 def score_rows(name: str, scores: Sequence[ImageScore], names: Sequence[str]) -> Row:
@@ -130,6 +152,8 @@ def score_rows(name: str, scores: Sequence[ImageScore], names: Sequence[str]) ->
         time_ms_median=float(np.median([s.time_ms for s in scores])) if scores else float("nan"),
         n_images=len(scores),
         failures=[n for n, s in zip(names, scores, strict=True) if not s.all_correct],
+        overexposed_labels=sum(s.overexposed for s in scores),
+        fn_overexposed=sum(s.fn_overexposed for s in scores),
     )
 
 
@@ -240,26 +264,27 @@ def evaluate(
         gray = dataset.read(rec)
         labels = np.array([a.point for a in rec.annotations], dtype=np.float64).reshape(-1, 2)
         names.append(rec.file_name)
+        over = overexposed_labels(gray, labels, localizer.templates, localizer.config.safeguards)
         result = localizer.localize(gray)
         fgam_results.append(result)
         preds = np.array([(p.x, p.y) for p in result.points]).reshape(-1, 2)
         models.setdefault("FGAM", []).append(
-            score_image(preds, labels, tol, result.timings_ms["total"])
+            score_image(preds, labels, tol, result.timings_ms["total"], over)
         )
         if not references:
             continue
         pts, ms = _timed(template_peaks, gray, localizer.templates, k, localizer.config.pool)
         models.setdefault("Template matching (ITMM) alone", []).append(
-            score_image(pts, labels, tol, ms)
+            score_image(pts, labels, tol, ms, over)
         )
         if baseline is not None:
             pts, ms = _timed(_box_centres, baseline, gray)
             models.setdefault("Original Tiny-YOLOv3 (box centre)", []).append(
-                score_image(pts, labels, tol, ms)
+                score_image(pts, labels, tol, ms, over)
             )
         pts, ms = _timed(_box_centres, localizer, gray)
         models.setdefault("Modified Tiny-YOLOv3 (box centre)", []).append(
-            score_image(pts, labels, tol, ms)
+            score_image(pts, labels, tol, ms, over)
         )
     order = [
         "Template matching (ITMM) alone",
@@ -287,7 +312,15 @@ def format_table(rows: Sequence[Row], tol: float = 7.0) -> str:
         for r in rows
     )
     n = rows[0].n_images if rows else 0
-    return head + body + f"\n{n} images, a point is correct within {tol:g} px.\n"
+    foot = f"\n{n} images, a point is correct within {tol:g} px.\n"
+    fgam = next((r for r in rows if r.model == "FGAM"), None)
+    if fgam is not None and fgam.overexposed_labels:
+        foot += (
+            f"{fgam.overexposed_labels} of {fgam.tp + fgam.fn} labelled points lie under an "
+            "overexposed patch, where the safeguards must give an alarm; "
+            f"{fgam.fn_overexposed} of FGAM's {fgam.fn} misses are among them.\n"
+        )
+    return head + body + foot
 
 
 def _write_report(root: Path, rows, dataset, results: list[Result], tol: float) -> None:

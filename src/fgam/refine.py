@@ -32,12 +32,11 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from fgam._atomic import atomic_write_with
 from fgam.errors import InvalidModel
-from fgam.templates import OrientationTemplate, _dihedral, _inverse
+from fgam.templates import OrientationTemplate, _dihedral, _inverse, cut_patch
 
 __all__ = ["Refiner", "RefinerFit", "fit_refiner", "load_refiner", "save_refiner"]
 
@@ -161,7 +160,7 @@ class Refiner:
         h, w = self.shapes[template]
         x, y = float(point[0]), float(point[1])
         for ws, b in zip(self.weights, self.biases, strict=True):
-            f = _features(_cut(image, (x, y), (h, w)))
+            f = _features(cut_patch(image, (x, y), (h, w)))
             if f is None:
                 return None
             dx, dy = ws[template].reshape(2, -1) @ f.ravel() + b[template]
@@ -215,11 +214,6 @@ def _rounded(v: float) -> float | None:
     return None if not math.isfinite(v) else round(float(v), 4)
 
 
-def _cut(image: np.ndarray, point: tuple[float, float], shape: tuple[int, int]) -> np.ndarray:
-    h, w = shape
-    return cv2.getRectSubPix(image, (int(w), int(h)), point, patchType=cv2.CV_32F)
-
-
 def _features(patch: np.ndarray) -> np.ndarray | None:
     """The patch with zero mean and unit variance (float64), or None if it is flat."""
     p = patch.astype(np.float64)
@@ -264,7 +258,9 @@ def _samples(
         inv = _inverse(tip.transform)
         for delta in rng.uniform(-amplitude, amplitude, (per_tip, 2)):
             p = tip.point + delta
-            f = _features(_cut(images[tip.image], (float(p[0]), float(p[1])), shapes[tip.template]))
+            f = _features(
+                cut_patch(images[tip.image], (float(p[0]), float(p[1])), shapes[tip.template])
+            )
             if f is None:
                 continue
             feats.append(_dihedral(f, inv).ravel())

@@ -18,6 +18,7 @@ import numpy as np
 
 from fgam.attention import ROI
 from fgam.modeldir import ModelConfig, Safeguards
+from fgam.templates import cut_patch
 
 __all__ = [
     "REASONS",
@@ -25,6 +26,7 @@ __all__ = [
     "assess",
     "assign_boxes",
     "calibrate",
+    "overexposed_labels",
     "saturated_fraction",
 ]
 
@@ -77,6 +79,40 @@ def saturated_fraction(
     if patch.size == 0:
         return 1.0
     return float(np.count_nonzero(patch >= level)) / patch.size
+
+
+def overexposed_labels(
+    gray: np.ndarray,
+    labels: np.ndarray,
+    templates: Sequence[np.ndarray],
+    safeguards: Safeguards,
+) -> np.ndarray:
+    """Which labelled points the overexposure check would reject if matched exactly.
+
+    For each label, the template that correlates best with the image at the label gives
+    the patch shape; the label counts as overexposed when more than
+    ``safeguards.saturation_fraction`` of that patch is at ``saturation_level`` or above.
+    An evaluation uses it to tell the alarms the safeguards must raise from real misses.
+
+    Returns
+    -------
+    numpy.ndarray of bool, shape (n,)
+    """
+    labels = np.asarray(labels, dtype=np.float64).reshape(-1, 2)
+    out = np.zeros(len(labels), dtype=bool)
+    for i, (x, y) in enumerate(labels):
+        best, shape = -np.inf, templates[0].shape
+        for t in templates:
+            patch = cut_patch(gray, (x, y), t.shape).astype(np.float64).ravel()
+            a, b = patch - patch.mean(), t.astype(np.float64).ravel()
+            b = b - b.mean()
+            denom = float(np.linalg.norm(a) * np.linalg.norm(b))
+            score = float(a @ b) / denom if denom > 0 else -np.inf
+            if score > best:
+                best, shape = score, t.shape
+        frac = saturated_fraction(gray, (float(x), float(y)), shape, safeguards.saturation_level)
+        out[i] = frac > safeguards.saturation_fraction
+    return out
 
 
 def _normalized_offset(point: tuple[float, float], box: tuple[float, ...]) -> np.ndarray:

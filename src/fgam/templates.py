@@ -112,8 +112,11 @@ def cut_patch(image: np.ndarray, point: Sequence[float], size: tuple[int, int]) 
     outside the image the border is replicated.
     """
     h, w = size
+    centre = (float(point[0]), float(point[1]))
+    if image.dtype == np.uint8:  # interpolated straight to float32, no copy of the image
+        return cv2.getRectSubPix(image, (int(w), int(h)), centre, patchType=cv2.CV_32F)
     src = image if image.dtype == np.float32 else image.astype(np.float32)
-    return cv2.getRectSubPix(src, (int(w), int(h)), (float(point[0]), float(point[1])))
+    return cv2.getRectSubPix(src, (int(w), int(h)), centre)
 
 
 def _normalized(stack: np.ndarray) -> np.ndarray:

@@ -71,6 +71,14 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--crop", type=_size, default=None, metavar="HxW", help="train on random crops"
     )
+    parser.add_argument(
+        "--template-size",
+        type=_size,
+        default=d.template_size,
+        metavar="HxW",
+        help="tip template for rods from the left or right; quarter-turned tips get WxH "
+        "(default 40x30, the paper's, for tips about 32 px across)",
+    )
     parser.add_argument("--no-augment", action="store_true", help="train without augmentation")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -94,6 +102,7 @@ def options_from_args(args: argparse.Namespace) -> TrainOptions:
         resume=args.resume,
         threads=args.threads,
         crop=args.crop,
+        template_size=args.template_size,
         augment=not args.no_augment,
         progress=not args.quiet,
     )

@@ -142,6 +142,7 @@ def config_from_checkpoint(state: dict[str, Any]) -> ModelConfig:
             num_classes=arch.num_classes,
             width=arch.width,
             k=int(meta.get("k", 2)),
+            template_size=tuple(int(v) for v in meta.get("template_size", (40, 30))),
             safeguards=Safeguards(**meta.get("safeguards", {})),
             training=dict(meta.get("training", {})),
             scores=dict(meta.get("scores", {})),

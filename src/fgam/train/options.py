@@ -78,6 +78,10 @@ class TrainOptions:
         same time. None takes :data:`DEFAULT_CROP` (clipped to the input); the input
         size itself trains on whole images. Validation and export always see the
         whole input.
+    template_size : tuple of int
+        ``(height, width)`` of the tip templates for rods arriving from the left or right
+        (quarter-turned orientations get ``(width, height)``); the paper's 40 x 30 suits
+        tips about 32 px across in ROIs of about 100 px.
     progress : bool
         Draw a progress bar on stderr.
     """
@@ -103,6 +107,7 @@ class TrainOptions:
     gradient: str = "darknet"
     augment: bool = True
     crop: tuple[int, int] | None = None
+    template_size: tuple[int, int] = (40, 30)
     progress: bool = True
 
     def resolved_width(self) -> float:
@@ -152,6 +157,9 @@ class TrainOptions:
             raise ValueError(f"gradient must be 'darknet' or 'squared', got {self.gradient!r}")
         if self.threads is not None and self.threads < 1:
             raise ValueError(f"threads must be >= 1, got {self.threads}")
+        th, tw = self.template_size
+        if not (8 <= th <= 256 and 8 <= tw <= 256):
+            raise ValueError(f"template sides must lie in [8, 256] px, got {th}x{tw}")
 
 
 @dataclass

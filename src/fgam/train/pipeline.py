@@ -61,7 +61,8 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
         np.array([a.point for a in r.annotations], np.float64).reshape(-1, 2)
         for r in dataset.images
     ]
-    orientations = find_orientations(images, points)
+    size = tuple(int(v) for v in options.template_size)
+    orientations = find_orientations(images, points, size)
     templates = [np.ascontiguousarray(o.template, np.uint8) for o in orientations]
     image_size = Counter(im.shape for im in images).most_common(1)[0][0]
     # k: the number of points an image of this line shows (the most common count).
@@ -87,6 +88,7 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
         image_size=tuple(int(v) for v in image_size),
         width=arch.width,
         k=k,
+        template_size=size,
     )
     refine = fit_refiner(
         images,
@@ -104,6 +106,7 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
         "k": int(k),
         "image_size": tuple(int(v) for v in image_size),
         "templates": templates,
+        "template_size": size,
         "refiner": refine.refiner.to_arrays() if refine.refiner is not None else None,
         "refine_fit": refine.summary(),
         "safeguards": asdict(safeguards),
@@ -124,6 +127,7 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
             "lr": options.lr,
             "lr_finetune": options.lr_finetune,
             "crop": list(c) if (c := options.resolved_crop()) else None,
+            "template_size": list(size),
         },
         "scores": {},
     }
