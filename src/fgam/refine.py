@@ -371,6 +371,7 @@ def fit_refiner(
     ValueError
         If the orientations hold no member or the templates disagree with each other.
     """
+    from fgam.attention import ROI
     from fgam.matcher import locate
 
     if folds < 2:
@@ -438,15 +439,7 @@ def fit_refiner(
     for i in image_ids:
         if len(pts[i]) == 0:
             continue
-        windows = [
-            (
-                x - big[1] / 2 - search_margin,
-                y - big[0] / 2 - search_margin,
-                x + big[1] / 2 + search_margin,
-                y + big[0] / 2 + search_margin,
-            )
-            for x, y in pts[i]
-        ]
+        windows = [ROI((x, y, x, y), 1.0).search_window(search_margin, big) for x, y in pts[i]]
         res = locate(imgs[i], templates, np.asarray(windows), pool=pool, subpixel=True)
         for j, label in enumerate(pts[i]):
             if res.status[j] == 0 and np.hypot(*(res.points[j] - label)) <= tolerance:

@@ -18,7 +18,7 @@ import numpy as np
 
 from fgam.attention import ROI
 from fgam.modeldir import ModelConfig, Safeguards
-from fgam.templates import cut_patch
+from fgam.templates import _ncc, cut_patch
 
 __all__ = [
     "REASONS",
@@ -101,16 +101,10 @@ def overexposed_labels(
     labels = np.asarray(labels, dtype=np.float64).reshape(-1, 2)
     out = np.zeros(len(labels), dtype=bool)
     for i, (x, y) in enumerate(labels):
-        best, shape = -np.inf, templates[0].shape
-        for t in templates:
-            patch = cut_patch(gray, (x, y), t.shape).astype(np.float64).ravel()
-            a, b = patch - patch.mean(), t.astype(np.float64).ravel()
-            b = b - b.mean()
-            denom = float(np.linalg.norm(a) * np.linalg.norm(b))
-            score = float(a @ b) / denom if denom > 0 else -np.inf
-            if score > best:
-                best, shape = score, t.shape
-        frac = saturated_fraction(gray, (float(x), float(y)), shape, safeguards.saturation_level)
+        best = max(templates, key=lambda t: _ncc(cut_patch(gray, (x, y), t.shape), t))
+        frac = saturated_fraction(
+            gray, (float(x), float(y)), best.shape, safeguards.saturation_level
+        )
         out[i] = frac > safeguards.saturation_fraction
     return out
 
@@ -194,8 +188,8 @@ def calibrate(
       their boxes, and 1.5 times the largest distance from it plus 0.05 box units;
     - ``exclusion_px``: half the smaller template side.
 
-    Overexposure keeps the fixed default of :class:`~fgam.modeldir.Safeguards` (more than
-    half of the matched patch clipped).
+    The thresholds it does not fit (overexposure, the refiner's step bound) are kept from
+    ``config.safeguards``.
 
     Parameters
     ----------
@@ -204,7 +198,7 @@ def calibrate(
     templates : sequence of ndarray
         The uint8 templates the model will use.
     config : ModelConfig
-        Supplies ``search_margin`` and ``pool``.
+        Supplies ``search_margin``, ``pool`` and the thresholds not fitted here.
     tolerance : float
         Largest distance in px of a match from its label to count as a correct one.
     boxes : dict, optional
@@ -221,7 +215,7 @@ def calibrate(
     templates = [np.asarray(t) for t in templates]
     big = (max(t.shape[0] for t in templates), max(t.shape[1] for t in templates))
     exclusion = 0.5 * min(min(t.shape) for t in templates)
-    base = Safeguards()
+    base = config.safeguards
     scores, ratios, offsets = [], [], []
     n_points = 0
     for rec in dataset.images:
@@ -275,4 +269,5 @@ def calibrate(
         exclusion_px=float(exclusion),
         saturation_level=base.saturation_level,
         saturation_fraction=base.saturation_fraction,
+        refine_max_step=base.refine_max_step,
     )

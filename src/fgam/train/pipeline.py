@@ -12,7 +12,7 @@ from __future__ import annotations
 import hashlib
 import time
 from collections import Counter
-from dataclasses import asdict, replace
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -98,8 +98,9 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
         pool=config.pool,
         seed=options.seed,
     )
-    max_step = refine.refiner.max_step if refine.refiner is not None else None
-    safeguards = replace(calibrate(dataset, templates, config), refine_max_step=max_step)
+    if refine.refiner is not None:
+        config.safeguards.refine_max_step = refine.refiner.max_step
+    safeguards = calibrate(dataset, templates, config)
     data = Path(options.data)
     return {
         "anchors": heads,
@@ -169,7 +170,6 @@ def _fit_safeguards_on_detections(
         safeguards = calibrate(dataset, meta["templates"], config, boxes=boxes)
     except ValueError:
         return None
-    safeguards = replace(safeguards, refine_max_step=config.safeguards.refine_max_step)
     return asdict(safeguards), f"detector boxes ({held} of {n_points} points)"
 
 
