@@ -170,3 +170,30 @@ def test_write_synthetic_dataset_rejects_bad_arguments(tmp_path, n, seed):
 def test_render_rejects_tiny_sizes():
     with pytest.raises(ValueError, match="at least"):
         render_scene(np.random.default_rng(0), (100, 100))
+
+
+def test_glare_share_changes_only_the_scenes_it_decides():
+    # One draw decides; scenes that get no glare at either share are the same image, and a
+    # share of 1 puts a glare in every scene, 0 in none.
+    for i in range(4):
+        base = render_scene(scene_rng(0, i), (400, 400))
+        none = render_scene(scene_rng(0, i), (400, 400), glare=0.0)
+        every = render_scene(scene_rng(0, i), (400, 400), glare=1.0)
+        assert not none.overexposed and every.overexposed
+        if not base.overexposed:
+            assert np.array_equal(base.image, none.image) and base.labels == none.labels
+        assert every.labels[0].point == base.labels[0].point
+        assert (every.image == 255).sum() > (none.image == 255).sum()
+
+
+@pytest.mark.parametrize("glare", [-0.1, 1.01, float("nan"), "0.5", True])
+def test_render_rejects_bad_glare(glare):
+    with pytest.raises(ValueError, match="glare"):
+        render_scene(scene_rng(0, 0), (400, 400), glare=glare)
+
+
+def test_glare_share_is_recorded_only_when_not_the_default(tmp_path):
+    info = json.loads(write_synthetic_dataset(tmp_path / "a", 1, seed=2).read_text())["info"]
+    assert "glare" not in info
+    path = write_synthetic_dataset(tmp_path / "b", 1, seed=2, glare=0.6)
+    assert json.loads(path.read_text())["info"]["glare"] == 0.6

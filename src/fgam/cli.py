@@ -88,7 +88,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _cmd_synth(args: argparse.Namespace) -> int:
     from fgam.synth import write_synthetic_dataset
 
-    path = write_synthetic_dataset(args.out, n=args.n, seed=args.seed)
+    options = {} if args.glare is None else {"glare": args.glare}
+    path = write_synthetic_dataset(args.out, n=args.n, seed=args.seed, **options)
     print(f"wrote {args.n} images and {path}")
     return 0
 
@@ -139,6 +140,23 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _non_negative_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def _fraction(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number from 0 to 1, got {text!r}") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be from 0 to 1, got {text}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``fgam`` command."""
     from fgam.train.cli import add_export_arguments, add_train_arguments
@@ -168,7 +186,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("synth", help="render a synthetic labelled dataset")
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.add_argument("--n", type=_positive_int, default=159, help="number of images")
-    p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument("--seed", type=_non_negative_int, default=0, help="random seed")
+    p.add_argument(
+        "--glare",
+        type=_fraction,
+        metavar="FRACTION",
+        help="share of scenes with an overexposed glare, 0 to 1 (default 0.05)",
+    )
     p.set_defaults(func=_cmd_synth)
 
     p = sub.add_parser("split", help="split a COCO dataset into train and test files")

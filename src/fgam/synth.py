@@ -34,6 +34,8 @@ from fgam.dataset import CATEGORY, Annotation, Dataset, ImageRecord, save_coco
 __all__ = [
     "IMAGE_SIZE",
     "SIDES",
+    "GLARE_DEFAULT",
+    "check_glare",
     "SceneLabel",
     "Scene",
     "scene_rng",
@@ -50,7 +52,18 @@ SIDES = ("left", "top", "right", "bottom")
 _SLEEVE_RADIUS = 80.0
 _SLEEVE_WALL = 13.0
 _ROD_RADIUS = 16.0
-_OVEREXPOSED_P = 0.05
+
+GLARE_DEFAULT = 0.05
+"""Default share of scenes with an overexposed glare (the bundled model's dataset has it)."""
+
+
+def check_glare(glare: float) -> float:
+    """`glare` as a float if it is a probability in ``[0, 1]``; else ValueError."""
+    if isinstance(glare, bool) or not isinstance(glare, (int, float, np.integer, np.floating)):
+        raise ValueError(f"glare must be a number in [0, 1], got {glare!r}")
+    if not 0.0 <= float(glare) <= 1.0:
+        raise ValueError(f"glare must be in [0, 1], got {glare!r}")
+    return float(glare)
 
 
 @dataclass(frozen=True)
@@ -344,7 +357,12 @@ def _box_around(
     return round(x0, 2), round(y0, 2), round(bw, 2), round(bh, 2)
 
 
-def render_scene(rng: np.random.Generator, size: tuple[int, int] = IMAGE_SIZE) -> Scene:
+def render_scene(
+    rng: np.random.Generator,
+    size: tuple[int, int] = IMAGE_SIZE,
+    *,
+    glare: float = GLARE_DEFAULT,
+) -> Scene:
     """Render one shelf-corner scene.
 
     Parameters
@@ -354,6 +372,11 @@ def render_scene(rng: np.random.Generator, size: tuple[int, int] = IMAGE_SIZE) -
     size : tuple of int
         ``(height, width)``; the default is the camera's ``(1024, 1280)``. Smaller sizes
         (at least 400 x 400) are for tests.
+    glare : float
+        Probability, in ``[0, 1]``, that the scene gets an overexposed glare (default
+        :data:`GLARE_DEFAULT`). One uniform draw ``u`` decides (glare if ``u < glare``),
+        so a scene whose decision is the same under two values of `glare` is the same
+        image under both: raising `glare` adds glares and leaves the other scenes as they are.
 
     Returns
     -------
@@ -361,6 +384,7 @@ def render_scene(rng: np.random.Generator, size: tuple[int, int] = IMAGE_SIZE) -
         The uint8 image, its two labelled points with their boxes, and where the
         distractor rod ends are.
     """
+    glare = check_glare(glare)
     h, w = int(size[0]), int(size[1])
     if h < 400 or w < 400:
         raise ValueError(f"size must be at least (400, 400), got {size}")
@@ -496,7 +520,7 @@ def render_scene(rng: np.random.Generator, size: tuple[int, int] = IMAGE_SIZE) -
     light_field *= cv2.resize(low, (w, h), interpolation=cv2.INTER_LINEAR)
     canvas *= light_field * np.float32(rng.uniform(0.85, 1.2))
 
-    overexposed = bool(rng.random() < _OVEREXPOSED_P)
+    overexposed = bool(rng.random() < glare)
     if overexposed:
         gc = np.array(tips[int(rng.integers(0, 2))]) if rng.random() < 0.5 else c_arr
         gc = gc + rng.uniform(-80, 80, 2)
@@ -505,8 +529,8 @@ def render_scene(rng: np.random.Generator, size: tuple[int, int] = IMAGE_SIZE) -
         if grid is not None:
             y0, y1, x0, x1, xs, ys = grid
             r2 = ((xs - np.float32(gc[0])) ** 2 + (ys - np.float32(gc[1])) ** 2) / np.float32(gs**2)
-            glare = np.float32(rng.uniform(1.5, 4.0)) * np.exp(-r2)
-            canvas[y0:y1, x0:x1] *= 1.0 + glare  # metal saturates first
+            boost = np.float32(rng.uniform(1.5, 4.0)) * np.exp(-r2)
+            canvas[y0:y1, x0:x1] *= 1.0 + boost  # metal saturates first
 
     # Dust: bright specks, and soft dark blobs out of focus on the window.
     n_dust = int(rng.integers(10, 60))
@@ -556,6 +580,7 @@ def write_synthetic_dataset(
     *,
     show_progress: bool = False,
     size: tuple[int, int] = IMAGE_SIZE,
+    glare: float = GLARE_DEFAULT,
 ) -> Path:
     """Render `n` scenes into ``out_dir/images/NNNN.png`` and write ``out_dir/annotations.json``.
 
@@ -571,6 +596,9 @@ def write_synthetic_dataset(
         Draw a progress bar on stderr.
     size : tuple of int
         ``(height, width)`` of the images (the camera's by default).
+    glare : float
+        Share of scenes with an overexposed glare, in ``[0, 1]`` (see :func:`render_scene`).
+        A value other than the default is recorded in the COCO ``info`` block.
 
     Returns
     -------
@@ -581,12 +609,13 @@ def write_synthetic_dataset(
         raise ValueError(f"n must be a positive integer, got {n!r}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    glare = check_glare(glare)
     out = Path(out_dir)
     (out / "images").mkdir(parents=True, exist_ok=True)
     records = []
     ann_id = 1
     for i in progress(range(n), desc="synth", enabled=show_progress):
-        scene = render_scene(scene_rng(int(seed), i), size)
+        scene = render_scene(scene_rng(int(seed), i), size, glare=glare)
         name = f"images/{i:04d}.png"
         _write_png(out / name, scene.image)
         anns = []
@@ -596,4 +625,6 @@ def write_synthetic_dataset(
         records.append(ImageRecord(i + 1, name, size[0], size[1], tuple(anns)))
     dataset = Dataset(out, records, [dict(CATEGORY)])
     info = {"description": f"fgam.synth scenes, seed {int(seed)}", "seed": int(seed), "n": int(n)}
+    if glare != GLARE_DEFAULT:
+        info["glare"] = glare
     return save_coco(dataset, out / "annotations.json", info=info)
