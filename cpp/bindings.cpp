@@ -69,7 +69,7 @@ py::array_t<float> match_template(const py::array& image, const py::array& templ
 
 py::tuple locate(const py::array& image, const std::vector<py::array>& templates,
                  const py::array_t<int64_t, py::array::c_style>& rois, int pool, bool subpixel,
-                 double exclusion, const std::string& path) {
+                 double exclusion, const std::string& path, int candidates) {
   const fgam::View iv = to_view(image, "image");
   std::vector<fgam::View> tv;
   tv.reserve(templates.size());
@@ -81,6 +81,7 @@ py::tuple locate(const py::array& image, const std::vector<py::array>& templates
   params.subpixel = subpixel;
   params.exclusion = exclusion;
   params.path = path_from_name(path);
+  params.candidates = candidates;
   const std::size_t n = static_cast<std::size_t>(rois.shape(0));
   const int64_t* r = rois.data();
   fgam::LocateOutput out;
@@ -98,7 +99,14 @@ py::tuple locate(const py::array& image, const std::vector<py::array>& templates
   std::copy(out.second.begin(), out.second.end(), second.mutable_data());
   std::copy(out.tindex.begin(), out.tindex.end(), tindex.mutable_data());
   std::copy(out.status.begin(), out.status.end(), status.mutable_data());
-  return py::make_tuple(points, scores, tindex, second, status);
+  const py::ssize_t mm = static_cast<py::ssize_t>(params.candidates);
+  py::array_t<double> cpoints({nn, mm, py::ssize_t{2}});
+  py::array_t<double> cscores({nn, mm});
+  py::array_t<int64_t> ctindex({nn, mm});
+  std::copy(out.cand_points.begin(), out.cand_points.end(), cpoints.mutable_data());
+  std::copy(out.cand_scores.begin(), out.cand_scores.end(), cscores.mutable_data());
+  std::copy(out.cand_tindex.begin(), out.cand_tindex.end(), ctindex.mutable_data());
+  return py::make_tuple(points, scores, tindex, second, status, cpoints, cscores, ctindex);
 }
 
 }  // namespace
@@ -120,6 +128,7 @@ PYBIND11_MODULE(_matcher, m) {
         py::arg("path") = std::string(), "Full TM_CCOEFF_NORMED map (float32).");
   m.def("locate", &locate, py::arg("image"), py::arg("templates"), py::arg("rois"),
         py::arg("pool"), py::arg("subpixel"), py::arg("exclusion"),
-        py::arg("path") = std::string(),
-        "Per-ROI peak search; returns (points, scores, template_index, second_scores, status).");
+        py::arg("path") = std::string(), py::arg("candidates") = 1,
+        "Per-ROI peak search; returns (points, scores, template_index, second_scores, status, "
+        "candidate_points, candidate_scores, candidate_templates).");
 }

@@ -254,6 +254,22 @@ bool quadratic_peak(const float* P, std::ptrdiff_t stride, int i, int j, double&
   return true;
 }
 
+// Whether P[i][j] is a local maximum: no 8-neighbour inside the H x W map exceeds it.
+inline bool is_local_max(const float* P, int H, int W, int i, int j) {
+  const float v = P[static_cast<std::size_t>(i) * W + j];
+  for (int a = std::max(i - 1, 0); a <= std::min(i + 1, H - 1); ++a)
+    for (int b = std::max(j - 1, 0); b <= std::min(j + 1, W - 1); ++b)
+      if (P[static_cast<std::size_t>(a) * W + b] > v) return false;
+  return true;
+}
+
+// A local maximum of one template's pooled map.
+struct Peak {
+  float v;
+  int ti;           // template
+  std::size_t idx;  // row-major index in its pooled map
+};
+
 }  // namespace
 
 void match_template(const View& image, const View& templ, int path, float* out) {
@@ -274,6 +290,9 @@ void locate(const View& image, const std::vector<View>& templates, const int64_t
   check_path(params.path);
   if (templates.empty()) throw std::invalid_argument("no template given");
   if (params.pool < 1) throw std::invalid_argument("pool must be >= 1");
+  if (params.candidates < 1 || params.candidates > kMaxCandidates)
+    throw std::invalid_argument("candidates must be in [1, " + std::to_string(kMaxCandidates) +
+                                "]");
   for (std::size_t q = 0; q < n_rois; ++q) {
     const int64_t* r = rois + 4 * q;
     if (r[2] <= r[0] || r[3] <= r[1])
@@ -297,6 +316,13 @@ void locate(const View& image, const std::vector<View>& templates, const int64_t
   out.second.assign(n_rois, ninf);
   out.tindex.assign(n_rois, -1);
   out.status.assign(n_rois, kOk);
+  const int m = params.candidates;
+  const std::size_t nm = n_rois * static_cast<std::size_t>(m);
+  out.cand_points.assign(2 * nm, nan);
+  out.cand_scores.assign(nm, ninf);
+  out.cand_tindex.assign(nm, -1);
+  std::vector<Peak> peaks;
+  std::vector<double> kept;  // x, y of the candidates kept so far (ROI-local)
 
   const int p = params.pool;
   const double half_pool = (p - 1) / 2.0;
@@ -403,18 +429,63 @@ void locate(const View& image, const std::vector<View>& templates, const int64_t
           if (!(v > second)) continue;
           const double ddx = j + ox;
           if (ddx * ddx + ddy * ddy <= excl2) continue;
-          bool peak = true;
-          for (int a = std::max(i - 1, 0); peak && a <= std::min(i + 1, H - 1); ++a)
-            for (int b = std::max(j - 1, 0); b <= std::min(j + 1, W - 1); ++b)
-              if (P[static_cast<std::size_t>(a) * W + b] > v) {
-                peak = false;
-                break;
-              }
-          if (peak) second = v;
+          if (is_local_max(P, H, W, i, j)) second = v;
         }
       }
     }
     out.second[q] = second;
+
+    // Candidates: every local maximum of every pooled map, by decreasing score (ties: lower
+    // template index, then row order, so the main peak comes first), each kept if its centre
+    // lies farther than `excl` from every one kept before.
+    const std::size_t base = q * static_cast<std::size_t>(m);
+    auto emit = [&](int slot, int ti, int i, int j, float v) {
+      const Prepared& t = prep[ti];
+      double sx = 0.0, sy = 0.0;
+      if (params.subpixel && i >= 1 && j >= 1 && i + 1 < ph[ti] && j + 1 < pw[ti])
+        quadratic_peak(pooled[ti].data(), pw[ti], i, j, sx, sy);
+      const std::size_t c = base + static_cast<std::size_t>(slot);
+      out.cand_points[2 * c] = static_cast<double>(x0) + j + half_pool + (t.w - 1) / 2.0 + sx;
+      out.cand_points[2 * c + 1] = static_cast<double>(y0) + i + half_pool + (t.h - 1) / 2.0 + sy;
+      out.cand_scores[c] = v;
+      out.cand_tindex[c] = ti;
+    };
+    if (m == 1) {
+      emit(0, bt, bi, bj, static_cast<float>(best));
+      continue;
+    }
+    peaks.clear();
+    for (std::size_t ti = 0; ti < prep.size(); ++ti) {
+      const int H = ph[ti], W = pw[ti];
+      const float* P = pooled[ti].data();
+      for (int i = 0; i < H; ++i)
+        for (int j = 0; j < W; ++j)
+          if (is_local_max(P, H, W, i, j))
+            peaks.push_back({P[static_cast<std::size_t>(i) * W + j], static_cast<int>(ti),
+                             static_cast<std::size_t>(i) * W + j});
+    }
+    std::sort(peaks.begin(), peaks.end(), [](const Peak& a, const Peak& b) {
+      if (a.v != b.v) return a.v > b.v;
+      if (a.ti != b.ti) return a.ti < b.ti;
+      return a.idx < b.idx;
+    });
+    kept.clear();
+    for (const Peak& pk : peaks) {
+      const Prepared& t = prep[pk.ti];
+      const int i = static_cast<int>(pk.idx / static_cast<std::size_t>(pw[pk.ti]));
+      const int j = static_cast<int>(pk.idx % static_cast<std::size_t>(pw[pk.ti]));
+      const double cx = j + half_pool + (t.w - 1) / 2.0, cy = i + half_pool + (t.h - 1) / 2.0;
+      bool far = true;
+      for (std::size_t k = 0; far && k < kept.size(); k += 2) {
+        const double ddx = cx - kept[k], ddy = cy - kept[k + 1];
+        far = ddx * ddx + ddy * ddy > excl2;
+      }
+      if (!far) continue;
+      emit(static_cast<int>(kept.size() / 2), pk.ti, i, j, pk.v);
+      kept.push_back(cx);
+      kept.push_back(cy);
+      if (kept.size() / 2 == static_cast<std::size_t>(m)) break;
+    }
   }
 }
 

@@ -97,7 +97,10 @@ struct LocateParams {
   bool subpixel = true;
   double exclusion = -1.0;  // < 0: half the smaller side of the winning template
   int path = kScalar;
+  int candidates = 1;  // peaks kept per ROI (candidate 0 is the main peak)
 };
+
+constexpr int kMaxCandidates = 16;
 
 struct LocateOutput {
   std::vector<double> points;  // n * 2
@@ -105,6 +108,10 @@ struct LocateOutput {
   std::vector<double> second;
   std::vector<int64_t> tindex;
   std::vector<int8_t> status;
+  // n * candidates (points: n * candidates * 2); NaN / -inf / -1 padding.
+  std::vector<double> cand_points;
+  std::vector<double> cand_scores;
+  std::vector<int64_t> cand_tindex;
 };
 
 // Full NCC map of image against one template (valid part), float32 row-major Ho x Wo.

@@ -8,7 +8,12 @@ import cv2
 import numpy as np
 import pytest
 from skimage.feature import match_template as sk_match_template
-from test_matcher_reference import locate_reference, ncc_reference, pool_reference
+from test_matcher_reference import (
+    local_maxima,
+    locate_reference,
+    ncc_reference,
+    pool_reference,
+)
 
 from fgam.errors import InvalidImage
 from fgam.matcher import (
@@ -332,16 +337,6 @@ def test_multiple_templates_keep_the_best(path):
     assert single.scores[1] == res.scores[1]
 
 
-def _local_maxima(pooled):
-    """Mask of the elements not exceeded by any of their 8 neighbours."""
-    padded = np.pad(pooled, 1, constant_values=-np.inf)
-    h, w = pooled.shape
-    neighbours = [
-        padded[1 + a : 1 + a + h, 1 + b : 1 + b + w] for a in (-1, 0, 1) for b in (-1, 0, 1)
-    ]
-    return pooled >= np.max(neighbours, axis=0)
-
-
 @pytest.mark.parametrize("path", PATHS)
 def test_second_scores(path):
     rng = np.random.default_rng(11)
@@ -354,14 +349,14 @@ def test_second_scores(path):
     # Pooled element (i, j) puts the template centre at (j + 0.5 + 14.5, i + 0.5 + 19.5).
     i, j = np.mgrid[0 : pooled.shape[0], 0 : pooled.shape[1]]
     dist = np.hypot(j + 15.0 - x, i + 20.0 - y)
-    rivals = pooled[(dist > 15.0) & _local_maxima(pooled)]
+    rivals = pooled[(dist > 15.0) & local_maxima(pooled)]
     assert res.second_scores[0] == pytest.approx(rivals.max(), abs=1e-6)
     assert res.second_scores[0] > 0.75  # the copy
     res = locate(img, patch, [[0, 0, 160, 80]], exclusion=200.0, path=path)
     assert res.second_scores[0] == -np.inf
     res = locate(img, patch, [[0, 0, 70, 80]], exclusion=0.0, path=path)
     ref = pool_reference(ncc_reference(img[:, :70], patch), 2)
-    ref = np.sort(ref[_local_maxima(ref)])
+    ref = np.sort(ref[local_maxima(ref)])
     assert res.second_scores[0] == pytest.approx(ref[-2], abs=1e-6)
 
 

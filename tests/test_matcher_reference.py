@@ -35,6 +35,41 @@ def pool_reference(ncc: np.ndarray, pool: int) -> np.ndarray:
     return sliding_window_view(ncc, (pool, pool)).mean(axis=(2, 3))
 
 
+def local_maxima(pooled: np.ndarray) -> np.ndarray:
+    """Mask of the elements not exceeded by any of their 8 neighbours."""
+    padded = np.pad(pooled, 1, constant_values=-np.inf)
+    h, w = pooled.shape
+    neighbours = [
+        padded[1 + a : 1 + a + h, 1 + b : 1 + b + w] for a in (-1, 0, 1) for b in (-1, 0, 1)
+    ]
+    return pooled >= np.max(neighbours, axis=0)
+
+
+def candidates_reference(pooled_maps, shapes, excl, m, pool):
+    """Greedy candidates ``[(score, template, i, j), ...]`` over several pooled maps.
+
+    Every local maximum of every map, by decreasing score (ties: lower template index, then
+    row order), is kept if its template centre lies farther than `excl` from each one kept.
+    """
+    half = (pool - 1) / 2
+    peaks = []
+    for t, (pooled, (h, w)) in enumerate(zip(pooled_maps, shapes, strict=True)):
+        if pooled is None:
+            continue
+        for i, j in zip(*np.nonzero(local_maxima(pooled)), strict=True):
+            peaks.append((-float(pooled[i, j]), t, i * pooled.shape[1] + j, i, j, h, w))
+    peaks.sort()
+    kept, centres = [], []
+    for neg, t, _, i, j, h, w in peaks:
+        cx, cy = j + half + (w - 1) / 2, i + half + (h - 1) / 2
+        if all((cx - x) ** 2 + (cy - y) ** 2 > excl**2 for x, y in centres):
+            kept.append((-neg, t, int(i), int(j)))
+            centres.append((cx, cy))
+            if len(kept) == m:
+                break
+    return kept
+
+
 def locate_reference(image, template, roi, pool=2):
     """(x, y, score) of the integer pooled peak in one ROI, or None if the ROI holds nothing."""
     x0, y0 = max(roi[0], 0), max(roi[1], 0)

@@ -24,14 +24,19 @@ def locate(
     subpixel: bool,
     exclusion: float,
     path: str = "",
+    candidates: int = 1,
 ) -> tuple[
     npt.NDArray[np.float64],
     npt.NDArray[np.float64],
     npt.NDArray[np.int64],
     npt.NDArray[np.float64],
     npt.NDArray[np.int8],
+    npt.NDArray[np.float64],
+    npt.NDArray[np.float64],
+    npt.NDArray[np.int64],
 ]:
-    """Per-ROI peak search: (points, scores, template_index, second_scores, status).
+    """Per-ROI peak search: (points, scores, template_index, second_scores, status,
+    candidate_points (n, m, 2), candidate_scores (n, m), candidate_templates (n, m)).
 
-    `exclusion` < 0 means half the smaller side of the winning template.
+    `exclusion` < 0 means half the smaller side of the winning template; m = `candidates`.
     """

@@ -37,6 +37,7 @@ __all__ = [
     "STATUS_ROI_FLAT",
     "STATUS_REASONS",
     "LocateResult",
+    "MAX_CANDIDATES",
     "available_paths",
     "kernel_path",
     "locate",
@@ -47,6 +48,9 @@ STATUS_OK = 0
 STATUS_ROI_OUTSIDE = 1
 STATUS_ROI_TOO_SMALL = 2
 STATUS_ROI_FLAT = 3
+
+#: Most candidates :func:`locate` returns per ROI.
+MAX_CANDIDATES = 16
 
 #: What each ``LocateResult.status`` code means.
 STATUS_REASONS: dict[int, str] = {
@@ -83,6 +87,14 @@ class LocateResult:
         local maximum keeps the flank of the main peak from counting as a rival.
     status : numpy.ndarray
         ``(n,)`` int8, 0 for a point, otherwise a key of :data:`STATUS_REASONS`.
+    candidate_points : numpy.ndarray
+        ``(n, m, 2)`` float64 ``(x, y)`` of up to ``m = candidates`` peaks per ROI, best
+        first, sub-pixel refined like the main peak; NaN padding. Candidate 0 is the main
+        peak (``points``); with ``m >= 2`` candidate 1 scores ``second_scores``.
+    candidate_scores : numpy.ndarray
+        ``(n, m)`` float64 pooled NCC of each candidate, decreasing; ``-inf`` padding.
+    candidate_templates : numpy.ndarray
+        ``(n, m)`` int64 template index of each candidate; -1 padding.
     """
 
     points: np.ndarray
@@ -90,6 +102,9 @@ class LocateResult:
     template_index: np.ndarray
     second_scores: np.ndarray
     status: np.ndarray
+    candidate_points: np.ndarray
+    candidate_scores: np.ndarray
+    candidate_templates: np.ndarray
 
     def __len__(self) -> int:
         return int(self.scores.shape[0])
@@ -238,6 +253,7 @@ def locate(
     subpixel: bool = True,
     exclusion: float | None = None,
     *,
+    candidates: int = 1,
     path: str | None = None,
 ) -> LocateResult:
     """Find the best match of the template(s) in every ROI, in one C++ call without the GIL.
@@ -248,6 +264,12 @@ def locate(
     order on ties) and, if `subpixel`, refine it with a 2-D quadratic least-squares fit on
     its 3x3 neighbourhood. Where the peak lies on the border of the pooled map, or the fit
     has no maximum within one pixel, the integer peak is returned.
+
+    The candidates of an ROI are the local maxima (no 8-neighbour higher) of every template's
+    pooled map, taken by decreasing score (ties: lower template index, then row order) and
+    kept greedily: one is kept if its template centre lies farther than the exclusion radius
+    from every candidate kept before, up to `candidates` of them. Each is refined like the
+    main peak, which is candidate 0.
 
     Parameters
     ----------
@@ -265,8 +287,12 @@ def locate(
     subpixel : bool, default True
         Refine the peak to sub-pixel precision.
     exclusion : float, optional
-        Radius in px around the peak that `LocateResult.second_scores` ignores; default
-        half the smaller side of the winning template.
+        Radius in px around the peak that `LocateResult.second_scores` ignores, and the
+        least distance between two candidates; default half the smaller side of the
+        winning template (one radius per ROI).
+    candidates : int, default 1
+        Peaks to return per ROI in ``LocateResult.candidate_*``, 1 to
+        :data:`MAX_CANDIDATES`.
     path : str, optional
         Kernel path (one of :func:`available_paths`); default the fastest.
 
@@ -281,7 +307,7 @@ def locate(
     ValueError
         On invalid arrays (as in :func:`match_template`; any template larger than the image
         or constant), a malformed ROI array or ROI (``x1 <= x0`` or ``y1 <= y0``, NaN), or
-        invalid `pool` or `exclusion`.
+        invalid `pool`, `exclusion` or `candidates`.
     """
     img = _as_plane(image, "image")
     templates, single = _templates(template)
@@ -297,10 +323,25 @@ def locate(
         excl = float(exclusion)
         if not np.isfinite(excl) or excl < 0:
             raise ValueError(f"exclusion must be a finite number >= 0, got {exclusion!r}")
+    if (
+        isinstance(candidates, bool)
+        or not isinstance(candidates, (int, np.integer))
+        or not 1 <= candidates <= MAX_CANDIDATES
+    ):
+        raise ValueError(
+            f"candidates must be an integer in [1, {MAX_CANDIDATES}], got {candidates!r}"
+        )
     boxes = _rois(rois)
-    points, scores, index, second, status = _matcher.locate(
-        img, templates, boxes, int(pool), bool(subpixel), excl, _check_path(path)
+    points, scores, index, second, status, cpoints, cscores, cindex = _matcher.locate(
+        img, templates, boxes, int(pool), bool(subpixel), excl, _check_path(path), int(candidates)
     )
     return LocateResult(
-        points=points, scores=scores, template_index=index, second_scores=second, status=status
+        points=points,
+        scores=scores,
+        template_index=index,
+        second_scores=second,
+        status=status,
+        candidate_points=cpoints,
+        candidate_scores=cscores,
+        candidate_templates=cindex,
     )
