@@ -1,4 +1,4 @@
-"""Augmentation moves boxes and points with the image."""
+"""Augmentation moves boxes and points with the image; glare clips and leaves them alone."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ def test_box_and_point_follow_the_object(seed):
     img = _disc_image(c)
     boxes = np.array([[c[0] - 12, c[1] - 12, c[0] + 12, c[1] + 12]])
     points = c[None]
-    params = AugmentParams(noise=(0.0, 0.0), gain=(1, 1), offset=0.0, gamma=(1, 1))
+    params = AugmentParams(noise=(0.0, 0.0), gain=(1, 1), offset=0.0, gamma=(1, 1), glare_rate=0)
     out, b, p = augment(img, boxes, points, np.random.default_rng(seed), params)
     assert out.dtype == np.float32 and out.shape == img.shape
     assert b.shape == (1, 4) and p.shape == (1, 2)
@@ -60,3 +60,140 @@ def test_photometry_stays_in_range_and_changes_levels():
     out, _, _ = augment(img, np.zeros((0, 4)), np.zeros((0, 2)), np.random.default_rng(5))
     assert out.min() >= 0 and out.max() <= 255
     assert not np.allclose(out, img)
+
+
+# --- glare --------------------------------------------------------------------------------
+
+_FLAT = dict(gain=(1, 1), offset=0.0, gamma=(1, 1), noise=(0, 0))
+
+
+def _grey(level=90.0, size=(128, 160)):
+    return np.full(size, level, np.float32)
+
+
+def test_glare_clips_at_the_white_level_and_only_brightens():
+    img = _disc_image((80, 64))
+    boxes, points = np.array([[68.0, 52, 92, 76]]), np.array([[80.0, 64]])
+    for seed in range(6):
+        on, b_on, p_on = augment(
+            img, boxes, points, np.random.default_rng(seed), AugmentParams(glare_rate=1.0, **_FLAT)
+        )
+        off, b_off, p_off = augment(
+            img, boxes, points, np.random.default_rng(seed), AugmentParams(glare_rate=0.0, **_FLAT)
+        )
+        assert on.max() == 255.0 and np.count_nonzero(on == 255.0) > np.count_nonzero(off == 255)
+        assert np.all(on >= off - 1e-4)  # glare adds light, never takes it away
+        # boxes and points are those of the same augmentation without glare
+        np.testing.assert_array_equal(b_on, b_off)
+        np.testing.assert_array_equal(p_on, p_off)
+
+
+def test_clipped_pixels_stay_clipped_under_the_noise():
+    params = AugmentParams(glare_rate=1.0, gain=(1, 1), offset=0.0, gamma=(1, 1), noise=(6, 6))
+    out, _, _ = augment(
+        _grey(), np.zeros((0, 4)), np.zeros((0, 2)), np.random.default_rng(1), params
+    )
+    # the glare's core lies far above 255, so noise added before the clip leaves a plateau
+    ys, xs = np.nonzero(out == 255.0)
+    assert len(ys) > 20
+    core = out[
+        int(np.median(ys)) - 1 : int(np.median(ys)) + 2,
+        int(np.median(xs)) - 1 : int(np.median(xs)) + 2,
+    ]
+    assert np.all(core == 255.0)
+
+
+def test_rate_zero_is_exactly_the_augmentation_without_glare():
+    # reference: the output of augment() before glare existed (fgam 24cbfaa), same inputs
+    img = np.arange(30, dtype=np.float32).reshape(5, 6) * 7 + 20
+    boxes, points = np.array([[1.0, 1, 4, 4]]), np.array([[2.5, 2.0]])
+    rng = np.random.default_rng(3)
+    out, b, p = augment(img, boxes, points, rng, AugmentParams(glare_rate=0))
+    expected = [
+        [183.177, 175.900, 169.098, 162.015, 154.964, 149.983],
+        [142.652, 135.480, 129.652, 122.258, 115.847, 111.530],
+        [103.311, 96.165, 90.004, 84.168, 78.844, 72.132],
+        [65.088, 59.849, 52.544, 47.010, 41.956, 36.827],
+        [30.095, 24.955, 17.176, 14.580, 8.230, 3.649],
+    ]
+    np.testing.assert_allclose(out, expected, atol=2e-3)
+    np.testing.assert_allclose(b, [[0.466, 0.0, 3.737, 3.037]], atol=2e-3)
+    np.testing.assert_allclose(p, [[2.110, 1.947]], atol=2e-3)
+    # and it drew as many numbers, so the next image of a batch is augmented as before
+    assert rng.random() == 0.6576522108732432
+
+
+def test_rate_zero_never_draws_glare_and_rate_one_always_does():
+    for seed in range(20):
+        args = (_grey(), np.zeros((0, 4)), np.zeros((0, 2)))
+        off, _, _ = augment(
+            *args, np.random.default_rng(seed), AugmentParams(glare_rate=0, **_FLAT)
+        )
+        on, _, _ = augment(*args, np.random.default_rng(seed), AugmentParams(glare_rate=1, **_FLAT))
+        np.testing.assert_allclose(off, 90.0, atol=1e-3)
+        assert on.max() == 255.0
+
+
+def test_glare_comes_at_the_stated_rate():
+    params = AugmentParams(glare_rate=0.3, **_FLAT)
+    rng = np.random.default_rng(0)
+    glared = [
+        augment(_grey(), np.zeros((0, 4)), np.zeros((0, 2)), rng, params)[0].max() == 255.0
+        for _ in range(400)
+    ]
+    assert 0.24 <= np.mean(glared) <= 0.36  # 400 draws: 0.3 +- 3 standard deviations
+
+
+def test_glare_is_deterministic_from_the_generator():
+    img, boxes, points = (
+        _disc_image((80, 64)),
+        np.array([[68.0, 52, 92, 76]]),
+        np.array([[80.0, 64]]),
+    )
+    params = AugmentParams(glare_rate=1.0)
+    a = augment(img, boxes, points, np.random.default_rng(11), params)
+    b = augment(img, boxes, points, np.random.default_rng(11), params)
+    c = augment(img, boxes, points, np.random.default_rng(12), params)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert not np.array_equal(a[0], c[0])
+
+
+def test_glare_falls_on_tips_as_well_as_elsewhere():
+    from fgam.train.augment import add_glare
+
+    point = np.array([[40.0, 30.0]])
+    on_tip = elsewhere = unlabelled_on_tip = 0
+    for seed in range(100):
+        out = np.minimum(add_glare(_grey(), point, np.random.default_rng(seed)), 255)
+        on_tip += bool(np.any(out[25:36, 35:46] == 255))
+        elsewhere += bool(np.any(out[:, 80:] == 255))
+        free = np.minimum(add_glare(_grey(), np.zeros((0, 2)), np.random.default_rng(seed)), 255)
+        unlabelled_on_tip += bool(np.any(free[25:36, 35:46] == 255))
+    # about 3 in 4 glares reach the labelled tip, against 1 in 4 placed at random
+    assert on_tip >= 55 and unlabelled_on_tip <= 40 and elsewhere >= 40
+
+
+def test_add_glare_leaves_its_input_alone():
+    from fgam.train.augment import add_glare
+
+    img = _grey()
+    out = add_glare(img, np.zeros((0, 2)), np.random.default_rng(0))
+    assert np.all(img == 90.0) and out.dtype == np.float32 and out.max() > 255
+
+
+def test_fgam_train_takes_the_glare_rate():
+    import argparse
+    from pathlib import Path
+
+    from fgam.train.cli import add_train_arguments, options_from_args
+    from fgam.train.options import TrainOptions
+
+    parser = argparse.ArgumentParser()
+    add_train_arguments(parser)
+    base = ["--data", "d.json", "--out", "m"]
+    assert options_from_args(parser.parse_args(base)).glare_rate == AugmentParams().glare_rate
+    assert options_from_args(parser.parse_args([*base, "--glare-rate", "0"])).glare_rate == 0.0
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError, match="glare rate"):
+            TrainOptions(data=Path("d.json"), out=Path("m"), glare_rate=bad).validate()

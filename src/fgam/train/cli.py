@@ -80,6 +80,13 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
         "(default 40x30, the paper's, for tips about 32 px across)",
     )
     parser.add_argument("--no-augment", action="store_true", help="train without augmentation")
+    parser.add_argument(
+        "--glare-rate",
+        type=float,
+        default=d.glare_rate,
+        metavar="FRACTION",
+        help=f"share of augmented images given glare that clips (default {d.glare_rate}; 0: none)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -104,6 +111,7 @@ def options_from_args(args: argparse.Namespace) -> TrainOptions:
         crop=args.crop,
         template_size=args.template_size,
         augment=not args.no_augment,
+        glare_rate=args.glare_rate,
         progress=not args.quiet,
     )
 

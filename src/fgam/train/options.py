@@ -72,6 +72,9 @@ class TrainOptions:
         ``"squared"`` (the plain derivative).
     augment : bool
         Random shear, zoom, flips, brightness and noise on training batches.
+    glare_rate : float
+        Share of the augmented training images that also get glare, clipped at the
+        white level (:func:`fgam.train.augment.add_glare`); 0 turns it off.
     crop : tuple of int or None
         Train on random crops of this ``(height, width)`` of the (augmented) network
         input, centred near a box 4 times in 5: cheaper steps, so more of them in the
@@ -106,6 +109,7 @@ class TrainOptions:
     assign_iou: float = 0.5
     gradient: str = "darknet"
     augment: bool = True
+    glare_rate: float = 0.3
     crop: tuple[int, int] | None = None
     template_size: tuple[int, int] = (40, 30)
     progress: bool = True
@@ -155,6 +159,8 @@ class TrainOptions:
             raise ValueError(f"val_fraction must lie in (0, 1), got {self.val_fraction}")
         if self.gradient not in ("darknet", "squared"):
             raise ValueError(f"gradient must be 'darknet' or 'squared', got {self.gradient!r}")
+        if not 0.0 <= self.glare_rate <= 1.0:
+            raise ValueError(f"glare rate must lie in [0, 1], got {self.glare_rate}")
         if self.threads is not None and self.threads < 1:
             raise ValueError(f"threads must be >= 1, got {self.threads}")
         th, tw = self.template_size
