@@ -1,4 +1,10 @@
-"""Evaluation as in the paper's table I (section V-C): TP, FP, FN at a pixel tolerance."""
+"""Evaluation as in the paper's table I (section V-C): TP, FP, FN at a pixel tolerance.
+
+Beyond the table, every labelled tip is put in an exposure class by the clipped share of
+its patch (:data:`EXPOSURE_CLASSES`, :func:`clipped_shares`), and recall and mean error
+are given per class, for FGAM, for template matching alone and for FGAM's detector (a
+label is found by the detector when one of its ROIs holds it, :func:`match_rois`).
+"""
 
 from __future__ import annotations
 
@@ -16,12 +22,22 @@ from fgam._atomic import atomic_write_text
 from fgam._progress import progress
 from fgam.localizer import Localizer, Result
 from fgam.matcher import locate
-from fgam.safeguards import overexposed_labels
+from fgam.safeguards import overexposed_labels, saturated_fraction
+from fgam.templates import _ncc, cut_patch
 
 __all__ = [
+    "DETECTOR",
+    "EXPOSURE_CLASSES",
+    "ExposureScore",
     "ImageScore",
     "Row",
+    "clipped_shares",
+    "exposure_class",
     "match_points",
+    "match_rois",
+    "rows_json",
+    "score_image",
+    "score_rois",
     "score_rows",
     "template_peaks",
     "evaluate",
@@ -30,9 +46,83 @@ __all__ = [
 ]
 
 
+#: The exposure classes of a labelled tip, by the clipped share ``s`` of its template
+#: patch: ``(name, low, high)`` holds the tips with ``low < s <= high``.
+EXPOSURE_CLASSES: tuple[tuple[str, float, float], ...] = (
+    ("0 %", -1.0, 0.0),
+    ("up to 50 %", 0.0, 0.5),
+    ("50-80 %", 0.5, 0.8),
+    ("over 80 %", 0.8, 1.0),
+)
+
+#: The name of the row of FGAM's detector alone: a label is found when an ROI holds it.
+DETECTOR = "FGAM detector (an ROI holds the label)"
+
+
+def exposure_class(share: float) -> int:
+    """The index in :data:`EXPOSURE_CLASSES` of a clipped share in [0, 1]."""
+    if not 0.0 <= share <= 1.0:
+        raise ValueError(f"a clipped share lies in [0, 1], got {share}")
+    return next(i for i, (_, low, high) in enumerate(EXPOSURE_CLASSES) if low < share <= high)
+
+
+def clipped_shares(
+    gray: np.ndarray, labels: np.ndarray, templates: Sequence[np.ndarray], level: int
+) -> np.ndarray:
+    """The clipped share of each label's patch: how much of the tip the camera lost.
+
+    The patch has the shape of the template that correlates best with the image at the
+    label (as :func:`fgam.safeguards.overexposed_labels` chooses it) and is centred on
+    the label; its clipped share is the fraction of its pixels at or above `level`
+    (:func:`fgam.safeguards.saturated_fraction`).
+
+    Parameters
+    ----------
+    gray : ndarray, uint8 (H, W)
+    labels : ndarray, shape (n, 2)
+        ``(x, y)`` of the labelled points.
+    templates : sequence of ndarray
+        The model's templates.
+    level : int
+        The clip level, the model's ``safeguards.saturation_level``.
+
+    Returns
+    -------
+    ndarray, float64 (n,)
+        Shares in [0, 1].
+    """
+    labels = np.asarray(labels, dtype=np.float64).reshape(-1, 2)
+    out = np.zeros(len(labels))
+    for i, (x, y) in enumerate(labels):
+        best = max(templates, key=lambda t: _ncc(cut_patch(gray, (x, y), t.shape), t))
+        out[i] = saturated_fraction(gray, (float(x), float(y)), best.shape, level)
+    return out
+
+
+@dataclass
+class ExposureScore:
+    """Recall and mean error over the labels of one exposure class.
+
+    `mean_error_px` is over the class's true positives (NaN when there is none, or for
+    the detector's row, which finds ROIs, not points).
+    """
+
+    share: str
+    labels: int
+    tp: int
+    fn: int
+    recall: float
+    mean_error_px: float
+
+
 @dataclass
 class ImageScore:
-    """The outcome of one model on one image."""
+    """The outcome of one model on one image.
+
+    `found` and `label_errors` hold, per label, whether it was found and the distance of
+    its prediction (NaN when missed, or when the model gives no point); `clipped` the
+    clipped share of its patch (see :func:`clipped_shares`), empty when not measured.
+    """
 
     tp: int
     fp: int
@@ -41,6 +131,9 @@ class ImageScore:
     time_ms: float
     overexposed: int = 0
     fn_overexposed: int = 0
+    found: list[bool] = field(default_factory=list)
+    label_errors: list[float] = field(default_factory=list)
+    clipped: list[float] = field(default_factory=list)
 
     @property
     def all_correct(self) -> bool:
@@ -66,6 +159,7 @@ class Row:
     failures: list[str] = field(default_factory=list)
     overexposed_labels: int = 0
     fn_overexposed: int = 0
+    by_exposure: list[ExposureScore] = field(default_factory=list)
 
 
 def match_points(
@@ -108,29 +202,130 @@ def match_points(
     return pairs, fps, fns
 
 
+def match_rois(
+    boxes: np.ndarray, labels: np.ndarray
+) -> tuple[list[tuple[int, int, float]], list[int], list[int]]:
+    """Match ROIs to the labels they hold, one-to-one, labels nearest the box centre first.
+
+    An ROI holds a label that lies inside its box ``(x0, y0, x1, y1)`` (edges included).
+    Returns ``(pairs, false_positives, false_negatives)`` as :func:`match_points` does,
+    the distance of a pair being that of the label from the box centre: an ROI holding
+    no unclaimed label is a false positive (two ROIs on one tip give one), a label no ROI
+    claims a false negative.
+    """
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    labels = np.asarray(labels, dtype=np.float64).reshape(-1, 2)
+    cand = []
+    for i, (x0, y0, x1, y1) in enumerate(boxes):
+        for j, (x, y) in enumerate(labels):
+            if x0 <= x <= x1 and y0 <= y <= y1:
+                cand.append((float(np.hypot(x - 0.5 * (x0 + x1), y - 0.5 * (y0 + y1))), i, j))
+    cand.sort()
+    used_b: set[int] = set()
+    used_l: set[int] = set()
+    pairs = []
+    for dist, i, j in cand:
+        if i in used_b or j in used_l:
+            continue
+        used_b.add(i)
+        used_l.add(j)
+        pairs.append((i, j, dist))
+    fps = [i for i in range(len(boxes)) if i not in used_b]
+    fns = [j for j in range(len(labels)) if j not in used_l]
+    return pairs, fps, fns
+
+
+def _image_score(
+    pairs: list[tuple[int, int, float]],
+    fps: list[int],
+    fns: list[int],
+    n_labels: int,
+    time_ms: float,
+    overexposed: np.ndarray | None,
+    clipped: np.ndarray | None,
+    point_errors: bool,
+) -> ImageScore:
+    over = np.zeros(n_labels, bool) if overexposed is None else np.asarray(overexposed, bool)
+    found = [False] * n_labels
+    label_errors = [float("nan")] * n_labels
+    for _, j, d in pairs:
+        found[j] = True
+        if point_errors:
+            label_errors[j] = d
+    return ImageScore(
+        len(pairs),
+        len(fps),
+        len(fns),
+        [d for _, _, d in pairs] if point_errors else [],
+        time_ms,
+        overexposed=int(over.sum()),
+        fn_overexposed=int(sum(over[j] for j in fns)),
+        found=found,
+        label_errors=label_errors,
+        clipped=[] if clipped is None else [float(c) for c in clipped],
+    )
+
+
 def score_image(
     predictions: np.ndarray,
     labels: np.ndarray,
     tol: float,
     time_ms: float,
     overexposed: np.ndarray | None = None,
+    clipped: np.ndarray | None = None,
 ) -> ImageScore:
     """TP, FP, FN and the TP errors of one image.
 
     `overexposed` marks the labels under an overexposed patch (see
-    :func:`fgam.safeguards.overexposed_labels`), to count how many misses fall on them.
+    :func:`fgam.safeguards.overexposed_labels`), to count how many misses fall on them;
+    `clipped` gives each label's clipped share (:func:`clipped_shares`), to split recall
+    and error by exposure.
     """
+    labels = np.asarray(labels, dtype=np.float64).reshape(-1, 2)
     pairs, fps, fns = match_points(predictions, labels, tol)
-    over = np.zeros(len(labels), bool) if overexposed is None else np.asarray(overexposed, bool)
-    return ImageScore(
-        len(pairs),
-        len(fps),
-        len(fns),
-        [d for _, _, d in pairs],
-        time_ms,
-        overexposed=int(over.sum()),
-        fn_overexposed=int(sum(over[j] for j in fns)),
-    )
+    return _image_score(pairs, fps, fns, len(labels), time_ms, overexposed, clipped, True)
+
+
+def score_rois(
+    boxes: np.ndarray,
+    labels: np.ndarray,
+    time_ms: float,
+    overexposed: np.ndarray | None = None,
+    clipped: np.ndarray | None = None,
+) -> ImageScore:
+    """The detector's TP, FP, FN on one image: a label is found when an ROI holds it.
+
+    See :func:`match_rois`; the score holds no point errors.
+    """
+    labels = np.asarray(labels, dtype=np.float64).reshape(-1, 2)
+    pairs, fps, fns = match_rois(boxes, labels)
+    return _image_score(pairs, fps, fns, len(labels), time_ms, overexposed, clipped, False)
+
+
+def _by_exposure(scores: Sequence[ImageScore]) -> list[ExposureScore]:
+    found = [f for s in scores if s.clipped for f in s.found]
+    if not found:
+        return []
+    errors = np.array([e for s in scores if s.clipped for e in s.label_errors])
+    classes = np.array([exposure_class(c) for s in scores for c in s.clipped])
+    found_arr = np.array(found, bool)
+    out = []
+    for i, (name, _, _) in enumerate(EXPOSURE_CLASSES):
+        mask = classes == i
+        tp = int(found_arr[mask].sum())
+        errs = errors[mask & found_arr]
+        errs = errs[np.isfinite(errs)]
+        out.append(
+            ExposureScore(
+                share=name,
+                labels=int(mask.sum()),
+                tp=tp,
+                fn=int(mask.sum()) - tp,
+                recall=tp / int(mask.sum()) if mask.any() else float("nan"),
+                mean_error_px=float(errs.mean()) if len(errs) else float("nan"),
+            )
+        )
+    return out
 
 
 def score_rows(name: str, scores: Sequence[ImageScore], names: Sequence[str]) -> Row:
@@ -154,6 +349,7 @@ def score_rows(name: str, scores: Sequence[ImageScore], names: Sequence[str]) ->
         failures=[n for n, s in zip(names, scores, strict=True) if not s.all_correct],
         overexposed_labels=sum(s.overexposed for s in scores),
         fn_overexposed=sum(s.fn_overexposed for s in scores),
+        by_exposure=_by_exposure(scores),
     )
 
 
@@ -254,7 +450,10 @@ def evaluate(
     Returns
     -------
     list of Row
-        Reference rows first, FGAM last.
+        Reference rows first, then FGAM's detector alone (:data:`DETECTOR`: its ROIs,
+        scored by :func:`match_rois`), FGAM last. Every row holds its recall and mean
+        error per exposure class (``by_exposure``), the labels' clipped shares measured
+        at the model's ``safeguards.saturation_level``.
     """
     models: dict[str, list[ImageScore]] = {}
     names: list[str] = []
@@ -264,32 +463,38 @@ def evaluate(
         gray = dataset.read(rec)
         labels = np.array([a.point for a in rec.annotations], dtype=np.float64).reshape(-1, 2)
         names.append(rec.file_name)
-        over = overexposed_labels(gray, labels, localizer.templates, localizer.config.safeguards)
+        guards = localizer.config.safeguards
+        over = overexposed_labels(gray, labels, localizer.templates, guards)
+        clipped = clipped_shares(gray, labels, localizer.templates, guards.saturation_level)
         result = localizer.localize(gray)
         fgam_results.append(result)
         preds = np.array([(p.x, p.y) for p in result.points]).reshape(-1, 2)
         models.setdefault("FGAM", []).append(
-            score_image(preds, labels, tol, result.timings_ms["total"], over)
+            score_image(preds, labels, tol, result.timings_ms["total"], over, clipped)
         )
+        boxes = np.array([r.box for r in result.rois]).reshape(-1, 4)
+        detect_ms = sum(result.timings_ms[s] for s in ("read", "attention", "decode"))
+        models.setdefault(DETECTOR, []).append(score_rois(boxes, labels, detect_ms, over, clipped))
         if not references:
             continue
         pts, ms = _timed(template_peaks, gray, localizer.templates, k, localizer.config.pool)
         models.setdefault("Template matching (ITMM) alone", []).append(
-            score_image(pts, labels, tol, ms, over)
+            score_image(pts, labels, tol, ms, over, clipped)
         )
         if baseline is not None:
             pts, ms = _timed(_box_centres, baseline, gray)
             models.setdefault("Original Tiny-YOLOv3 (box centre)", []).append(
-                score_image(pts, labels, tol, ms, over)
+                score_image(pts, labels, tol, ms, over, clipped)
             )
         pts, ms = _timed(_box_centres, localizer, gray)
         models.setdefault("Modified Tiny-YOLOv3 (box centre)", []).append(
-            score_image(pts, labels, tol, ms, over)
+            score_image(pts, labels, tol, ms, over, clipped)
         )
     order = [
         "Template matching (ITMM) alone",
         "Original Tiny-YOLOv3 (box centre)",
         "Modified Tiny-YOLOv3 (box centre)",
+        DETECTOR,
         "FGAM",
     ]
     rows = [score_rows(m, models[m], names) for m in order if m in models]
@@ -298,8 +503,24 @@ def evaluate(
     return rows
 
 
+#: The rows :func:`format_table` splits by exposure (the issue's: FGAM, template matching
+#: alone, and FGAM's detector).
+EXPOSURE_ROWS = ("Template matching (ITMM) alone", DETECTOR, "FGAM")
+
+
+def _num(value: float, fmt: str) -> str:
+    return "-" if not np.isfinite(value) else format(value, fmt)
+
+
 def format_table(rows: Sequence[Row], tol: float = 7.0) -> str:
-    """The rows as a Markdown table."""
+    """The rows as Markdown: table I, the detector's ROIs, and recall by exposure.
+
+    Table I holds the rows that give points; the detector's row (:data:`DETECTOR`) has a
+    table of its own, as it is scored on ROIs; the last table splits recall and mean
+    error by the clipped share of each label's patch for the rows in
+    :data:`EXPOSURE_ROWS`, with each model's false positives over all images.
+    """
+    points = [r for r in rows if r.model != DETECTOR]
     head = (
         "| Model | TP | FP | FN | Precision | Recall | Mean error (px) | Max error (px) "
         "| Images all correct | Time (ms, median) |\n"
@@ -309,7 +530,7 @@ def format_table(rows: Sequence[Row], tol: float = 7.0) -> str:
         f"| {r.model} | {r.tp} | {r.fp} | {r.fn} | {r.precision:.3f} | {r.recall:.3f} "
         f"| {r.mean_error_px:.2f} | {r.max_error_px:.2f} | {r.images_all_correct:.3f} "
         f"| {r.time_ms_median:.1f} |\n"
-        for r in rows
+        for r in points
     )
     n = rows[0].n_images if rows else 0
     foot = f"\n{n} images, a point is correct within {tol:g} px.\n"
@@ -320,7 +541,55 @@ def format_table(rows: Sequence[Row], tol: float = 7.0) -> str:
             "overexposed patch, where the safeguards must give an alarm; "
             f"{fgam.fn_overexposed} of FGAM's {fgam.fn} misses are among them.\n"
         )
-    return head + body + foot
+    text = head + body + foot
+    detector = next((r for r in rows if r.model == DETECTOR), None)
+    if detector is not None:
+        text += (
+            "\n| Detector | ROIs holding a label (TP) | FP | FN | Precision | Recall "
+            "| Images all correct | Time (ms, median) |\n"
+            "|---|---:|---:|---:|---:|---:|---:|---:|\n"
+            f"| {detector.model} | {detector.tp} | {detector.fp} | {detector.fn} "
+            f"| {detector.precision:.3f} | {detector.recall:.3f} "
+            f"| {detector.images_all_correct:.3f} | {detector.time_ms_median:.1f} |\n"
+            "\nAn ROI is right when it holds a labelled point no other ROI claims.\n"
+        )
+    split = [r for m in EXPOSURE_ROWS for r in rows if r.model == m and r.by_exposure]
+    if split:
+        text += (
+            "\n| Model | Clipped share of the tip's patch | Labels | TP | FN | Recall "
+            "| Mean error (px) |\n"
+            "|---|---|---:|---:|---:|---:|---:|\n"
+        )
+        for r in split:
+            for e in r.by_exposure:
+                text += (
+                    f"| {r.model} | {e.share} | {e.labels} | {e.tp} | {e.fn} "
+                    f"| {_num(e.recall, '.3f')} | {_num(e.mean_error_px, '.2f')} |\n"
+                )
+            text += (
+                f"| {r.model} | all (FP: {r.fp}) | {r.tp + r.fn} | {r.tp} | {r.fn} "
+                f"| {_num(r.recall, '.3f')} | {_num(r.mean_error_px, '.2f')} |\n"
+            )
+        text += (
+            "\nThe clipped share of a label is the fraction of pixels at or above the model's "
+            "saturation level in the patch of its best-matching template centred on it.\n"
+        )
+    return text
+
+
+def _finite_or_none(value: object) -> object:
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_finite_or_none(v) for v in value]
+    return value
+
+
+def rows_json(rows: Sequence[Row]) -> str:
+    """The rows as a JSON list, a figure that does not exist (NaN) written as null."""
+    return json.dumps([_finite_or_none(asdict(r)) for r in rows], indent=2, allow_nan=False)
 
 
 def _write_report(root: Path, rows, dataset, results: list[Result], tol: float) -> None:
@@ -328,8 +597,8 @@ def _write_report(root: Path, rows, dataset, results: list[Result], tol: float) 
 
     root.mkdir(parents=True, exist_ok=True)
     atomic_write_text(root / "table.md", format_table(rows, tol))
-    atomic_write_text(root / "table.json", json.dumps([asdict(r) for r in rows], indent=2) + "\n")
-    fgam_row = rows[-1]
+    atomic_write_text(root / "table.json", rows_json(rows) + "\n")
+    fgam_row = next(r for r in rows if r.model == "FGAM")
     failed = set(fgam_row.failures)
     fail_dir = root / "failures"
     for rec, result in zip(dataset.images, results, strict=True):
@@ -355,7 +624,7 @@ def evaluate_command(args: argparse.Namespace) -> int:
         report=args.report,
     )
     if args.json:
-        print(json.dumps([asdict(r) for r in rows], indent=2))
+        print(rows_json(rows))
     else:
         print(format_table(rows, args.tol), end="")
         if args.report:
