@@ -245,6 +245,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--json", action="store_true", help="print the figures as JSON")
     p.set_defaults(func=_cmd_bench)
+
+    from fgam.cell_cli import add_cell_commands
+
+    add_cell_commands(sub)
     return parser
 
 

@@ -1,0 +1,575 @@
+"""Robot coordinates: the camera's lens model and the image-to-robot-plane homography.
+
+Two calibrations, each a JSON file:
+
+* :class:`CameraModel` (``fgam calibrate-camera``): the lens (camera matrix and distortion
+  coefficients) from chessboard images, OpenCV's ``calibrateCamera``.
+* :class:`Calibration` (``fgam calibrate``): the homography from image pixels to the robot's
+  work plane in mm, fitted on "N-point" pairs (the robot touches marks the camera sees). With
+  a camera model, pixels are undistorted before the homography, at fitting time and in
+  :meth:`Calibration.to_robot`, so a library user gets the numbers the server gives.
+
+>>> calib = Calibration.load("station-a.json")              # doctest: +SKIP
+>>> calib.to_robot([(612.4, 388.1), (701.0, 390.2)])         # doctest: +SKIP
+array([[152.31, 48.02], [170.12, 48.44]])
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from fgam._atomic import atomic_write_text
+from fgam.errors import FgamError
+from fgam.imageio import read_image
+
+__all__ = [
+    "CalibrationError",
+    "CameraModel",
+    "Calibration",
+    "PairResidual",
+    "read_pairs",
+    "fit_calibration",
+    "calibrate_camera",
+    "find_board",
+]
+
+CALIBRATION_FORMAT = "fgam-calibration"
+CAMERA_FORMAT = "fgam-camera"
+_IMAGE_SUFFIXES = {".bmp", ".png", ".tif", ".tiff", ".jpg", ".jpeg"}
+# Below this ratio of singular values a point set spans no plane (it lies on a line).
+_COLLINEAR_RATIO = 1e-3
+
+
+class CalibrationError(FgamError, ValueError):
+    """Calibration input that cannot give a trustworthy calibration (one line, the reason)."""
+
+
+def _points(points: Any, what: str = "points") -> np.ndarray:
+    arr = np.asarray(points, dtype=np.float64)
+    if arr.ndim == 1 and arr.size == 2:
+        arr = arr.reshape(1, 2)
+    if arr.ndim != 2 or arr.shape[1] != 2:
+        raise CalibrationError(f"{what} must be an (n, 2) array of (x, y), got shape {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise CalibrationError(f"{what} must be finite numbers")
+    return arr
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """A lens model: pinhole camera matrix and OpenCV distortion coefficients.
+
+    Attributes
+    ----------
+    camera_matrix : ndarray
+        ``(3, 3)`` float64 ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` in pixels.
+    dist_coeffs : ndarray
+        ``(n,)`` float64, OpenCV order ``k1, k2, p1, p2, k3, ...``.
+    image_size : (int, int)
+        ``(height, width)`` of the images it was fitted on.
+    rms_px : float
+        RMS reprojection error of the chessboard corners, in pixels.
+    images_used : tuple of str
+        The images on which the board was found.
+    images_without_board : tuple of str
+        The images on which it was not.
+    """
+
+    camera_matrix: np.ndarray
+    dist_coeffs: np.ndarray
+    image_size: tuple[int, int]
+    rms_px: float = float("nan")
+    images_used: tuple[str, ...] = ()
+    images_without_board: tuple[str, ...] = ()
+
+    def undistort(self, points: Any) -> np.ndarray:
+        """Pixel points of the distorted image -> pixel points of an ideal pinhole camera.
+
+        Parameters
+        ----------
+        points : array-like, (n, 2)
+            ``(x, y)`` pixels as the camera sees them (OpenCV convention).
+
+        Returns
+        -------
+        ndarray
+            ``(n, 2)`` float64, the same points with the lens distortion removed, in the
+            pixels of the same camera matrix.
+        """
+        pts = _points(points)
+        if not len(pts):
+            return pts.copy()
+        out = cv2.undistortPointsIter(
+            pts.reshape(-1, 1, 2),
+            self.camera_matrix,
+            self.dist_coeffs,
+            None,
+            self.camera_matrix,
+            (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10),
+        )
+        return out.reshape(-1, 2).astype(np.float64)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-compatible form (what :meth:`save` writes)."""
+        return {
+            "format": CAMERA_FORMAT,
+            "version": 1,
+            "camera_matrix": self.camera_matrix.tolist(),
+            "dist_coeffs": self.dist_coeffs.tolist(),
+            "image_size": list(self.image_size),
+            "rms_px": self.rms_px,
+            "images_used": list(self.images_used),
+            "images_without_board": list(self.images_without_board),
+        }
+
+    @classmethod
+    def from_dict(cls, d: Any, source: str = "camera model") -> CameraModel:
+        """Build from :meth:`to_dict`'s form; :class:`CalibrationError` if malformed."""
+        try:
+            if d.get("format") != CAMERA_FORMAT:
+                raise CalibrationError(f"{source} is not an fgam camera file (format)")
+            k = np.asarray(d["camera_matrix"], dtype=np.float64)
+            dist = np.asarray(d["dist_coeffs"], dtype=np.float64).ravel()
+            h, w = (int(v) for v in d["image_size"])
+            rms = float(d.get("rms_px", float("nan")))
+        except CalibrationError:
+            raise
+        except (AttributeError, KeyError, TypeError, ValueError) as exc:
+            raise CalibrationError(f"{source} is malformed: {exc}") from None
+        if k.shape != (3, 3) or not np.isfinite(k).all() or dist.size not in (4, 5, 8, 12, 14):
+            raise CalibrationError(f"{source} has a malformed camera matrix or coefficients")
+        if not np.isfinite(dist).all():
+            raise CalibrationError(f"{source} has non-finite distortion coefficients")
+        return cls(
+            k,
+            dist,
+            (h, w),
+            rms,
+            tuple(d.get("images_used", ())),
+            tuple(d.get("images_without_board", ())),
+        )
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the model as JSON, atomically."""
+        return atomic_write_text(path, json.dumps(self.to_dict(), indent=2) + "\n")
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> CameraModel:
+        """Read a file written by :meth:`save` (or ``fgam calibrate-camera``)."""
+        return cls.from_dict(_read_json(path), f"camera file {str(path)!r}")
+
+
+@dataclass(frozen=True)
+class PairResidual:
+    """One calibration pair and how well the fitted homography maps it.
+
+    ``error_mm`` is the distance between the pair's robot point and the image point mapped
+    through the homography; ``inlier`` is False for a pair RANSAC rejected.
+    """
+
+    pixel: tuple[float, float]
+    robot: tuple[float, float]
+    error_mm: float
+    inlier: bool
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Image pixels -> robot work-plane millimetres, for one camera pose (one station).
+
+    Attributes
+    ----------
+    homography : ndarray
+        ``(3, 3)`` float64 from (undistorted, when `camera` is set) pixels to mm.
+    camera : CameraModel or None
+        The lens model applied before the homography.
+    residuals : tuple of PairResidual
+        The pairs it was fitted on and their errors.
+    rms_mm : float
+        RMS of the inliers' errors in mm.
+    """
+
+    homography: np.ndarray
+    camera: CameraModel | None = None
+    residuals: tuple[PairResidual, ...] = field(default=())
+    rms_mm: float = float("nan")
+
+    def to_robot(self, points: Any) -> np.ndarray:
+        """Map pixel points ``(x, y)`` (OpenCV convention) to robot-plane ``(X, Y)`` in mm.
+
+        Parameters
+        ----------
+        points : array-like, (n, 2) or (2,)
+
+        Returns
+        -------
+        ndarray
+            ``(n, 2)`` float64 millimetres.
+        """
+        pts = _points(points)
+        if not len(pts):
+            return pts.copy()
+        if self.camera is not None:
+            pts = self.camera.undistort(pts)
+        return _apply_homography(self.homography, pts)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-compatible form (what :meth:`save` writes)."""
+        return {
+            "format": CALIBRATION_FORMAT,
+            "version": 1,
+            "homography": self.homography.tolist(),
+            "camera": None if self.camera is None else self.camera.to_dict(),
+            "rms_mm": self.rms_mm,
+            "pairs": [
+                {
+                    "pixel": list(r.pixel),
+                    "robot_mm": list(r.robot),
+                    "error_mm": r.error_mm,
+                    "inlier": r.inlier,
+                }
+                for r in self.residuals
+            ],
+        }
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the calibration as JSON, atomically."""
+        return atomic_write_text(path, json.dumps(self.to_dict(), indent=2) + "\n")
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> Calibration:
+        """Read a file written by :meth:`save` (or ``fgam calibrate``).
+
+        Raises
+        ------
+        CalibrationError
+            A missing, non-JSON or malformed file.
+        """
+        source = f"calibration file {str(path)!r}"
+        d = _read_json(path)
+        try:
+            if d.get("format") != CALIBRATION_FORMAT:
+                raise CalibrationError(f"{source} is not an fgam calibration (format)")
+            h = np.asarray(d["homography"], dtype=np.float64)
+            camera = d.get("camera")
+            residuals = tuple(
+                PairResidual(
+                    tuple(float(v) for v in p["pixel"]),
+                    tuple(float(v) for v in p["robot_mm"]),
+                    float(p["error_mm"]),
+                    bool(p["inlier"]),
+                )
+                for p in d.get("pairs", ())
+            )
+            rms = float(d.get("rms_mm", float("nan")))
+        except CalibrationError:
+            raise
+        except (AttributeError, KeyError, TypeError, ValueError) as exc:
+            raise CalibrationError(f"{source} is malformed: {exc}") from None
+        if h.shape != (3, 3) or not np.isfinite(h).all() or abs(np.linalg.det(h)) < 1e-300:
+            raise CalibrationError(f"{source} has a malformed homography")
+        cam = None if camera is None else CameraModel.from_dict(camera, source)
+        return cls(h, cam, residuals, rms)
+
+
+def _read_json(path: str | os.PathLike) -> Any:
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise CalibrationError(f"{str(p)!r} does not exist") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise CalibrationError(f"{str(p)!r} cannot be read: {exc}") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise CalibrationError(f"{str(p)!r} is not JSON: {exc}") from None
+
+
+def _apply_homography(h: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    return cv2.perspectiveTransform(pts.reshape(-1, 1, 2), h).reshape(-1, 2).astype(np.float64)
+
+
+def read_pairs(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """Read calibration pairs from a CSV file: ``x, y, X, Y`` per line.
+
+    ``x, y`` are image pixels, ``X, Y`` robot-plane mm. A first line that is not numeric is
+    taken as a header; blank lines and lines starting with ``#`` are skipped.
+
+    Returns
+    -------
+    (pixels, robot) : two (n, 2) float64 arrays
+
+    Raises
+    ------
+    CalibrationError
+        A missing file, a line without four fields, or a field that is not a finite number
+        (naming the line).
+    """
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8-sig")
+    except FileNotFoundError:
+        raise CalibrationError(f"pairs file {str(p)!r} does not exist") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise CalibrationError(f"pairs file {str(p)!r} cannot be read: {exc}") from None
+    rows: list[list[float]] = []
+    first = True
+    for lineno, fields in enumerate(csv.reader(io.StringIO(text)), start=1):
+        fields = [f.strip() for f in fields]
+        if not any(fields) or fields[0].startswith("#"):
+            continue
+        values = []
+        for f in fields:
+            try:
+                v = float(f)
+            except ValueError:
+                v = None
+            values.append(v)
+        if first and any(v is None for v in values):
+            first = False
+            continue  # a header line
+        first = False
+        if len(fields) != 4:
+            raise CalibrationError(
+                f"{p.name} line {lineno}: expected 4 fields x, y, X, Y, got {len(fields)}"
+            )
+        bad = [f for f, v in zip(fields, values, strict=True) if v is None or not math.isfinite(v)]
+        if bad:
+            raise CalibrationError(f"{p.name} line {lineno}: {bad[0]!r} is not a finite number")
+        rows.append([float(v) for v in values])
+    arr = np.asarray(rows, dtype=np.float64).reshape(-1, 4)
+    return arr[:, :2].copy(), arr[:, 2:].copy()
+
+
+def _spans_plane(pts: np.ndarray) -> bool:
+    centred = pts - pts.mean(axis=0)
+    s = np.linalg.svd(centred, compute_uv=False)
+    return bool(s[0] > 0 and s[-1] / s[0] > _COLLINEAR_RATIO)
+
+
+def _any_three_collinear(pts: np.ndarray) -> bool:
+    n = len(pts)
+    scale = float(np.ptp(pts, axis=0).max()) or 1.0
+    for i in range(n):
+        for j in range(i + 1, n):
+            for k in range(j + 1, n):
+                a, b, c = pts[i], pts[j], pts[k]
+                cross = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+                if abs(cross) < _COLLINEAR_RATIO * scale * scale:
+                    return True
+    return False
+
+
+def _check_pairs(pixels: np.ndarray, robot: np.ndarray) -> None:
+    if len(pixels) != len(robot):
+        raise CalibrationError(f"{len(pixels)} pixel points but {len(robot)} robot points")
+    n = len(pixels)
+    if n < 4:
+        raise CalibrationError(f"{n} pair(s) given; a homography needs at least 4")
+    for name, pts in (("pixel", pixels), ("robot", robot)):
+        _, first, counts = np.unique(pts, axis=0, return_index=True, return_counts=True)
+        if (counts > 1).any():
+            dup = pts[first[counts > 1][0]]
+            raise CalibrationError(
+                f"duplicated {name} point ({dup[0]:g}, {dup[1]:g}): each pair must be a "
+                "different mark"
+            )
+        if not _spans_plane(pts):
+            raise CalibrationError(f"the {name} points are collinear: they must span the plane")
+        if n == 4 and _any_three_collinear(pts):
+            raise CalibrationError(
+                f"three of the 4 {name} points are collinear: a homography needs 4 points, "
+                "no three on a line"
+            )
+
+
+def fit_calibration(
+    pixels: Any,
+    robot: Any,
+    camera: CameraModel | None = None,
+    ransac_mm: float = 1.0,
+) -> Calibration:
+    """Fit the image-to-robot-plane homography on N-point pairs.
+
+    Parameters
+    ----------
+    pixels : array-like, (n, 2)
+        Image points ``(x, y)`` of the marks, as the camera sees them.
+    robot : array-like, (n, 2)
+        The robot-plane points ``(X, Y)`` in mm of the same marks.
+    camera : CameraModel, optional
+        Lens model: the pixels are undistorted before the fit.
+    ransac_mm : float
+        RANSAC inlier threshold in mm, used when there are more than 4 pairs.
+
+    Returns
+    -------
+    Calibration
+        With the error of every pair and the inliers' RMS in mm.
+
+    Raises
+    ------
+    CalibrationError
+        Fewer than 4 pairs, duplicated or collinear points, or a degenerate fit.
+    """
+    px = _points(pixels, "pixel points")
+    mm = _points(robot, "robot points")
+    _check_pairs(px, mm)
+    if not (ransac_mm > 0 and math.isfinite(ransac_mm)):
+        raise CalibrationError(f"the RANSAC threshold must be > 0 mm, got {ransac_mm}")
+    src = camera.undistort(px) if camera is not None else px
+    if len(px) > 4:
+        h, mask = cv2.findHomography(
+            src, mm, cv2.RANSAC, ransac_mm, maxIters=5000, confidence=0.999
+        )
+    else:
+        h, mask = cv2.findHomography(src, mm, 0)
+    if h is None or not np.isfinite(h).all() or abs(np.linalg.det(h)) < 1e-300:
+        raise CalibrationError("the pairs give no homography (degenerate configuration)")
+    inlier = mask.ravel().astype(bool) if mask is not None else np.ones(len(px), bool)
+    if inlier.sum() < 4 or not _spans_plane(mm[inlier]):
+        raise CalibrationError(
+            f"only {int(inlier.sum())} pair(s) agree within {ransac_mm} mm; check the pairs "
+            "or raise the RANSAC threshold"
+        )
+    err = np.hypot(*(_apply_homography(h, src) - mm).T)
+    residuals = tuple(
+        PairResidual(
+            (float(px[i, 0]), float(px[i, 1])),
+            (float(mm[i, 0]), float(mm[i, 1])),
+            float(err[i]),
+            bool(inlier[i]),
+        )
+        for i in range(len(px))
+    )
+    rms = float(np.sqrt(np.mean(err[inlier] ** 2)))
+    return Calibration(h / h[2, 2], camera, residuals, rms)
+
+
+def _parse_board(board: str | Sequence[int]) -> tuple[int, int]:
+    if isinstance(board, str):
+        parts = board.lower().split("x")
+        try:
+            cols, rows = (int(v) for v in parts)
+        except ValueError:
+            raise CalibrationError(
+                f"board {board!r} must be COLSxROWS of inner corners, e.g. 9x6"
+            ) from None
+    else:
+        cols, rows = (int(v) for v in board)
+    if cols < 2 or rows < 2:
+        raise CalibrationError(f"the board needs at least 2x2 inner corners, got {cols}x{rows}")
+    return cols, rows
+
+
+def find_board(gray: np.ndarray, board: tuple[int, int]) -> np.ndarray | None:
+    """The chessboard's inner corners in `gray` to sub-pixel precision, or None if not found.
+
+    Parameters
+    ----------
+    gray : ndarray
+        2-D uint8 image.
+    board : (cols, rows)
+        Inner corners per row and per column.
+
+    Returns
+    -------
+    ndarray or None
+        ``(cols * rows, 2)`` float32 ``(x, y)`` in OpenCV's order.
+    """
+    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+    found, corners = cv2.findChessboardCorners(gray, board, flags=flags)
+    if not found:
+        return None
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 60, 1e-4)
+    corners = cv2.cornerSubPix(gray, corners, (7, 7), (-1, -1), crit)
+    return corners.reshape(-1, 2)
+
+
+def calibrate_camera(
+    images: str | os.PathLike | Sequence[str | os.PathLike],
+    board: str | Sequence[int],
+    square_mm: float,
+) -> CameraModel:
+    """Fit a lens model on chessboard images (``findChessboardCorners``, ``calibrateCamera``).
+
+    Parameters
+    ----------
+    images : folder or sequence of paths
+        The images (a folder: every BMP, PNG, TIFF or JPEG file in it, sorted by name).
+    board : "COLSxROWS" or (cols, rows)
+        Inner corners of the chessboard, e.g. ``"9x6"``.
+    square_mm : float
+        Side of one square in mm (sets the scale of the board's pose, not the lens model).
+
+    Returns
+    -------
+    CameraModel
+        With the RMS reprojection error in px and the images on which no board was found.
+
+    Raises
+    ------
+    CalibrationError
+        No images, images of different sizes, or fewer than 3 with the board found.
+    """
+    cols, rows = _parse_board(board)
+    if not (square_mm > 0 and math.isfinite(square_mm)):
+        raise CalibrationError(f"the square size must be > 0 mm, got {square_mm}")
+    if isinstance(images, (str, os.PathLike)):
+        folder = Path(images)
+        if not folder.is_dir():
+            raise CalibrationError(f"image folder {str(folder)!r} does not exist")
+        paths = sorted(p for p in folder.iterdir() if p.suffix.lower() in _IMAGE_SUFFIXES)
+    else:
+        paths = [Path(p) for p in images]
+    if not paths:
+        raise CalibrationError("no BMP, PNG, TIFF or JPEG images to calibrate on")
+    obj = np.zeros((rows * cols, 3), np.float32)
+    obj[:, :2] = np.mgrid[0:cols, 0:rows].T.reshape(-1, 2) * float(square_mm)
+    size: tuple[int, int] | None = None
+    object_points, image_points, used, missing = [], [], [], []
+    for p in paths:
+        gray = read_image(p)
+        if size is None:
+            size = gray.shape
+        elif gray.shape != size:
+            raise CalibrationError(
+                f"{p.name} is {gray.shape[1]}x{gray.shape[0]} px, the others "
+                f"{size[1]}x{size[0]}: one camera, one size"
+            )
+        corners = find_board(gray, (cols, rows))
+        if corners is None:
+            missing.append(p.name)
+            continue
+        object_points.append(obj)
+        image_points.append(corners.reshape(-1, 1, 2).astype(np.float32))
+        used.append(p.name)
+    if len(used) < 3:
+        raise CalibrationError(
+            f"the {cols}x{rows} board was found on {len(used)} of {len(paths)} image(s); "
+            "at least 3 are needed"
+        )
+    assert size is not None
+    rms, k, dist, _, _ = cv2.calibrateCamera(
+        object_points, image_points, (size[1], size[0]), None, None
+    )
+    return CameraModel(
+        np.asarray(k, np.float64),
+        np.asarray(dist, np.float64).ravel(),
+        (int(size[0]), int(size[1])),
+        float(rms),
+        tuple(used),
+        tuple(missing),
+    )

@@ -1,0 +1,149 @@
+"""The review loop: alarm images from the results log, ready to correct and retrain on.
+
+``fgam review --db results.sqlite --keep kept/ --out review/`` copies the kept images of
+alarmed requests to ``review/images/`` and writes ``review/review.json``, a COCO keypoints
+file (the category and layout :mod:`fgam.dataset` reads) with one annotation per candidate:
+every ROI the detector found, with the point the matcher put in it (accepted or turned down
+by a safeguard; a ROI where the matcher found no peak gets its box centre). Import it into
+CVAT or Label Studio, correct the boxes and points, export COCO keypoints, and add the
+images to the training set of the next ``fgam train``. The COCO ``info`` block says, per
+image, the log record, the alarm and each candidate's status and reasons.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from fgam.dataset import CATEGORY, Annotation, Dataset, ImageRecord, save_coco
+from fgam.errors import FgamError
+from fgam.serve.log import open_readonly, query_rows
+from fgam.serve.store import kept_file
+
+__all__ = ["ReviewSummary", "write_review"]
+
+
+@dataclass(frozen=True)
+class ReviewSummary:
+    """What :func:`write_review` wrote.
+
+    Attributes
+    ----------
+    images, annotations : int
+        Images copied and candidate annotations written.
+    missing : list of int
+        Record ids of alarms whose kept image is gone (deleted under the disk cap).
+    coco : pathlib.Path
+        The COCO file.
+    """
+
+    images: int
+    annotations: int
+    missing: list[int]
+    coco: Path
+
+
+def _candidate(
+    box: Any, x: Any, y: Any, size: tuple[int, int]
+) -> tuple[tuple[float, float, float, float], tuple[float, float]]:
+    """A COCO box (clipped to the image, holding its point) and point for one candidate."""
+    h, w = size
+    x0, y0, x1, y1 = (float(v) for v in box)
+    x0, y0 = max(0.0, min(x0, w - 1.0)), max(0.0, min(y0, h - 1.0))
+    x1, y1 = max(x0 + 1.0, min(x1, float(w))), max(y0 + 1.0, min(y1, float(h)))
+    if x is None or y is None or not (math.isfinite(x) and math.isfinite(y)):
+        x, y = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+    x = min(max(float(x), 0.0), w - 1.0)
+    y = min(max(float(y), 0.0), h - 1.0)
+    x0, y0, x1, y1 = min(x0, x), min(y0, y), max(x1, x), max(y1, y)
+    return (x0, y0, x1 - x0, y1 - y0), (x, y)
+
+
+def write_review(
+    db: str | os.PathLike,
+    keep: str | os.PathLike,
+    out: str | os.PathLike,
+    since: float | None = None,
+    limit: int = 0,
+) -> ReviewSummary:
+    """Write the kept alarm images and a COCO file of their candidates to `out`.
+
+    Parameters
+    ----------
+    db : path
+        The server's results log.
+    keep : path
+        The server's ``--keep`` folder.
+    out : path
+        Output folder (``images/`` and ``review.json``); created if needed.
+    since : float, optional
+        Unix time: only alarms from then on.
+    limit : int
+        At most this many alarms, newest first (0: all).
+
+    Raises
+    ------
+    FgamError
+        No such database or keep folder.
+    """
+    keep_dir = Path(keep)
+    if not keep_dir.is_dir():
+        raise FgamError(f"keep folder {str(keep_dir)!r} does not exist")
+    rows = query_rows(open_readonly(db), since=since, limit=limit, alarms_kept=True)
+    out_dir = Path(out)
+    images_dir = out_dir / "images"
+    records, missing, notes = [], [], []
+    ann_id = 1
+    copied: dict[str, int] = {}
+    for row in reversed(rows):  # oldest first
+        src = kept_file(keep_dir, row["kept"])
+        result = row.get("result")
+        if src is None or not result:
+            missing.append(row["id"])
+            continue
+        if src.name in copied:  # the same image alarmed again: annotated once
+            notes.append({"image_id": copied[src.name], "record_id": row["id"], "repeat": True})
+            continue
+        image_id = copied[src.name] = len(copied) + 1
+        images_dir.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(src, images_dir / src.name)
+        h, w = (int(v) for v in result["image_size"])
+        anns, cands = [], []
+        for status, items in (("accepted", result["points"]), ("rejected", result["rejected"])):
+            for c in items:
+                bbox, point = _candidate(c["box"], c.get("x"), c.get("y"), (h, w))
+                anns.append(Annotation(ann_id, image_id, CATEGORY["id"], bbox, point))
+                cands.append(
+                    {
+                        "annotation_id": ann_id,
+                        "status": status,
+                        "reasons": list(c.get("reasons", ())),
+                        "score": c.get("score"),
+                        "confidence": c.get("confidence"),
+                    }
+                )
+                ann_id += 1
+        records.append(ImageRecord(image_id, f"images/{src.name}", h, w, tuple(anns)))
+        notes.append(
+            {
+                "image_id": image_id,
+                "record_id": row["id"],
+                "time": row["time"],
+                "station": row["station"],
+                "alarm": row["message"],
+                "candidates": cands,
+            }
+        )
+    info = {
+        "description": "fgam review: alarm images and their candidates, to correct",
+        "records": notes,
+        "missing_images": missing,
+    }
+    dataset = Dataset(out_dir, records, [dict(CATEGORY)], info)
+    coco = save_coco(dataset, out_dir / "review.json")
+    n_ann = sum(len(r.annotations) for r in records)
+    return ReviewSummary(len(records), n_ann, missing, coco)

@@ -1,0 +1,229 @@
+"""The results log: one SQLite row per request, answered or refused.
+
+The database runs in WAL mode with one writer connection (serialised by a lock) and a fresh
+read-only connection per query, so readers never block the writer. ``synchronous=NORMAL``
+keeps every committed row through a killed process (WAL's guarantee); pass
+``durable=True`` for ``synchronous=FULL``, which also survives a power cut at the cost of
+one fsync per request. :meth:`ResultsLog.insert` returns after the commit: the server
+replies only then, so a kill at any moment loses no answered request.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sqlite3
+import threading
+from contextlib import closing
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from fgam.errors import FgamError
+
+__all__ = ["Record", "ResultsLog", "open_readonly", "STATUSES"]
+
+STATUSES = ("ok", "alarm", "refused")
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS results (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    time REAL NOT NULL,
+    station TEXT,
+    client TEXT,
+    protocol TEXT NOT NULL,
+    status TEXT NOT NULL CHECK (status IN ('ok', 'alarm', 'refused')),
+    http_status INTEGER NOT NULL,
+    reason TEXT,
+    message TEXT,
+    sha256 TEXT,
+    image_format TEXT,
+    image_bytes INTEGER,
+    points_px TEXT,
+    points_mm TEXT,
+    scores TEXT,
+    timings TEXT,
+    latency_ms REAL,
+    result TEXT,
+    kept TEXT
+);
+CREATE INDEX IF NOT EXISTS results_time ON results (time);
+CREATE INDEX IF NOT EXISTS results_status ON results (status, id);
+"""
+
+_JSON_COLUMNS = ("points_px", "points_mm", "scores", "timings", "result")
+
+
+@dataclass
+class Record:
+    """One row of the log (``id`` is set by :meth:`ResultsLog.insert`).
+
+    Attributes
+    ----------
+    time : float
+        Unix time the request arrived.
+    station, client, protocol : str
+        Station name (None when the request named none), the peer ``host:port``, and
+        ``http`` or ``tcp``.
+    status : str
+        ``ok``, ``alarm`` (answered, no trusted points) or ``refused`` (a 4xx/5xx or NG).
+    http_status : int
+        The HTTP status answered (the TCP protocol logs the one HTTP would give).
+    reason : str or None
+        Comma-separated codes: the alarm's reasons, or the refusal's (``auth``, ``image``,
+        ``too_large``, ``overload``, ...).
+    message : str or None
+        The alarm or refusal as one line for a person.
+    sha256, image_format, image_bytes
+        The image received (None when none was).
+    points_px, points_mm, scores, timings, result
+        JSON-compatible values: ``[[x, y], ...]``, ``[[X, Y], ...]`` or None, NCC scores,
+        stage timings in ms, and the localizer's full ``Result.to_dict()``.
+    latency_ms : float or None
+        Server time from the request's arrival to the reply (answered requests).
+    kept : str or None
+        File name of the kept image in the image store.
+    """
+
+    time: float
+    protocol: str
+    status: str
+    http_status: int
+    station: str | None = None
+    client: str | None = None
+    reason: str | None = None
+    message: str | None = None
+    sha256: str | None = None
+    image_format: str | None = None
+    image_bytes: int | None = None
+    points_px: Any = None
+    points_mm: Any = None
+    scores: Any = None
+    timings: Any = None
+    latency_ms: float | None = None
+    result: Any = None
+    kept: str | None = None
+    id: int | None = None
+
+
+def _row_dict(cursor: sqlite3.Cursor, row: tuple) -> dict[str, Any]:
+    d = {col[0]: value for col, value in zip(cursor.description, row, strict=True)}
+    for key in _JSON_COLUMNS:
+        if d.get(key) is not None:
+            d[key] = json.loads(d[key])
+    return d
+
+
+def open_readonly(path: str | os.PathLike) -> sqlite3.Connection:
+    """A read-only connection to an existing log (rows come back as dicts)."""
+    p = Path(path)
+    if not p.is_file():
+        raise FgamError(f"results database {str(p)!r} does not exist")
+    conn = sqlite3.connect(
+        f"{p.resolve().as_uri()}?mode=ro", uri=True, timeout=10.0, check_same_thread=False
+    )
+    conn.row_factory = _row_dict
+    return conn
+
+
+class ResultsLog:
+    """The SQLite results log of a server.
+
+    Parameters
+    ----------
+    path : path
+        Database file, created with its schema when missing.
+    durable : bool
+        ``synchronous=FULL`` (survives a power cut) instead of ``NORMAL`` (survives a
+        killed process).
+    """
+
+    def __init__(self, path: str | os.PathLike, durable: bool = False):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            conn = sqlite3.connect(self.path, timeout=10.0, check_same_thread=False)
+            conn.execute("PRAGMA journal_mode=WAL")
+            conn.execute(f"PRAGMA synchronous={'FULL' if durable else 'NORMAL'}")
+            conn.executescript(_SCHEMA)
+            conn.commit()
+        except sqlite3.DatabaseError as exc:
+            raise FgamError(f"results database {str(self.path)!r}: {exc}") from None
+        self._conn = conn
+        self._lock = threading.Lock()
+
+    def insert(self, record: Record) -> int:
+        """Write `record` and commit; returns its id (also set on `record`)."""
+        values = asdict(record)
+        values.pop("id")
+        for key in _JSON_COLUMNS:
+            if values[key] is not None:
+                values[key] = json.dumps(values[key], allow_nan=False, separators=(",", ":"))
+        cols = ", ".join(values)
+        marks = ", ".join(f":{k}" for k in values)
+        with self._lock:
+            cur = self._conn.execute(f"INSERT INTO results ({cols}) VALUES ({marks})", values)
+            self._conn.commit()
+        record.id = int(cur.lastrowid)
+        return record.id
+
+    def reader(self) -> sqlite3.Connection:
+        """A fresh read-only connection (close it after use)."""
+        return open_readonly(self.path)
+
+    def get(self, record_id: int) -> dict[str, Any] | None:
+        """The row with `record_id`, or None."""
+        with closing(self.reader()) as conn:
+            return conn.execute("SELECT * FROM results WHERE id = ?", (record_id,)).fetchone()
+
+    def query(
+        self, since: float | None = None, status: str | None = None, limit: int = 50
+    ) -> list[dict[str, Any]]:
+        """Rows newest first, from unix time `since` on, of one `status`, at most `limit`."""
+        return query_rows(self.reader(), since=since, status=status, limit=limit)
+
+    def close(self) -> None:
+        """Close the writer connection."""
+        with self._lock:
+            self._conn.close()
+
+
+def query_rows(
+    conn: sqlite3.Connection,
+    since: float | None = None,
+    status: str | None = None,
+    limit: int = 50,
+    alarms_kept: bool = False,
+) -> list[dict[str, Any]]:
+    """Rows of an open log connection, newest first (closes `conn`).
+
+    Parameters
+    ----------
+    since : float, optional
+        Unix time: rows at or after it.
+    status : str, optional
+        One of :data:`STATUSES`, or ``answered`` (ok or alarm).
+    limit : int
+        At most this many rows (``<= 0``: all).
+    alarms_kept : bool
+        Only alarm rows whose image was kept.
+    """
+    where, args = [], []
+    if since is not None:
+        where.append("time >= ?")
+        args.append(float(since))
+    if status == "answered":
+        where.append("status != 'refused'")
+    elif status is not None:
+        where.append("status = ?")
+        args.append(status)
+    if alarms_kept:
+        where.append("status = 'alarm' AND kept IS NOT NULL")
+    sql = "SELECT * FROM results"
+    if where:
+        sql += " WHERE " + " AND ".join(where)
+    sql += " ORDER BY id DESC"
+    if limit > 0:
+        sql += f" LIMIT {int(limit)}"
+    with closing(conn):
+        return conn.execute(sql, args).fetchall()

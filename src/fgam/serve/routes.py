@@ -1,0 +1,246 @@
+"""The HTTP routers: one per concern (localize, results, stats, health and the page)."""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, Query, Request
+from fastapi.responses import FileResponse, JSONResponse, Response
+from starlette.concurrency import run_in_threadpool
+from starlette.requests import ClientDisconnect
+
+from fgam import __version__
+from fgam.errors import FgamError
+from fgam.serve.log import STATUSES
+from fgam.serve.models import (
+    ErrorResponse,
+    HealthResponse,
+    LocalizeResponse,
+    ResultRow,
+    StatsResponse,
+)
+from fgam.serve.service import CellService, Refused
+from fgam.serve.stats import compute_stats, parse_since
+
+__all__ = ["get_service", "require_token", "build_routers", "STATIC"]
+
+STATIC = Path(__file__).with_name("static")
+BODY_TIMEOUT_S = 30.0
+_ERRORS: dict[int | str, dict[str, Any]] = {
+    code: {"model": ErrorResponse} for code in (400, 401, 404, 408, 413, 415, 503)
+}
+
+
+def get_service(request: Request) -> CellService:
+    """The app's :class:`CellService` (set by its lifespan)."""
+    return request.app.state.service
+
+
+Service = Annotated[CellService, Depends(get_service)]
+
+
+def _client(request: Request) -> str | None:
+    return f"{request.client.host}:{request.client.port}" if request.client else None
+
+
+async def _logged(service: CellService, exc: Refused, request: Request, **kw: Any) -> Refused:
+    if exc.record_id is None:
+        await run_in_threadpool(service.refuse, exc, "http", _client(request), **kw)
+    return exc
+
+
+async def require_token(request: Request, service: Service) -> None:
+    """Auth: ``Authorization: Bearer <token>``, compared in constant time (when configured)."""
+    token = service.config.token
+    if token is None:
+        return
+    scheme, _, value = request.headers.get("authorization", "").partition(" ")
+    if scheme.lower() != "bearer" or not value.strip():
+        exc = Refused(401, "auth", "this server needs 'Authorization: Bearer <token>'")
+    elif not hmac.compare_digest(value.strip().encode(), token.encode()):
+        exc = Refused(401, "auth", "wrong token")
+    else:
+        return
+    raise await _logged(service, exc, request, station=request.query_params.get("station"))
+
+
+async def _read_body(request: Request, limit: int) -> bytes:
+    chunks, total = [], 0
+    try:
+        async for chunk in request.stream():
+            total += len(chunk)
+            if total > limit:
+                raise Refused(413, "too_large", f"the body is over the limit of {limit} bytes")
+            chunks.append(chunk)
+    except ClientDisconnect:
+        raise Refused(400, "request", "the client went away before the body ended") from None
+    return b"".join(chunks)
+
+
+_IMAGE_BODY = {
+    "requestBody": {
+        "required": True,
+        "description": "the image file's bytes: PNG, BMP, TIFF or JPEG",
+        "content": {
+            t: {"schema": {"type": "string", "format": "binary"}}
+            for t in ("image/png", "image/bmp", "image/tiff", "image/jpeg")
+        },
+    }
+}
+
+
+def _localize_router() -> APIRouter:
+    router = APIRouter(tags=["localize"], dependencies=[Depends(require_token)])
+
+    @router.post(
+        "/v1/localize",
+        response_model=LocalizeResponse,
+        responses=_ERRORS,
+        openapi_extra=_IMAGE_BODY,
+        summary="Localize the weld points of one image",
+    )
+    async def localize(
+        request: Request,
+        service: Service,
+        station: str | None = Query(None, description="station (calibration) name"),
+    ) -> Response:
+        arrived, t0 = time.time(), time.perf_counter()
+        limit = service.config.max_body_bytes
+        try:
+            name, calib = service.station(station)
+            length = request.headers.get("content-length")
+            if length is not None:
+                if not length.isdigit():
+                    raise Refused(400, "request", f"malformed Content-Length {length[:20]!r}")
+                if int(length) > limit:
+                    raise Refused(
+                        413, "too_large", f"the body of {length} bytes is over the limit of {limit}"
+                    )
+            if not service.try_admit():
+                raise Refused(503, "overload", "the server is busy; retry in a second")
+        except Refused as exc:
+            raise await _logged(service, exc, request, station=station, arrived=arrived) from None
+        try:
+            try:
+                data = await asyncio.wait_for(_read_body(request, limit), BODY_TIMEOUT_S)
+            except (TimeoutError, asyncio.TimeoutError):
+                raise Refused(
+                    408, "timeout", f"the body did not arrive within {BODY_TIMEOUT_S:.0f} s"
+                ) from None
+            loop = asyncio.get_running_loop()
+            answer = await loop.run_in_executor(
+                service.pool,
+                service.localize,
+                data,
+                name,
+                calib,
+                "http",
+                _client(request),
+                arrived,
+                t0,
+            )
+        except Refused as exc:
+            raise await _logged(service, exc, request, station=name, arrived=arrived) from None
+        finally:
+            service.release()
+        answer.payload["timings_ms"]["server"] = (time.perf_counter() - t0) * 1000.0
+        return JSONResponse(answer.payload)
+
+    return router
+
+
+def _results_router() -> APIRouter:
+    router = APIRouter(tags=["results"], dependencies=[Depends(require_token)])
+
+    @router.get("/v1/results/{record_id}", response_model=ResultRow, responses=_ERRORS)
+    async def result(record_id: int, service: Service) -> Any:
+        row = await run_in_threadpool(service.log.get, record_id)
+        if row is None:
+            raise Refused(404, "not_found", f"no record {record_id}")
+        return row
+
+    @router.get("/v1/results", response_model=list[ResultRow], responses=_ERRORS)
+    async def results(
+        service: Service,
+        since: str | None = Query(None, description="30m, 2h, 1d, ISO 8601 or unix seconds"),
+        status: str | None = Query(None, description="ok, alarm, refused or answered"),
+        limit: int = Query(50, ge=1, le=1000),
+    ) -> Any:
+        if status is not None and status not in (*STATUSES, "answered"):
+            raise Refused(
+                400, "request", f"status must be one of {', '.join(STATUSES)} or answered"
+            )
+        try:
+            start = parse_since(since) if since is not None else None
+        except FgamError as exc:
+            raise Refused(400, "request", str(exc)) from None
+        return await run_in_threadpool(service.log.query, start, status, limit)
+
+    @router.get(
+        "/v1/results/{record_id}/overlay.png",
+        responses={200: {"content": {"image/png": {}}}, **_ERRORS},
+        response_class=Response,
+    )
+    async def overlay(record_id: int, service: Service) -> Response:
+        png = await run_in_threadpool(service.overlay_png, record_id)
+        if png is None:
+            raise Refused(
+                404, "not_found", f"no image for record {record_id} (not kept, or not found)"
+            )
+        return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
+
+    return router
+
+
+def _stats_router() -> APIRouter:
+    router = APIRouter(tags=["stats"], dependencies=[Depends(require_token)])
+
+    @router.get("/v1/stats", response_model=StatsResponse, responses=_ERRORS)
+    async def stats(
+        service: Service,
+        since: str | None = Query(None, description="30m, 2h, 1d, ISO 8601 or unix seconds"),
+        window: int = Query(1000, ge=1, le=100000, description="latency over the last N"),
+    ) -> Any:
+        try:
+            start = parse_since(since) if since is not None else None
+        except FgamError as exc:
+            raise Refused(400, "request", str(exc)) from None
+        figures = await run_in_threadpool(compute_stats, service.log.reader(), start, window)
+        return {
+            **figures,
+            "last_id": service.last_id(),
+            "in_flight": service.in_flight,
+            "capacity": service.capacity,
+            "uptime_s": time.time() - service.started,
+        }
+
+    return router
+
+
+def _public_router() -> APIRouter:
+    router = APIRouter(tags=["health"])
+
+    @router.get("/v1/health", response_model=HealthResponse)
+    async def health(service: Service) -> Any:
+        return {
+            "status": "ok",
+            "version": __version__,
+            "k": service.localizer.k,
+            "stations": sorted(service.calibrations),
+        }
+
+    @router.get("/", include_in_schema=False)
+    async def page() -> FileResponse:
+        # Static: the page holds no data; it reads the token from the URL's #fragment.
+        return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-cache"})
+
+    return router
+
+
+def build_routers() -> list[APIRouter]:
+    """Every router of the app."""
+    return [_localize_router(), _results_router(), _stats_router(), _public_router()]

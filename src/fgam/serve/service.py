@@ -1,0 +1,508 @@
+"""The cell service: what the HTTP and TCP front ends share.
+
+One :class:`CellService` holds the loaded :class:`~fgam.localizer.Localizer`, the stations'
+calibrations, the results log, the kept-image store and a bounded pool of worker threads.
+A request is admitted only while fewer than ``workers + queue`` are in flight; beyond that
+it is refused at once (:class:`Refused` with status 503), never queued without bound.
+Every request, answered or refused, becomes one row of the log, committed before the reply.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fgam.calibration import Calibration
+from fgam.errors import FgamError, InvalidImage
+from fgam.serve.decode import MAX_PIXELS, decode_image
+from fgam.serve.log import Record, ResultsLog
+from fgam.serve.store import ImageStore
+
+__all__ = ["ServeConfig", "CellService", "Refused", "Answer", "result_from_dict"]
+
+_STATION = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+
+
+@dataclass
+class ServeConfig:
+    """What ``fgam serve`` is told (see its ``--help``).
+
+    Attributes
+    ----------
+    model : path or None
+        Model directory (None: the bundled model).
+    calibrations : dict
+        Station name -> calibration file.
+    db : path
+        The results log (SQLite).
+    keep : path or None
+        Folder for kept images (None: keep none).
+    keep_all : bool
+        Keep every image, not only those of alarmed requests.
+    keep_max_bytes : int
+        Cap on the kept images' disk use.
+    image_dir : path or None
+        The one folder the TCP protocol reads image files from.
+    token : str or None
+        The bearer token every request but ``/v1/health`` must carry (None: no auth).
+    max_body_bytes : int
+        Largest request body (and TCP image file) accepted.
+    max_pixels : int
+        Largest image accepted, in pixels.
+    workers : int
+        Threads that localize (they share one Localizer).
+    queue : int
+        Requests admitted beyond the busy workers; more get 503 at once.
+    threads : int or None
+        onnxruntime threads of the shared Localizer.
+    durable : bool
+        ``synchronous=FULL`` in the log.
+    """
+
+    model: str | os.PathLike | None = None
+    calibrations: dict[str, str | os.PathLike] = field(default_factory=dict)
+    db: str | os.PathLike = "results.sqlite"
+    keep: str | os.PathLike | None = None
+    keep_all: bool = False
+    keep_max_bytes: int = 2 * 1024**3
+    image_dir: str | os.PathLike | None = None
+    token: str | None = None
+    max_body_bytes: int = 32 * 1024 * 1024
+    max_pixels: int = MAX_PIXELS
+    workers: int = 2
+    queue: int = 16
+    threads: int | None = None
+    durable: bool = False
+
+
+class Refused(FgamError):
+    """A request the service does not answer with a result.
+
+    Attributes
+    ----------
+    status : int
+        The HTTP status (4xx, or 503 when overloaded).
+    code : str
+        Short machine-readable reason (``auth``, ``image``, ``station``, ``too_large``,
+        ``overload``, ``path``, ``request``, ...).
+    message : str
+        One line for a person.
+    record_id : int or None
+        The log row of the refusal, once written.
+    """
+
+    def __init__(self, status: int, code: str, message: str, record_id: int | None = None):
+        super().__init__(message)
+        self.status, self.code, self.message, self.record_id = status, code, message, record_id
+
+
+@dataclass(frozen=True)
+class Answer:
+    """An answered request: its log row id, the JSON reply and the pixel/mm points."""
+
+    id: int
+    payload: dict[str, Any]
+    ok: bool
+    alarm: str | None
+    points: list[list[float]]
+    unit: str
+
+
+def alarm_reasons(result: Any) -> list[str]:
+    """Short codes of why a result is an alarm: the safeguards' reasons and ``few_rois``."""
+    codes: list[str] = []
+    if len(result.rois) < result.k:
+        codes.append("few_rois")
+    for rej in result.rejected:
+        for r in rej.reasons:
+            if r not in codes:
+                codes.append(r)
+    return codes or ["other"]
+
+
+def _build(cls: type, d: dict[str, Any]) -> Any:
+    names = {f.name for f in fields(cls)}
+    return cls(**{k: v for k, v in d.items() if k in names})
+
+
+def result_from_dict(d: dict[str, Any]) -> Any:
+    """Rebuild a :class:`~fgam.localizer.Result` from its ``to_dict()`` (e.g. for drawing)."""
+    from fgam.attention import ROI
+    from fgam.localizer import Point, Rejection, Result
+
+    def tup(v: Any) -> tuple:
+        return tuple(v) if isinstance(v, list) else v
+
+    points = tuple(_build(Point, {**p, "box": tup(p["box"])}) for p in d["points"])
+    rejected = tuple(
+        _build(
+            Rejection,
+            {
+                **r,
+                "box": tup(r["box"]),
+                "reasons": tup(r["reasons"]),
+                "x": float("nan") if r.get("x") is None else r["x"],
+                "y": float("nan") if r.get("y") is None else r["y"],
+                "score": float("-inf") if r.get("score") is None else r["score"],
+            },
+        )
+        for r in d["rejected"]
+    )
+    rois = tuple(ROI(tup(r["box"]), r["confidence"]) for r in d["rois"])
+    return _build(
+        Result,
+        {
+            **d,
+            "points": points,
+            "rejected": rejected,
+            "rois": rois,
+            "image_size": tup(d["image_size"]),
+        },
+    )
+
+
+def _finite(v: float) -> float | None:
+    return float(v) if np.isfinite(v) else None
+
+
+def _json_safe(obj: Any) -> Any:
+    """Replace NaN and infinities (not JSON) by None, recursively."""
+    if isinstance(obj, float):
+        return _finite(obj)
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    return obj
+
+
+class CellService:
+    """The shared state of a server: model, calibrations, log, kept images, workers.
+
+    Parameters
+    ----------
+    config : ServeConfig
+
+    Raises
+    ------
+    FgamError
+        A model, calibration, database or folder that cannot be used (one line).
+    """
+
+    def __init__(self, config: ServeConfig):
+        from fgam.calibration import Calibration
+        from fgam.localizer import Localizer
+
+        self.config = config
+        for name in config.calibrations:
+            if not _STATION.match(name):
+                raise FgamError(f"station name {name!r}: use 1-64 letters, digits, '_', '.' or '-'")
+        self.calibrations: dict[str, Calibration] = {
+            name: Calibration.load(path) for name, path in config.calibrations.items()
+        }
+        self.localizer = Localizer.load(config.model, threads=config.threads)
+        self.image_dir = None
+        if config.image_dir is not None:
+            self.image_dir = Path(os.path.realpath(config.image_dir))
+            if not self.image_dir.is_dir():
+                raise FgamError(f"image folder {str(config.image_dir)!r} does not exist")
+        self.store = (
+            ImageStore(config.keep, config.keep_max_bytes) if config.keep is not None else None
+        )
+        self.log = ResultsLog(config.db, durable=config.durable)
+        self.capacity = config.workers + config.queue
+        self.pool = ThreadPoolExecutor(config.workers, thread_name_prefix="fgam-localize")
+        self.started = time.time()
+        self._lock = threading.Lock()
+        self._in_flight = 0
+        self._last: tuple[int, np.ndarray, Any] | None = None
+        self._last_overlay: tuple[int, bytes] | None = None
+
+    # -- admission -------------------------------------------------------------------------
+
+    def try_admit(self) -> bool:
+        """Take a slot for one request; False when ``workers + queue`` are in flight."""
+        with self._lock:
+            if self._in_flight >= self.capacity:
+                return False
+            self._in_flight += 1
+            return True
+
+    def release(self) -> None:
+        """Give back a slot taken by :meth:`try_admit`."""
+        with self._lock:
+            self._in_flight -= 1
+
+    @property
+    def in_flight(self) -> int:
+        """Requests admitted and not yet answered."""
+        return self._in_flight
+
+    # -- stations --------------------------------------------------------------------------
+
+    def station(self, name: str | None) -> tuple[str | None, Calibration | None]:
+        """The station a request names and its calibration.
+
+        With calibrations configured, the name must be one of them (it may be left out when
+        there is exactly one); without, any valid name is a label in the log.
+
+        Raises
+        ------
+        Refused
+            404 for an unknown station, 400 for a malformed or missing name.
+        """
+        if name is not None and not _STATION.match(name):
+            raise Refused(400, "station", "station names are 1-64 letters, digits, '_', '.', '-'")
+        if not self.calibrations:
+            return name, None
+        if name is None:
+            if len(self.calibrations) == 1:
+                only = next(iter(self.calibrations))
+                return only, self.calibrations[only]
+            raise Refused(
+                400, "station", f"name the station: one of {', '.join(sorted(self.calibrations))}"
+            )
+        if name not in self.calibrations:
+            raise Refused(
+                404,
+                "station",
+                f"unknown station {name!r} (known: {', '.join(sorted(self.calibrations))})",
+            )
+        return name, self.calibrations[name]
+
+    def image_path(self, name: str) -> Path:
+        """The file a TCP request names, inside the image folder.
+
+        Raises
+        ------
+        Refused
+            No image folder configured, or a path that leaves it (``..``, an absolute path
+            elsewhere, a symlink out), or no such file.
+        """
+        if self.image_dir is None:
+            raise Refused(400, "path", "the server has no image folder (fgam serve --image-dir)")
+        if "\x00" in name or not name:
+            raise Refused(400, "path", "empty or malformed file name")
+        real = Path(os.path.realpath(self.image_dir / name))
+        if os.path.commonpath([real, self.image_dir]) != str(self.image_dir):
+            raise Refused(403, "path", f"{name!r} leaves the image folder")
+        if not real.is_file():
+            raise Refused(404, "path", f"no image file {name!r} in the image folder")
+        return real
+
+    def read_image_file(self, path: Path) -> bytes:
+        """The bytes of an image file from :meth:`image_path`, under the body limit."""
+        try:
+            fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+        except OSError as exc:
+            raise Refused(404, "path", f"cannot open {path.name!r}: {exc.strerror}") from None
+        with os.fdopen(fd, "rb") as f:
+            data = f.read(self.config.max_body_bytes + 1)
+        if len(data) > self.config.max_body_bytes:
+            raise Refused(
+                413, "too_large", f"the image file is over {self.config.max_body_bytes} bytes"
+            )
+        return data
+
+    # -- requests --------------------------------------------------------------------------
+
+    def refuse(
+        self,
+        exc: Refused,
+        protocol: str,
+        client: str | None,
+        station: str | None = None,
+        arrived: float | None = None,
+        data: bytes | None = None,
+    ) -> Refused:
+        """Log a refusal (one row) and return `exc` with its ``record_id`` set."""
+        rec = Record(
+            time=arrived if arrived is not None else time.time(),
+            protocol=protocol,
+            status="refused",
+            http_status=exc.status,
+            station=station,
+            client=client,
+            reason=exc.code,
+            message=exc.message[:500],
+            sha256=hashlib.sha256(data).hexdigest() if data else None,
+            image_bytes=len(data) if data is not None else None,
+        )
+        exc.record_id = self.log.insert(rec)
+        return exc
+
+    def localize(
+        self,
+        data: bytes,
+        station: str | None,
+        calibration: Calibration | None,
+        protocol: str,
+        client: str | None,
+        arrived: float,
+        t0: float,
+    ) -> Answer:
+        """Decode, localize, map to mm, keep, log; runs on a worker thread.
+
+        Parameters
+        ----------
+        data : bytes
+            The image body.
+        arrived, t0 : float
+            Unix time and ``perf_counter`` when the request arrived.
+
+        Raises
+        ------
+        Refused
+            A body that is not an accepted image (logged).
+        """
+        digest = hashlib.sha256(data).hexdigest()
+        t1 = time.perf_counter()
+        try:
+            image = decode_image(data, self.config.max_pixels)
+            t2 = time.perf_counter()
+            result = self.localizer.localize(image.gray)
+        except InvalidImage as exc:
+            raise self.refuse(
+                Refused(415 if "not a PNG" in str(exc) else 400, "image", str(exc)),
+                protocol,
+                client,
+                station,
+                arrived,
+                data,
+            ) from None
+        t3 = time.perf_counter()
+        px = [[p.x, p.y] for p in result.points]
+        mm = None
+        if calibration is not None:
+            mm = calibration.to_robot(np.asarray(px).reshape(-1, 2)).tolist() if px else []
+        t4 = time.perf_counter()
+        kept = None
+        if self.store is not None and (self.config.keep_all or not result.ok):
+            kept = self.store.put(digest, image.ext, data)
+        t5 = time.perf_counter()
+        ms = 1000.0
+        timings = {
+            "queue": (t1 - t0) * ms,
+            "image_decode": (t2 - t1) * ms,
+            "localize": dict(result.timings_ms),
+            "calibration": (t4 - t3) * ms,
+            "keep": (t5 - t4) * ms,
+        }
+        result_dict = _json_safe(result.to_dict())
+        rec = Record(
+            time=arrived,
+            protocol=protocol,
+            status="ok" if result.ok else "alarm",
+            http_status=200,
+            station=station,
+            client=client,
+            reason=None if result.ok else ",".join(alarm_reasons(result)),
+            message=result.alarm,
+            sha256=digest,
+            image_format=image.format,
+            image_bytes=len(data),
+            points_px=px,
+            points_mm=mm,
+            scores=[p.score for p in result.points],
+            timings=timings,
+            latency_ms=(time.perf_counter() - t0) * ms,
+            result=result_dict,
+            kept=kept,
+        )
+        record_id = self.log.insert(rec)
+        timings["log"] = (time.perf_counter() - t5) * ms
+        with self._lock:
+            self._last = (record_id, image.gray, result)
+        points = []
+        for i, p in enumerate(result.points):
+            point = {
+                "x": p.x,
+                "y": p.y,
+                "score": p.score,
+                "confidence": p.confidence,
+                "box": list(p.box),
+            }
+            if mm is not None:
+                point["X_mm"], point["Y_mm"] = mm[i]
+            points.append(point)
+        payload = {
+            "id": record_id,
+            "ok": result.ok,
+            "alarm": result.alarm,
+            "station": station,
+            "points": points,
+            "points_px": px,
+            "points_mm": mm,
+            "scores": [p.score for p in result.points],
+            "timings_ms": timings,
+            "image": {
+                "format": image.format,
+                "width": int(image.gray.shape[1]),
+                "height": int(image.gray.shape[0]),
+                "bytes": len(data),
+                "sha256": digest,
+                "kept": kept is not None,
+            },
+            "result": result_dict,
+        }
+        return Answer(
+            record_id,
+            payload,
+            result.ok,
+            result.alarm,
+            mm if mm is not None else px,
+            "mm" if mm is not None else "px",
+        )
+
+    # -- overlays --------------------------------------------------------------------------
+
+    def last_id(self) -> int | None:
+        """Id of the last answered request of this process."""
+        last = self._last
+        return None if last is None else last[0]
+
+    def overlay_png(self, record_id: int) -> bytes | None:
+        """The overlay of a request as PNG: the last one's, or a kept image's; else None."""
+        import cv2
+
+        from fgam.draw import draw_result
+
+        cached = self._last_overlay
+        if cached is not None and cached[0] == record_id:
+            return cached[1]
+        last = self._last
+        if last is not None and last[0] == record_id:
+            gray, result = last[1], last[2]
+        else:
+            row = self.log.get(record_id)
+            if row is None or not row.get("kept") or self.store is None or not row.get("result"):
+                return None
+            path = self.store.path(row["kept"])
+            if path is None:
+                return None
+            try:
+                gray = decode_image(path.read_bytes(), self.config.max_pixels).gray
+            except (OSError, InvalidImage):
+                return None
+            result = result_from_dict(row["result"])
+        ok, png = cv2.imencode(".png", draw_result(gray, result), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        if not ok:
+            return None
+        data = png.tobytes()
+        if last is not None and last[0] == record_id:
+            self._last_overlay = (record_id, data)
+        return data
+
+    def close(self) -> None:
+        """Stop the workers and close the log."""
+        self.pool.shutdown(wait=True)
+        self.log.close()
