@@ -211,7 +211,11 @@ def build_parser() -> argparse.ArgumentParser:
     add_export_arguments(p)
     p.set_defaults(func=_cmd_export)
 
-    p = sub.add_parser("evaluate", help="precision and recall as in the paper's table I")
+    p = sub.add_parser(
+        "evaluate",
+        help="precision and recall as in the paper's table I, the detector's ROIs, and "
+        "recall by the clipped share of each tip's patch",
+    )
     p.add_argument("--data", type=Path, required=True, help="COCO keypoints JSON of test images")
     p.add_argument("--model", type=Path, help="model directory (default: the bundled model)")
     p.add_argument(
@@ -223,7 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tol", type=float, default=7.0, help="tolerance in px (default 7)")
     p.add_argument("--report", type=Path, help="directory for the table and failure overlays")
     p.add_argument("--no-references", action="store_true", help="evaluate FGAM alone")
-    p.add_argument("--json", action="store_true", help="print the table as JSON")
+    p.add_argument("--json", action="store_true", help="print the rows as JSON, by exposure too")
     p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser("bench", help="latency of localize on in-memory images")
