@@ -110,13 +110,13 @@ class CameraModel:
         pts = _points(points)
         if not len(pts):
             return pts.copy()
-        out = cv2.undistortPointsIter(
+        # Iterated to convergence (OpenCV's default stops after 5 steps).
+        out = cv2.undistortPoints(
             pts.reshape(-1, 1, 2),
             self.camera_matrix,
             self.dist_coeffs,
-            None,
-            self.camera_matrix,
-            (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10),
+            P=self.camera_matrix,
+            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10),
         )
         return out.reshape(-1, 2).astype(np.float64)
 

@@ -1,0 +1,235 @@
+"""Calibration: a rendered known homography and a known lens distortion are recovered.
+
+Tolerances: the homography maps held-out points across the image within 0.1 mm of the truth
+(median 0.03 mm) from 11 pairs noisy by 0.02 mm; the lens model undistorts points over
+the part of the image its boards covered within 0.3 px of the true lens (median 0.1 px),
+and its focal length is within 1 %.
+"""
+
+import cv2
+import numpy as np
+import pytest
+
+from fgam.calibration import (
+    Calibration,
+    CalibrationError,
+    CameraModel,
+    calibrate_camera,
+    fit_calibration,
+    read_pairs,
+)
+from fgam.cli import main
+
+K_TRUE = np.array([[800.0, 0.0, 322.0], [0.0, 805.0, 238.0], [0.0, 0.0, 1.0]])
+DIST_TRUE = np.array([-0.28, 0.11, 0.0008, -0.0006, 0.0])
+SIZE = (480, 640)  # (height, width)
+BOARD = (9, 6)
+SQUARE = 10.0
+# A work plane 400 mm in front of the camera, tilted a little.
+PLANE_RVEC = np.array([0.12, -0.08, 0.03])
+PLANE_TVEC = np.array([-150.0, -110.0, 400.0])
+
+
+def plane_homography():
+    """Robot-plane mm -> undistorted pixels of the true camera, and its inverse."""
+    r, _ = cv2.Rodrigues(PLANE_RVEC)
+    h = K_TRUE @ np.column_stack([r[:, 0], r[:, 1], PLANE_TVEC])
+    h = h / h[2, 2]
+    return h, np.linalg.inv(h)
+
+
+def project(mm, dist=DIST_TRUE):
+    obj = np.column_stack([mm, np.zeros(len(mm))]).astype(np.float64)
+    px, _ = cv2.projectPoints(obj, PLANE_RVEC, PLANE_TVEC, K_TRUE, dist)
+    return px.reshape(-1, 2)
+
+
+def apply(h, pts):
+    return cv2.perspectiveTransform(np.asarray(pts, np.float64).reshape(-1, 1, 2), h).reshape(-1, 2)
+
+
+def true_camera():
+    return CameraModel(K_TRUE, DIST_TRUE, SIZE)
+
+
+def test_homography_recovered_and_outlier_flagged():
+    rng = np.random.default_rng(7)
+    _, px_to_mm = plane_homography()
+    pixels = rng.uniform([40, 40], [600, 440], size=(12, 2))
+    robot = apply(px_to_mm, pixels) + rng.normal(0, 0.02, size=(12, 2))
+    robot[5] += [10.0, -6.0]  # a mistyped pair
+    calib = fit_calibration(pixels, robot, ransac_mm=0.5)
+    assert [r.inlier for r in calib.residuals] == [i != 5 for i in range(12)]
+    assert calib.residuals[5].error_mm > 5
+    assert calib.rms_mm < 0.05
+    test = rng.uniform([0, 0], [640, 480], size=(50, 2))
+    err = np.hypot(*(calib.to_robot(test) - apply(px_to_mm, test)).T)
+    assert err.max() < 0.1 and np.median(err) < 0.03
+
+
+def test_exactly_four_pairs_fit_exactly():
+    _, px_to_mm = plane_homography()
+    pixels = np.array([[50.0, 60.0], [590.0, 40.0], [610.0, 430.0], [30.0, 450.0]])
+    calib = fit_calibration(pixels, apply(px_to_mm, pixels))
+    assert all(r.inlier for r in calib.residuals)
+    assert calib.rms_mm < 1e-4
+    np.testing.assert_allclose(calib.to_robot([320, 240]), apply(px_to_mm, [[320, 240]]), atol=1e-4)
+
+
+def test_undistortion_before_the_homography(tmp_path):
+    rng = np.random.default_rng(3)
+    robot = rng.uniform([0, 0], [300, 220], size=(20, 2))
+    pixels = project(robot)  # as the distorting lens sees the marks
+    plain = fit_calibration(pixels, robot, ransac_mm=50.0)
+    with_lens = fit_calibration(pixels, robot, camera=true_camera())
+    assert with_lens.rms_mm < 1e-3
+    assert plain.rms_mm > 0.3  # a homography alone cannot absorb the barrel distortion
+    test_mm = rng.uniform([0, 0], [300, 220], size=(30, 2))
+    test_px = project(test_mm)
+    assert np.abs(with_lens.to_robot(test_px) - test_mm).max() < 0.01
+    # Saved and loaded, it gives the same numbers (the server's and a library user's).
+    path = with_lens.save(tmp_path / "calib.json")
+    again = Calibration.load(path)
+    np.testing.assert_allclose(again.to_robot(test_px), with_lens.to_robot(test_px), atol=1e-9)
+    assert again.camera is not None and again.residuals == with_lens.residuals
+
+
+@pytest.fixture(scope="module")
+def board_images(tmp_path_factory):
+    """Chessboard views rendered through the true lens, plus one image without a board."""
+    folder = tmp_path_factory.mktemp("boards")
+    ss = 2  # supersampling
+    h, w = SIZE
+    u, v = np.meshgrid((np.arange(w * ss) + 0.5) / ss - 0.5, (np.arange(h * ss) + 0.5) / ss - 0.5)
+    pix = np.column_stack([u.ravel(), v.ravel()]).reshape(-1, 1, 2)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-9)
+    norm = cv2.undistortPoints(pix, K_TRUE, DIST_TRUE, criteria=crit).reshape(-1, 2)
+    ray = np.column_stack([norm, np.ones(len(norm))])
+    # Views that put the board in each corner of the image and across its middle.
+    poses = [
+        ((0.2, 0.15, 0.05), (-57, -39.5, 150)),
+        ((-0.2, 0.15, -0.05), (-30, -34, 150)),
+        ((0.2, -0.15, 0.1), (-57, -10.5, 150)),
+        ((-0.2, -0.15, -0.1), (-22.75, -10.5, 150)),
+        ((0.3, 0.0, 0.0), (-40, -25, 170)),
+        ((0.0, 0.3, 0.3), (-40, -36, 175)),
+        ((-0.25, 0.2, -0.3), (-40, -20, 185)),
+        ((0.1, -0.3, 0.15), (-40, -25, 175)),
+    ]
+    for i, (rvec, tvec) in enumerate(poses):
+        r, _ = cv2.Rodrigues(np.array(rvec, np.float64))
+        to_board = np.linalg.inv(np.column_stack([r[:, 0], r[:, 1], tvec]))
+        b = ray @ to_board.T
+        x, y = b[:, 0] / b[:, 2], b[:, 1] / b[:, 2]
+        cols, rows = BOARD
+        inside = (x > -SQUARE) & (x < cols * SQUARE) & (y > -SQUARE) & (y < rows * SQUARE)
+        dark = ((np.floor(x / SQUARE) + np.floor(y / SQUARE)) % 2 == 0) & inside
+        img = np.where(dark, 25.0, 225.0).reshape(h * ss, w * ss)
+        img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+        cv2.imwrite(str(folder / f"view_{i}.png"), np.clip(img, 0, 255).astype(np.uint8))
+    cv2.imwrite(str(folder / "no_board.png"), np.full(SIZE, 128, np.uint8))
+    return folder
+
+
+def test_lens_model_recovered(board_images, tmp_path):
+    model = calibrate_camera(board_images, "9x6", SQUARE)
+    assert model.images_without_board == ("no_board.png",)
+    assert len(model.images_used) == 8
+    assert model.rms_px < 0.2
+    k = model.camera_matrix
+    assert abs(k[0, 0] / K_TRUE[0, 0] - 1) < 0.01 and abs(k[1, 1] / K_TRUE[1, 1] - 1) < 0.01
+    # Over the part of the image the boards covered (their corners reach 24-627 x 23-452 px).
+    grid = np.stack(np.meshgrid(np.linspace(40, 600, 9), np.linspace(40, 440, 7)), -1)
+    grid = grid.reshape(-1, 2)
+    err = np.hypot(*(model.undistort(grid) - true_camera().undistort(grid)).T)
+    assert err.max() < 0.3 and np.median(err) < 0.1
+    # The CLI writes the same model and reports the image without a board.
+    out = tmp_path / "camera.json"
+    code = main(
+        [
+            "calibrate-camera",
+            "--images",
+            str(board_images),
+            "--board",
+            "9x6",
+            "--square-mm",
+            "10",
+            "--out",
+            str(out),
+        ]
+    )
+    assert code == 0
+    loaded = CameraModel.load(out)
+    np.testing.assert_allclose(loaded.camera_matrix, model.camera_matrix)
+    assert loaded.images_without_board == ("no_board.png",)
+
+
+def test_calibrate_cli_prints_errors_and_flags_rejected(tmp_path, capsys):
+    rng = np.random.default_rng(11)
+    _, px_to_mm = plane_homography()
+    pixels = rng.uniform([40, 40], [600, 440], size=(8, 2))
+    robot = apply(px_to_mm, pixels)
+    robot[2] += [8.0, 8.0]
+    lines = ["x,y,X,Y"] + [
+        f"{a:.4f},{b:.4f},{c:.4f},{d:.4f}" for (a, b), (c, d) in zip(pixels, robot, strict=True)
+    ]
+    pairs = tmp_path / "pairs.csv"
+    pairs.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "calib.json"
+    assert main(["calibrate", "--pairs", str(pairs), "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert text.count("REJECTED by RANSAC") == 1
+    assert "RMS error of 7 of 8 pairs" in text
+    assert not Calibration.load(out).residuals[2].inlier
+    px, mm = read_pairs(pairs)
+    np.testing.assert_allclose(px, np.round(pixels, 4))
+
+
+GOOD = ["0,0,0,0", "100,0,10,0", "100,100,10,10", "0,100,0,10", "50,20,5,2"]
+
+
+@pytest.mark.parametrize(
+    ("rows", "message"),
+    [
+        (GOOD[:3], "3 pair(s) given; a homography needs at least 4"),
+        (["0,0,0,0", "10,10,1,1", "20,20,2,2", "30,30,3,3", "40,40,4,4"], "collinear"),
+        (["0,0,0,0", "100,0,10,0", "50,0,5,0", "0,100,0,10"], "three of the 4 pixel points"),
+        ([*GOOD[:4], "100,100,20,20"], "duplicated pixel point (100, 100)"),
+        ([*GOOD[:4], "60,60,10,10"], "duplicated robot point (10, 10)"),
+        ([*GOOD[:4], "abc,1,2,3"], "line 5: 'abc' is not a finite number"),
+        ([*GOOD[:4], "1,2,3"], "line 5: expected 4 fields"),
+        ([*GOOD[:4], "1,2,nan,3"], "line 5: 'nan' is not a finite number"),
+    ],
+    ids=[
+        "too-few",
+        "collinear",
+        "three-collinear",
+        "dup-pixel",
+        "dup-robot",
+        "text",
+        "short",
+        "nan",
+    ],
+)
+def test_bad_pairs_one_line_and_no_file(tmp_path, capsys, rows, message):
+    pairs = tmp_path / "pairs.csv"
+    pairs.write_text("\n".join(rows) + "\n")
+    out = tmp_path / "calib.json"
+    assert main(["calibrate", "--pairs", str(pairs), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+    assert not out.exists()
+    assert list(tmp_path.iterdir()) == [pairs]
+
+
+def test_bad_files_raise_calibration_error(tmp_path):
+    with pytest.raises(CalibrationError, match="does not exist"):
+        Calibration.load(tmp_path / "absent.json")
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"format": "fgam-calibration", "homography": [[1, 0], [0, 1]]}')
+    with pytest.raises(CalibrationError, match="malformed homography"):
+        Calibration.load(bad)
+    with pytest.raises(CalibrationError, match="no BMP, PNG, TIFF or JPEG images"):
+        calibrate_camera(tmp_path, "9x6", 10.0)
+    with pytest.raises(CalibrationError, match="COLSxROWS"):
+        calibrate_camera(tmp_path, "9by6", 10.0)
