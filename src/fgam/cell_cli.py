@@ -76,7 +76,7 @@ def _read_token(path: Path) -> str:
 
 def _cmd_serve(args: argparse.Namespace) -> int:
     try:
-        from fgam.serve.app import run_server
+        from fgam.serve.app import is_loopback, run_server
         from fgam.serve.service import CellService, ServeConfig
     except ModuleNotFoundError as exc:
         if exc.name in _SERVE_MODULES:
@@ -84,6 +84,11 @@ def _cmd_serve(args: argparse.Namespace) -> int:
                 f"needs {exc.name}; install the server extra with `pip install 'fgam[serve]'`"
             ) from None
         raise
+    if not is_loopback(args.host) and args.token_file is None:
+        raise FgamError(
+            f"refusing to listen on {args.host} without a token: pass --token-file "
+            "(or bind to 127.0.0.1)"
+        )
     names = [name for name, _ in args.calibration]
     if len(set(names)) != len(names):
         raise FgamError("each --calibration needs its own station name")
