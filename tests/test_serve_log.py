@@ -1,0 +1,160 @@
+"""The results log, the kept-image store under its cap, statistics and the review loop."""
+
+import json
+import sqlite3
+import time
+
+import numpy as np
+import pytest
+from _serve import alarm_image, encode, scene_images
+
+from fgam.cli import main
+from fgam.dataset import load_coco
+from fgam.errors import FgamError
+from fgam.serve.log import Record, ResultsLog, open_readonly
+from fgam.serve.service import CellService, ServeConfig
+from fgam.serve.stats import compute_stats, parse_since
+from fgam.serve.store import ImageStore
+
+
+def test_log_round_trip_in_wal_mode(tmp_path):
+    log = ResultsLog(tmp_path / "r.sqlite")
+    rec = Record(
+        time=1.5,
+        protocol="http",
+        status="ok",
+        http_status=200,
+        station="a",
+        points_px=[[1.0, 2.0]],
+        timings={"localize": {"total": 3.0}},
+        latency_ms=4.0,
+    )
+    first = log.insert(rec)
+    second = log.insert(Record(time=2.0, protocol="tcp", status="refused", http_status=400))
+    assert second == first + 1 and rec.id == first
+    row = log.get(first)
+    assert row["points_px"] == [[1.0, 2.0]] and row["timings"]["localize"]["total"] == 3.0
+    assert [r["id"] for r in log.query(status="refused")] == [second]
+    assert [r["id"] for r in log.query(since=1.9)] == [second]
+    log.close()
+    with sqlite3.connect(tmp_path / "r.sqlite") as conn:
+        assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    with pytest.raises(sqlite3.IntegrityError):
+        ResultsLog(tmp_path / "r.sqlite").insert(
+            Record(time=0.0, protocol="http", status="maybe", http_status=200)
+        )
+
+
+def test_not_a_database_is_one_error(tmp_path):
+    bad = tmp_path / "r.sqlite"
+    bad.write_bytes(b"this is not sqlite" * 100)
+    with pytest.raises(FgamError, match="results database"):
+        ResultsLog(bad)
+    with pytest.raises(FgamError, match="does not exist"):
+        open_readonly(tmp_path / "absent.sqlite")
+
+
+def test_store_deletes_oldest_first_under_the_cap(tmp_path):
+    store = ImageStore(tmp_path / "kept", cap_bytes=3000)
+    names = []
+    for i in range(5):
+        sha = f"{i:064x}"
+        names.append(store.put(sha, "png", bytes([i]) * 1000))
+        time.sleep(0.01)
+    assert store.total_bytes == 3000
+    assert [store.path(n) is not None for n in names] == [False, False, True, True, True]
+    assert sorted(p.name for p in (tmp_path / "kept").iterdir()) == sorted(names[2:])
+    assert store.put("f" * 64, "png", bytes(4000)) is None  # larger than the cap: not kept
+    assert store.put(f"{4:064x}", "png", bytes([4]) * 1000) == names[4]  # already kept
+    # A new store on the same folder counts what is there.
+    again = ImageStore(tmp_path / "kept", cap_bytes=2000)
+    assert again.total_bytes == 2000
+    assert again.path(names[2]) is None and again.path(names[4]) is not None
+    assert again.path("../../etc/passwd") is None
+    with pytest.raises(ValueError, match="not a kept-image name"):
+        store.put("../x", "png", b"1")
+
+
+def test_stats_figures(tmp_path):
+    log = ResultsLog(tmp_path / "r.sqlite")
+    rows = (
+        [("ok", None, float(i)) for i in range(1, 8)]
+        + [("alarm", "few_rois", 50.0), ("alarm", "few_rois,rival", 60.0)]
+        + [("refused", "image", None), ("refused", "overload", None)]
+    )
+    for i, (status, reason, lat) in enumerate(rows):
+        code = 400 if status == "refused" else 200
+        log.insert(Record(1000.0 + i, "http", status, code, "a", reason=reason, latency_ms=lat))
+    s = compute_stats(log.reader(), window=1000)
+    assert (s["requests"], s["ok"], s["alarm"], s["refused"]) == (11, 7, 2, 2)
+    assert s["ok_rate"] == pytest.approx(7 / 9)
+    assert s["alarms_by_reason"] == {"few_rois": 2, "rival": 1}
+    assert s["refused_by_reason"] == {"image": 1, "overload": 1}
+    lat = [1, 2, 3, 4, 5, 6, 7, 50, 60]
+    assert s["latency_ms"]["p50"] == pytest.approx(np.percentile(lat, 50))
+    assert s["latency_ms"]["p99"] == pytest.approx(np.percentile(lat, 99))
+    assert s["stations"] == {"a": 9}
+    recent = compute_stats(log.reader(), since=1007.0, window=1)
+    assert (recent["requests"], recent["alarm"], recent["latency_ms"]["n"]) == (4, 2, 1)
+    assert recent["latency_ms"]["p50"] == 60.0
+
+
+def test_parse_since():
+    assert parse_since("2h", now=10000.0) == 10000.0 - 7200
+    assert parse_since("1700000000") == 1700000000.0
+    assert parse_since("2024-01-01T00:00:00") == 1704067200.0
+    with pytest.raises(FgamError, match="give a duration"):
+        parse_since("last tuesday")
+
+
+@pytest.fixture(scope="module")
+def reviewed_log(tmp_path_factory):
+    """A log written by a real CellService: one alarm twice, one ok image."""
+    work = tmp_path_factory.mktemp("review")
+    service = CellService(ServeConfig(db=work / "r.sqlite", keep=work / "kept"))
+    bodies = [encode(alarm_image(), ".png"), encode(scene_images(1)[0], ".bmp")]
+    answers = []
+    for data in (bodies[0], bodies[1], bodies[0]):
+        t0 = time.perf_counter()
+        answers.append(service.localize(data, None, None, "http", "test", time.time(), t0))
+    service.close()
+    return work, answers
+
+
+def test_review_writes_alarm_images_and_a_coco_file(reviewed_log, tmp_path, capsys):
+    work, answers = reviewed_log
+    assert [a.ok for a in answers] == [False, True, False]
+    out = tmp_path / "review"
+    code = main(
+        ["review", "--db", str(work / "r.sqlite"), "--keep", str(work / "kept"), "--out", str(out)]
+    )
+    assert code == 0
+    assert "1 alarm image(s) and 1 candidate(s)" in capsys.readouterr().out
+    data = load_coco(out / "review.json")  # the training side's own loader accepts it
+    assert len(data.images) == 1 and len(data.images[0].annotations) == 1
+    rec = data.images[0]
+    assert (data.path(rec)).read_bytes() == (
+        work / "kept" / rec.file_name.split("/")[1]
+    ).read_bytes()
+    first = answers[0].payload
+    point = first["points"][0]
+    assert data.images[0].annotations[0].point == pytest.approx((point["x"], point["y"]))
+    info = json.loads((out / "review.json").read_text())["info"]
+    assert info["records"][0]["record_id"] == answers[0].id
+    assert info["records"][0]["candidates"][0]["status"] == "accepted"
+    assert info["records"][1] == {"image_id": 1, "record_id": answers[2].id, "repeat": True}
+
+
+def test_review_and_stats_errors_are_one_line(tmp_path, capsys):
+    code = main(
+        ["review", "--db", str(tmp_path / "x.sqlite"), "--keep", str(tmp_path)]
+        + [
+            "--out",
+            str(tmp_path / "o"),
+        ]
+    )
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "does not exist" in err[0]
+    code = main(["stats", "--db", str(tmp_path / "x.sqlite")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "does not exist" in err[0]
