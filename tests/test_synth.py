@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 
@@ -10,10 +11,10 @@ import numpy as np
 import pytest
 
 from fgam.dataset import load_coco
+from fgam.scenes.shelf import _rod_layer
 from fgam.synth import (
     IMAGE_SIZE,
     SIDES,
-    _rod_layer,
     render_scene,
     scene_rng,
     write_synthetic_dataset,
@@ -197,3 +198,43 @@ def test_glare_share_is_recorded_only_when_not_the_default(tmp_path):
     assert "glare" not in info
     path = write_synthetic_dataset(tmp_path / "b", 1, seed=2, glare=0.6)
     assert json.loads(path.read_text())["info"]["glare"] == 0.6
+
+
+def test_default_scenes_are_the_bundled_models_dataset():
+    # `fgam synth --n 159 --seed 0` made the bundled model's data; its scenes must not move.
+    # Labels hang on NumPy's generator only; the image also on OpenCV's resize and blur.
+    scene = render_scene(scene_rng(0, 0))
+    assert [lab.point for lab in scene.labels] == [
+        (660.1837970072228, 592.1566906498251),
+        (655.5351246493194, 498.6847788206074),
+    ]
+    assert [lab.bbox for lab in scene.labels] == [
+        (606.85, 539.59, 93.1, 110.7),
+        (602.39, 465.51, 85.24, 86.79),
+    ]
+    assert hashlib.md5(scene.image.tobytes()).hexdigest() == "dfad0eb2319ec822db14d39c7da44747"
+
+
+def test_harsh_shelf_is_harsher():
+    std = [render_scene(scene_rng(8, i)) for i in range(4)]
+    harsh = [render_scene(scene_rng(8, i), look="harsh", glare=0.0) for i in range(4)]
+    assert all(s.look == "harsh" and s.family == "shelf" for s in harsh)
+    assert sum(len(s.distractors) for s in harsh) > sum(len(s.distractors) for s in std)
+
+    # Sensor noise: the spread of the difference of neighbouring pixels.
+    def noise(s):
+        return float(np.median(np.abs(np.diff(s.image.astype(np.float32), axis=1))))
+
+    assert np.mean([noise(s) for s in harsh]) > np.mean([noise(s) for s in std])
+    # Labels stay exact in the harsh look too.
+    for s in harsh:
+        for lab in s.labels:
+            assert abs(_tip_offset(s.image, lab.point, lab.direction)) < 0.6
+
+
+@pytest.mark.parametrize("family", ["shelf", "plate"])
+def test_harsh_looks_put_a_glare_in_most_scenes(family):
+    scenes = [
+        render_scene(scene_rng(2, i), (400, 400), family=family, look="harsh") for i in range(20)
+    ]
+    assert sum(s.overexposed for s in scenes) >= 12

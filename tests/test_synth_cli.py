@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import json
 
+import cv2
+import numpy as np
 import pytest
 
 from fgam.cli import build_parser, main
-from fgam.synth import GLARE_DEFAULT
+from fgam.synth import FAMILIES, LOOKS, default_glare, render_scene, scene_rng
 
 
 @pytest.mark.parametrize(
@@ -34,7 +36,31 @@ def test_glare_option_reaches_the_dataset(tmp_path, capsys):
     assert info["glare"] == 1.0 and info["seed"] == 3
 
 
-def test_help_states_the_default_glare(capsys):
+def test_help_states_the_default_glare_and_the_choices(capsys):
     with pytest.raises(SystemExit):
         build_parser().parse_args(["synth", "--help"])
-    assert f"(default {GLARE_DEFAULT})" in " ".join(capsys.readouterr().out.split())
+    text = " ".join(capsys.readouterr().out.split())
+    assert f"{default_glare('shelf')} standard, {default_glare('shelf', 'harsh')} harsh" in text
+    assert default_glare("plate") == default_glare("shelf")
+    assert default_glare("plate", "harsh") == default_glare("shelf", "harsh")
+    assert "{" + ",".join(FAMILIES) + "}" in text and "{" + ",".join(LOOKS) + "}" in text
+
+
+@pytest.mark.parametrize("args", [["--family", "sleeve"], ["--look", "grim"]])
+def test_unknown_family_or_look_is_a_usage_error(tmp_path, capsys, args):
+    with pytest.raises(SystemExit) as exc:
+        main(["synth", "--out", str(tmp_path / "x"), "--n", "1", *args])
+    assert exc.value.code == 2
+    assert "invalid choice" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+def test_family_and_look_reach_the_dataset(tmp_path, capsys):
+    out = tmp_path / "d"
+    assert (
+        main(["synth", "--out", str(out), "--n", "1", "--family", "plate", "--look", "harsh"]) == 0
+    )
+    info = json.loads((out / "annotations.json").read_text())["info"]
+    assert info["family"] == "plate" and info["look"] == "harsh" and "glare" not in info
+    scene = render_scene(scene_rng(0, 0), family="plate", look="harsh")
+    assert np.array_equal(cv2.imread(str(out / "images" / "0000.png"), 0), scene.image)

@@ -88,8 +88,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _cmd_synth(args: argparse.Namespace) -> int:
     from fgam.synth import write_synthetic_dataset
 
-    options = {} if args.glare is None else {"glare": args.glare}
-    path = write_synthetic_dataset(args.out, n=args.n, seed=args.seed, **options)
+    path = write_synthetic_dataset(
+        args.out, n=args.n, seed=args.seed, family=args.family, look=args.look, glare=args.glare
+    )
     print(f"wrote {args.n} images and {path}")
     return 0
 
@@ -191,7 +192,21 @@ def build_parser() -> argparse.ArgumentParser:
         "--glare",
         type=_fraction,
         metavar="FRACTION",
-        help="share of scenes with an overexposed glare, 0 to 1 (default 0.05)",
+        help="share of scenes with an overexposed glare, 0 to 1 "
+        "(default: the look's, 0.05 standard, 0.8 harsh)",
+    )
+    p.add_argument(
+        "--family",
+        choices=("shelf", "plate"),
+        default="shelf",
+        help="scene family: rods against a sleeve (shelf, the bundled model's) or parts "
+        "against a plate, tube or bracket (plate)",
+    )
+    p.add_argument(
+        "--look",
+        choices=("standard", "harsh"),
+        default="standard",
+        help="harsh: more distractors, stronger gradients, blur, noise, glare in most scenes",
     )
     p.set_defaults(func=_cmd_synth)
 
