@@ -1,0 +1,94 @@
+"""The operators' page in a real headless Chromium: it shows the last result and updates itself."""
+
+import shutil
+import tempfile
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("fastapi")
+pytest.importorskip("uvicorn")
+webdriver = pytest.importorskip("selenium.webdriver")
+
+from _serve import Server, alarm_image, encode, post_image, scene_images  # noqa: E402
+from selenium.webdriver.support.ui import WebDriverWait  # noqa: E402
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+CHROMEDRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
+
+pytestmark = pytest.mark.skipif(
+    not (Path(CHROMIUM).exists() and Path(CHROMEDRIVER).exists()),
+    reason="needs Debian's chromium and chromium-driver (apt-get install chromium chromium-driver)",
+)
+
+FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--disable-dev-shm-usage",
+    "--window-size=1200,900",
+]
+
+
+def chromium(profile: str):
+    """A headless Chromium driven by chromedriver, with a fresh profile."""
+    from selenium.webdriver.chrome.options import Options
+    from selenium.webdriver.chrome.service import Service
+
+    options = Options()
+    options.binary_location = CHROMIUM
+    for flag in [*FLAGS, f"--user-data-dir={profile}"]:
+        options.add_argument(flag)
+    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
+    driver.set_page_load_timeout(30)
+    return driver
+
+
+@pytest.fixture(scope="module")
+def cell(tmp_path_factory):
+    server = Server(tmp_path_factory.mktemp("page"), "--keep", "kept").start()
+    yield server
+    server.stop()
+
+
+def _shows(driver, record_id):
+    """The page shows `record_id` as the last result, its overlay image loaded."""
+    return driver.execute_script(
+        "const img = document.getElementById('last-image');"
+        "return document.getElementById('last-id').textContent === arguments[0]"
+        " && img.complete && img.naturalWidth === 1280 && img.dataset.id === arguments[1];",
+        f"#{record_id}",
+        str(record_id),
+    )
+
+
+def test_page_shows_the_last_result_and_a_newer_one(cell):
+    first = post_image(cell.port, encode(scene_images(1)[0], ".png"))[2]
+    with tempfile.TemporaryDirectory() as profile:
+        driver = chromium(profile)
+        try:
+            driver.get(f"http://127.0.0.1:{cell.port}/")
+            wait = WebDriverWait(driver, 30, poll_frequency=0.2)
+            wait.until(lambda d: _shows(d, first["id"]))
+            assert driver.find_element("id", "last-state").text == "OK"
+            assert driver.find_element("id", "ok").text == "1"
+            rows = driver.find_elements("css selector", "#last-points tbody tr")
+            assert len(rows) == 2
+            assert rows[0].text.split()[1] == f"{first['points'][0]['x']:.2f}"
+            # A newer request: the page picks it up without a reload.
+            marker = driver.execute_script("window.__same_page = 1; return 1;")
+            second = post_image(cell.port, encode(alarm_image(), ".png"))[2]
+            assert not second["ok"]
+            wait.until(lambda d: _shows(d, second["id"]))
+            assert driver.execute_script("return window.__same_page;") == marker
+            assert driver.find_element("id", "last-state").text.startswith("ALARM: 1 of 2")
+            assert driver.find_element("id", "alarm").text == "1"
+            alarms = driver.find_element("id", "alarms").text
+            assert "few_rois" in alarms
+        finally:
+            driver.quit()
