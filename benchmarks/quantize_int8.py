@@ -74,7 +74,8 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=300)
     args = ap.parse_args()
 
-    config, onnx_path, _ = load_model_dir(args.model)
+    files = load_model_dir(args.model)
+    config, onnx_path = files.config, files.onnx_path
     calib = load_coco(args.calibration)
     if args.out.exists():
         shutil.rmtree(args.out)

@@ -16,13 +16,28 @@ def _head(grid, anchors, cells, nv=6):
 def test_decode_places_boxes_as_documented():
     anchors = [[(10.0, 20.0), (30.0, 30.0), (40.0, 12.0)]]
     out = _head((4, 5), anchors[0], [(1, 2, 3, 0.0, 0.0, np.log(2.0), 0.0)])
-    boxes, scores = decode_heads([out], (8,), anchors, 1, 0.85)
+    boxes, scores, points = decode_heads([out], (8,), anchors, 1, 0.85)
     assert boxes.shape == (1, 4)
     # cx = (sigmoid(0) + col) * stride, w = anchor_w * exp(tw)
     cx, cy, w, h = (0.5 + 3) * 8, (0.5 + 2) * 8, 60.0, 30.0
     np.testing.assert_allclose(boxes[0], [cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2])
     expected = (1 / (1 + np.exp(-8.0))) ** 2
     np.testing.assert_allclose(scores, [expected])
+    assert np.isnan(points).all()  # a model without keypoints predicts none
+
+
+def test_decode_places_keypoints_as_documented():
+    anchors = [[(10.0, 20.0), (30.0, 30.0), (40.0, 12.0)]]
+    gh, gw, nv = 4, 5, 8
+    out = np.full((3, nv, gh, gw), -12.0, dtype=np.float32)
+    out[1, :, 2, 3] = [0.0, 0.0, 0.0, 0.0, 8.0, 8.0, 0.25, -0.5]
+    boxes, _, points = decode_heads(
+        [out.reshape(1, 3 * nv, gh, gw)], (8,), anchors, 1, 0.85, keypoints=1
+    )
+    # x = (col + kx) * stride, y = (row + ky) * stride
+    np.testing.assert_allclose(points, [[(3 + 0.25) * 8, (2 - 0.5) * 8]])
+    with pytest.raises(Exception, match="does not match"):
+        decode_heads([out.reshape(1, 3 * nv, gh, gw)], (8,), anchors, 1, 0.85)
 
 
 def test_decode_drops_low_confidence_and_reads_all_heads():
@@ -31,9 +46,9 @@ def test_decode_drops_low_confidence_and_reads_all_heads():
     h4 = _head((8, 8), anchors[1], [(2, 7, 7, 0, 0, 0, 0)])
     h4_weak = h4.copy().reshape(3, 6, 8, 8)
     h4_weak[2, 4, 7, 7] = 1.0  # sigmoid(1) = 0.73 < 0.85
-    boxes, _ = decode_heads([h8, h4_weak.reshape(1, 18, 8, 8)], (8, 4), anchors, 1, 0.85)
+    boxes, _, _ = decode_heads([h8, h4_weak.reshape(1, 18, 8, 8)], (8, 4), anchors, 1, 0.85)
     assert len(boxes) == 1
-    boxes, _ = decode_heads([h8, h4], (8, 4), anchors, 1, 0.85)
+    boxes, _, _ = decode_heads([h8, h4], (8, 4), anchors, 1, 0.85)
     assert len(boxes) == 2
 
 
@@ -70,6 +85,18 @@ def test_search_window_lets_the_template_move_around_the_centre():
     assert y0 + 19.5 <= cy - 20 and y1 - 1 - 19.5 >= cy + 20
     # and the window still holds the whole box
     assert x0 <= 100 and y0 <= 200 and x1 >= 140 and y1 >= 230
+
+
+def test_search_window_centres_on_the_network_point():
+    roi = ROI(box=(100.0, 200.0, 180.0, 290.0), confidence=0.9, point=(150.3, 240.8))
+    x0, y0, x1, y1 = roi.search_window(20, (40, 30), point_radius=6.0)
+    px, py = roi.point
+    # the template centre reaches point +- 6 with 2 px to spare, and no farther than 10 px
+    assert x0 + 14.5 <= px - 6 - 2 and x1 - 1 - 14.5 >= px + 6 + 2
+    assert y0 + 19.5 <= py - 6 - 2 and y1 - 1 - 19.5 >= py + 6 + 2
+    assert x1 - x0 <= 30 + 2 * 10 and y1 - y0 <= 40 + 2 * 10
+    # without a radius, or without a point, the box rule holds
+    assert roi.search_window(20, (40, 30)) == ROI(roi.box, 0.9).search_window(20, (40, 30))
 
 
 def test_physical_cores_is_positive():

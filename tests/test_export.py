@@ -94,7 +94,8 @@ def test_export_checkpoint_writes_a_loadable_model_dir(tmp_path):
     model = _trained_looking()
     ckpt, templates = _checkpoint(tmp_path, model)
     out = export_checkpoint(ckpt, tmp_path / "model")
-    config, onnx_path, loaded, refiner = load_model_dir(out)
+    m = load_model_dir(out)
+    config, onnx_path, loaded, refiner = m.config, m.onnx_path, m.templates, m.refiner
     assert config.arch == "fgam" and config.input_size == (64, 80)
     assert config.strides == (8, 4)
     assert config.anchors[0][0] == (10.0, 12.0)

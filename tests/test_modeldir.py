@@ -39,7 +39,8 @@ def _templates():
 
 def test_round_trip(tmp_path):
     out = save_model_dir(tmp_path / "m", b"onnx-bytes", _config(), _templates())
-    config, onnx_path, templates, refiner = load_model_dir(out)
+    m = load_model_dir(out)
+    config, onnx_path, templates, refiner = m.config, m.onnx_path, m.templates, m.refiner
     assert config.templates == ["template_0.png", "template_1.png"]
     assert config.anchors[1][2] == (26.0, 27.0)
     assert config.safeguards.ncc_floor == 0.61
@@ -126,7 +127,8 @@ def test_refiner_round_trip(tmp_path):
     refiner = _refiner([t.shape for t in templates])
     out = save_model_dir(tmp_path / "m", b"x", config, templates, refiner)
     assert (out / "refine.npz").is_file()
-    config, _, _, back = load_model_dir(out)
+    m = load_model_dir(out)
+    config, back = m.config, m.refiner
     assert config.refiner == "refine.npz" and config.safeguards.refine_max_step == 2.5
     image = np.random.default_rng(0).integers(0, 256, (90, 90), dtype=np.uint8)
     assert back.refine(image, (45.2, 44.7), 1) == refiner.refine(image, (45.2, 44.7), 1)
@@ -153,6 +155,7 @@ def test_format_1_directories_still_load(tmp_path):
     del data["safeguards"]["refine_max_step"]
     data["format_version"] = 1
     (out / CONFIG_NAME).write_text(json.dumps(data))
-    config, _, _, refiner = load_model_dir(out)
+    m = load_model_dir(out)
+    config, refiner = m.config, m.refiner
     assert refiner is None and config.refiner is None
     assert config.safeguards.refine_max_step is None

@@ -89,6 +89,29 @@ def test_gradient_descent_reduces_the_loss():
     assert float(loss.detach()) < 0.1 * first
 
 
+def test_keypoint_term_is_zero_at_the_label_and_grows_with_the_error():
+    box = np.array([[31.0, 21.0, 51.0, 41.0]])
+    point = np.array([[43.0, 28.5]])
+    nv = 8
+    outs = [torch.full((1, 3 * nv, SIZE[0] // s, SIZE[1] // s), -20.0) for s in STRIDES]
+    cx, cy = (box[0, 0] + box[0, 2]) / 2, (box[0, 1] + box[0, 3]) / 2
+    col, row = int(cx // 4), int(cy // 4)
+    a = 1
+    v = outs[1][0, a * nv : a * nv + nv, row, col]
+    v[0], v[1] = _logit(cx / 4 - col), _logit(cy / 4 - row)
+    v[2], v[3], v[4], v[5] = 0.0, 0.0, 20.0, 20.0
+    v[6], v[7] = point[0, 0] / 4 - col, point[0, 1] / 4 - row
+    loss_fn = YoloLoss(ANCHORS, STRIDES, keypoints=1, lambda_point=2.0)
+    loss, parts = loss_fn(tuple(outs), [box], points=[point])
+    assert float(loss) < 1e-6 and parts.point < 1e-9
+    v[6] += 0.5  # half a cell off in x: lambda_point * 0.25
+    loss, parts = loss_fn(tuple(outs), [box], points=[point])
+    assert parts.point == pytest.approx(2.0 * 0.25, rel=1e-5)
+    assert parts.total == pytest.approx(parts.coord + parts.conf + parts.cls + parts.point)
+    with pytest.raises(ValueError, match="needs the points"):
+        loss_fn(tuple(outs), [box])
+
+
 def test_mismatched_anchor_lists_raise():
     with pytest.raises(ValueError, match="one list per stride"):
         YoloLoss(ANCHORS[:1], STRIDES)

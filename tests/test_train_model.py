@@ -10,17 +10,28 @@ from fgam.train.model import ArchConfig, build_model, profile_model  # noqa: E40
 from fgam.train.options import DEFAULT_INPUT, DEFAULT_WIDTH  # noqa: E402
 
 
+@pytest.mark.parametrize("keypoints", [0, 1])
 @pytest.mark.parametrize(
     ("arch", "size", "strides"),
     [("fgam", (64, 80), (8, 4)), ("yolov3-tiny", (64, 96), (32, 16))],
 )
-def test_heads_follow_the_modeldir_layout(arch, size, strides):
-    model = build_model(ArchConfig(arch, 0.25, size, num_anchors=3, num_classes=1))
+def test_heads_follow_the_modeldir_layout(arch, size, strides, keypoints):
+    config = ArchConfig(arch, 0.25, size, num_anchors=3, num_classes=1, keypoints=keypoints)
+    model = build_model(config)
     assert model.strides == strides
     outs = model(torch.zeros(2, 1, *size))
     assert len(outs) == 2
     for out, s in zip(outs, strides, strict=True):
-        assert out.shape == (2, 3 * 6, size[0] // s, size[1] // s)
+        assert out.shape == (2, 3 * (6 + 2 * keypoints), size[0] // s, size[1] // s)
+
+
+def test_old_checkpoints_have_no_keypoints():
+    old = ArchConfig().to_dict()
+    del old["keypoints"]
+    assert ArchConfig.from_dict(old).keypoints == 0
+    assert ArchConfig().keypoints == 1
+    with pytest.raises(ValueError, match="keypoints"):
+        ArchConfig(keypoints=2)
 
 
 def test_default_fgam_costs_at_most_2_gflops_and_keeps_4_to_5():

@@ -41,7 +41,8 @@ def test_train_writes_a_complete_model_dir_and_export_rebuilds_it(tmp_path, scen
             "--seed", "4"]  # fmt: skip
     assert run_train(_parse(add_train_arguments, argv)) == 0
     assert capsys.readouterr().out.strip() == str(out)
-    config, onnx_path, templates, refiner = load_model_dir(out)
+    m = load_model_dir(out)
+    config, onnx_path, templates, refiner = m.config, m.onnx_path, m.templates, m.refiner
     assert config.arch == "fgam" and config.input_size == (128, 160)
     assert config.image_size == (1024, 1280)
     assert (config.confidence, config.nms_iou, config.k) == (0.85, 0.5, 2)
@@ -76,7 +77,7 @@ def test_train_writes_a_complete_model_dir_and_export_rebuilds_it(tmp_path, scen
     assert a == b
     assert (out / "model.onnx").read_bytes() == (again / "model.onnx").read_bytes()
     if refiner is not None:
-        rebuilt = load_model_dir(again)[3]
+        rebuilt = load_model_dir(again).refiner
         for u, v in zip(refiner.weights[0], rebuilt.weights[0], strict=True):
             np.testing.assert_array_equal(u, v)
 
@@ -174,7 +175,7 @@ def test_k_is_the_number_of_points_the_images_show(tmp_path, scenes):
     argv = ["--data", str(path), "--out", str(out), "--width", "0.25", "--input-size",
             "128x160", "--epochs-frozen", "1", "--epochs", "1", "--quiet"]  # fmt: skip
     assert run_train(_parse(add_train_arguments, argv)) == 0
-    config, _, _, _ = load_model_dir(out)
+    config = load_model_dir(out).config
     assert config.k == 1
     assert config.scores["val_detection"]["k"] == 1
 
@@ -185,7 +186,8 @@ def test_template_size_option_sets_the_templates(tmp_path, scenes):
             "64x80", "--epochs-frozen", "1", "--epochs", "0", "--quiet",
             "--template-size", "24x18"]  # fmt: skip
     assert run_train(_parse(add_train_arguments, argv)) == 0
-    config, _, templates, refiner = load_model_dir(out)
+    m = load_model_dir(out)
+    config, templates, refiner = m.config, m.templates, m.refiner
     assert config.template_size == (24, 18)
     assert config.training["template_size"] == [24, 18]
     assert all(t.shape in ((24, 18), (18, 24)) for t in templates)

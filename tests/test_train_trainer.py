@@ -54,7 +54,7 @@ def _run(out: Path, train, val, resume_state=None, **kw):
     torch.manual_seed(opts.seed)
     model = build_model(ArchConfig("fgam", 0.25, SIZE))
     res = train_network(
-        model, train, val, YoloLoss(ANCHORS, (8, 4)), opts, {"note": 1}, False, resume_state
+        model, train, val, YoloLoss(ANCHORS, (8, 4), keypoints=1), opts, {"note": 1}, False, resume_state
     )
     return model, res
 
@@ -103,7 +103,7 @@ def test_frozen_front_stays_fixed_in_stage_one(tmp_path):
     torch.manual_seed(0)
     model = build_model(ArchConfig("fgam", 0.25, SIZE))
     before = {k: v.clone() for k, v in model.state_dict().items()}
-    train_network(model, train, val, YoloLoss(ANCHORS, (8, 4)), opts, {}, True)
+    train_network(model, train, val, YoloLoss(ANCHORS, (8, 4), keypoints=1), opts, {}, True)
     after = model.state_dict()
     front = model.pretrained_layers[0][1]
     assert torch.equal(front[0].weight, before["front4.0.0.weight"])
@@ -127,6 +127,7 @@ def test_make_sample_scales_boxes_and_uses_the_runtime_resize():
     gray = rng.integers(0, 256, (256, 320), dtype=np.uint8)
     s = make_sample(gray, np.array([[40.0, 20.0, 16.0, 8.0]]), np.array([[48.0, 24.0]]), SIZE)
     np.testing.assert_allclose(s.boxes, [[10.0, 5.0, 14.0, 7.0]])
-    x, boxes = make_batch([s])
+    x, boxes, points = make_batch([s])
     np.testing.assert_allclose(x.numpy(), preprocess(gray, SIZE), atol=1e-6)
     assert boxes[0] is s.boxes
+    assert points[0] is s.points

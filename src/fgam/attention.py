@@ -33,10 +33,14 @@ class ROI:
         Corners in full-image pixel coordinates (not clipped to the image).
     confidence : float
         Objectness times class probability, in [0, 1].
+    point : (x, y) or None
+        Where the network puts the box's point of interest (full-image pixels), when the
+        model predicts one.
     """
 
     box: tuple[float, float, float, float]
     confidence: float
+    point: tuple[float, float] | None = None
 
     @property
     def center(self) -> tuple[float, float]:
@@ -51,25 +55,39 @@ class ROI:
         return (x1 - x0, y1 - y0)
 
     def search_window(
-        self, margin: float, template_shape: tuple[int, int]
+        self, margin: float, template_shape: tuple[int, int], point_radius: float | None = None
     ) -> tuple[int, int, int, int]:
-        """The box widened so a template's centre can move `margin` px around the box centre.
+        """Where the matcher searches: around the network's point, or the widened box.
 
         Parameters
         ----------
         margin : float
-            Search radius around the box centre, in px.
+            Search radius around the box centre, in px (when there is no network point).
         template_shape : (int, int)
             Largest ``(height, width)`` of the templates that will be tried.
+        point_radius : float, optional
+            With a network point: the template's centre may move this far from it, and
+            the window is that neighbourhood alone.
 
         Returns
         -------
         (x0, y0, x1, y1) : int
-            The union of the box and the centre's neighbourhood, with 2 px to spare for
-            pooling and the sub-pixel fit; x1, y1 exclusive. Not clipped to the image.
+            The window, with 2 px to spare for pooling and the sub-pixel fit; x1, y1
+            exclusive. Without a network point (or `point_radius`), the union of the box
+            and the centre's neighbourhood. Not clipped to the image.
         """
-        cx, cy = self.center
         th, tw = template_shape
+        if self.point is not None and point_radius is not None:
+            px, py = self.point
+            rx = point_radius + (tw - 1) / 2 + 2
+            ry = point_radius + (th - 1) / 2 + 2
+            return (
+                int(np.floor(px - rx)),
+                int(np.floor(py - ry)),
+                int(np.ceil(px + rx)) + 1,
+                int(np.ceil(py + ry)) + 1,
+            )
+        cx, cy = self.center
         rx = margin + (tw - 1) / 2 + 2
         ry = margin + (th - 1) / 2 + 2
         x0, y0, x1, y1 = self.box
@@ -122,14 +140,16 @@ def decode_heads(
     anchors: list[list[tuple[float, float]]],
     num_classes: int,
     min_confidence: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Decode raw head outputs into boxes and confidences in network-input pixels.
+    keypoints: int = 0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Decode raw head outputs into boxes, confidences and points in network-input pixels.
 
     Parameters
     ----------
     outputs : list of ndarray
-        One ``(1, A * (5 + C), gh, gw)`` array per head (layout in :mod:`fgam.modeldir`).
-    strides, anchors, num_classes
+        One ``(1, A * (5 + C + 2 K), gh, gw)`` array per head (layout in
+        :mod:`fgam.modeldir`).
+    strides, anchors, num_classes, keypoints
         As in :class:`~fgam.modeldir.ModelConfig`.
     min_confidence : float
         Boxes below this confidence are dropped.
@@ -140,12 +160,14 @@ def decode_heads(
         ``(x0, y0, x1, y1)`` float64.
     scores : ndarray, shape (n,)
         Best class confidence of each box.
+    points : ndarray, shape (n, 2)
+        Each box's point ``(x, y)``; NaN when the model predicts none.
     """
-    nv = 5 + num_classes
+    nv = 5 + num_classes + 2 * keypoints
     # sigmoid(t_obj) >= conf is necessary for sigmoid(t_obj) * sigmoid(t_cls) >= conf.
     c = min(max(min_confidence, 1e-6), 1 - 1e-6)
     obj_logit_min = np.log(c / (1 - c))
-    all_boxes, all_scores = [], []
+    all_boxes, all_scores, all_points = [], [], []
     for out, stride, head_anchors in zip(outputs, strides, anchors, strict=True):
         n_anchor = len(head_anchors)
         if out.ndim != 4 or out.shape[1] != n_anchor * nv:
@@ -158,7 +180,7 @@ def decode_heads(
             continue
         v = t[a_idx, :, rows, cols].astype(np.float64)  # (n, nv)
         sig = 1.0 / (1.0 + np.exp(-v))
-        score = sig[:, 4] * sig[:, 5:].max(axis=1)
+        score = sig[:, 4] * sig[:, 5 : 5 + num_classes].max(axis=1)
         keep = score >= min_confidence
         if not keep.any():
             continue
@@ -171,9 +193,15 @@ def decode_heads(
         bh = anc[:, 1] * np.exp(np.minimum(v[:, 3], 10.0))
         all_boxes.append(np.stack([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2], axis=1))
         all_scores.append(score)
+        if keypoints:
+            k0 = 5 + num_classes
+            pts = np.stack([(cols + v[:, k0]) * stride, (rows + v[:, k0 + 1]) * stride], axis=1)
+        else:
+            pts = np.full((len(score), 2), np.nan)
+        all_points.append(pts)
     if not all_boxes:
-        return np.zeros((0, 4)), np.zeros(0)
-    return np.concatenate(all_boxes), np.concatenate(all_scores)
+        return np.zeros((0, 4)), np.zeros(0), np.zeros((0, 2))
+    return np.concatenate(all_boxes), np.concatenate(all_scores), np.concatenate(all_points)
 
 
 def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.ndarray:
@@ -292,7 +320,9 @@ class AttentionModel:
     ) -> list[ROI]:
         """Decode, threshold, NMS and scale head outputs to full-image ROIs."""
         cfg = self.config
-        boxes, scores = decode_heads(outputs, cfg.strides, cfg.anchors, cfg.num_classes, confidence)
+        boxes, scores, points = decode_heads(
+            outputs, cfg.strides, cfg.anchors, cfg.num_classes, confidence, cfg.keypoints
+        )
         if boxes.shape[0] == 0:
             return []
         keep = nms(boxes, scores, nms_iou)
@@ -301,7 +331,13 @@ class AttentionModel:
         sy = image_shape[0] / cfg.input_size[0]
         sx = image_shape[1] / cfg.input_size[1]
         scale = np.array([sx, sy, sx, sy])
+        # pixel centres: network-input x maps to (x + 0.5) / s_in - 0.5 at full resolution
+        full = (points + 0.5) * np.array([sx, sy]) - 0.5
         return [
-            ROI(box=tuple(float(v) for v in boxes[i] * scale), confidence=float(scores[i]))
+            ROI(
+                box=tuple(float(v) for v in boxes[i] * scale),
+                confidence=float(scores[i]),
+                point=None if np.isnan(full[i, 0]) else (float(full[i, 0]), float(full[i, 1])),
+            )
             for i in keep
         ]

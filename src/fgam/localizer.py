@@ -18,8 +18,12 @@ from fgam.matcher import locate
 from fgam.modeldir import ModelConfig, default_model_dir, load_model_dir
 from fgam.refine import Refiner
 from fgam.safeguards import REASONS, PointEvidence, assess
+from fgam.verify import Candidate, Verifier, describe_candidates
 
 __all__ = ["Point", "Rejection", "Result", "Localizer", "LocalizationAlarm", "localize"]
+
+#: Candidate peaks per ROI that the verifier judges.
+CANDIDATES = 4
 
 
 @dataclass(frozen=True)
@@ -133,7 +137,7 @@ def _order(points: list[Point]) -> tuple[Point, ...]:
 
 @dataclass
 class Localizer:
-    """A loaded FGAM model: detector session, templates, sub-pixel refiner and safeguards.
+    """A loaded FGAM model: detector, templates, sub-pixel refiner, accept rule, safeguards.
 
     Build one with :meth:`load`. Safe to share between threads: the onnxruntime session
     is thread-safe and nothing else changes after loading.
@@ -150,6 +154,7 @@ class Localizer:
     templates: list[np.ndarray]
     search_margin: float | None = None
     refiner: Refiner | None = None
+    verifier: Verifier | None = None
 
     def __post_init__(self) -> None:
         if self.search_margin is None:
@@ -189,14 +194,17 @@ class Localizer:
         InvalidModel
             A missing, corrupt or unknown model directory.
         """
-        config, onnx_path, templates, refiner = load_model_dir(model_dir or default_model_dir())
-        attention = AttentionModel(onnx_path, config, threads=threads, optimization=optimization)
+        files = load_model_dir(model_dir or default_model_dir())
+        attention = AttentionModel(
+            files.onnx_path, files.config, threads=threads, optimization=optimization
+        )
         return cls(
-            config=config,
+            config=files.config,
             attention=attention,
-            templates=templates,
+            templates=files.templates,
             search_margin=search_margin,
-            refiner=refiner,
+            refiner=files.refiner,
+            verifier=files.verifier,
         )
 
     @property
@@ -277,7 +285,8 @@ class Localizer:
             return [], []
         cfg = self.config
         sg = cfg.safeguards
-        windows = [roi.search_window(self.search_margin, self._big) for roi in rois]
+        radius = None if self.verifier is None else self.verifier.point_radius
+        windows = [roi.search_window(self.search_margin, self._big, radius) for roi in rois]
         res = locate(
             gray,
             self.templates,
@@ -285,6 +294,7 @@ class Localizer:
             pool=cfg.pool,
             subpixel=True,
             exclusion=sg.exclusion_px,
+            candidates=1 if self.verifier is None else CANDIDATES,
         )
         accepted: list[tuple[Point, Rejection]] = []
         rejected: list[Rejection] = []
@@ -303,10 +313,17 @@ class Localizer:
                     )
                 )
                 continue
-            x, y = (float(v) for v in res.points[i])
-            tidx = int(res.template_index[i])
             wx0, wy0, wx1, wy1 = windows[i]
             window = (max(wx0, 0), max(wy0, 0), min(wx1, w), min(wy1, h))
+            if self.verifier is not None and roi.point is not None:
+                point, rej = self._judge_candidates(gray, roi, res, i, window)
+                if point is None:
+                    rejected.append(rej)
+                else:
+                    accepted.append((point, rej))
+                continue
+            x, y = (float(v) for v in res.points[i])
+            tidx = int(res.template_index[i])
             refined, step = None, 0.0
             if self.refiner is not None and (out := self.refiner.refine(gray, (x, y), tidx)):
                 refined, step = out
@@ -339,6 +356,51 @@ class Localizer:
             else:
                 points.append(point)
         return points, rejected
+
+    def _judge_candidates(
+        self, gray: np.ndarray, roi: ROI, res, i: int, window: tuple[int, int, int, int]
+    ) -> tuple[Point | None, Rejection]:
+        """Judge the candidates of ROI `i`: exactly one must pass every check and the rule."""
+        v = self.verifier
+        sg = self.config.safeguards
+        cands = describe_candidates(
+            gray,
+            res.candidate_points[i],
+            res.candidate_scores[i],
+            res.candidate_templates[i],
+            roi.point,
+            self.refiner,
+            v.contexts,
+            v.point_radius,
+        )
+        logits = v.logit(np.stack([c.features for c in cands]))
+        judged: list[tuple[Candidate, list[str]]] = []
+        for c, logit in zip(cands, logits, strict=True):
+            ev = PointEvidence(
+                point=c.ncc_point,
+                score=c.score,
+                second_score=float("-inf"),
+                template_shape=self.templates[c.template].shape,
+                window=window,
+                refined=None if self.refiner is None or c.refine_failed else c.point,
+                step=c.step,
+                refine_failed=c.refine_failed,
+                net_point=roi.point,
+                point_radius=v.point_radius,
+            )
+            reasons = assess(ev, roi, gray, sg, self.config.pool)
+            if logit <= v.threshold:
+                reasons.append("verifier")
+            judged.append((c, reasons))
+        passing = [c for c, reasons in judged if not reasons]
+        best, reasons = (passing[0], []) if passing else judged[0]
+        if len(passing) > 1:
+            reasons = ["candidates_disagree"]
+        x, y = best.point
+        rej = Rejection(roi.box, roi.confidence, x, y, best.score, tuple(reasons))
+        if reasons:
+            return None, rej
+        return Point(x, y, best.score, roi.box, roi.confidence, best.template), rej
 
 
 @functools.lru_cache(maxsize=1)

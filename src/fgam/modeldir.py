@@ -8,18 +8,24 @@ A model directory holds
     The attention network. Input ``image``: float32 ``(1, 1, H, W)``, the image resized
     with area averaging and min-max normalised with the fixed bounds of the paper's eq. 14
     (``I / 255``, see :func:`fgam.attention.preprocess`). One output per detection head,
-    in the order of ``ModelConfig.strides``: raw float32 ``(1, A * (5 + C), H / s, W / s)``
-    where, for anchor ``a``, channels ``a * (5 + C) + [0, 1, 2, 3, 4, 5...]`` hold
-    ``tx, ty, tw, th, t_obj, t_cls...``.
+    in the order of ``ModelConfig.strides``: raw float32 ``(1, A * V, H / s, W / s)`` with
+    ``V = 5 + C + 2 K`` values per anchor (``K = ModelConfig.keypoints``, 0 or 1) where, for
+    anchor ``a``, channels ``a * V + [0, 1, 2, 3, 4, 5..., 5 + C, 6 + C]`` hold
+    ``tx, ty, tw, th, t_obj, t_cls..., kx, ky``.
     A box decodes as ``cx = (sigmoid(tx) + col) * s``, ``cy = (sigmoid(ty) + row) * s``,
     ``w = anchor_w * exp(tw)``, ``h = anchor_h * exp(th)`` (network-input pixels) with
-    confidence ``sigmoid(t_obj) * sigmoid(t_cls)``.
+    confidence ``sigmoid(t_obj) * sigmoid(t_cls)``, and its point as
+    ``x = (col + kx) * s``, ``y = (row + ky) * s``.
 ``template_<i>.png``
     The 8-bit grayscale templates (one per tip orientation), listed in ``templates``.
 ``refine.npz`` (optional, named by ``refiner``)
     The learned sub-pixel refiner of :mod:`fgam.refine`, for these templates.
+``context.npz`` (optional, named by ``context``)
+    The verifier's context templates (:mod:`fgam.verify`); the rule itself is the
+    ``verifier`` entry of ``fgam.json``.
 
-Format 2 added ``refiner``; format 1 directories (no refiner) are still read.
+Format 3 added ``keypoints``, ``verifier`` and ``context``; format 2 added ``refiner``;
+directories of formats 1 and 2 are still read.
 """
 
 from __future__ import annotations
@@ -37,22 +43,25 @@ import numpy as np
 from fgam._atomic import atomic_write_text, atomic_write_with
 from fgam.errors import InvalidModel
 from fgam.refine import Refiner, load_refiner, save_refiner
+from fgam.verify import Verifier, load_context, save_context
 
 __all__ = [
     "FORMAT_VERSION",
     "CONFIG_NAME",
     "ModelConfig",
+    "ModelFiles",
     "Safeguards",
     "default_model_dir",
     "load_model_dir",
     "save_model_dir",
 ]
 
-FORMAT_VERSION = 2
-READABLE_VERSIONS = (1, 2)
+FORMAT_VERSION = 3
+READABLE_VERSIONS = (1, 2, 3)
 CONFIG_NAME = "fgam.json"
 ONNX_NAME = "model.onnx"
 REFINER_NAME = "refine.npz"
+CONTEXT_NAME = "context.npz"
 
 
 @dataclass
@@ -111,6 +120,7 @@ class ModelConfig:
     confidence: float = 0.85
     nms_iou: float = 0.5
     k: int = 2
+    keypoints: int = 0
     template_size: tuple[int, int] = (40, 30)
     pool: int = 2
     search_margin: int = 20
@@ -120,6 +130,8 @@ class ModelConfig:
     format_version: int = FORMAT_VERSION
     model: str = ONNX_NAME
     refiner: str | None = None
+    verifier: dict[str, Any] | None = None
+    context: str | None = None
 
     def to_json(self) -> str:
         """The configuration as indented JSON."""
@@ -172,6 +184,10 @@ class ModelConfig:
             raise InvalidModel("confidence and nms_iou must lie in [0, 1]")
         if self.k < 1 or self.pool < 1 or self.search_margin < 0 or self.num_classes < 1:
             raise InvalidModel("k, pool and num_classes must be >= 1, search_margin >= 0")
+        if self.keypoints not in (0, 1):
+            raise InvalidModel(f"keypoints must be 0 or 1, got {self.keypoints!r}")
+        if self.verifier is not None and not self.keypoints:
+            raise InvalidModel("a verifier needs the network's keypoints (keypoints = 1)")
 
 
 def default_model_dir() -> Path:
@@ -185,19 +201,31 @@ def default_model_dir() -> Path:
     )
 
 
-def load_model_dir(
-    model_dir: str | os.PathLike,
-) -> tuple[ModelConfig, Path, list[np.ndarray], Refiner | None]:
-    """Read and check a model directory.
+@dataclass(frozen=True)
+class ModelFiles:
+    """What a model directory holds, read and checked by :func:`load_model_dir`.
 
-    Returns
-    -------
+    Attributes
+    ----------
     config : ModelConfig
     onnx_path : Path
     templates : list of ndarray
         uint8 2-D templates in the order of ``config.templates``.
     refiner : Refiner or None
         The sub-pixel refiner, when the model has one.
+    verifier : Verifier or None
+        The accept rule, when the model has one.
+    """
+
+    config: ModelConfig
+    onnx_path: Path
+    templates: list[np.ndarray]
+    refiner: Refiner | None = None
+    verifier: Verifier | None = None
+
+
+def load_model_dir(model_dir: str | os.PathLike) -> ModelFiles:
+    """Read and check a model directory.
 
     Raises
     ------
@@ -231,7 +259,13 @@ def load_model_dir(
         if not path.is_file():
             raise InvalidModel(f"refiner {path} is missing")
         refiner = load_refiner(path, [t.shape for t in templates])
-    return config, onnx_path, templates, refiner
+    verifier = None
+    if config.verifier is not None:
+        if config.context is None or not (root / config.context).is_file():
+            raise InvalidModel(f"the verifier's context templates are missing in {root}")
+        contexts = load_context(root / config.context, [t.shape for t in templates])
+        verifier = Verifier.from_dict(config.verifier, contexts)
+    return ModelFiles(config, onnx_path, templates, refiner, verifier)
 
 
 def save_model_dir(
@@ -240,6 +274,7 @@ def save_model_dir(
     config: ModelConfig,
     templates: list[np.ndarray],
     refiner: Refiner | None = None,
+    verifier: Verifier | None = None,
 ) -> Path:
     """Write a complete model directory; every file atomically, ``fgam.json`` last.
 
@@ -255,6 +290,8 @@ def save_model_dir(
         uint8 2-D templates.
     refiner : Refiner, optional
         The sub-pixel refiner for these templates; ``config.refiner`` is set to match.
+    verifier : Verifier, optional
+        The accept rule; ``config.verifier`` and ``config.context`` are set to match.
     """
     root = Path(out_dir)
     root.mkdir(parents=True, exist_ok=True)
@@ -281,6 +318,10 @@ def save_model_dir(
             raise InvalidModel("the refiner does not fit the templates' shapes")
         save_refiner(root / REFINER_NAME, refiner)
         config.refiner = REFINER_NAME
+    config.verifier, config.context = None, None
+    if verifier is not None:
+        save_context(root / CONTEXT_NAME, verifier.contexts)
+        config.verifier, config.context = verifier.to_dict(), CONTEXT_NAME
     config.validate()
     if isinstance(onnx_model, bytes):
         atomic_write_with(root / ONNX_NAME, lambda p: p.write_bytes(onnx_model))

@@ -41,6 +41,9 @@ REASONS = {
     "duplicate": "another ROI found the same point",
     "refine_far": "the sub-pixel refiner moves the point farther than it learned to trust",
     "refine_failed": "the patch at the point is flat, so the sub-pixel refiner cannot run",
+    "far_from_network": "the matched point is farther from the network's point than fitted",
+    "verifier": "the accept rule fitted on right and wrong training matches turns it down",
+    "candidates_disagree": "two candidate points in the ROI pass every check",
 }
 
 
@@ -49,7 +52,10 @@ class PointEvidence:
     """What the matcher found inside one search window.
 
     `point` is the NCC peak; `refined` is where the sub-pixel refiner moved it (None when
-    there is no refiner, or it could not run) and `step` how far, in px.
+    there is no refiner, or it could not run) and `step` how far, in px. With the
+    network's point `net_point` and the fitted `point_radius`, the reported point must lie
+    within that radius of it; a candidate judged so is checked by the verifier, which
+    also weighs rival peaks, so the box prior and the rival-ratio rule are left out.
     """
 
     point: tuple[float, float]
@@ -60,6 +66,8 @@ class PointEvidence:
     refined: tuple[float, float] | None = None
     step: float = 0.0
     refine_failed: bool = False
+    net_point: tuple[float, float] | None = None
+    point_radius: float | None = None
 
     @property
     def final(self) -> tuple[float, float]:
@@ -135,11 +143,17 @@ def assess(
         reasons.append("peak_at_edge")
     if evidence.score < safeguards.ncc_floor:
         reasons.append("low_ncc")
-    if evidence.second_score >= safeguards.ambiguity_ratio * evidence.score:
-        reasons.append("ambiguous")
-    off = _normalized_offset(evidence.final, roi.box) - np.asarray(safeguards.offset_mean)
-    if float(np.hypot(*off)) > safeguards.offset_radius:
-        reasons.append("off_box")
+    if evidence.net_point is not None and evidence.point_radius is not None:
+        fx, fy = evidence.final
+        nx, ny = evidence.net_point
+        if float(np.hypot(fx - nx, fy - ny)) > evidence.point_radius:
+            reasons.append("far_from_network")
+    else:
+        if evidence.second_score >= safeguards.ambiguity_ratio * evidence.score:
+            reasons.append("ambiguous")
+        off = _normalized_offset(evidence.final, roi.box) - np.asarray(safeguards.offset_mean)
+        if float(np.hypot(*off)) > safeguards.offset_radius:
+            reasons.append("off_box")
     frac = saturated_fraction(
         gray, evidence.final, evidence.template_shape, safeguards.saturation_level
     )

@@ -72,9 +72,17 @@ def samples_from_dataset(dataset, input_size: tuple[int, int], records=None) -> 
 
 
 def _crop(
-    image: np.ndarray, boxes: np.ndarray, crop: tuple[int, int], rng: np.random.Generator
-) -> tuple[np.ndarray, np.ndarray]:
-    """A random `crop` of the image, preferring one that holds a box centre."""
+    image: np.ndarray,
+    boxes: np.ndarray,
+    points: np.ndarray,
+    crop: tuple[int, int],
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A random `crop` of the image, preferring one that holds a box centre.
+
+    Boxes whose centre leaves the crop are dropped with their points; the others are
+    clipped to it (their points are not: a point may lie just outside).
+    """
     h, w = image.shape
     ch, cw = crop
     if boxes.shape[0] and rng.random() < 0.8:
@@ -91,7 +99,7 @@ def _crop(
     b = b[keep]
     b[:, [0, 2]] = np.clip(b[:, [0, 2]], 0, cw)
     b[:, [1, 3]] = np.clip(b[:, [1, 3]], 0, ch)
-    return out, b
+    return out, b, points[keep] - np.array([x0, y0], np.float64)
 
 
 def make_batch(
@@ -99,20 +107,21 @@ def make_batch(
     rng: np.random.Generator | None = None,
     params: AugmentParams | None = None,
     crop: tuple[int, int] | None = None,
-) -> tuple[torch.Tensor, list[np.ndarray]]:
-    """Stack samples into a ``(B, 1, H, W)`` float tensor in [0, 1] and their box lists.
+) -> tuple[torch.Tensor, list[np.ndarray], list[np.ndarray]]:
+    """Stack samples into a ``(B, 1, H, W)`` float tensor in [0, 1], their boxes and points.
 
     With `rng`, each image is augmented (and cropped when `crop` is given); without it
-    the images go in as they are.
+    the images go in as they are. Points move with their boxes (one per box).
     """
-    images, boxes = [], []
+    images, boxes, points = [], [], []
     for s in samples:
-        img, b = s.image.astype(np.float32), s.boxes
+        img, b, p = s.image.astype(np.float32), s.boxes, s.points
         if rng is not None:
-            img, b, _ = augment(img, b, s.points, rng, params)
+            img, b, p = augment(img, b, p, rng, params)
             if crop is not None:
-                img, b = _crop(img, b, crop, rng)
+                img, b, p = _crop(img, b, p, crop, rng)
         images.append(img * (1.0 / 255.0))
         boxes.append(b)
+        points.append(p)
     x = torch.from_numpy(np.ascontiguousarray(np.stack(images)[:, None], np.float32))
-    return x, boxes
+    return x, boxes, points

@@ -25,6 +25,7 @@ from fgam.modeldir import ModelConfig, Safeguards, save_model_dir
 from fgam.refine import Refiner
 from fgam.train.checkpoint import load_checkpoint
 from fgam.train.model import ArchConfig, YoloNet, build_model
+from fgam.verify import Verifier
 
 __all__ = [
     "OPSET",
@@ -142,6 +143,7 @@ def config_from_checkpoint(state: dict[str, Any]) -> ModelConfig:
             num_classes=arch.num_classes,
             width=arch.width,
             k=int(meta.get("k", 2)),
+            keypoints=arch.keypoints,
             template_size=tuple(int(v) for v in meta.get("template_size", (40, 30))),
             safeguards=Safeguards(**meta.get("safeguards", {})),
             training=dict(meta.get("training", {})),
@@ -183,6 +185,11 @@ def export_checkpoint(
         "cv2_vs_torch_max_abs": check.cv2_max_abs,
     }
     templates = [np.ascontiguousarray(t, np.uint8) for t in state["meta"]["templates"]]
-    arrays = state["meta"].get("refiner")
+    meta = state["meta"]
+    arrays = meta.get("refiner")
     refiner = None if arrays is None else Refiner.from_arrays(arrays, [t.shape for t in templates])
-    return save_model_dir(out_dir, data, config, templates, refiner)
+    verifier = None
+    if meta.get("verifier") is not None:
+        contexts = [np.asarray(c, np.float32) for c in meta["contexts"]]
+        verifier = Verifier.from_dict(meta["verifier"], contexts)
+    return save_model_dir(out_dir, data, config, templates, refiner, verifier)

@@ -7,7 +7,10 @@ grid cell holding its centre. For each such prediction the loss has
 * coordinates (eq. 6): ``lambda_coord`` times the squared errors of the centre offsets in
   the cell, ``sigmoid(tx), sigmoid(ty)``, and of the log size ratios ``tw, th``;
 * confidence (eq. 7): ``(sigmoid(t_obj) - 1)^2``;
-* classification (eq. 5): ``sum_c (sigmoid(t_c) - p(c))^2``.
+* classification (eq. 5): ``sum_c (sigmoid(t_c) - p(c))^2``;
+* the keypoint, when the network predicts one: ``lambda_point`` times the squared errors
+  of ``kx, ky`` against the labelled point in cell units, ``(x / stride - col,
+  y / stride - row)`` (decoded as ``x = (col + kx) * stride``).
 
 Every other prediction adds ``lambda_noobj * sigmoid(t_obj)^2``, except those whose decoded
 box already overlaps a ground truth with IoU above ``ignore_iou`` (as in YOLOv3), which
@@ -35,6 +38,7 @@ class LossParts:
     coord: float
     conf: float
     cls: float
+    point: float = 0.0
 
 
 class YoloLoss:
@@ -55,6 +59,10 @@ class YoloLoss:
         Besides its best anchor, a ground truth is also assigned to every anchor whose
         shape IoU with it is at least this (darknet's ``iou_thresh``); 1.0 keeps the
         best anchor only, as YOLOv3.
+    keypoints : int
+        Points predicted per anchor (0 or 1), after the class channels.
+    lambda_point : float
+        Weight of the keypoint term.
     gradient : {"darknet", "squared"}
         ``"squared"`` differentiates the squared errors of sigmoid outputs as written;
         ``"darknet"`` keeps their values but back-propagates ``2 (sigmoid - target)`` to
@@ -72,7 +80,13 @@ class YoloLoss:
         ignore_iou: float = 0.5,
         gradient: str = "darknet",
         assign_iou: float = 0.5,
+        keypoints: int = 0,
+        lambda_point: float = 5.0,
     ):
+        if keypoints not in (0, 1):
+            raise ValueError(f"keypoints must be 0 or 1, got {keypoints}")
+        self.keypoints = keypoints
+        self.lambda_point = lambda_point
         if gradient not in ("squared", "darknet"):
             raise ValueError(f"gradient must be 'squared' or 'darknet', got {gradient!r}")
         self.gradient = gradient
@@ -94,17 +108,21 @@ class YoloLoss:
         outputs: tuple[torch.Tensor, ...],
         boxes: list[np.ndarray],
         labels: list[np.ndarray] | None = None,
+        points: list[np.ndarray] | None = None,
     ) -> tuple[torch.Tensor, LossParts]:
         """Loss of a batch.
 
         Parameters
         ----------
         outputs : tuple of Tensor
-            Raw head outputs ``(B, A * (5 + C), gh, gw)``.
+            Raw head outputs ``(B, A * (5 + C + 2 K), gh, gw)``.
         boxes : list of ndarray
             Per image, ``(n, 4)`` ground truth ``(x0, y0, x1, y1)`` in input pixels.
         labels : list of ndarray, optional
             Per image, ``(n,)`` class indices (default all 0).
+        points : list of ndarray, optional
+            Per image, ``(n, 2)`` labelled points ``(x, y)`` in input pixels, one per box;
+            required when the network predicts keypoints.
 
         Returns
         -------
@@ -112,8 +130,11 @@ class YoloLoss:
             Scalar, differentiable.
         parts : LossParts
         """
-        nv = 5 + self.num_classes
+        nv = 5 + self.num_classes + 2 * self.keypoints
+        if self.keypoints and points is None:
+            raise ValueError("the network predicts keypoints: the loss needs the points")
         batch = outputs[0].shape[0]
+        point = outputs[0].new_zeros(())
         coord = outputs[0].new_zeros(())
         conf = outputs[0].new_zeros(())
         cls = outputs[0].new_zeros(())
@@ -126,7 +147,7 @@ class YoloLoss:
         ):
             obj_mask = torch.zeros(p.shape[:4], dtype=torch.bool)
             noobj = torch.ones(p.shape[:4], dtype=torch.bool)
-            sel, tgt_xy, tgt_wh, tgt_cls = [], [], [], []
+            sel, tgt_xy, tgt_wh, tgt_cls, tgt_pt = [], [], [], [], []
             _, na, gh, gw, _ = p.shape
             with torch.no_grad():
                 pred_boxes = self._decode(p, anchors, stride)
@@ -139,6 +160,7 @@ class YoloLoss:
                     if labels is None
                     else np.asarray(labels[i], np.int64)
                 )
+                pts = np.asarray(points[i], np.float64).reshape(-1, 2) if self.keypoints else None
                 gt_t = torch.as_tensor(gt, dtype=pred_boxes.dtype)
                 ious = _box_iou(pred_boxes[i].reshape(-1, 4), gt_t).amax(dim=1)
                 noobj[i] &= (ious <= self.ignore_iou).view(na, gh, gw)
@@ -159,6 +181,8 @@ class YoloLoss:
                     tgt_xy.append((cx - col, cy - row))
                     tgt_wh.append(np.log(wh[j] / anchors[a]))
                     tgt_cls.append(int(lab[j]))
+                    if pts is not None:
+                        tgt_pt.append((pts[j, 0] / stride - col, pts[j, 1] / stride - row))
             conf = conf + self.lambda_noobj * self._sq(p[..., 4][noobj], 0.0).sum()
             if sel:
                 idx = torch.as_tensor(sel, dtype=torch.long).T
@@ -171,13 +195,18 @@ class YoloLoss:
                 conf = conf + self._sq(q[:, 4], 1.0).sum()
                 onehot = torch.zeros(len(sel), self.num_classes, dtype=q.dtype)
                 onehot[torch.arange(len(sel)), torch.as_tensor(tgt_cls)] = 1.0
-                cls = cls + self._sq(q[:, 5:], onehot).sum()
-        total = (coord + conf + cls) / batch
+                c_end = 5 + self.num_classes
+                cls = cls + self._sq(q[:, 5:c_end], onehot).sum()
+                if self.keypoints:
+                    tpt = torch.as_tensor(np.array(tgt_pt), dtype=q.dtype)
+                    point = point + self.lambda_point * ((q[:, c_end : c_end + 2] - tpt) ** 2).sum()
+        total = (coord + conf + cls + point) / batch
         parts = LossParts(
             float(total.detach()),
             float(coord.detach()) / batch,
             float(conf.detach()) / batch,
             float(cls.detach()) / batch,
+            float(point.detach()) / batch,
         )
         return total, parts
 

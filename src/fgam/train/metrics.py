@@ -49,9 +49,11 @@ def detection_scores(
     ious = []
     with torch.no_grad():
         for s in samples:
-            x, _ = make_batch([s])
+            x, _, _ = make_batch([s])
             outs = [o.numpy() for o in model(x)]
-            boxes, scores = decode_heads(outs, cfg.strides, anchors, cfg.num_classes, confidence)
+            boxes, scores, _ = decode_heads(
+                outs, cfg.strides, anchors, cfg.num_classes, confidence, cfg.keypoints
+            )
             keep = nms(boxes, scores, nms_iou)[:k] if boxes.shape[0] else np.zeros(0, int)
             det = boxes[keep]
             n_boxes += s.boxes.shape[0]

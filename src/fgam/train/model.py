@@ -8,9 +8,10 @@
 ``yolov3-tiny``
     darknet's ``yolov3-tiny.cfg`` with heads at strides 32 and 16.
 
-Both take one grayscale channel, predict 3 anchors per head and ``num_classes`` classes,
-and return the raw head tensors in the order of :attr:`YoloNet.strides` (the layout of
-:mod:`fgam.modeldir`).
+Both take one grayscale channel, predict 3 anchors per head, ``num_classes`` classes and,
+per anchor, ``keypoints`` points (the labelled weld point of the box, as keypoint variants
+of YOLO predict it), and return the raw head tensors in the order of
+:attr:`YoloNet.strides` (the layout of :mod:`fgam.modeldir`).
 """
 
 from __future__ import annotations
@@ -46,6 +47,8 @@ class ArchConfig:
         Anchors per head.
     num_classes : int
         Object classes.
+    keypoints : int
+        Points predicted per anchor (0: boxes only, as in checkpoints before format 3).
     """
 
     arch: str = "fgam"
@@ -53,6 +56,7 @@ class ArchConfig:
     input_size: tuple[int, int] = (256, 320)
     num_anchors: int = 3
     num_classes: int = 1
+    keypoints: int = 1
 
     def __post_init__(self) -> None:
         if self.arch not in ARCHS:
@@ -67,11 +71,18 @@ class ArchConfig:
             )
         if self.num_anchors < 1 or self.num_classes < 1:
             raise ValueError("num_anchors and num_classes must be >= 1")
+        if self.keypoints not in (0, 1):
+            raise ValueError(f"keypoints must be 0 or 1, got {self.keypoints}")
 
     @property
     def strides(self) -> tuple[int, ...]:
         """Head strides in output order."""
         return STRIDES[self.arch]
+
+    @property
+    def values_per_anchor(self) -> int:
+        """Channels per anchor: box (4), objectness, classes, then 2 per keypoint."""
+        return 5 + self.num_classes + 2 * self.keypoints
 
     def to_dict(self) -> dict:
         """Plain-JSON form (the checkpoint stores it)."""
@@ -82,6 +93,7 @@ class ArchConfig:
         """Inverse of :meth:`to_dict`."""
         d = dict(data)
         d["input_size"] = tuple(int(v) for v in d["input_size"])
+        d.setdefault("keypoints", 0)  # checkpoints written before the keypoint head
         return cls(**d)
 
 
@@ -125,7 +137,7 @@ class YoloNet(nn.Module):
         self.config = config
         self.strides = config.strides
         c = lambda n: _ch(n, config.width)  # noqa: E731
-        n_out = config.num_anchors * (5 + config.num_classes)
+        n_out = config.num_anchors * config.values_per_anchor
         pool = nn.MaxPool2d(2, 2)
         if config.arch == "fgam":
             # front of yolov3-tiny down to stride 8, then its 256-filter layer at stride 8
@@ -182,7 +194,7 @@ class YoloNet(nn.Module):
             elif isinstance(m, nn.BatchNorm2d):
                 nn.init.ones_(m.weight)
                 nn.init.zeros_(m.bias)
-        k = 5 + self.config.num_classes
+        k = self.config.values_per_anchor
         for head in (self.head_deep, self.head_shallow):
             nn.init.normal_(head.weight, std=0.01)
             with torch.no_grad():

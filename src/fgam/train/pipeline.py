@@ -1,10 +1,11 @@
-"""``fgam train``: dataset -> templates -> refiner -> safeguards -> anchors -> network -> model dir.
+"""``fgam train``: dataset -> templates -> refiner -> safeguards -> anchors -> network ->
+accept rule -> model dir.
 
 :func:`train_model` runs the whole of Algorithm 1 of the paper and ends by exporting, so
 its output directory is a complete model directory (``fgam.json``, ``model.onnx``,
-``template_<i>.png`` and, when it helps on the training folds, the sub-pixel refiner
-``refine.npz``) with the run's ``best.pt``, ``last.pt``, ``loss.csv`` and
-``loss.png`` beside it.
+``template_<i>.png``, the verifier's ``context.npz`` and, when it helps on the training
+folds, the sub-pixel refiner ``refine.npz``) with the run's ``best.pt``, ``last.pt``,
+``loss.csv`` and ``loss.png`` beside it.
 """
 
 from __future__ import annotations
@@ -49,6 +50,7 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
     from fgam.refine import fit_refiner
     from fgam.safeguards import calibrate
     from fgam.templates import find_orientations
+    from fgam.verify import build_context_templates
 
     n = len(dataset.images)
     if n < 2:
@@ -57,13 +59,13 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
     if n_points == 0:
         raise DatasetError(["the training set holds no labelled point"])
     images = [dataset.read(r) for r in dataset.images]
-    points = [
-        np.array([a.point for a in r.annotations], np.float64).reshape(-1, 2)
-        for r in dataset.images
-    ]
+    points = [dataset.points(r) for r in dataset.images]
     size = tuple(int(v) for v in options.template_size)
     orientations = find_orientations(images, points, size)
     templates = [np.ascontiguousarray(o.template, np.uint8) for o in orientations]
+    contexts = build_context_templates(
+        images, points, [o.members for o in orientations], [t.shape for t in templates]
+    )
     image_size = Counter(im.shape for im in images).most_common(1)[0][0]
     # k: the number of points an image of this line shows (the most common count).
     k = Counter(len(r.annotations) for r in dataset.images if r.annotations).most_common(1)[0][0]
@@ -107,6 +109,7 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
         "k": int(k),
         "image_size": tuple(int(v) for v in image_size),
         "templates": templates,
+        "contexts": contexts,
         "template_size": size,
         "refiner": refine.refiner.to_arrays() if refine.refiner is not None else None,
         "refine_fit": refine.summary(),
@@ -134,20 +137,23 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
     }
 
 
-def _fit_safeguards_on_detections(
-    model, dataset, meta: dict[str, Any], arch: ArchConfig, threads: int
-) -> tuple[dict[str, Any], str] | None:
-    """Refit the safeguards in the boxes the trained detector finds, as the runtime will.
+def _fit_on_detections(
+    model, dataset, meta: dict[str, Any], arch: ArchConfig, threads: int, seed: int
+) -> None:
+    """Refit the safeguards in the detector's boxes and fit the accept rule, into `meta`.
 
     People draw boxes loosely, the detector less so: fitting the point-in-box prior and
     the NCC statistics on the detector's own boxes makes them match what the runtime
-    sees. Returns None (keep the fit on labelled boxes) when the detector holds fewer
-    than half of the labelled points in its boxes.
+    sees (kept on the labelled boxes when the detector holds fewer than half of the
+    labelled points). With the network's keypoints, the agreement radius and the
+    verifier are fitted too (:mod:`fgam.train.acceptance`).
     """
     import tempfile
 
     from fgam.attention import AttentionModel
+    from fgam.refine import Refiner
     from fgam.safeguards import assign_boxes, calibrate
+    from fgam.train.acceptance import fit_acceptance
     from fgam.train.export import config_from_checkpoint, onnx_bytes
 
     config = config_from_checkpoint({"arch": arch.to_dict(), "meta": meta})
@@ -158,19 +164,36 @@ def _fit_safeguards_on_detections(
         boxes = {
             rec.id: [r.box for r in detector.detect(dataset.read(rec))] for rec in dataset.images
         }
-    held = sum(
-        b is not None
-        for rec in dataset.images
-        for b in assign_boxes([a.point for a in rec.annotations], boxes[rec.id])
-    )
-    n_points = sum(len(r.annotations) for r in dataset.images)
-    if held < 0.5 * n_points:
-        return None
-    try:
-        safeguards = calibrate(dataset, meta["templates"], config, boxes=boxes)
-    except ValueError:
-        return None
-    return asdict(safeguards), f"detector boxes ({held} of {n_points} points)"
+        held = sum(
+            b is not None
+            for rec in dataset.images
+            for b in assign_boxes([a.point for a in rec.annotations], boxes[rec.id])
+        )
+        n_points = sum(len(r.annotations) for r in dataset.images)
+        meta["scores"]["safeguards_fit"] = "labelled boxes (the detector found too few)"
+        if held >= 0.5 * n_points:
+            try:
+                safeguards = calibrate(dataset, meta["templates"], config, boxes=boxes)
+            except ValueError:
+                pass
+            else:
+                meta["safeguards"] = asdict(safeguards)
+                meta["scores"]["safeguards_fit"] = f"detector boxes ({held} of {n_points} points)"
+                config.safeguards = safeguards
+        meta["verifier"] = None
+        if not arch.keypoints:
+            return
+        templates = [np.ascontiguousarray(t, np.uint8) for t in meta["templates"]]
+        arrays = meta.get("refiner")
+        refiner = (
+            None if arrays is None else Refiner.from_arrays(arrays, [t.shape for t in templates])
+        )
+        fit = fit_acceptance(
+            detector, dataset, config, templates, refiner, meta["contexts"], seed=seed
+        )
+    meta["scores"]["acceptance"] = fit.summary
+    if fit.verifier is not None:
+        meta["verifier"] = fit.verifier.to_dict()
 
 
 def train_model(options: TrainOptions) -> Path:
@@ -236,6 +259,7 @@ def _train(options: TrainOptions, out: Path) -> Path:
         lambda_noobj=options.lambda_noobj,
         gradient=options.gradient,
         assign_iou=options.assign_iou,
+        keypoints=arch.keypoints,
     )
     result = train_network(model, train, val, loss_fn, options, meta, pretrained, resume_state)
 
@@ -260,11 +284,7 @@ def _train(options: TrainOptions, out: Path) -> Path:
         "val_detection": detection_scores(model, val, meta["anchors"], k=k),
         "train_detection": detection_scores(model, train, meta["anchors"], k=k),
     }
-    fitted = _fit_safeguards_on_detections(model, dataset, meta, arch, options.threads or 2)
-    if fitted is not None:
-        meta["safeguards"], meta["scores"]["safeguards_fit"] = fitted
-    else:
-        meta["scores"]["safeguards_fit"] = "labelled boxes (the detector found too few)"
+    _fit_on_detections(model, dataset, meta, arch, options.threads or 2, options.seed)
     best["meta"] = meta
     save_checkpoint(out / BEST, {k: v for k, v in best.items() if k != "format"})
     return export_checkpoint(best, out)

@@ -56,8 +56,8 @@ def evaluate_loss(
     with torch.no_grad():
         for i in range(0, len(samples), batch_size):
             chunk = samples[i : i + batch_size]
-            x, boxes = make_batch(chunk)
-            loss, _ = loss_fn(model(x), boxes)
+            x, boxes, points = make_batch(chunk)
+            loss, _ = loss_fn(model(x), boxes, points=points)
             total += float(loss) * len(chunk)
     return total / max(len(samples), 1)
 
@@ -147,12 +147,12 @@ def train_network(
         _train_mode(model, frozen)
         run_loss, seen = 0.0, 0
         for idx in batches:
-            x, boxes = make_batch(
+            x, boxes, points = make_batch(
                 [train[i] for i in idx],
                 rng if options.augment else None,
                 crop=options.resolved_crop() if options.augment else None,
             )
-            loss, _ = loss_fn(model(x), boxes)
+            loss, _ = loss_fn(model(x), boxes, points=points)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()

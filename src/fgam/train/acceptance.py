@@ -1,0 +1,165 @@
+"""Fit what judges the trained detector's points: the agreement radius and the accept rule.
+
+Runs after the network is trained, on the training images, as the runtime will see them:
+
+1. The detector's ROIs at the runtime's confidence give the network's points for the
+   labelled tips; their distances to the labels fix ``point_radius``, the distance within
+   which NCC's point must agree with the network's (and the search window's radius).
+2. The detector's ROIs down to a low confidence (it fires there on distractors and empty
+   corners) are searched as the runtime searches: each yields the matcher's candidates.
+   A candidate within the tolerance of a label is a positive; every other one (rival
+   peaks, matches in boxes that hold no label, peaks on distractors) a negative.
+3. :func:`fgam.verify.fit_verifier` fits the accept rule on them, cross-validated over
+   whole images, with the threshold above every held-out negative.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from fgam.attention import AttentionModel
+from fgam.localizer import CANDIDATES
+from fgam.matcher import locate
+from fgam.modeldir import ModelConfig
+from fgam.refine import Refiner
+from fgam.verify import Verifier, describe_candidates, fit_verifier
+
+__all__ = ["AcceptanceFit", "fit_acceptance", "point_radius_from_errors"]
+
+#: Detections down to this confidence give the verifier its negatives.
+NEGATIVE_CONFIDENCE = 0.05
+#: At most this many ROIs per image (after NMS) are searched for candidates.
+ROIS_PER_IMAGE = 12
+
+
+@dataclass
+class AcceptanceFit:
+    """Outcome of :func:`fit_acceptance`.
+
+    Attributes
+    ----------
+    verifier : Verifier or None
+        The accept rule (None when it could not be fitted; `summary` says why).
+    summary : dict
+        The network's point errors, the radius and the verifier's cross-validated figures.
+    """
+
+    verifier: Verifier | None
+    summary: dict[str, Any]
+
+
+def point_radius_from_errors(errors: np.ndarray, floor: float = 4.0) -> float:
+    """Agreement radius from the network's point errors on the training tips.
+
+    1.5 times the largest error plus 2 px, and at least `floor` px: the network has seen
+    these images, so its errors on new ones are larger.
+    """
+    errors = np.asarray(errors, np.float64)
+    if errors.size == 0:
+        raise ValueError("no network point matched a label")
+    return float(max(floor, 1.5 * errors.max() + 2.0))
+
+
+def _nearest_label(point: tuple[float, float], labels: np.ndarray) -> float:
+    if labels.size == 0:
+        return float("inf")
+    return float(np.hypot(labels[:, 0] - point[0], labels[:, 1] - point[1]).min())
+
+
+def fit_acceptance(
+    detector: AttentionModel,
+    dataset,
+    config: ModelConfig,
+    templates: list[np.ndarray],
+    refiner: Refiner | None,
+    contexts: list[np.ndarray],
+    tolerance: float = 7.0,
+    seed: int = 0,
+) -> AcceptanceFit:
+    """Fit the agreement radius and the accept rule on the training images.
+
+    Parameters
+    ----------
+    detector : AttentionModel
+        The trained network (with keypoints).
+    dataset : fgam.dataset.Dataset
+        The training images and labels.
+    config : ModelConfig
+        Confidence, NMS, k, pooling and safeguards of the model.
+    templates, refiner, contexts
+        What the runtime matches and refines with.
+    tolerance : float
+        A candidate within this many px of a label is right.
+    """
+    big = (max(t.shape[0] for t in templates), max(t.shape[1] for t in templates))
+    images = [dataset.read(rec) for rec in dataset.images]
+    labels = [dataset.points(rec) for rec in dataset.images]
+    # 1. the network's points at the runtime's confidence
+    errors = []
+    for gray, lab in zip(images, labels, strict=True):
+        for roi in detector.detect(gray):
+            if roi.point is not None and lab.size:
+                errors.append(_nearest_label(roi.point, lab))
+    errors_arr = np.asarray(errors)
+    errors_arr = errors_arr[errors_arr <= tolerance * 3]  # ROIs on a tip, not elsewhere
+    summary: dict[str, Any] = {
+        "network_points": int(errors_arr.size),
+        "network_error_mean_px": round(float(errors_arr.mean()), 3) if errors_arr.size else None,
+        "network_error_max_px": round(float(errors_arr.max()), 3) if errors_arr.size else None,
+    }
+    try:
+        radius = point_radius_from_errors(errors_arr)
+    except ValueError as exc:
+        summary["verifier"] = f"not fitted: {exc}"
+        return AcceptanceFit(None, summary)
+    summary["point_radius_px"] = round(radius, 3)
+    # 2. candidates in every ROI down to a low confidence
+    feats, ys, groups = [], [], []
+    for idx, (gray, lab) in enumerate(zip(images, labels, strict=True)):
+        rois = [
+            r
+            for r in detector.detect(gray, confidence=NEGATIVE_CONFIDENCE, k=ROIS_PER_IMAGE)
+            if r.point is not None
+        ]
+        if not rois:
+            continue
+        windows = [r.search_window(config.search_margin, big, radius) for r in rois]
+        res = locate(
+            gray,
+            templates,
+            np.asarray(windows, np.float64),
+            pool=config.pool,
+            subpixel=True,
+            exclusion=config.safeguards.exclusion_px,
+            candidates=CANDIDATES,
+        )
+        for i, roi in enumerate(rois):
+            if res.status[i] != 0:
+                continue
+            for c in describe_candidates(
+                gray,
+                res.candidate_points[i],
+                res.candidate_scores[i],
+                res.candidate_templates[i],
+                roi.point,
+                refiner,
+                contexts,
+                radius,
+            ):
+                feats.append(c.features)
+                ys.append(1.0 if _nearest_label(c.point, lab) <= tolerance else 0.0)
+                groups.append(idx)
+    if not feats:
+        summary["verifier"] = "not fitted: the detector found no ROI"
+        return AcceptanceFit(None, summary)
+    fit = fit_verifier(
+        np.asarray(feats), np.asarray(ys), np.asarray(groups), radius, contexts, seed=seed
+    )
+    if fit.verifier is None:
+        summary["verifier"] = f"not fitted: {fit.reason}"
+        return AcceptanceFit(None, summary)
+    summary["verifier"] = fit.verifier.cv
+    return AcceptanceFit(fit.verifier, summary)

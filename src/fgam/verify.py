@@ -1,0 +1,480 @@
+"""The accept rule: a verifier fitted on right and wrong candidate points alike.
+
+The matcher gives a few well-separated NCC peaks per ROI (its candidates). Each candidate
+is described by a handful of features, and a logistic model of those features, fitted on
+the training images, says how likely it is to be the labelled point:
+
+``ncc``
+    the candidate's pooled NCC score;
+``rival``
+    the best other candidate's score in the same search window over this one's (0: none);
+``net_dist``
+    its distance from the point the attention network predicts, over the fitted radius
+    within which the two must agree;
+``context``
+    NCC of a patch twice the template's size around it with the mean of such patches
+    around the training tips of its orientation (what the surroundings of a tip look like);
+``step``
+    how far the sub-pixel refiner moves it (px; 0 without a refiner).
+
+The fit (:func:`fit_verifier`) takes positives (candidates within the tolerance of a label)
+and negatives (every other candidate: rival peaks in the windows, matches in detector
+boxes that hold no label, peaks on distractors the detector fires on at low confidence),
+cross-validates over whole images, and sets the threshold above every held-out negative
+with a margin, so that the rule gives no false accept in cross-validation. Its figures are
+kept with the rule in the model's ``fgam.json``.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fgam._atomic import atomic_write_with
+from fgam.errors import InvalidModel
+from fgam.refine import Refiner
+from fgam.templates import _normalized, cut_patch
+
+__all__ = [
+    "FEATURES",
+    "Candidate",
+    "describe_candidates",
+    "Verifier",
+    "context_score",
+    "fit_verifier",
+    "build_context_templates",
+    "load_context",
+    "save_context",
+]
+
+#: Feature names, in the order of the verifier's weights.
+FEATURES = ("ncc", "rival", "net_dist", "context", "step")
+
+#: Margin, in logit units, between the highest held-out negative and the threshold.
+LOGIT_MARGIN = 1.0
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One candidate point of an ROI with what the verifier looks at.
+
+    Attributes
+    ----------
+    ncc_point : (x, y)
+        The matcher's sub-pixel peak, full-image coordinates.
+    point : (x, y)
+        The point reported: `ncc_point` after the refiner, when there is one.
+    template : int
+        Index of the template that matched.
+    score : float
+        Pooled NCC at the peak.
+    step : float
+        Length in px of the refiner's correction (0 without a refiner).
+    refine_failed : bool
+        The model has a refiner and it could not run here (a flat patch).
+    features : numpy.ndarray
+        ``(len(FEATURES),)`` float64 in the order of :data:`FEATURES`.
+    """
+
+    ncc_point: tuple[float, float]
+    point: tuple[float, float]
+    template: int
+    score: float
+    step: float
+    refine_failed: bool
+    features: np.ndarray
+
+
+def describe_candidates(
+    gray: np.ndarray,
+    points: np.ndarray,
+    scores: np.ndarray,
+    templates: np.ndarray,
+    net_point: tuple[float, float] | None,
+    refiner: Refiner | None,
+    contexts: Sequence[np.ndarray],
+    point_radius: float,
+) -> list[Candidate]:
+    """Refine and describe the matcher's candidates of one ROI.
+
+    Parameters
+    ----------
+    gray : numpy.ndarray
+        The uint8 image.
+    points, scores, templates : numpy.ndarray
+        One ROI's row of ``LocateResult.candidate_points`` ``(m, 2)``,
+        ``candidate_scores`` ``(m,)`` and ``candidate_templates`` ``(m,)``; padding
+        (``-inf`` scores) is skipped.
+    net_point : (x, y) or None
+        The network's point for the ROI.
+    refiner : Refiner or None
+    contexts : sequence of numpy.ndarray
+        Context template of each template.
+    point_radius : float
+        Unit of the ``net_dist`` feature.
+
+    Returns
+    -------
+    list of Candidate
+        In the matcher's order (decreasing NCC score).
+    """
+    valid = [j for j in range(len(scores)) if np.isfinite(scores[j])]
+    out = []
+    for j in valid:
+        rival = max((float(scores[q]) for q in valid if q != j), default=float("-inf"))
+        ncc_point = (float(points[j, 0]), float(points[j, 1]))
+        tidx = int(templates[j])
+        point, step, failed = ncc_point, 0.0, False
+        if refiner is not None:
+            refined = refiner.refine(gray, ncc_point, tidx)
+            if refined is None:
+                failed = True
+            else:
+                point, step = refined
+        features = candidate_features(
+            gray, point, float(scores[j]), rival, net_point, step, contexts[tidx], point_radius
+        )
+        out.append(Candidate(ncc_point, point, tidx, float(scores[j]), step, failed, features))
+    return out
+
+
+def context_shape(template_shape: tuple[int, int]) -> tuple[int, int]:
+    """Shape of the context patch around a template of `template_shape`: twice its sides."""
+    return (2 * int(template_shape[0]), 2 * int(template_shape[1]))
+
+
+def context_score(gray: np.ndarray, point: tuple[float, float], context: np.ndarray) -> float:
+    """NCC of the patch of ``context.shape`` centred on `point` with `context` (0 if flat)."""
+    patch = cut_patch(gray, point, context.shape)
+    return float(_normalized(patch[None])[0] @ _normalized(context[None])[0])
+
+
+def build_context_templates(
+    images: Sequence[np.ndarray],
+    points: Sequence[np.ndarray],
+    members: Sequence[Sequence[tuple[int, int]]],
+    template_shapes: Sequence[tuple[int, int]],
+) -> list[np.ndarray]:
+    """Mean context patch of each orientation's training tips.
+
+    Parameters
+    ----------
+    images, points
+        The training images and their ``(m_i, 2)`` labelled points.
+    members : sequence of sequence of (image index, point index)
+        The tips of each orientation (``OrientationTemplate.members``).
+    template_shapes : sequence of (h, w)
+        The template of each orientation.
+
+    Returns
+    -------
+    list of numpy.ndarray
+        float32, :func:`context_shape` of each template.
+    """
+    out = []
+    for group, shape in zip(members, template_shapes, strict=True):
+        size = context_shape(shape)
+        patches = [cut_patch(images[i], points[i][j], size) for i, j in group]
+        out.append(np.mean(patches, axis=0).astype(np.float32))
+    return out
+
+
+@dataclass
+class Verifier:
+    """A fitted logistic accept rule over :data:`FEATURES`.
+
+    Attributes
+    ----------
+    mean, scale : tuple of float
+        Standardisation of each feature.
+    weights : tuple of float
+        Logistic weights of the standardised features, then of ``net_dist`` squared.
+    bias : float
+    threshold : float
+        A candidate is accepted when its logit is above this.
+    point_radius : float
+        Px within which the matched point must agree with the network's point (also the
+        ``net_dist`` unit).
+    contexts : list of numpy.ndarray
+        Context templates, one per template (see :func:`build_context_templates`).
+    cv : dict
+        Cross-validated figures of the fit (positives, negatives, false accepts and
+        rejects at the threshold, ...).
+    """
+
+    mean: tuple[float, ...]
+    scale: tuple[float, ...]
+    weights: tuple[float, ...]
+    bias: float
+    threshold: float
+    point_radius: float
+    contexts: list[np.ndarray] = field(default_factory=list, repr=False)
+    cv: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        n = len(FEATURES)
+        if len(self.mean) != n or len(self.scale) != n or len(self.weights) != n + 1:
+            raise InvalidModel(
+                f"the verifier needs {n} means and scales and {n + 1} weights, got "
+                f"{len(self.mean)}, {len(self.scale)} and {len(self.weights)}"
+            )
+        values = [*self.mean, *self.scale, *self.weights, self.bias, self.threshold]
+        if not all(np.isfinite(v) for v in values) or min(self.scale) <= 0:
+            raise InvalidModel("the verifier's numbers must be finite, its scales positive")
+        if not (np.isfinite(self.point_radius) and self.point_radius > 0):
+            raise InvalidModel(f"point_radius must be positive, got {self.point_radius}")
+
+    def logit(self, features: np.ndarray) -> np.ndarray:
+        """Logits of ``(n, len(FEATURES))`` features (higher: more likely right)."""
+        return _design(np.atleast_2d(features), self.mean, self.scale) @ np.asarray(
+            self.weights
+        ) + float(self.bias)
+
+    def accepts(self, features: np.ndarray) -> np.ndarray:
+        """Boolean ``(n,)``: which candidates the rule accepts."""
+        return self.logit(features) > self.threshold
+
+    def to_dict(self) -> dict[str, Any]:
+        """The rule as plain JSON types (the context templates are stored apart)."""
+        return {
+            "features": list(FEATURES),
+            "mean": [float(v) for v in self.mean],
+            "scale": [float(v) for v in self.scale],
+            "weights": [float(v) for v in self.weights],
+            "bias": float(self.bias),
+            "threshold": float(self.threshold),
+            "point_radius": float(self.point_radius),
+            "cv": self.cv,
+        }
+
+    @classmethod
+    def from_dict(cls, data: Any, contexts: list[np.ndarray]) -> Verifier:
+        """Inverse of :meth:`to_dict`; raises :class:`InvalidModel` on bad fields."""
+        if not isinstance(data, dict):
+            raise InvalidModel("verifier must be a JSON object")
+        if list(data.get("features", [])) != list(FEATURES):
+            raise InvalidModel(
+                f"verifier features {data.get('features')!r} are not this fgam's {list(FEATURES)}"
+            )
+        try:
+            return cls(
+                mean=tuple(_number(v) for v in data["mean"]),
+                scale=tuple(_number(v) for v in data["scale"]),
+                weights=tuple(_number(v) for v in data["weights"]),
+                bias=_number(data["bias"]),
+                threshold=_number(data["threshold"]),
+                point_radius=_number(data["point_radius"]),
+                contexts=contexts,
+                cv=dict(data.get("cv", {})),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InvalidModel(f"verifier is malformed: {exc}") from exc
+
+
+def _number(v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise TypeError(f"expected a number, got {v!r}")
+    return float(v)
+
+
+def candidate_features(
+    gray: np.ndarray,
+    point: tuple[float, float],
+    score: float,
+    rival: float,
+    net_point: tuple[float, float] | None,
+    step: float,
+    context: np.ndarray,
+    point_radius: float,
+) -> np.ndarray:
+    """Features of :data:`FEATURES` for one candidate.
+
+    `rival` is the best other candidate's score in the window (-inf: none); without a
+    network point the distance counts as the full radius.
+    """
+    ratio = rival / score if np.isfinite(rival) and score > 0 else 0.0
+    if net_point is None:
+        dist = 1.0
+    else:
+        dist = float(np.hypot(point[0] - net_point[0], point[1] - net_point[1])) / point_radius
+    return np.array(
+        [score, max(ratio, 0.0), dist, context_score(gray, point, context), step], np.float64
+    )
+
+
+def _design(x: np.ndarray, mean: Sequence[float], scale: Sequence[float]) -> np.ndarray:
+    z = (x - np.asarray(mean)) / np.asarray(scale)
+    dist = x[:, FEATURES.index("net_dist")]
+    return np.concatenate([z, dist[:, None] ** 2], axis=1)
+
+
+def _fit_logistic(x: np.ndarray, y: np.ndarray, penalty: float, iters: int = 50) -> np.ndarray:
+    """Weights (last one the bias) of an L2-penalised logistic regression, by Newton steps.
+
+    Positives and negatives are weighted to equal total weight, so the rarer class counts.
+    """
+    a = np.concatenate([x, np.ones((len(x), 1))], axis=1)
+    pos = max(int(y.sum()), 1)
+    neg = max(int(len(y) - y.sum()), 1)
+    sw = np.where(y > 0, 0.5 / pos, 0.5 / neg) * len(y)
+    reg = np.full(a.shape[1], penalty)
+    reg[-1] = 1e-6
+    w = np.zeros(a.shape[1])
+    for _ in range(iters):
+        p = 1.0 / (1.0 + np.exp(-np.clip(a @ w, -30, 30)))
+        grad = a.T @ (sw * (p - y)) + reg * w
+        hess = (a * (sw * p * (1 - p))[:, None]).T @ a + np.diag(reg)
+        step = np.linalg.solve(hess, grad)
+        w -= step
+        if float(np.abs(step).max()) < 1e-8:
+            break
+    return w
+
+
+@dataclass(frozen=True)
+class VerifierFit:
+    """Outcome of :func:`fit_verifier`: the rule, or None with the reason."""
+
+    verifier: Verifier | None
+    reason: str
+
+
+def fit_verifier(
+    features: np.ndarray,
+    labels: np.ndarray,
+    groups: np.ndarray,
+    point_radius: float,
+    contexts: list[np.ndarray],
+    n_folds: int = 5,
+    penalties: Sequence[float] = (0.1, 1.0, 10.0),
+    margin: float = LOGIT_MARGIN,
+    seed: int = 0,
+) -> VerifierFit:
+    """Fit the accept rule on labelled candidates, cross-validated over whole images.
+
+    Parameters
+    ----------
+    features : numpy.ndarray
+        ``(n, len(FEATURES))`` candidate features.
+    labels : numpy.ndarray
+        ``(n,)`` 1 for a right candidate (within the tolerance of a label), 0 otherwise.
+    groups : numpy.ndarray
+        ``(n,)`` image of each candidate: a fold's images never help fit the rule that
+        scores them.
+    point_radius : float
+        The radius that ``net_dist`` is measured in.
+    contexts : list of numpy.ndarray
+        Context templates, stored with the rule.
+    n_folds : int
+        Folds over images (fewer when there are fewer images).
+    penalties : sequence of float
+        L2 penalties tried; the one with the best held-out log-loss is kept.
+    margin : float
+        Logit units between the highest held-out negative and the threshold.
+
+    Returns
+    -------
+    VerifierFit
+        The rule fitted on every candidate with the threshold from cross-validation, and
+        its figures in ``verifier.cv``; None when there are no positives.
+    """
+    x = np.asarray(features, np.float64)
+    y = np.asarray(labels, np.float64)
+    g = np.asarray(groups)
+    n_pos, n_neg = int(y.sum()), int(len(y) - y.sum())
+    if n_pos == 0:
+        return VerifierFit(None, "no candidate lies within the tolerance of a label")
+    images = np.unique(g)
+    folds = min(n_folds, len(images))
+    order = np.random.default_rng(seed).permutation(images)
+    fold_of_image = {img: i % folds for i, img in enumerate(order)}
+    fold = np.array([fold_of_image[v] for v in g])
+    mean = x.mean(axis=0)
+    scale = np.maximum(x.std(axis=0), 1e-6)
+    design = _design(x, mean, scale)
+    best = None
+    for penalty in penalties:
+        held = np.empty(len(y))
+        for f in range(folds):
+            test = fold == f
+            train = ~test
+            if folds > 1 and y[train].sum() > 0:
+                w = _fit_logistic(design[train], y[train], penalty)
+            else:
+                w = _fit_logistic(design, y, penalty)
+            held[test] = design[test] @ w[:-1] + w[-1]
+        p = 1.0 / (1.0 + np.exp(-np.clip(held, -30, 30)))
+        loss = -float(
+            np.mean(y * np.log(np.maximum(p, 1e-12)) + (1 - y) * np.log(np.maximum(1 - p, 1e-12)))
+        )
+        if best is None or loss < best[0]:
+            best = (loss, penalty, held)
+    loss, penalty, held = best
+    top_negative = float(held[y == 0].max()) if n_neg else float(held[y > 0].min()) - margin
+    threshold = top_negative + margin
+    w = _fit_logistic(design, y, penalty)
+    false_accepts = int(np.sum((held > threshold) & (y == 0)))
+    false_rejects = int(np.sum((held <= threshold) & (y > 0)))
+    cv = {
+        "folds": int(folds),
+        "images": int(len(images)),
+        "positives": n_pos,
+        "negatives": n_neg,
+        "penalty": float(penalty),
+        "log_loss": round(loss, 4),
+        "threshold": round(threshold, 4),
+        "margin": float(margin),
+        "highest_negative_logit": round(top_negative, 4),
+        "false_accepts": false_accepts,
+        "false_rejects": false_rejects,
+        "recall": round(1.0 - false_rejects / n_pos, 4),
+    }
+    verifier = Verifier(
+        mean=tuple(float(v) for v in mean),
+        scale=tuple(float(v) for v in scale),
+        weights=tuple(float(v) for v in w[:-1]),
+        bias=float(w[-1]),
+        threshold=float(threshold),
+        point_radius=float(point_radius),
+        contexts=[np.asarray(c, np.float32) for c in contexts],
+        cv=cv,
+    )
+    return VerifierFit(verifier, "fitted")
+
+
+def save_context(path: str | os.PathLike, contexts: Sequence[np.ndarray]) -> Path:
+    """Write the context templates to an ``.npz`` file, atomically."""
+    arrays = {f"context_{i}": np.asarray(c, np.float32) for i, c in enumerate(contexts)}
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+
+    return atomic_write_with(Path(path), write)
+
+
+def load_context(path: str | os.PathLike, template_shapes: Sequence[tuple[int, int]]) -> list:
+    """Read the context templates of :func:`save_context`, checking them against the templates.
+
+    Raises
+    ------
+    InvalidModel
+        A missing, corrupt or mismatched file.
+    """
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            contexts = [np.asarray(data[f"context_{i}"]) for i in range(len(template_shapes))]
+    except Exception as exc:  # zipfile, OSError, KeyError, ValueError from a bad file
+        raise InvalidModel(f"context templates {path} are unreadable: {exc}") from exc
+    for i, (c, shape) in enumerate(zip(contexts, template_shapes, strict=True)):
+        if c.shape != context_shape(shape) or c.dtype != np.float32 or not np.isfinite(c).all():
+            raise InvalidModel(
+                f"context template {i} in {path} has shape {c.shape} {c.dtype}, "
+                f"expected {context_shape(shape)} float32 finite"
+            )
+    return contexts

@@ -1,0 +1,198 @@
+"""The accept rule: features, the cross-validated fit, storage, and its use by the localizer."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from fgam.errors import InvalidModel
+from fgam.matcher import locate
+from fgam.verify import (
+    FEATURES,
+    Verifier,
+    candidate_features,
+    context_shape,
+    describe_candidates,
+    fit_verifier,
+    load_context,
+    save_context,
+)
+
+
+def _candidates(rng, n_images=40, per_image=6):
+    """Features of right candidates (high NCC, near the network's point) and wrong ones."""
+    feats, labels, groups = [], [], []
+    for img in range(n_images):
+        for j in range(per_image):
+            right = j < 2
+            ncc = rng.uniform(0.8, 0.95) if right else rng.uniform(0.3, 0.75)
+            dist = rng.uniform(0.0, 0.4) if right else rng.uniform(0.2, 2.0)
+            ctx = rng.uniform(0.6, 0.9) if right else rng.uniform(-0.2, 0.6)
+            feats.append([ncc, rng.uniform(0, 0.9), dist, ctx, rng.uniform(0, 1.0)])
+            labels.append(1.0 if right else 0.0)
+            groups.append(img)
+    return np.array(feats), np.array(labels), np.array(groups)
+
+
+def _contexts():
+    return [np.random.default_rng(1).random(context_shape((40, 30))).astype(np.float32)]
+
+
+def test_fit_puts_the_threshold_above_every_held_out_negative(rng):
+    x, y, g = _candidates(rng)
+    fit = fit_verifier(x, y, g, point_radius=6.0, contexts=_contexts())
+    v = fit.verifier
+    assert v is not None
+    cv = v.cv
+    assert cv["false_accepts"] == 0
+    assert cv["positives"] == int(y.sum()) and cv["negatives"] == int((1 - y).sum())
+    assert cv["threshold"] == pytest.approx(cv["highest_negative_logit"] + cv["margin"], abs=1e-3)
+    assert 0.0 <= cv["recall"] <= 1.0
+    assert cv["false_rejects"] == round((1 - cv["recall"]) * cv["positives"])
+    # Separable classes: the rule keeps most right candidates and no wrong one.
+    accepted = v.accepts(x)
+    assert not accepted[y == 0].any()
+    assert accepted[y == 1].mean() > 0.8
+    # More NCC, closer to the network: more likely right.
+    base = np.array([[0.8, 0.2, 0.3, 0.7, 0.2]])
+    better = base.copy()
+    better[0, 0] = 0.9
+    farther = base.copy()
+    farther[0, 2] = 1.5
+    assert v.logit(better)[0] > v.logit(base)[0] > v.logit(farther)[0]
+
+
+def test_held_out_folds_cost_recall_when_one_image_holds_a_hard_negative(rng):
+    x, y, g = _candidates(rng)
+    hard = np.array([[0.93, 0.1, 0.1, 0.85, 0.1]])  # a wrong candidate that looks right
+    x2 = np.concatenate([x, hard])
+    y2 = np.concatenate([y, [0.0]])
+    g2 = np.concatenate([g, [999]])
+    easy = fit_verifier(x, y, g, 6.0, _contexts()).verifier.cv
+    harder = fit_verifier(x2, y2, g2, 6.0, _contexts()).verifier.cv
+    assert harder["false_accepts"] == 0
+    assert harder["recall"] < easy["recall"]
+
+
+def test_fit_without_positives_gives_no_rule():
+    x = np.zeros((4, len(FEATURES)))
+    fit = fit_verifier(x, np.zeros(4), np.arange(4), 6.0, _contexts())
+    assert fit.verifier is None and "no candidate" in fit.reason
+
+
+def test_rule_round_trips_and_rejects_malformed_fields(rng, tmp_path):
+    x, y, g = _candidates(rng, n_images=10)
+    v = fit_verifier(x, y, g, 6.0, _contexts()).verifier
+    back = Verifier.from_dict(v.to_dict(), v.contexts)
+    np.testing.assert_array_equal(back.logit(x), v.logit(x))
+    bad = v.to_dict()
+    bad["features"] = ["ncc"]
+    with pytest.raises(InvalidModel, match="features"):
+        Verifier.from_dict(bad, v.contexts)
+    for field, value in (
+        ("threshold", True),
+        ("bias", "1"),
+        ("weights", [1.0]),
+        ("scale", [0] * 5),
+    ):
+        bad = v.to_dict()
+        bad[field] = value
+        with pytest.raises(InvalidModel):
+            Verifier.from_dict(bad, v.contexts)
+    with pytest.raises(InvalidModel):
+        Verifier.from_dict([1, 2], v.contexts)
+
+
+def test_context_templates_round_trip_and_bad_files_are_invalid_models(tmp_path):
+    contexts = _contexts()
+    path = save_context(tmp_path / "context.npz", contexts)
+    back = load_context(path, [(40, 30)])
+    np.testing.assert_array_equal(back[0], contexts[0])
+    with pytest.raises(InvalidModel, match="shape"):
+        load_context(path, [(30, 40)])
+    path.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(InvalidModel, match="unreadable"):
+        load_context(path, [(40, 30)])
+
+
+def test_features_follow_their_definitions(rng):
+    gray = rng.integers(0, 256, (200, 200), dtype=np.uint8)
+    point = (100.0, 90.0)
+    from fgam.templates import cut_patch
+
+    context = cut_patch(gray, point, context_shape((40, 30)))
+    f = candidate_features(gray, point, 0.8, 0.4, (103.0, 94.0), 0.7, context, 10.0)
+    assert f.shape == (len(FEATURES),)
+    ncc, rival, dist, ctx, step = f
+    assert ncc == 0.8 and rival == pytest.approx(0.5) and dist == pytest.approx(0.5)
+    assert ctx == pytest.approx(1.0, abs=1e-5) and step == 0.7
+    # No rival, no network point
+    f = candidate_features(gray, point, 0.8, float("-inf"), None, 0.0, context, 10.0)
+    assert f[1] == 0.0 and f[2] == 1.0
+
+
+def _two_tips(rng, gap=24, count=2):
+    """An image with the same tip `count` times, `gap` px apart along x, and its template."""
+    tip = np.zeros((40, 30), np.uint8)
+    tip[5:35, 8:22] = 200
+    tip[15:25, 12:18] = 90
+    gray = rng.integers(20, 40, (160, 200), dtype=np.uint8)
+    for x0 in (60, 60 + gap)[:count]:
+        gray[50:90, x0 : x0 + 30] = tip
+    return gray, tip
+
+
+def test_describe_candidates_skips_padding_and_refers_rivals(rng):
+    gray, tip = _two_tips(rng)
+    res = locate(gray, [tip], [(40, 30, 140, 110)], pool=1, candidates=4, exclusion=10)
+    cands = describe_candidates(
+        gray,
+        res.candidate_points[0],
+        res.candidate_scores[0],
+        res.candidate_templates[0],
+        (74.5, 69.5),
+        None,
+        [np.ones(context_shape(tip.shape), np.float32) + np.eye(80, 60, dtype=np.float32)],
+        10.0,
+    )
+    n_valid = int(np.isfinite(res.candidate_scores[0]).sum())
+    assert len(cands) == n_valid >= 2
+    top, second = cands[0], cands[1]
+    assert top.score == pytest.approx(1.0, abs=1e-6) and second.score == pytest.approx(
+        1.0, abs=1e-6
+    )
+    assert top.features[1] == pytest.approx(second.score / top.score)
+    assert top.point == top.ncc_point and top.step == 0.0 and not top.refine_failed
+
+
+def test_two_acceptable_candidates_that_disagree_are_an_alarm(localizer, rng):
+    gray, tip = _two_tips(rng)
+    loose = Verifier(
+        mean=(0.0,) * 5,
+        scale=(1.0,) * 5,
+        weights=(10.0,) + (0.0,) * 5,
+        bias=0.0,
+        threshold=9.0,  # accepts every candidate with NCC above 0.9
+        point_radius=20.0,
+        contexts=[np.ones(context_shape(tip.shape), np.float32)],
+    )
+    cfg = dataclasses.replace(localizer.config, pool=1)
+    cfg.safeguards = dataclasses.replace(cfg.safeguards, saturation_level=256, ncc_floor=0.0)
+    loc = dataclasses.replace(
+        localizer, config=cfg, templates=[tip], refiner=None, verifier=loose, search_margin=20.0
+    )
+    from fgam.attention import ROI
+
+    roi = ROI(box=(55.0, 45.0, 120.0, 95.0), confidence=0.9, point=(86.5, 69.5))
+    window = roi.search_window(20, tip.shape, 20.0)
+    res = locate(gray, [tip], [window], pool=1, candidates=4, exclusion=10)
+    point, rej = loc._judge_candidates(gray, roi, res, 0, window)
+    assert point is None and rej.reasons == ("candidates_disagree",)
+    # The same ROI with one copy of the tip gives the point.
+    gray1, _ = _two_tips(rng, count=1)
+    res = locate(gray1, [tip], [window], pool=1, candidates=4, exclusion=10)
+    point, rej = loc._judge_candidates(gray1, roi, res, 0, window)
+    assert point is not None and rej.reasons == ()
+    assert (point.x, point.y) == pytest.approx((74.5, 69.5), abs=0.05)
