@@ -1,0 +1,377 @@
+"""Wrong points on unseen scenes: FP per 1,000 points with its 95 % upper bound, by family and look.
+
+Usage::
+
+    python benchmarks/stress_fp.py [--model DIR | --train] [--family shelf plate]
+                                   [--look standard harsh] [--n 1500] [--seed 1000]
+                                   [--workers 2] [--tol 7] [--report DIR] [--json]
+
+Renders ``--n`` scenes per family and look with :func:`fgam.synth.render_scene` (seeds
+``(--seed, 0 .. n-1)``, in memory, never written to disk), localizes each with
+:class:`fgam.Localizer` and matches the points of ``Result.points`` to the labels one-to-one
+within ``--tol`` px (:func:`fgam.evaluate.match_points`). A point that matches no label is a
+false positive (FP), whether its result is ok or carries an alarm: ``Result.points`` are the
+points that passed every safeguard, so an integrator may weld them.
+
+Printed per family and look: TP, FP, FN, FP per 1,000 labelled points with its one-sided 95 %
+upper bound (exact binomial, Clopper-Pearson: with 0 FP about 3,000 / points), recall, the
+mean error of the TPs, the FPs in ok and in alarmed results, the share of ok results, and
+the rendering and localizing time per scene (each worker's own clock, summed over workers).
+
+``--train`` renders ``--train-n`` (100) scenes of ``--train-family`` with seed
+``--train-seed`` into ``--workdir`` and trains a model there with plain ``fgam train``
+(about 6 minutes on 2 cores); the test seeds must differ from the training seed.
+
+With ``--report DIR`` every wrong point gets ``DIR/gallery/<family>-<look>-<index>-<j>.png``
+(the overlay of :func:`fgam.draw.draw_result` cropped around it: yellow circles are labels,
+green the accepted points), and ``DIR/summary.json`` holds every figure; both are written
+atomically. ``--json`` prints the summary instead of the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from fgam._atomic import atomic_write_bytes, atomic_write_text
+from fgam._progress import progress
+from fgam.draw import draw_result
+from fgam.evaluate import match_points
+from fgam.localizer import Localizer
+from fgam.synth import FAMILIES, LOOKS, render_scene, scene_rng, write_synthetic_dataset
+
+_CROP = 320
+
+
+def fp_upper_bound(fp: int, n: int, confidence: float = 0.95) -> float:
+    """One-sided exact (Clopper-Pearson) upper bound on a rate from `fp` events in `n` trials.
+
+    The `p` at which seeing at most `fp` events has probability ``1 - confidence``; with
+    ``fp = 0`` that is ``1 - (1 - confidence) ** (1 / n)``, about ``3 / n``.
+    """
+    if n < 1 or not 0 <= fp <= n:
+        raise ValueError(f"need 0 <= fp <= n and n >= 1, got fp={fp}, n={n}")
+    if fp == n:
+        return 1.0
+    alpha = 1.0 - confidence
+
+    def cdf(p: float) -> float:  # P(X <= fp) for X ~ Binomial(n, p)
+        logs = [
+            math.lgamma(n + 1)
+            - math.lgamma(k + 1)
+            - math.lgamma(n - k + 1)
+            + k * math.log(p)
+            + (n - k) * math.log1p(-p)
+            for k in range(fp + 1)
+        ]
+        top = max(logs)
+        return math.exp(top) * sum(math.exp(v - top) for v in logs)
+
+    lo, hi = 0.0, 1.0
+    for _ in range(100):
+        mid = (lo + hi) / 2
+        if mid <= 0.0 or cdf(mid) > alpha:
+            lo = mid
+        else:
+            hi = mid
+    return hi
+
+
+@dataclass
+class Wrong:
+    """One wrong point: where it was, how far from the nearest label, and its result."""
+
+    index: int
+    x: float
+    y: float
+    distance_px: float
+    score: float
+    confidence: float
+    result_ok: bool
+    alarm: str | None
+    gallery: str | None
+
+
+@dataclass
+class SceneOutcome:
+    """What one scene gave, as the workers send it back."""
+
+    index: int
+    tp: int
+    fp: int
+    fn: int
+    errors: list[float]
+    ok: bool
+    render_ms: float
+    localize_ms: float
+    wrong: list[Wrong] = field(default_factory=list)
+
+
+@dataclass
+class Summary:
+    """The figures of one family and look."""
+
+    family: str
+    look: str
+    scenes: int
+    points: int
+    tp: int
+    fp: int
+    fn: int
+    fp_per_1000: float
+    fp_per_1000_upper95: float
+    recall: float
+    mean_error_px: float | None
+    fp_ok: int
+    fp_alarmed: int
+    ok_share: float
+    render_ms_per_scene: float
+    localize_ms_per_scene: float
+    wall_s: float
+    wrong: list[Wrong]
+
+
+# One localizer per worker process, loaded by the pool's initializer.
+_WORKER: dict[str, object] = {}
+
+
+def _init_worker(model: str | None, threads: int) -> None:
+    _WORKER["localizer"] = Localizer.load(model, threads=threads)
+
+
+def _gallery_png(gray, result, labels, x: float, y: float) -> bytes:
+    img = draw_result(gray, result, labels)
+    h, w = gray.shape[:2]
+    x0 = int(min(max(round(x) - _CROP // 2, 0), max(w - _CROP, 0)))
+    y0 = int(min(max(round(y) - _CROP // 2, 0), max(h - _CROP, 0)))
+    crop = img[y0 : y0 + _CROP, x0 : x0 + _CROP]
+    ok, buf = cv2.imencode(".png", crop)
+    if not ok:
+        raise OSError("could not encode a gallery image")
+    return buf.tobytes()
+
+
+def _run_scene(job: tuple[str, str, float | None, int, int, float, str | None]) -> SceneOutcome:
+    """Render scene `(seed, index)`, localize it, score it; draw each wrong point."""
+    family, look, glare, seed, index, tol, gallery = job
+    localizer = _WORKER["localizer"]
+    t0 = time.perf_counter()
+    scene = render_scene(scene_rng(seed, index), family=family, look=look, glare=glare)
+    t1 = time.perf_counter()
+    result = localizer.localize(scene.image)
+    t2 = time.perf_counter()
+    labels = np.array([lab.point for lab in scene.labels])
+    points = np.array([(p.x, p.y) for p in result.points]).reshape(-1, 2)
+    pairs, fps, fns = match_points(points, labels, tol)
+    wrong = []
+    for j in fps:
+        p = result.points[j]
+        dist = float(np.min(np.hypot(*(labels - points[j]).T)))
+        path = None
+        if gallery is not None:
+            name = f"{family}-{look}-{index:05d}-{j}.png"
+            png = _gallery_png(scene.image, result, [tuple(v) for v in labels], p.x, p.y)
+            atomic_write_bytes(Path(gallery) / name, png)
+            path = f"gallery/{name}"
+        wrong.append(
+            Wrong(index, p.x, p.y, dist, p.score, p.confidence, result.ok, result.alarm, path)
+        )
+    return SceneOutcome(
+        index,
+        len(pairs),
+        len(fps),
+        len(fns),
+        [d for _, _, d in pairs],
+        result.ok,
+        (t1 - t0) * 1000,
+        (t2 - t1) * 1000,
+        wrong,
+    )
+
+
+def _outcomes(
+    jobs: list[tuple], model: str | None, workers: int, threads: int, desc: str
+) -> Iterator[SceneOutcome]:
+    if workers <= 1:
+        _init_worker(model, threads)
+        for job in progress(jobs, desc=desc, enabled=True):
+            yield _run_scene(job)
+        return
+    with ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(model, threads)) as ex:
+        yield from progress(
+            ex.map(_run_scene, jobs, chunksize=4),
+            desc=desc,
+            total=len(jobs),
+            enabled=True,
+        )
+
+
+def summarize(family: str, look: str, outcomes: Sequence[SceneOutcome], wall_s: float) -> Summary:
+    """Aggregate scene outcomes into the figures of one family and look."""
+    tp = sum(o.tp for o in outcomes)
+    fp = sum(o.fp for o in outcomes)
+    fn = sum(o.fn for o in outcomes)
+    points = tp + fn
+    errors = [e for o in outcomes for e in o.errors]
+    wrong = [w for o in outcomes for w in o.wrong]
+    n = len(outcomes)
+    return Summary(
+        family=family,
+        look=look,
+        scenes=n,
+        points=points,
+        tp=tp,
+        fp=fp,
+        fn=fn,
+        fp_per_1000=1000.0 * fp / points if points else float("nan"),
+        fp_per_1000_upper95=1000.0 * fp_upper_bound(min(fp, points), points) if points else 1e3,
+        recall=tp / points if points else float("nan"),
+        mean_error_px=float(np.mean(errors)) if errors else None,
+        fp_ok=sum(1 for w in wrong if w.result_ok),
+        fp_alarmed=sum(1 for w in wrong if not w.result_ok),
+        ok_share=sum(o.ok for o in outcomes) / n if n else float("nan"),
+        render_ms_per_scene=float(np.mean([o.render_ms for o in outcomes])) if n else 0.0,
+        localize_ms_per_scene=float(np.mean([o.localize_ms for o in outcomes])) if n else 0.0,
+        wall_s=wall_s,
+        wrong=wrong,
+    )
+
+
+def format_table(rows: Sequence[Summary], tol: float) -> str:
+    """The summaries as a plain-text table."""
+    head = (
+        f"{'family':<7} {'look':<9} {'scenes':>6} {'TP':>6} {'FP':>4} {'FN':>5} "
+        f"{'FP/1k':>6} {'<=95%':>6} {'recall':>7} {'err px':>6} {'FP ok':>5} "
+        f"{'FP alarm':>8} {'ok':>6} {'render':>7} {'localize':>8}"
+    )
+    lines = [f"FP: a point of Result.points with no label within {tol:g} px", head]
+    for r in rows:
+        err = f"{r.mean_error_px:.2f}" if r.mean_error_px is not None else "-"
+        lines.append(
+            f"{r.family:<7} {r.look:<9} {r.scenes:>6} {r.tp:>6} {r.fp:>4} {r.fn:>5} "
+            f"{r.fp_per_1000:>6.2f} {r.fp_per_1000_upper95:>6.2f} {r.recall:>7.4f} {err:>6} "
+            f"{r.fp_ok:>5} {r.fp_alarmed:>8} {r.ok_share:>6.3f} "
+            f"{r.render_ms_per_scene:>5.0f}ms {r.localize_ms_per_scene:>6.0f}ms"
+        )
+    for r in rows:
+        for w in r.wrong:
+            state = "ok" if w.result_ok else f"alarm: {w.alarm}"
+            lines.append(
+                f"  wrong {r.family}/{r.look} scene {w.index}: ({w.x:.1f}, {w.y:.1f}) "
+                f"{w.distance_px:.1f} px from a label, ncc {w.score:.3f}, "
+                f"conf {w.confidence:.3f}, {state}" + (f" -> {w.gallery}" if w.gallery else "")
+            )
+    return "\n".join(lines)
+
+
+def train_model(
+    family: str, seed: int, n: int, workdir: Path, look: str = "standard"
+) -> tuple[Path, dict]:
+    """Render `n` training scenes of `family` and train on them with plain ``fgam train``."""
+    data = workdir / f"train-{family}-{look}-seed{seed}"
+    model = workdir / f"model-{family}-{look}-seed{seed}"
+    ann = write_synthetic_dataset(data, n, seed, family=family, look=look, show_progress=True)
+    cmd = [sys.executable, "-m", "fgam.cli", "train", "--data", str(ann), "--out", str(model)]
+    print(" ".join(cmd), file=sys.stderr)
+    subprocess.run(cmd, check=True)
+    return model, {"family": family, "look": look, "seed": seed, "n": n, "data": str(ann)}
+
+
+def run(args: argparse.Namespace) -> dict:
+    """Localize the scenes of every family and look asked for; return the summary."""
+    trained = None
+    model = str(args.model) if args.model else None
+    if args.train:
+        family = args.train_family or args.family[0]
+        path, trained = train_model(family, args.train_seed, args.train_n, Path(args.workdir))
+        model = str(path)
+    gallery = None
+    if args.report:
+        gallery = str(Path(args.report) / "gallery")
+        os.makedirs(gallery, exist_ok=True)
+    rows = []
+    for family in args.family:
+        for look in args.look:
+            jobs = [
+                (family, look, args.glare, args.seed, i, args.tol, gallery) for i in range(args.n)
+            ]
+            t0 = time.perf_counter()
+            outcomes = list(
+                _outcomes(jobs, model, args.workers, args.threads, desc=f"{family}/{look}")
+            )
+            rows.append(summarize(family, look, outcomes, time.perf_counter() - t0))
+    summary = {
+        "model": model or "bundled",
+        "trained": trained,
+        "seed": args.seed,
+        "n": args.n,
+        "tol_px": args.tol,
+        "glare": args.glare,
+        "workers": args.workers,
+        "results": [asdict(r) for r in rows],
+    }
+    if args.report:
+        atomic_write_text(Path(args.report) / "summary.json", json.dumps(summary, indent=2))
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(format_table(rows, args.tol))
+        total = sum(r.wall_s for r in rows)
+        print(
+            f"wall {total:.1f} s for {sum(r.scenes for r in rows)} scenes, {args.workers} worker(s)"
+        )
+    return summary
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The script's arguments."""
+    p = argparse.ArgumentParser(
+        prog="stress_fp.py", description=__doc__.split("\n\n")[0] if __doc__ else None
+    )
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--model", type=Path, help="model directory (default: the bundled model)")
+    src.add_argument("--train", action="store_true", help="train a model with fgam train first")
+    p.add_argument("--family", nargs="+", choices=FAMILIES, default=list(FAMILIES))
+    p.add_argument("--look", nargs="+", choices=LOOKS, default=list(LOOKS))
+    p.add_argument("--n", type=int, default=1500, help="scenes per family and look")
+    p.add_argument("--seed", type=int, default=1000, help="seed of the test scenes")
+    p.add_argument("--glare", type=float, help="share of scenes with glare (default: the look's)")
+    p.add_argument("--tol", type=float, default=7.0, help="tolerance in px (default 7)")
+    p.add_argument("--workers", type=int, default=1, choices=(1, 2, 3, 4))
+    p.add_argument("--threads", type=int, default=1, help="onnxruntime threads per worker")
+    p.add_argument("--report", type=Path, help="directory for summary.json and the gallery")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--train-family", choices=FAMILIES, help="default: the first --family")
+    p.add_argument("--train-seed", type=int, default=0)
+    p.add_argument("--train-n", type=int, default=100)
+    p.add_argument("--workdir", type=Path, default=Path("runs/stress"), help="for --train")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.n < 1 or args.seed < 0 or args.tol <= 0 or args.threads < 1 or args.train_n < 1:
+        parser.error("need --n >= 1, --seed >= 0, --tol > 0, --threads >= 1, --train-n >= 1")
+    if args.glare is not None and not 0.0 <= args.glare <= 1.0:
+        parser.error("--glare must be from 0 to 1")
+    if args.train and args.seed == args.train_seed:
+        parser.error("--seed must differ from --train-seed: test on scenes not trained on")
+    run(args)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,108 @@
+"""benchmarks/stress_fp.py: its binomial bound, its scores, a smoke run on the bundled model."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "stress_fp.py"
+
+
+@pytest.fixture(scope="module")
+def stress():
+    spec = importlib.util.spec_from_file_location("stress_fp", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["stress_fp"] = module  # its dataclasses look their module up
+    try:
+        spec.loader.exec_module(module)
+        yield module
+    finally:
+        del sys.modules["stress_fp"]
+
+
+def _binom_cdf(x, n, p):
+    return sum(math.comb(n, k) * p**k * (1 - p) ** (n - k) for k in range(x + 1))
+
+
+@pytest.mark.parametrize("fp, n", [(0, 3000), (0, 118), (1, 1200), (3, 1200), (7, 600), (5, 5)])
+def test_upper_bound_is_the_exact_clopper_pearson_one(stress, fp, n):
+    p = stress.fp_upper_bound(fp, n)
+    if fp == n:
+        assert p == 1.0
+        return
+    # At the bound, seeing at most fp events has probability 5 %.
+    assert _binom_cdf(fp, n, p) == pytest.approx(0.05, abs=1e-9)
+    if fp == 0:
+        assert p == pytest.approx(1 - 0.05 ** (1 / n), rel=1e-9)
+        assert p == pytest.approx(3.0 / n, rel=0.01 if n > 1000 else 0.05)
+
+
+def test_upper_bound_rejects_bad_counts(stress):
+    with pytest.raises(ValueError):
+        stress.fp_upper_bound(3, 2)
+    with pytest.raises(ValueError):
+        stress.fp_upper_bound(0, 0)
+
+
+def test_summarize_counts_wrong_points_by_result(stress):
+    w_ok = stress.Wrong(3, 10.0, 20.0, 16.0, 0.63, 0.9, True, None, None)
+    w_alarm = stress.Wrong(4, 1.0, 2.0, 300.0, 0.7, 0.88, False, "1 of 2 points found", None)
+    outcomes = [
+        stress.SceneOutcome(3, 1, 1, 1, [0.5], True, 100.0, 30.0, [w_ok]),
+        stress.SceneOutcome(4, 1, 1, 1, [0.3], False, 120.0, 40.0, [w_alarm]),
+        stress.SceneOutcome(5, 2, 0, 0, [0.2, 0.6], True, 110.0, 35.0),
+    ]
+    s = stress.summarize("plate", "harsh", outcomes, 1.0)
+    assert (s.tp, s.fp, s.fn, s.points) == (4, 2, 2, 6)
+    assert (s.fp_ok, s.fp_alarmed) == (1, 1)
+    assert s.recall == pytest.approx(4 / 6) and s.mean_error_px == pytest.approx(0.4)
+    assert s.fp_per_1000 == pytest.approx(1000 * 2 / 6)
+    assert s.fp_per_1000_upper95 == pytest.approx(1000 * stress.fp_upper_bound(2, 6))
+    assert s.ok_share == pytest.approx(2 / 3)
+    assert s.render_ms_per_scene == pytest.approx(110.0)
+    text = stress.format_table([s], 7.0)
+    assert "scene 3: (10.0, 20.0) 16.0 px from a label" in text and "alarm: 1 of 2" in text
+
+
+def test_smoke_run_on_the_bundled_model(tmp_path):
+    report = tmp_path / "report"
+    args = ["--n", "2", "--family", "shelf", "plate", "--look", "standard"]
+    out = subprocess.run(
+        [sys.executable, str(SCRIPT), *args, "--seed", "77", "--report", str(report), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stderr
+    summary = json.loads(out.stdout)
+    assert summary == json.loads((report / "summary.json").read_text())
+    assert summary["model"] == "bundled" and summary["seed"] == 77 and summary["tol_px"] == 7.0
+    rows = summary["results"]
+    assert [(r["family"], r["look"], r["scenes"], r["points"]) for r in rows] == [
+        ("shelf", "standard", 2, 4),
+        ("plate", "standard", 2, 4),
+    ]
+    for r in rows:
+        assert r["tp"] + r["fn"] == 4 and r["fp"] == len(r["wrong"])
+        assert r["fp_ok"] + r["fp_alarmed"] == r["fp"]
+        assert r["fp_per_1000_upper95"] >= r["fp_per_1000"]
+        assert r["render_ms_per_scene"] > 0 and r["localize_ms_per_scene"] > 0
+        for w in r["wrong"]:
+            assert w["distance_px"] > 7.0 and (report / w["gallery"]).is_file()
+    # The bundled model was trained on the shelf family: it finds those points.
+    assert rows[0]["recall"] >= 0.75 and rows[0]["fp"] == 0
+
+
+@pytest.mark.parametrize(
+    "bad", [["--n", "0"], ["--glare", "2"], ["--train", "--seed", "0", "--train-seed", "0"]]
+)
+def test_bad_arguments_exit_2(stress, capsys, bad):
+    with pytest.raises(SystemExit) as exc:
+        stress.main(bad)
+    assert exc.value.code == 2 and "error" in capsys.readouterr().err
