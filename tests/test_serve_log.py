@@ -2,6 +2,8 @@
 
 import json
 import sqlite3
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -158,3 +160,14 @@ def test_review_and_stats_errors_are_one_line(tmp_path, capsys):
     code = main(["stats", "--db", str(tmp_path / "x.sqlite")])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "does not exist" in err[0]
+
+
+def test_runtime_and_stats_do_not_import_the_web_stack():
+    code = (
+        "import sys, fgam, fgam.cli, fgam.calibration, fgam.review, fgam.serve.service\n"
+        "fgam.cli.build_parser()\n"
+        "bad = {'fastapi', 'uvicorn', 'starlette', 'torch'} & set(sys.modules)\n"
+        "assert not bad, bad\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr

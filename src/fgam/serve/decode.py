@@ -17,12 +17,16 @@ import numpy as np
 from fgam.errors import InvalidImage
 from fgam.imageio import to_uint8
 
-__all__ = ["DecodedImage", "decode_image", "sniff_format", "MAX_PIXELS"]
+__all__ = ["DecodedImage", "UnsupportedFormat", "decode_image", "sniff_format", "MAX_PIXELS"]
 
 MAX_PIXELS = 64 * 1024 * 1024
 """Default largest image accepted, in pixels (64 Mpx)."""
 
 _EXT = {"png": "png", "bmp": "bmp", "tiff": "tif", "jpeg": "jpg"}
+
+
+class UnsupportedFormat(InvalidImage):
+    """A body that is none of PNG, BMP, TIFF and JPEG (HTTP 415)."""
 
 
 @dataclass(frozen=True)
@@ -95,7 +99,7 @@ def decode_image(data: bytes, max_pixels: int = MAX_PIXELS) -> DecodedImage:
         raise InvalidImage("the body is empty: send the image's bytes")
     fmt = sniff_format(data)
     if fmt is None:
-        raise InvalidImage("the body is not a PNG, BMP, TIFF or JPEG image")
+        raise UnsupportedFormat("the body is not a PNG, BMP, TIFF or JPEG image")
     size = _header_size(data, fmt)
     if fmt in ("png", "bmp", "jpeg") and size is None:
         raise InvalidImage(f"the {fmt.upper()} header is truncated or malformed")

@@ -23,7 +23,7 @@ import numpy as np
 
 from fgam.calibration import Calibration
 from fgam.errors import FgamError, InvalidImage
-from fgam.serve.decode import MAX_PIXELS, decode_image
+from fgam.serve.decode import MAX_PIXELS, UnsupportedFormat, decode_image
 from fgam.serve.log import Record, ResultsLog
 from fgam.serve.store import ImageStore
 
@@ -372,7 +372,7 @@ class CellService:
             result = self.localizer.localize(image.gray)
         except InvalidImage as exc:
             raise self.refuse(
-                Refused(415 if "not a PNG" in str(exc) else 400, "image", str(exc)),
+                Refused(415 if isinstance(exc, UnsupportedFormat) else 400, "image", str(exc)),
                 protocol,
                 client,
                 station,
