@@ -14,11 +14,17 @@ find_package(pybind11 CONFIG REQUIRED)
 file(GLOB MATCHER_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/cpp/*.cpp)
 pybind11_add_module(_matcher ${MATCHER_SOURCES})
 target_include_directories(_matcher PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/cpp)
-# No -march=native: SIMD paths carry their own target attributes and are chosen at run time.
-# errno and FP traps are not used, which lets the normalisation loops vectorise.
-# (-Wno-maybe-uninitialized: GCC 12 warns about its own _mm512_undefined_* in avx512fintrin.h.)
-target_compile_options(_matcher PRIVATE -O3 -fno-math-errno -fno-trapping-math -Wall -Wextra
-                       -Wno-maybe-uninitialized)
+# No -march / -m flags: on x86 the SIMD paths carry their own target attributes (cpp/platform.hpp)
+# and are chosen at run time; elsewhere (e.g. aarch64) only the portable path is compiled.
+if(MSVC)
+  target_compile_options(_matcher PRIVATE /O2 /W4)
+else()
+  # errno and FP traps are not used, which lets the normalisation loops vectorise.
+  # (-Wno-maybe-uninitialized: GCC 12 warns about its own _mm512_undefined_* in avx512fintrin.h;
+  # -Wno-psabi: GCC notes the ABI of the vector types in ncc_f64_impl.hpp.)
+  target_compile_options(_matcher PRIVATE -O3 -fno-math-errno -fno-trapping-math -Wall -Wextra
+                         -Wno-maybe-uninitialized -Wno-psabi)
+endif()
 install(TARGETS _matcher DESTINATION fgam)
 
 # The shipped model becomes fgam/models inside the wheel.

@@ -1,5 +1,6 @@
 // NCC maps (integer-exact for uint8, double-accumulated for float) and the per-ROI search.
 #include "ncc.hpp"
+#include "platform.hpp"
 
 #include <algorithm>
 #include <cmath>
@@ -15,30 +16,6 @@ namespace fgam {
 namespace {
 
 inline std::ptrdiff_t round_up(std::ptrdiff_t x, std::ptrdiff_t m) { return (x + m - 1) / m * m; }
-
-struct FreeDeleter {
-  void operator()(void* p) const { std::free(p); }
-};
-
-// A 64-byte aligned, zero-initialised buffer that grows on demand and is reused across ROIs.
-template <class T>
-class Buffer {
- public:
-  T* get(std::size_t n) {
-    if (n > cap_) {
-      const std::size_t bytes = static_cast<std::size_t>(round_up(
-          static_cast<std::ptrdiff_t>(std::max<std::size_t>(n, 1) * sizeof(T)), 64));
-      ptr_.reset(static_cast<T*>(std::aligned_alloc(64, bytes)));
-      if (!ptr_) throw std::bad_alloc();
-      cap_ = bytes / sizeof(T);
-    }
-    return ptr_.get();
-  }
-
- private:
-  std::unique_ptr<T, FreeDeleter> ptr_;
-  std::size_t cap_ = 0;
-};
 
 inline const unsigned char* at(const View& v, std::ptrdiff_t y, std::ptrdiff_t x) {
   return v.data + y * v.stride_row + x * v.stride_col;
@@ -59,8 +36,10 @@ struct Prepared {
   int h = 0, w = 0;
   bool integer = false;  // exact uint8 path
   // integer path
-  std::vector<int8_t> t8;  // T - 128
-  AmxTemplate amx;         // for the AMX path (empty otherwise)
+  std::vector<int8_t> t8;     // T - 128
+  std::vector<int32_t> words;  // pair or quad words of t8 for the SIMD path (see ncc.hpp)
+  AmxTemplate amx;             // for the AMX path (empty otherwise)
+  int shape = -1;              // index of (h, w) among the integer templates' shapes
   int64_t st = 0;          // sum T
   double sqrt_vart = 0.0;  // sqrt(n * sum T^2 - (sum T)^2)
   // float path
@@ -94,7 +73,13 @@ Prepared prepare(const View& t, bool image_is_u8, int path, const std::string& w
                                   " is constant (up to float32 rounding): it can match nothing");
     p.st = s;
     p.sqrt_vart = std::sqrt(static_cast<double>(vart));
-    if (path == kAmx && xcorr_u8_amx_fits(p.w)) p.amx = amx_template(p.t8.data(), p.h, p.w);
+#if !FGAM_X86
+    (void)path;  // only the portable path exists
+#else
+    if (path == kAmx) p.amx = amx_template(p.t8.data(), p.h, p.w);
+    if (path == kAvx2 || path == kAvx512Bw) p.words = pair_words(p.t8.data(), p.h, p.w);
+    if (path == kAvx512Vnni) p.words = quad_words(p.t8.data(), p.h, p.w);
+#endif
     return p;
   }
   p.tc.resize(static_cast<std::size_t>(n));
@@ -124,79 +109,162 @@ Prepared prepare(const View& t, bool image_is_u8, int path, const std::string& w
   return p;
 }
 
+// What one region (ROI) holds while its templates are matched: the pixels as the kernels read
+// them, the path's planes and the window sums of each template shape, each made on first use
+// and shared by every template of the region.
 struct Workspace {
-  Buffer<uint8_t> u8;
-  Buffer<int32_t> scratch;
-  Buffer<int32_t> corr;
-  Buffer<double> f64;
+  const View* img = nullptr;
+  int y0 = 0, x0 = 0, Hr = 0, Wr = 0;
+  bool have_u8 = false, have_planes = false, have_f64 = false;
+  AlignedBuffer<uint8_t> u8;
+  U8Region region;
+  AlignedBuffer<int32_t> plane_buf;
+  Planes planes;
+  std::vector<AlignedBuffer<int32_t>> sums;  // per shape: S then Q, Ho x sstride each
+  std::vector<char> have_sums;
+  AlignedBuffer<int32_t> scratch, corr;
+  AlignedBuffer<double> f64;
+  std::ptrdiff_t dstride = 0;
+
+  void begin(const View& image, int ry0, int rx0, int rHr, int rWr, std::size_t n_shapes) {
+    img = &image;
+    y0 = ry0;
+    x0 = rx0;
+    Hr = rHr;
+    Wr = rWr;
+    have_u8 = have_planes = have_f64 = false;
+    if (sums.size() < n_shapes) sums.resize(n_shapes);
+    have_sums.assign(n_shapes, 0);
+  }
 };
 
-// NCC of the region (y0, x0, Hr, Wr) of img against t, into out (Ho x Wo, row stride ostride).
-// Returns the number of windows with non-zero variance.
-long long ncc_region(const View& img, int y0, int x0, int Hr, int Wr, const Prepared& t, int path,
-                     Workspace& ws, float* out, std::ptrdiff_t ostride) {
-  const int h = t.h, w = t.w;
+void load_u8(Workspace& ws) {
+  if (ws.have_u8) return;
+  const View& img = *ws.img;
+  const std::ptrdiff_t istride = region_stride(ws.Wr);
+  uint8_t* I = ws.u8.get(static_cast<std::size_t>(ws.Hr + kPadRows) * istride);
+  for (int y = 0; y < ws.Hr; ++y) {
+    uint8_t* dst = I + y * istride;
+    if (img.stride_col == 1) {
+      std::memcpy(dst, at(img, ws.y0 + y, ws.x0), static_cast<std::size_t>(ws.Wr));
+    } else {
+      for (int x = 0; x < ws.Wr; ++x) dst[x] = *at(img, ws.y0 + y, ws.x0 + x);
+    }
+    std::memset(dst + ws.Wr, 0, static_cast<std::size_t>(istride - ws.Wr));
+  }
+  std::memset(I + static_cast<std::size_t>(ws.Hr) * istride, 0,
+              static_cast<std::size_t>(kPadRows) * istride);
+  ws.region = U8Region{I, istride, ws.Hr, ws.Wr};
+  ws.have_u8 = true;
+}
+
+// NCC of the current region against t into out (Ho x Wo, row stride ostride). Returns the
+// number of windows with non-zero variance.
+long long ncc_region(Workspace& ws, const Prepared& t, int path, float* out,
+                     std::ptrdiff_t ostride) {
+  const int h = t.h, w = t.w, Hr = ws.Hr, Wr = ws.Wr;
   const int Ho = Hr - h + 1, Wo = Wr - w + 1;
   if (Ho <= 0 || Wo <= 0) throw std::logic_error("ncc_region: template larger than region");
+#if !FGAM_X86
+  (void)path;  // only the portable path exists
+#endif
   if (t.integer) {
-    const std::ptrdiff_t istride = round_up(Wr + 64, 64);
-    // 32 more zero rows for the AMX tiles.
-    uint8_t* I = ws.u8.get(static_cast<std::size_t>(Hr + 32) * istride);
-    std::memset(I + static_cast<std::size_t>(Hr) * istride, 0, 32 * static_cast<std::size_t>(istride));
-    for (int y = 0; y < Hr; ++y) {
-      uint8_t* dst = I + y * istride;
-      if (img.stride_col == 1) {
-        std::memcpy(dst, at(img, y0 + y, x0), static_cast<std::size_t>(Wr));
-      } else {
-        for (int x = 0; x < Wr; ++x) dst[x] = *at(img, y0 + y, x0 + x);
-      }
-      std::memset(dst + Wr, 0, static_cast<std::size_t>(istride - Wr));
+    load_u8(ws);
+    const U8Region& g = ws.region;
+#if FGAM_X86
+    if (!ws.have_planes && (path == kAvx2 || path == kAvx512Bw || path == kAvx512Vnni)) {
+      ws.planes = path == kAvx512Vnni ? quad_planes(g, ws.plane_buf)
+                  : path == kAvx2         ? pair_planes(g, 4, 8, ws.plane_buf)
+                                          : pair_planes(g, 8, 16, ws.plane_buf);
+      ws.have_planes = true;
     }
+#endif
     const std::ptrdiff_t cstride = round_up(Wo, 32) + 32;
     int32_t* Cm = ws.corr.get(static_cast<std::size_t>(round_up(Ho, 32)) * cstride);
+#if FGAM_X86
     switch (path) {
-      case kAmx:
-        if (!t.amx.words.empty()) {
-          xcorr_u8_amx(I, istride, Hr, Wr, t.amx, h, w, Cm, cstride);
-          break;
-        }
-        xcorr_u8_vnni(I, istride, Hr, Wr, t.t8.data(), h, w, Cm, cstride);
+      case kAmx: xcorr_u8_amx(g, t.amx, h, w, Cm, cstride); break;
+      case kAvx512Vnni: xcorr_u8_vnni(ws.planes, Hr, Wr, t.words.data(), h, w, Cm, cstride); break;
+      case kAvx512Bw:
+        xcorr_u8_avx512bw(ws.planes, Hr, Wr, t.words.data(), h, w, Cm, cstride);
         break;
-      case kAvx512Vnni: xcorr_u8_vnni(I, istride, Hr, Wr, t.t8.data(), h, w, Cm, cstride); break;
-      case kAvx2: xcorr_u8_avx2(I, istride, Hr, Wr, t.t8.data(), h, w, Cm, cstride); break;
-      default: xcorr_u8_scalar(I, istride, Hr, Wr, t.t8.data(), h, w, Cm, cstride); break;
+      case kAvx2: xcorr_u8_avx2(ws.planes, Hr, Wr, t.words.data(), h, w, Cm, cstride); break;
+      default: xcorr_u8_scalar(g, t.t8.data(), h, w, Cm, cstride); break;
     }
-    int32_t* scratch = ws.scratch.get(normalize_scratch(Wr));
-    switch (path) {
-      case kAmx:
-      case kAvx512Vnni:
-        return normalize_u8_avx512(I, istride, Hr, Wr, h, w, Cm, cstride, t.st, t.sqrt_vart,
-                                   scratch, out, ostride);
-      case kAvx2:
-        return normalize_u8_avx2(I, istride, Hr, Wr, h, w, Cm, cstride, t.st, t.sqrt_vart,
-                                 scratch, out, ostride);
-      default:
-        return normalize_u8_scalar(I, istride, Hr, Wr, h, w, Cm, cstride, t.st, t.sqrt_vart,
-                                   scratch, out, ostride);
+#else
+    xcorr_u8_scalar(g, t.t8.data(), h, w, Cm, cstride);
+#endif
+    // Window sums of this shape, rows padded to 16 columns for the vector loads.
+    const std::ptrdiff_t sstride = round_up(Wo, 16);
+    int32_t* S = ws.sums[static_cast<std::size_t>(t.shape)].get(2 * static_cast<std::size_t>(Ho) *
+                                                               sstride);
+    int32_t* Q = S + static_cast<std::size_t>(Ho) * sstride;
+#if FGAM_X86
+    const bool wide = path == kAmx || path == kAvx512Vnni || path == kAvx512Bw;
+#endif
+    if (!ws.have_sums[static_cast<std::size_t>(t.shape)]) {
+      int32_t* scratch = ws.scratch.get(window_sums_scratch(Wr));
+#if FGAM_X86
+      if (wide)
+        window_sums_avx512(g, h, w, S, Q, sstride, scratch);
+      else if (path == kAvx2)
+        window_sums_avx2(g, h, w, S, Q, sstride, scratch);
+      else
+        window_sums_scalar(g, h, w, S, Q, sstride, scratch);
+#else
+      window_sums_scalar(g, h, w, S, Q, sstride, scratch);
+#endif
+      ws.have_sums[static_cast<std::size_t>(t.shape)] = 1;
     }
+#if FGAM_X86
+    if (wide)
+      return normalize_u8_avx512(Ho, Wo, h, w, Cm, cstride, S, Q, sstride, t.st, t.sqrt_vart, out,
+                                 ostride);
+    if (path == kAvx2)
+      return normalize_u8_avx2(Ho, Wo, h, w, Cm, cstride, S, Q, sstride, t.st, t.sqrt_vart, out,
+                               ostride);
+#endif
+    return normalize_u8_scalar(Ho, Wo, h, w, Cm, cstride, S, Q, sstride, t.st, t.sqrt_vart, out,
+                               ostride);
   }
   // Float path: the region in double, padded with zeros for the vector lanes.
-  const std::ptrdiff_t dstride = round_up(Wr + 16, 8);
-  double* D = ws.f64.get(static_cast<std::size_t>(Hr) * dstride);
-  for (int y = 0; y < Hr; ++y) {
-    double* dst = D + y * dstride;
-    for (int x = 0; x < Wr; ++x) dst[x] = read_value(img, y0 + y, x0 + x);
-    for (std::ptrdiff_t x = Wr; x < dstride; ++x) dst[x] = 0.0;
+  if (!ws.have_f64) {
+    ws.dstride = round_up(Wr + 16, 8);
+    double* D = ws.f64.get(static_cast<std::size_t>(Hr) * ws.dstride);
+    for (int y = 0; y < Hr; ++y) {
+      double* dst = D + y * ws.dstride;
+      for (int x = 0; x < Wr; ++x) dst[x] = read_value(*ws.img, ws.y0 + y, ws.x0 + x);
+      for (std::ptrdiff_t x = Wr; x < ws.dstride; ++x) dst[x] = 0.0;
+    }
+    ws.have_f64 = true;
   }
+  const double* D = ws.f64.get(0);
+  const std::ptrdiff_t dstride = ws.dstride;
+#if FGAM_X86
   switch (path) {
     case kAmx:
     case kAvx512Vnni:
+    case kAvx512Bw:
       return ncc_f64_avx512(D, dstride, Hr, Wr, t.tc.data(), h, w, t.sum_tc, t.sst, out, ostride);
     case kAvx2:
       return ncc_f64_avx2(D, dstride, Hr, Wr, t.tc.data(), h, w, t.sum_tc, t.sst, out, ostride);
-    default:
-      return ncc_f64_scalar(D, dstride, Hr, Wr, t.tc.data(), h, w, t.sum_tc, t.sst, out, ostride);
+    default: break;
   }
+#endif
+  return ncc_f64_scalar(D, dstride, Hr, Wr, t.tc.data(), h, w, t.sum_tc, t.sst, out, ostride);
+}
+
+// Numbers the distinct shapes of the integer templates (Prepared::shape); returns how many.
+std::size_t number_shapes(std::vector<Prepared>& prep) {
+  std::vector<std::pair<int, int>> shapes;
+  for (Prepared& p : prep) {
+    if (!p.integer) continue;
+    const auto key = std::make_pair(p.h, p.w);
+    auto it = std::find(shapes.begin(), shapes.end(), key);
+    p.shape = static_cast<int>(it - shapes.begin());
+    if (it == shapes.end()) shapes.push_back(key);
+  }
+  return shapes.size();
 }
 
 void check_view(const View& v, const char* what) {
@@ -278,10 +346,12 @@ void match_template(const View& image, const View& templ, int path, float* out) 
   check_path(path);
   if (templ.rows > image.rows || templ.cols > image.cols)
     throw std::invalid_argument("template is larger than the image");
-  const Prepared t = prepare(templ, !image.is_float, path, "template");
+  std::vector<Prepared> prep;
+  prep.push_back(prepare(templ, !image.is_float, path, "template"));
   Workspace ws;
+  ws.begin(image, 0, 0, image.rows, image.cols, number_shapes(prep));
   const int Wo = image.cols - templ.cols + 1;
-  ncc_region(image, 0, 0, image.rows, image.cols, t, path, ws, out, Wo);
+  ncc_region(ws, prep[0], path, out, Wo);
 }
 
 void locate(const View& image, const std::vector<View>& templates, const int64_t* rois,
@@ -316,8 +386,8 @@ void locate(const View& image, const std::vector<View>& templates, const int64_t
   out.second.assign(n_rois, ninf);
   out.tindex.assign(n_rois, -1);
   out.status.assign(n_rois, kOk);
-  const int m = params.candidates;
-  const std::size_t nm = n_rois * static_cast<std::size_t>(m);
+  const int n_cand = params.candidates;
+  const std::size_t nm = n_rois * static_cast<std::size_t>(n_cand);
   out.cand_points.assign(2 * nm, nan);
   out.cand_scores.assign(nm, ninf);
   out.cand_tindex.assign(nm, -1);
@@ -326,8 +396,9 @@ void locate(const View& image, const std::vector<View>& templates, const int64_t
 
   const int p = params.pool;
   const double half_pool = (p - 1) / 2.0;
+  const std::size_t n_shapes = number_shapes(prep);
   Workspace ws;
-  Buffer<float> ncc;
+  AlignedBuffer<float> ncc;
   std::vector<std::vector<float>> pooled(prep.size());
   std::vector<int> ph(prep.size()), pw(prep.size());
 
@@ -341,6 +412,7 @@ void locate(const View& image, const std::vector<View>& templates, const int64_t
       continue;
     }
     const int Hr = static_cast<int>(y1 - y0), Wr = static_cast<int>(x1 - x0);
+    ws.begin(image, static_cast<int>(y0), static_cast<int>(x0), Hr, Wr, n_shapes);
     double best = ninf;
     int bt = -1, bi = 0, bj = 0;
     long long nonflat = 0;
@@ -352,8 +424,7 @@ void locate(const View& image, const std::vector<View>& templates, const int64_t
       any_fits = true;
       const int Ho = Hr - t.h + 1, Wo = Wr - t.w + 1;
       float* m = ncc.get(static_cast<std::size_t>(Ho) * Wo);
-      nonflat += ncc_region(image, static_cast<int>(y0), static_cast<int>(x0), Hr, Wr, t,
-                            params.path, ws, m, Wo);
+      nonflat += ncc_region(ws, t, params.path, m, Wo);
       const int Hp = Ho - p + 1, Wp = Wo - p + 1;
       std::vector<float>& P = pooled[ti];
       P.resize(static_cast<std::size_t>(Hp) * Wp);
@@ -438,7 +509,7 @@ void locate(const View& image, const std::vector<View>& templates, const int64_t
     // Candidates: every local maximum of every pooled map, by decreasing score (ties: lower
     // template index, then row order, so the main peak comes first), each kept if its centre
     // lies farther than `excl` from every one kept before.
-    const std::size_t base = q * static_cast<std::size_t>(m);
+    const std::size_t base = q * static_cast<std::size_t>(n_cand);
     auto emit = [&](int slot, int ti, int i, int j, float v) {
       const Prepared& t = prep[ti];
       double sx = 0.0, sy = 0.0;
@@ -450,7 +521,7 @@ void locate(const View& image, const std::vector<View>& templates, const int64_t
       out.cand_scores[c] = v;
       out.cand_tindex[c] = ti;
     };
-    if (m == 1) {
+    if (n_cand == 1) {
       emit(0, bt, bi, bj, static_cast<float>(best));
       continue;
     }
@@ -484,7 +555,7 @@ void locate(const View& image, const std::vector<View>& templates, const int64_t
       emit(static_cast<int>(kept.size() / 2), pk.ti, i, j, pk.v);
       kept.push_back(cx);
       kept.push_back(cy);
-      if (kept.size() / 2 == static_cast<std::size_t>(m)) break;
+      if (kept.size() / 2 == static_cast<std::size_t>(n_cand)) break;
     }
   }
 }

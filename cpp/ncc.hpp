@@ -1,15 +1,20 @@
 // Normalised cross-correlation (TM_CCOEFF_NORMED) kernels and the per-ROI peak search.
 #pragma once
 
+#include <algorithm>
 #include <cstddef>
 #include <cstdint>
+#include <memory>
 #include <string>
 #include <vector>
 
+#include "platform.hpp"
+
 namespace fgam {
 
-// Kernel paths, slowest to fastest. One build holds all; the CPU picks at run time.
-enum Path : int { kScalar = 0, kAvx2 = 1, kAvx512Vnni = 2, kAmx = 3, kNumPaths = 4 };
+// Kernel paths, slowest to fastest. One build holds all the paths of its architecture; the
+// CPU picks at run time. Only kScalar exists outside x86.
+enum Path : int { kScalar = 0, kAvx2 = 1, kAvx512Bw = 2, kAvx512Vnni = 3, kAmx = 4, kNumPaths = 5 };
 
 const char* path_name(int path);
 bool path_supported(int path);  // CPU and OS support it (AMX: permission granted too)
@@ -25,42 +30,112 @@ struct View {
   bool is_float = false;  // false: uint8, true: float32
 };
 
-// Integer cross-correlation: C[v * cstride + u] = sum_{r,k} T[r][k] * I[v + r][u + k] for
-// v < Ho = Hr - h + 1, u < Wo = Wr - w + 1. I is uint8 with row stride istride >= Wr + 64,
-// each row zero from Wr to istride; T is int8 (contiguous h x w).
-// The kernels may write junk into C's padding (rows up to round_up(Ho, 32), columns up to
-// round_up(Wo, 32)); cstride must be >= round_up(Wo, 32).
-// Requires h * w * 255^2 < 2^31 (checked by the caller).
-void xcorr_u8_scalar(const uint8_t* I, std::ptrdiff_t istride, int Hr, int Wr, const int8_t* T,
-                     int h, int w, int32_t* C, std::ptrdiff_t cstride);
-void xcorr_u8_avx2(const uint8_t* I, std::ptrdiff_t istride, int Hr, int Wr, const int8_t* T,
-                   int h, int w, int32_t* C, std::ptrdiff_t cstride);
-void xcorr_u8_vnni(const uint8_t* I, std::ptrdiff_t istride, int Hr, int Wr, const int8_t* T,
-                   int h, int w, int32_t* C, std::ptrdiff_t cstride);
-// AMX: templates up to 33 columns wide (wider ones go to the VNNI kernel), prepared once by
-// amx_template. I must also have round_up(Ho, 32) + h - 1 rows (zero past Hr).
-bool xcorr_u8_amx_fits(int w);
-struct AmxTemplate {
+// A 64-byte aligned buffer that grows on demand and is reused (contents kept only up to the
+// next growth).
+template <class T>
+class AlignedBuffer {
+ public:
+  T* get(std::size_t n) {
+    if (n > cap_) {
+      const std::size_t bytes = (std::max<std::size_t>(n, 1) * sizeof(T) + 63) / 64 * 64;
+      ptr_.reset(static_cast<T*>(aligned_alloc64(bytes)));
+      cap_ = bytes / sizeof(T);
+    }
+    return ptr_.get();
+  }
+
+ private:
+  std::unique_ptr<T, AlignedDeleter> ptr_;
+  std::size_t cap_ = 0;
+};
+
+// --- The exact uint8 path ------------------------------------------------------------------
+//
+// A region of Hr x Wr uint8 pixels as the kernels read it: row stride istride (a multiple of
+// 64, at least region_stride(Wr)), each row zero from Wr on, and kPadRows zero rows below.
+constexpr int kPadRows = 32;
+constexpr std::ptrdiff_t region_stride(int Wr) { return (Wr + 96 + 63) / 64 * 64; }
+struct U8Region {
+  const uint8_t* I = nullptr;
+  std::ptrdiff_t istride = 0;
+  int Hr = 0, Wr = 0;
+};
+
+// The region re-laid for one SIMD path, shared by every template matched in it. Plane p of
+// np holds words W_p[y][x]:
+//   pair planes (avx2: np = 4, L = 8; avx512bw: np = 8, L = 16): (I[y][x + 2p], I[y][x + 2p + 1])
+//   as 2 x int16;
+//   quad planes (VNNI: np = 4, L = 16): the 4 bytes I[y][x + 4p .. x + 4p + 3].
+// They are interleaved in blocks of L columns: W_p[y][jL + l] is at
+// data[y * stride + (j * np + p) * L + l]. The vector of tap group k (pair k2 or quad k4) for
+// output columns u0 .. u0 + L - 1 (u0 a multiple of L) is then at y * stride + u0 * np + k * L:
+// one aligned load, its address linear in k.
+struct Planes {
+  const int32_t* data = nullptr;
+  std::ptrdiff_t stride = 0;  // words per row
+  int np = 0, lanes = 0;
+};
+// Columns (words) per plane row: enough for every kernel's blocks and taps.
+constexpr std::ptrdiff_t planes_cols(int Wr) { return (Wr + 48 + 15) / 16 * 16; }
+Planes pair_planes(const U8Region& g, int np, int lanes, AlignedBuffer<int32_t>& buf);  // avx2
+Planes quad_planes(const U8Region& g, AlignedBuffer<int32_t>& buf);                     // avx512
+
+// Template words: pairs Tp[r][k2] = (T[r][2 k2], T[r][2 k2 + 1]) as 2 x int16 (h x w2,
+// w2 = (w + 1) / 2); quads Tq[r][k4] = the 4 int8 T[r][4 k4 .. 4 k4 + 3] (h x w4p,
+// w4p = 4 * ceil(w / 16)); zero past w.
+std::vector<int32_t> pair_words(const int8_t* T, int h, int w);
+std::vector<int32_t> quad_words(const int8_t* T, int h, int w);
+constexpr int quad_stride(int w) { return 4 * ((w + 15) / 16); }
+
+// Integer cross-correlation C[v * cstride + u] = sum_{r,k} T[r][k] * I[v + r][u + k] for
+// v < Ho = Hr - h + 1, u < Wo = Wr - w + 1, T int8 (T - 128 of the uint8 template). C has
+// round_up(Ho, 32) rows and cstride >= round_up(Wo, 32) + 32; the kernels may write junk into
+// its padding. Requires h * w * 255^2 < 2^31 (checked by the caller).
+void xcorr_u8_scalar(const U8Region& g, const int8_t* T, int h, int w, int32_t* C,
+                     std::ptrdiff_t cstride);
+void xcorr_u8_avx2(const Planes& P, int Hr, int Wr, const int32_t* Tp, int h, int w, int32_t* C,
+                   std::ptrdiff_t cstride);
+void xcorr_u8_avx512bw(const Planes& P, int Hr, int Wr, const int32_t* Tp, int h, int w,
+                       int32_t* C, std::ptrdiff_t cstride);
+void xcorr_u8_vnni(const Planes& Q, int Hr, int Wr, const int32_t* Tq, int h, int w, int32_t* C,
+                   std::ptrdiff_t cstride);
+// AMX (any width: columns in chunks of at most 49), the template prepared once.
+struct AmxChunk {
+  int k0 = 0, wc = 0;  // template columns k0 .. k0 + wc - 1
+  bool two_blocks = false;  // wc <= 33: one A tile feeds two 16-column blocks
   std::vector<int32_t> words;
   std::ptrdiff_t qstride = 0;
   int qbase = 0;
 };
+struct AmxTemplate {
+  std::vector<AmxChunk> chunks;
+};
 AmxTemplate amx_template(const int8_t* T, int h, int w);
-void xcorr_u8_amx(const uint8_t* I, std::ptrdiff_t istride, int Hr, int Wr, const AmxTemplate& t,
-                  int h, int w, int32_t* C, std::ptrdiff_t cstride);
+void xcorr_u8_amx(const U8Region& g, const AmxTemplate& t, int h, int w, int32_t* C,
+                  std::ptrdiff_t cstride);
 
-// NCC values from the integer cross-correlation C of xcorr_u8_* (see normalize_u8_impl).
-// `scratch` holds normalize_scratch(Wr) int32. Returns the number of windows with non-zero
-// variance.
-constexpr std::size_t normalize_scratch(int Wr) { return 4 * (static_cast<std::size_t>(Wr) + 64); }
-#define FGAM_NORMALIZE_U8_ARGS                                                             \
-  const uint8_t *I, std::ptrdiff_t istride, int Hr, int Wr, int h, int w, const int32_t *C, \
-      std::ptrdiff_t cstride, int64_t st, double sqrt_vart, int32_t *scratch, float *out,   \
+// Window sums S = sum I and Q = sum I^2 over every h x w window (Ho x Wo, row stride sstride),
+// exact in int32. `scratch` holds window_sums_scratch(Wr) int32.
+constexpr std::size_t window_sums_scratch(int Wr) { return 4 * (static_cast<std::size_t>(Wr) + 64); }
+#define FGAM_WINDOW_SUMS_ARGS                                                           \
+  const U8Region &g, int h, int w, int32_t *S, int32_t *Q, std::ptrdiff_t sstride, \
+      int32_t *scratch
+void window_sums_scalar(FGAM_WINDOW_SUMS_ARGS);
+void window_sums_avx2(FGAM_WINDOW_SUMS_ARGS);
+void window_sums_avx512(FGAM_WINDOW_SUMS_ARGS);
+
+// NCC values from C = sum (T - 128) I and the window sums. S, Q and C must be readable up to
+// round_up(Wo, 16) columns. Returns the number of windows with non-zero variance.
+#define FGAM_NORMALIZE_U8_ARGS                                                                  \
+  int Ho, int Wo, int h, int w, const int32_t *C, std::ptrdiff_t cstride, const int32_t *S,     \
+      const int32_t *Q, std::ptrdiff_t sstride, int64_t st, double sqrt_vart, float *out,        \
       std::ptrdiff_t ostride
 long long normalize_u8_scalar(FGAM_NORMALIZE_U8_ARGS);
 long long normalize_u8_avx2(FGAM_NORMALIZE_U8_ARGS);
 long long normalize_u8_avx512(FGAM_NORMALIZE_U8_ARGS);
 
+// --- The float path ------------------------------------------------------------------------
+//
 // Float NCC of a double region D (row stride dstride) against a centred double template Tc
 // (contiguous h x w, sum ~ 0, sum of squares sst > 0). Writes Ho x Wo float NCC values into
 // out (row stride ostride) and returns the number of windows with non-zero variance.
@@ -76,9 +151,6 @@ long long ncc_f64_avx512(const double* D, std::ptrdiff_t dstride, int Hr, int Wr
 
 // A window whose variance is at most kFlatRel^2 * mean^2 (float32 rounding noise) scores 0.
 constexpr double kFlatRel = 1e-6;
-
-// Whether xcorr_u8_amx is a real AMX kernel in this build.
-constexpr bool kAmxImplemented = true;
 
 // Status codes of locate (mirrored in fgam.matcher.STATUS_REASONS).
 enum Status : int8_t {

@@ -1,21 +1,51 @@
-// Float NCC with double accumulation, written once with GCC vector extensions and compiled
-// per instruction set by the target-attributed wrappers in kernels_*.cpp.
+// Float NCC with double accumulation, written once with GCC vector extensions (a plain
+// struct elsewhere, e.g. MSVC) and compiled per instruction set by the target-attributed
+// wrappers in kernels_*.cpp.
 #pragma once
 
 #include <cmath>
+#include <cstring>
 
 #include "ncc.hpp"
+#include "platform.hpp"
 
 namespace fgam {
 
+#if defined(__GNUC__) || defined(__clang__)
 typedef double vd2 __attribute__((vector_size(16)));
 typedef double vd4 __attribute__((vector_size(32)));
 typedef double vd8 __attribute__((vector_size(64)));
+#else
+// N doubles with the few operators ncc_f64_impl uses; the compiler vectorises the loops.
+template <int N>
+struct VecD {
+  double x[N];
+  friend VecD operator-(VecD a, const VecD& b) {
+    for (int i = 0; i < N; ++i) a.x[i] -= b.x[i];
+    return a;
+  }
+  friend VecD operator*(VecD a, const VecD& b) {
+    for (int i = 0; i < N; ++i) a.x[i] *= b.x[i];
+    return a;
+  }
+  friend VecD operator*(double s, VecD a) {
+    for (int i = 0; i < N; ++i) a.x[i] *= s;
+    return a;
+  }
+  VecD& operator+=(const VecD& b) {
+    for (int i = 0; i < N; ++i) x[i] += b.x[i];
+    return *this;
+  }
+};
+using vd2 = VecD<2>;
+using vd4 = VecD<4>;
+using vd8 = VecD<8>;
+#endif
 
 template <class V>
-static inline __attribute__((always_inline)) V load_v(const double* p) {
+static FGAM_ALWAYS_INLINE V load_v(const double* p) {
   V v;
-  __builtin_memcpy(&v, p, sizeof v);
+  std::memcpy(&v, p, sizeof v);
   return v;
 }
 
@@ -24,7 +54,7 @@ static inline __attribute__((always_inline)) V load_v(const double* p) {
 // log10(n + 1) digits (any pixel p of a window has (p - mean)^2 <= its sum of squared
 // deviations). D must be readable 16 doubles past each row's end (VL * NV <= 16).
 template <class V, int NV>
-static inline __attribute__((always_inline)) long long ncc_f64_impl(
+static FGAM_ALWAYS_INLINE long long ncc_f64_impl(
     const double* D, std::ptrdiff_t dstride, int Hr, int Wr, const double* Tc, int h, int w,
     double sum_tc, double sst, float* out, std::ptrdiff_t ostride) {
   constexpr int VL = static_cast<int>(sizeof(V) / sizeof(double));
@@ -57,10 +87,10 @@ static inline __attribute__((always_inline)) long long ncc_f64_impl(
         }
       }
       double a1[L], a2[L], ac[L], am[L];
-      __builtin_memcpy(a1, s1, sizeof a1);
-      __builtin_memcpy(a2, s2, sizeof a2);
-      __builtin_memcpy(ac, sc, sizeof ac);
-      __builtin_memcpy(am, m, sizeof am);
+      std::memcpy(a1, s1, sizeof a1);
+      std::memcpy(a2, s2, sizeof a2);
+      std::memcpy(ac, sc, sizeof ac);
+      std::memcpy(am, m, sizeof am);
       const int lanes = (Wo - u0) < L ? (Wo - u0) : L;
       float* o = out + v * ostride + u0;
       for (int j = 0; j < lanes; ++j) {

@@ -5,78 +5,83 @@
 #include <cmath>
 
 #include "ncc.hpp"
+#include "platform.hpp"
 
 namespace fgam {
 
-// Turns the cross-correlation C = sum (T - 128) * I into NCC values. Window sums are exact
-// in int32 (n * 255^2 < 2^31) and every later quantity is an integer below 2^53, so it is
-// exact in double too, up to the final division.
-static inline __attribute__((always_inline)) long long normalize_u8_impl(
-    const uint8_t* I, std::ptrdiff_t istride, int Hr, int Wr, int h, int w, const int32_t* C,
-    std::ptrdiff_t cstride, int64_t st, double sqrt_vart, int32_t* scratch, float* out,
-    std::ptrdiff_t ostride) {
-  constexpr int L = 16;  // windows per block
-  const int Ho = Hr - h + 1, Wo = Wr - w + 1;
-  const double n = static_cast<double>(h) * w;
-  const double dst = static_cast<double>(st);
-  const double flat2 = kFlatRel * kFlatRel;
-  // Column sums over the h rows of the current windows, zero past Wr.
-  const int ccols = Wr + L;
+// Running column sums over the h rows of the current windows, then per row a prefix sum whose
+// differences are the window sums (int32 wraps only above 2^31, so the differences, which
+// are below 2^31, stay exact).
+static FGAM_ALWAYS_INLINE void window_sums_impl(FGAM_WINDOW_SUMS_ARGS) {
+  const int Ho = g.Hr - h + 1, Wo = g.Wr - w + 1, Wr = g.Wr;
   int32_t* __restrict cs = scratch;
-  int32_t* __restrict cq = cs + ccols;
-  for (int x = 0; x < ccols; ++x) cs[x] = cq[x] = 0;
+  int32_t* __restrict cq = cs + Wr;
+  int32_t* __restrict ps = cq + Wr;       // Wr + 1 prefix sums each
+  int32_t* __restrict pq = ps + Wr + 1;
+  for (int x = 0; x < Wr; ++x) cs[x] = cq[x] = 0;
   for (int r = 0; r < h - 1; ++r) {
-    const uint8_t* row = I + r * istride;
+    const uint8_t* row = g.I + r * g.istride;
     for (int x = 0; x < Wr; ++x) {
       const int32_t p = row[x];
       cs[x] += p;
       cq[x] += p * p;
     }
   }
-  long long nonflat = 0;
   for (int v = 0; v < Ho; ++v) {
-    const uint8_t* add = I + (v + h - 1) * istride;
+    const uint8_t* add = g.I + (v + h - 1) * g.istride;
     for (int x = 0; x < Wr; ++x) {
       const int32_t p = add[x];
       cs[x] += p;
       cq[x] += p * p;
     }
-    const int32_t* c = C + v * cstride;
-    float* o = out + v * ostride;
-    for (int u0 = 0; u0 < Wo; u0 += L) {
-      int32_t si[L], sq[L];
-      for (int j = 0; j < L; ++j) si[j] = sq[j] = 0;
-      for (int k = 0; k < w; ++k) {
-        const int32_t* a = cs + u0 + k;
-        const int32_t* b = cq + u0 + k;
-        for (int j = 0; j < L; ++j) {
-          si[j] += a[j];
-          sq[j] += b[j];
-        }
-      }
-      float res[L];
-      int count = 0;
-      for (int j = 0; j < L; ++j) {
-        const double s = si[j], q = sq[j];
-        const double vari = n * q - s * s;
-        const double num = n * (static_cast<double>(c[u0 + j]) + 128.0 * s) - dst * s;
-        const bool ok = (vari > flat2 * s * s) & (vari > 0.0) & (u0 + j < Wo);
-        // |num| <= sqrt(vart * vari) exactly (Cauchy-Schwarz); a few ulp above 1 in double
-        // still round to 1.0f, so no clamp is needed.
-        const double r = num / (sqrt_vart * std::sqrt(ok ? vari : 1.0));
-        res[j] = ok ? static_cast<float>(r) : 0.0f;
-        count += ok;
-      }
-      nonflat += count;
-      const int lanes = Wo - u0 < L ? Wo - u0 : L;
-      for (int j = 0; j < lanes; ++j) o[u0 + j] = res[j];
+    uint32_t a = 0, b = 0;
+    ps[0] = pq[0] = 0;
+    for (int x = 0; x < Wr; ++x) {
+      a += static_cast<uint32_t>(cs[x]);
+      b += static_cast<uint32_t>(cq[x]);
+      ps[x + 1] = static_cast<int32_t>(a);
+      pq[x + 1] = static_cast<int32_t>(b);
     }
-    const uint8_t* sub = I + v * istride;
+    int32_t* s = S + v * sstride;
+    int32_t* q = Q + v * sstride;
+    for (int u = 0; u < Wo; ++u) {
+      s[u] = static_cast<int32_t>(static_cast<uint32_t>(ps[u + w]) - static_cast<uint32_t>(ps[u]));
+      q[u] = static_cast<int32_t>(static_cast<uint32_t>(pq[u + w]) - static_cast<uint32_t>(pq[u]));
+    }
+    const uint8_t* sub = g.I + v * g.istride;
     for (int x = 0; x < Wr; ++x) {
       const int32_t p = sub[x];
       cs[x] -= p;
       cq[x] -= p * p;
     }
+  }
+}
+
+// Window sums are exact in int32 (n * 255^2 < 2^31) and every later quantity is an integer
+// below 2^53, so it is exact in double too, up to the final division.
+static FGAM_ALWAYS_INLINE long long normalize_u8_impl(FGAM_NORMALIZE_U8_ARGS) {
+  const double n = static_cast<double>(h) * w;
+  const double dst = static_cast<double>(st);
+  const double flat2 = kFlatRel * kFlatRel;
+  long long nonflat = 0;
+  for (int v = 0; v < Ho; ++v) {
+    const int32_t* c = C + v * cstride;
+    const int32_t* si = S + v * sstride;
+    const int32_t* sq = Q + v * sstride;
+    float* o = out + v * ostride;
+    int count = 0;
+    for (int u = 0; u < Wo; ++u) {
+      const double s = si[u], q = sq[u];
+      const double vari = n * q - s * s;
+      const double num = n * (static_cast<double>(c[u]) + 128.0 * s) - dst * s;
+      const bool ok = (vari > flat2 * s * s) & (vari > 0.0);
+      // |num| <= sqrt(vart * vari) exactly (Cauchy-Schwarz); a few ulp above 1 in double
+      // still round to 1.0f, so no clamp is needed.
+      const double r = num / (sqrt_vart * std::sqrt(ok ? vari : 1.0));
+      o[u] = ok ? static_cast<float>(r) : 0.0f;
+      count += ok;
+    }
+    nonflat += count;
   }
   return nonflat;
 }

@@ -15,6 +15,7 @@ import onnxruntime as ort
 
 from fgam.attention import physical_cores
 from fgam.localizer import Localizer
+from fgam.matcher import KERNEL_PATH_ENV, available_paths, kernel_path
 
 __all__ = ["percentiles", "time_localize", "time_forward", "resident_mb", "bench_command"]
 
@@ -151,7 +152,18 @@ def _print_block(title: str, block: dict[str, object]) -> None:
 
 
 def bench_command(args: argparse.Namespace) -> int:
-    """``fgam bench``: print latency figures of the localizer and the paper's baseline."""
+    """``fgam bench``: print latency figures of the localizer and the paper's baseline.
+
+    ``--path`` forces the matcher's kernel path for the run (through ``FGAM_KERNEL_PATH``).
+    """
+    if getattr(args, "path", None):
+        if args.path not in available_paths():
+            raise ValueError(
+                f"kernel path {args.path!r} is not available here; choose from "
+                f"{', '.join(available_paths())}"
+            )
+        os.environ[KERNEL_PATH_ENV] = args.path
+    path = kernel_path()
     threads = args.threads or physical_cores()
     localizer = Localizer.load(args.model, threads=threads)
     images = sample_images()
@@ -159,6 +171,7 @@ def bench_command(args: argparse.Namespace) -> int:
         localizer.localize(img)
     pause = args.pause_ms / 1000.0
     out: dict[str, object] = {
+        "kernel_path": path,
         "threads": threads,
         "runs": args.runs,
         "onnxruntime": ort.__version__,
@@ -186,7 +199,8 @@ def bench_command(args: argparse.Namespace) -> int:
     print(
         f"fgam bench: {args.runs} calls per mode, {threads} thread(s), "
         f"onnxruntime {ort.__version__}, "
-        f"network input {localizer.config.input_size[0]}x{localizer.config.input_size[1]}"
+        f"network input {localizer.config.input_size[0]}x{localizer.config.input_size[1]}, "
+        f"matcher kernel path {path}"
     )
     _print_block("back-to-back:", out["warm"])  # type: ignore[arg-type]
     _print_block(f"frame-paced ({args.pause_ms:g} ms pause before each call):", out["paced"])  # type: ignore[arg-type]

@@ -263,6 +263,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="also call localize this many times and report resident memory",
     )
     p.add_argument("--json", action="store_true", help="print the figures as JSON")
+    p.add_argument(
+        "--path",
+        help="force the matcher's kernel path (amx, avx512_vnni, avx512bw, avx2, scalar; "
+        "default: the fastest this CPU has)",
+    )
     p.set_defaults(func=_cmd_bench)
 
     from fgam.cell_cli import add_cell_commands

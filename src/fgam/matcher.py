@@ -15,13 +15,17 @@ template is rejected.
 
 Coordinates follow OpenCV: ``x`` = column, ``y`` = row, pixel centres at integers. The
 kernel path is chosen at run time from the CPU (one build runs on any x86-64): ``amx``
-(Intel AMX tiles, templates up to 33 px wide, wider ones use VNNI), ``avx512_vnni``, ``avx2``
-or ``scalar``. The uint8 kernels differ only in speed; all are exact. Constant templates
-(std at most 1e-6 times the mean level) are rejected with a ValueError.
+(Intel AMX tiles, any template width), ``avx512_vnni``, ``avx512bw`` (AVX-512 without VNNI),
+``avx2`` or ``scalar`` (the only one on other architectures, e.g. aarch64, where the compiler
+vectorises it). The environment variable ``FGAM_KERNEL_PATH`` names the path used wherever
+none is passed (``fgam bench --path`` sets it). On uint8 inputs the paths differ only in
+speed: all give the same bits. Constant templates (std at most 1e-6 times the mean level) are
+rejected with a ValueError.
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -36,6 +40,7 @@ __all__ = [
     "STATUS_ROI_TOO_SMALL",
     "STATUS_ROI_FLAT",
     "STATUS_REASONS",
+    "KERNEL_PATH_ENV",
     "LocateResult",
     "MAX_CANDIDATES",
     "available_paths",
@@ -48,6 +53,9 @@ STATUS_OK = 0
 STATUS_ROI_OUTSIDE = 1
 STATUS_ROI_TOO_SMALL = 2
 STATUS_ROI_FLAT = 3
+
+#: Environment variable naming the kernel path used where none is passed.
+KERNEL_PATH_ENV = "FGAM_KERNEL_PATH"
 
 #: Most candidates :func:`locate` returns per ROI.
 MAX_CANDIDATES = 16
@@ -111,14 +119,20 @@ class LocateResult:
 
 
 def kernel_path() -> str:
-    """Name of the kernel path used by default: the fastest this CPU supports.
+    """Name of the kernel path used by default: ``$FGAM_KERNEL_PATH`` if set, otherwise the
+    fastest this CPU supports.
 
     Returns
     -------
     str
-        One of ``"amx"``, ``"avx512_vnni"``, ``"avx2"``, ``"scalar"``.
+        One of ``"amx"``, ``"avx512_vnni"``, ``"avx512bw"``, ``"avx2"``, ``"scalar"``.
+
+    Raises
+    ------
+    ValueError
+        If ``$FGAM_KERNEL_PATH`` names a path this CPU lacks.
     """
-    return _matcher.kernel_path()
+    return _check_path(None) or _matcher.kernel_path()
 
 
 def available_paths() -> tuple[str, ...]:
@@ -127,12 +141,15 @@ def available_paths() -> tuple[str, ...]:
 
 
 def _check_path(path: str | None) -> str:
+    """The path to pass to the kernels ("" for the fastest), checked against this CPU."""
+    what = "kernel path"
     if path is None:
-        return ""
+        path = os.environ.get(KERNEL_PATH_ENV, "")
+        if not path:
+            return ""
+        what = KERNEL_PATH_ENV
     if path not in available_paths():
-        raise ValueError(
-            f"kernel path {path!r} is not available here; choose from {available_paths()}"
-        )
+        raise ValueError(f"{what} {path!r} is not available here; choose from {available_paths()}")
     return path
 
 
@@ -193,7 +210,7 @@ def match_template(
     template : numpy.ndarray
         2-D ``(h, w)`` with ``h <= H`` and ``w <= W``, same dtypes; not constant.
     path : str, optional
-        Kernel path to use (one of :func:`available_paths`); default the fastest.
+        Kernel path to use (one of :func:`available_paths`); default :func:`kernel_path`.
 
     Returns
     -------
@@ -294,7 +311,7 @@ def locate(
         Peaks to return per ROI in ``LocateResult.candidate_*``, 1 to
         :data:`MAX_CANDIDATES`.
     path : str, optional
-        Kernel path (one of :func:`available_paths`); default the fastest.
+        Kernel path (one of :func:`available_paths`); default :func:`kernel_path`.
 
     Returns
     -------

@@ -1,0 +1,70 @@
+// What differs between compilers and architectures, in one place: every other file uses these
+// macros and helpers instead of GCC-only attributes, builtins or x86-only headers.
+#pragma once
+
+#include <cstddef>
+#include <cstdlib>
+#include <new>
+
+#if defined(__x86_64__) || defined(_M_X64) || defined(__i386__) || defined(_M_IX86)
+#define FGAM_X86 1
+#else
+#define FGAM_X86 0
+#endif
+
+#if defined(__GNUC__) || defined(__clang__)
+// Per-function instruction sets (GCC, Clang): one build holds every x86 path.
+#define FGAM_TARGET(isa) __attribute__((target(isa)))
+#define FGAM_ALWAYS_INLINE inline __attribute__((always_inline))
+#define FGAM_NOINLINE __attribute__((noinline))
+#elif defined(_MSC_VER)
+// MSVC compiles every intrinsic without a target attribute.
+#define FGAM_TARGET(isa)
+#define FGAM_ALWAYS_INLINE __forceinline
+#define FGAM_NOINLINE __declspec(noinline)
+#else
+#define FGAM_TARGET(isa)
+#define FGAM_ALWAYS_INLINE inline
+#define FGAM_NOINLINE
+#endif
+
+#if defined(_MSC_VER)
+#include <malloc.h>
+#endif
+
+namespace fgam {
+
+// 64-byte aligned allocation (std::aligned_alloc does not exist on MSVC); bytes is rounded up
+// to a multiple of 64. Throws std::bad_alloc.
+inline void* aligned_alloc64(std::size_t bytes) {
+  bytes = (bytes + 63) / 64 * 64;
+  if (bytes == 0) bytes = 64;
+#if defined(_MSC_VER)
+  void* p = _aligned_malloc(bytes, 64);
+#else
+  void* p = std::aligned_alloc(64, bytes);
+#endif
+  if (!p) throw std::bad_alloc();
+  return p;
+}
+
+inline void aligned_free64(void* p) {
+#if defined(_MSC_VER)
+  _aligned_free(p);
+#else
+  std::free(p);
+#endif
+}
+
+struct AlignedDeleter {
+  void operator()(void* p) const { aligned_free64(p); }
+};
+
+// Number of set bits (portable; the compilers turn it into popcnt where they may).
+inline int popcount32(unsigned x) {
+  int n = 0;
+  for (; x; x &= x - 1) ++n;
+  return n;
+}
+
+}  // namespace fgam

@@ -1,0 +1,130 @@
+// Stand-alone test of the matcher kernels without Python: every kernel path this CPU supports
+// against a plain double reference of TM_CCOEFF_NORMED, on a few shapes, uint8 and float32;
+// on uint8 every path must give the same bits as the portable one. Prints one line per case
+// and exits 1 on any failure. Built and run under qemu-aarch64 by cpp/tests/run_aarch64.sh.
+#include <cmath>
+#include <cstdint>
+#include <cstdio>
+#include <cstring>
+#include <random>
+#include <vector>
+
+#include "ncc.hpp"
+
+namespace {
+
+// TM_CCOEFF_NORMED in double from the centred sums of each window; flat windows score 0.
+std::vector<double> reference(const std::vector<double>& img, int H, int W,
+                              const std::vector<double>& tpl, int h, int w) {
+  const int Ho = H - h + 1, Wo = W - w + 1;
+  const double n = static_cast<double>(h) * w;
+  double tm = 0;
+  for (double v : tpl) tm += v;
+  tm /= n;
+  double tss = 0;
+  for (double v : tpl) tss += (v - tm) * (v - tm);
+  std::vector<double> out(static_cast<std::size_t>(Ho) * Wo);
+  for (int v = 0; v < Ho; ++v)
+    for (int u = 0; u < Wo; ++u) {
+      double m = 0;
+      for (int r = 0; r < h; ++r)
+        for (int k = 0; k < w; ++k) m += img[(v + r) * W + u + k];
+      m /= n;
+      double num = 0, iss = 0;
+      for (int r = 0; r < h; ++r)
+        for (int k = 0; k < w; ++k) {
+          const double d = img[(v + r) * W + u + k] - m;
+          num += d * (tpl[r * w + k] - tm);
+          iss += d * d;
+        }
+      const bool flat = iss <= 0 || iss <= 1e-12 * n * m * m;
+      out[static_cast<std::size_t>(v) * Wo + u] = flat ? 0.0 : num / std::sqrt(tss * iss);
+    }
+  return out;
+}
+
+struct Shape {
+  int H, W, h, w;
+};
+
+int failures = 0;
+
+void check(bool ok, const char* what, const Shape& s, const char* path, double err) {
+  std::printf("%-4s %-28s %3dx%-3d tpl %2dx%-2d %-12s max err %.2e\n", ok ? "ok" : "FAIL", what,
+              s.H, s.W, s.h, s.w, path, err);
+  if (!ok) ++failures;
+}
+
+}  // namespace
+
+int main() {
+  using namespace fgam;
+  const Shape shapes[] = {{9, 11, 1, 2},    {30, 37, 3, 5},    {100, 100, 40, 30},
+                          {100, 100, 30, 40}, {64, 150, 17, 60}, {41, 90, 5, 70}};
+  std::mt19937 rng(7);
+  for (const Shape& s : shapes) {
+    // A smooth image with noise, and a template cut from it with a few pixels changed.
+    std::vector<uint8_t> img(static_cast<std::size_t>(s.H) * s.W);
+    for (int y = 0; y < s.H; ++y)
+      for (int x = 0; x < s.W; ++x) {
+        const double v = 128 + 90 * std::sin(x / 3.0) * std::cos(y / 4.0) +
+                         static_cast<int>(rng() % 41) - 20;
+        img[static_cast<std::size_t>(y) * s.W + x] =
+            static_cast<uint8_t>(v < 0 ? 0 : (v > 255 ? 255 : v));
+      }
+    std::vector<uint8_t> tpl(static_cast<std::size_t>(s.h) * s.w);
+    const int ty = (s.H - s.h) / 2, tx = (s.W - s.w) / 3;
+    for (int r = 0; r < s.h; ++r)
+      for (int k = 0; k < s.w; ++k)
+        tpl[static_cast<std::size_t>(r) * s.w + k] = img[(ty + r) * s.W + tx + k];
+    for (std::size_t i = 0; i < tpl.size(); i += 7) tpl[i] = static_cast<uint8_t>(rng());
+    const std::vector<double> imgd(img.begin(), img.end()), tpld(tpl.begin(), tpl.end());
+    const std::vector<double> ref = reference(imgd, s.H, s.W, tpld, s.h, s.w);
+    const std::vector<float> imgf(img.begin(), img.end()), tplf(tpl.begin(), tpl.end());
+
+    const View iv{img.data(), s.W, 1, s.H, s.W, false};
+    const View tv{tpl.data(), s.w, 1, s.h, s.w, false};
+    const View ivf{reinterpret_cast<const unsigned char*>(imgf.data()),
+                   static_cast<std::ptrdiff_t>(s.W * sizeof(float)), sizeof(float), s.H, s.W,
+                   true};
+    const View tvf{reinterpret_cast<const unsigned char*>(tplf.data()),
+                   static_cast<std::ptrdiff_t>(s.w * sizeof(float)), sizeof(float), s.h, s.w,
+                   true};
+    std::vector<float> portable(ref.size());
+    match_template(iv, tv, kScalar, portable.data());
+    for (int p = 0; p < kNumPaths; ++p) {
+      if (!path_supported(p)) continue;
+      std::vector<float> got(ref.size()), gotf(ref.size());
+      match_template(iv, tv, p, got.data());
+      match_template(ivf, tvf, p, gotf.data());
+      double err = 0, errf = 0;
+      for (std::size_t i = 0; i < ref.size(); ++i) {
+        err = std::fmax(err, std::fabs(got[i] - ref[i]));
+        errf = std::fmax(errf, std::fabs(gotf[i] - ref[i]));
+      }
+      check(err < 1e-6, "uint8 vs reference", s, path_name(p), err);
+      check(errf < 1e-5, "float32 vs reference", s, path_name(p), errf);
+      const bool same = std::memcmp(got.data(), portable.data(), got.size() * sizeof(float)) == 0;
+      check(same, "uint8 bits equal portable", s, path_name(p), 0.0);
+      // locate (no pooling, integer peak) gives the first maximum of the same map.
+      const int64_t roi[4] = {0, 0, s.W, s.H};
+      LocateParams lp;
+      lp.path = p;
+      lp.pool = 1;
+      lp.subpixel = false;
+      LocateOutput lo;
+      locate(iv, {tv}, roi, 1, lp, lo);
+      std::size_t best = 0;
+      for (std::size_t i = 1; i < got.size(); ++i)
+        if (got[i] > got[best]) best = i;
+      const int Wo = s.W - s.w + 1;
+      const double ex = static_cast<double>(best % Wo) + (s.w - 1) / 2.0;
+      const double ey = static_cast<double>(best / Wo) + (s.h - 1) / 2.0;
+      const double dist = std::hypot(lo.points[0] - ex, lo.points[1] - ey);
+      check(dist == 0.0 && lo.scores[0] == got[best], "locate takes the map's peak", s,
+            path_name(p), dist);
+    }
+  }
+  std::printf("%s: %d failure(s)\n", failures ? "FAILED" : "passed", failures);
+  return failures ? 1 : 0;
+}
