@@ -151,12 +151,20 @@ def _init_worker(model: str | None, threads: int) -> None:
     _WORKER["localizer"] = Localizer.load(model, threads=threads)
 
 
-def _gallery_png(gray, result, labels, x: float, y: float) -> bytes:
+def _gallery_png(gray, result, labels, x: float, y: float, caption: str) -> bytes:
+    """The overlay cropped around ``(x, y)``, with `caption` (and the alarm) under it."""
     img = draw_result(gray, result, labels)
     h, w = gray.shape[:2]
     x0 = int(min(max(round(x) - _CROP // 2, 0), max(w - _CROP, 0)))
     y0 = int(min(max(round(y) - _CROP // 2, 0), max(h - _CROP, 0)))
     crop = img[y0 : y0 + _CROP, x0 : x0 + _CROP]
+    lines = [caption, "ok" if result.ok else f"alarm: {result.alarm}"]
+    strip = np.zeros((16 * len(lines) + 6, crop.shape[1], 3), np.uint8)
+    for i, line in enumerate(lines):
+        cv2.putText(
+            strip, line[:60], (4, 16 * i + 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1
+        )
+    crop = np.vstack([crop, strip])
     ok, buf = cv2.imencode(".png", crop)
     if not ok:
         raise OSError("could not encode a gallery image")
@@ -182,7 +190,8 @@ def _run_scene(job: tuple[str, str, float | None, int, int, float, str | None]) 
         path = None
         if gallery is not None:
             name = f"{family}-{look}-{index:05d}-{j}.png"
-            png = _gallery_png(scene.image, result, [tuple(v) for v in labels], p.x, p.y)
+            caption = f"{family}/{look} seed {seed} scene {index}: {dist:.1f} px off"
+            png = _gallery_png(scene.image, result, [tuple(v) for v in labels], p.x, p.y, caption)
             atomic_write_bytes(Path(gallery) / name, png)
             path = f"gallery/{name}"
         wrong.append(

@@ -632,15 +632,19 @@ def _layout(rng: np.random.Generator, shape: tuple[int, int], scale: float, part
     h, w = shape
     margin = 70.0
     for attempt in range(40):
-        kind = BASE_KINDS[int(rng.choice(3, p=[0.4, 0.3, 0.3]))] if attempt < 30 else "plate"
+        # After 30 tries, a plate with the joints about the image's centre: that always fits.
+        last = attempt >= 30
+        kind = BASE_KINDS[int(rng.choice(3, p=[0.4, 0.3, 0.3]))] if not last else "plate"
         side = int(rng.integers(0, 4))
         # The parts point along `side`; the base's outward normal points back at them.
         normal = -np.array(unit(side * np.pi / 2 + np.deg2rad(rng.uniform(-6.0, 6.0))))
-        jit = min(120.0, 0.1 * min(h, w))
+        jit = min(120.0, 0.1 * min(h, w)) if not last else 0.0
         centre = np.array([w / 2 + rng.uniform(-jit, jit), h / 2 + rng.uniform(-jit, jit)])
-        centre = centre + normal * rng.uniform(-0.1, 0.1) * min(h, w)
+        centre = centre + normal * rng.uniform(-0.1, 0.1) * min(h, w) * (not last)
         base, edges = _base_geometry(rng, kind, centre, normal, scale)
         spacing = max(rng.uniform(70.0, 230.0) * scale, 2 * part.half_width + 45.0)
+        if last:
+            spacing = min(spacing, 0.3 * min(h, w))
         if kind == "tube" and rng.random() < 0.3:
             chosen = [edges[0], edges[1]]
             where = [rng.uniform(-spacing, spacing) / 2, rng.uniform(-spacing, spacing) / 2]
@@ -650,7 +654,7 @@ def _layout(rng: np.random.Generator, shape: tuple[int, int], scale: float, part
         else:
             chosen = [edges[0], edges[0]]
             lo, hi = edges[0][2], edges[0][3]
-            mid = _between(rng, min(lo + spacing / 2, 0.0), max(hi - spacing / 2, 0.0))
+            mid = _between(rng, min(lo + spacing / 2, 0.0), max(hi - spacing / 2, 0.0)) * (not last)
             where = [mid - spacing / 2, mid + spacing / 2]
         joints = []
         for (point, nrm, lo, hi), t in zip(chosen, where, strict=True):
@@ -668,7 +672,7 @@ def _layout(rng: np.random.Generator, shape: tuple[int, int], scale: float, part
         far_apart = np.linalg.norm(tips[0] - tips[1]) >= 2 * part.half_width + 40.0
         if inside.all() and far_apart:
             return base, normal, joints
-    raise RuntimeError("no layout fits the image")  # pragma: no cover - the plate always fits
+    raise AssertionError("the last layouts always fit")  # pragma: no cover
 
 
 def render(
