@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import os
 import re
+import sqlite3
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -337,7 +338,10 @@ class CellService:
             sha256=hashlib.sha256(data).hexdigest() if data else None,
             image_bytes=len(data) if data is not None else None,
         )
-        exc.record_id = self.log.insert(rec)
+        try:
+            exc.record_id = self.log.insert(rec)
+        except sqlite3.Error:
+            pass  # the log itself failed: the refusal is still answered, without an id
         return exc
 
     def localize(
@@ -387,7 +391,10 @@ class CellService:
         t4 = time.perf_counter()
         kept = None
         if self.store is not None and (self.config.keep_all or not result.ok):
-            kept = self.store.put(digest, image.ext, data)
+            try:
+                kept = self.store.put(digest, image.ext, data)
+            except OSError:
+                kept = None  # a full or failing disk costs the kept image, not the answer
         t5 = time.perf_counter()
         ms = 1000.0
         timings = {
@@ -418,7 +425,11 @@ class CellService:
             result=result_dict,
             kept=kept,
         )
-        record_id = self.log.insert(rec)
+        try:
+            record_id = self.log.insert(rec)
+        except sqlite3.Error as exc:
+            # No row, no answer: a reply must never outrun its record.
+            raise Refused(503, "log", f"the results log cannot be written: {exc}") from None
         timings["log"] = (time.perf_counter() - t5) * ms
         with self._lock:
             self._last = (record_id, image.gray, result)
