@@ -6,17 +6,17 @@ Usage::
     python benchmarks/load_serve.py [--seconds 30] [--clients 8] [--model DIR]
                                     [--screenshot docs/operators-page.png] [--json]
 
-1. In this process: the median of decoding each image body (BMP, PNG, JPEG; the server's
-   own decoder) and of ``Localizer.localize`` on the decoded array.
-2. One client at a time (HTTP, then TCP), per format: the median round trip, and what it
-   adds beyond decoding and ``localize``: ``round trip - decode - localize`` (the target:
-   at most 2 ms). The server's own timings give the same split inside the server.
-3. ``--clients`` clients at once for ``--seconds`` in all, half of it over HTTP and half
+1. One request at a time (HTTP, then TCP; BMP, PNG, JPEG), each paired with the same body
+   decoded (the server's own decoder) and localized with ``Localizer.localize`` in this
+   process: the median of ``round trip - (decode + localize)`` is what the server adds
+   (the target: at most 2 ms). The server's own timings give the part spent inside it.
+2. ``--clients`` clients at once for ``--seconds`` in all, half of it over HTTP and half
    over TCP, cycling BMP, PNG and JPEG: throughput, p50 / p99 latency, errors.
 
-The server runs in a subprocess on free loopback ports with a fresh database; clients run
-in this process. On a machine shared with other work the figures are noisy: compare them
-within one run.
+The server runs in a subprocess on free loopback ports with a fresh database, a station
+calibration (so the points are converted to mm) and kept alarm images; clients run in this
+process. One of the four images gives an alarm (a tip painted over). On a machine shared
+with other work the figures are noisy: compare them within one run.
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from fgam.calibration import fit_calibration
 from fgam.localizer import Localizer
 from fgam.serve.decode import decode_image
 from fgam.synth import render_scene, scene_rng
@@ -89,6 +90,7 @@ def start_server(work: Path, model: str | None) -> tuple[subprocess.Popen, int, 
     cmd = [sys.executable, "-m", "fgam.cli", "serve", "--port", str(port)]
     cmd += ["--tcp-port", str(tcp_port), "--db", str(work / "results.sqlite")]
     cmd += ["--image-dir", str(work / "images"), "--keep", str(work / "kept")]
+    cmd += ["--calibration", f"cell={work / 'cell.json'}"]
     if model:
         cmd += ["--model", model]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=open(work / "serve.log", "wb"))
@@ -105,44 +107,40 @@ def start_server(work: Path, model: str | None) -> tuple[subprocess.Popen, int, 
     raise SystemExit(f"the server did not start: {(work / 'serve.log').read_text()}")
 
 
-def in_process(loc: Localizer, bodies: dict[str, list[bytes]]) -> dict[str, dict[str, float]]:
-    out = {}
-    for ext, datas in bodies.items():
-        dec, lo = [], []
-        for i in range(SEQUENTIAL_RUNS):
-            data = datas[i % len(datas)]
-            t0 = time.perf_counter()
-            gray = decode_image(data).gray
-            t1 = time.perf_counter()
-            loc.localize(gray)
-            t2 = time.perf_counter()
-            dec.append((t1 - t0) * 1e3)
-            lo.append((t2 - t1) * 1e3)
-        out[ext] = {"decode": statistics.median(dec), "localize": statistics.median(lo)}
-    return out
+def sequential(loc, port, tcp_port, bodies, names):
+    """One request at a time, each paired with the same image decoded and localized here.
 
-
-def sequential(port, tcp_port, bodies, names, base):
+    The pairs alternate, so both sides see the same load on a shared machine; the added
+    latency is the median over pairs of ``round trip - (decode + localize)``.
+    """
     out = {}
     for proto in ("http", "tcp"):
         client = HttpClient(port) if proto == "http" else TcpClient(tcp_port)
         for ext in FORMATS:
-            rt, inside = [], []
+            rt, dec, lo, added, inside = [], [], [], [], []
             for i in range(SEQUENTIAL_RUNS):
                 k = i % len(bodies[ext])
                 t0 = time.perf_counter()
+                gray = decode_image(bodies[ext][k]).gray
+                t1 = time.perf_counter()
+                loc.localize(gray)
+                t2 = time.perf_counter()
                 ok, body = client.send(bodies[ext][k] if proto == "http" else names[ext][k])
-                rt.append((time.perf_counter() - t0) * 1e3)
+                t3 = time.perf_counter()
                 if not ok:
                     raise SystemExit(f"{proto} {ext}: request failed")
+                rt.append((t3 - t2) * 1e3)
+                dec.append((t1 - t0) * 1e3)
+                lo.append((t2 - t1) * 1e3)
+                added.append(((t3 - t2) - (t2 - t0)) * 1e3)
                 if body is not None:
                     t = body["timings_ms"]
                     inside.append(t["server"] - t["image_decode"] - t["localize"]["total"])
-            med = statistics.median(rt)
-            b = base[ext]
             out[f"{proto} {ext}"] = {
-                "round_trip_p50": med,
-                "added_p50": med - b["decode"] - b["localize"],
+                "decode_p50": statistics.median(dec),
+                "localize_p50": statistics.median(lo),
+                "round_trip_p50": statistics.median(rt),
+                "added_p50": statistics.median(added),
                 "inside_server_p50": statistics.median(inside) if inside else None,
             }
         client.close()
@@ -199,7 +197,9 @@ def load(port, tcp_port, bodies, names, clients, seconds, proto):
     }
 
 
-def screenshot(port: int, path: Path) -> None:
+def screenshot(port: int, path: Path, last: bytes) -> None:
+    """A PNG of the operators' page, after one more request (`last`) to show."""
+    HttpClient(port).send(last)
     from selenium import webdriver
     from selenium.webdriver.chrome.options import Options
     from selenium.webdriver.chrome.service import Service
@@ -217,7 +217,7 @@ def screenshot(port: int, path: Path) -> None:
             "--disable-background-networking",
             "--disable-component-update",
             "--disable-sync",
-            "--window-size=1100,900",
+            "--window-size=1100,1000",
             "--hide-scrollbars",
             f"--user-data-dir={profile}",
         ):
@@ -268,22 +268,22 @@ def main() -> int:
                 bodies[ext].append(data)
                 names[ext].append(f"scene{i}{ext}")
                 (work / "images" / names[ext][-1]).write_bytes(data)
+        corners = np.array([[0, 0], [1280, 0], [1280, 1024], [0, 1024.0]])
+        fit_calibration(corners, corners * 0.2 + [400.0, -100.0]).save(work / "cell.json")
         loc = Localizer.load(args.model)
         for g in scenes:
             loc.localize(g)  # warm up
-        base = in_process(loc, bodies)
-        del loc
         proc, port, tcp_port = start_server(work, args.model)
         try:
             HttpClient(port).send(bodies[".bmp"][0])  # warm up the server's session
-            seq = sequential(port, tcp_port, bodies, names, base)
+            seq = sequential(loc, port, tcp_port, bodies, names)
             half = args.seconds / 2
             loaded = {
                 proto: load(port, tcp_port, bodies, names, args.clients, half, proto)
                 for proto in ("http", "tcp")
             }
             if args.screenshot:
-                screenshot(port, args.screenshot)
+                screenshot(port, args.screenshot, bodies[".bmp"][0])
         finally:
             proc.terminate()
             proc.wait(30)
@@ -295,20 +295,19 @@ def main() -> int:
                 break
     except OSError:
         pass
-    figures = {"cpu": cpu, "in_process": base, "sequential": seq, "load": loaded}
+    figures = {"cpu": cpu, "sequential": seq, "load": loaded}
     if args.json:
         print(json.dumps(figures, indent=2))
         return 0
     print(f"CPU: {cpu}; server and clients on loopback, on the same cores")
-    print("\nin this process (median ms): decode + Localizer.localize")
-    for ext, b in base.items():
-        print(f"  {ext[1:]:4s} decode {b['decode']:6.2f}   localize {b['localize']:6.2f}")
-    print("\none client at a time (median ms): round trip, and added beyond decode + localize")
-    for key, s in seq.items():
-        inside = s["inside_server_p50"]
-        extra = f"   inside the server {inside:5.2f}" if inside is not None else ""
+    print("\none request at a time, each paired with decode + Localizer.localize here (median ms)")
+    print("  request    decode  localize  round trip  added  (inside the server)")
+    for key, r in seq.items():
+        inside = r["inside_server_p50"]
         print(
-            f"  {key:9s} round trip {s['round_trip_p50']:6.2f}   added {s['added_p50']:5.2f}{extra}"
+            f"  {key:9s} {r['decode_p50']:6.2f}  {r['localize_p50']:8.2f}  "
+            f"{r['round_trip_p50']:10.2f}  {r['added_p50']:5.2f}"
+            + (f"  ({inside:.2f})" if inside is not None else "")
         )
     print(f"\n{args.clients} clients at once, {args.seconds / 2:.0f} s per protocol, BMP/PNG/JPEG:")
     for proto, r in loaded.items():
