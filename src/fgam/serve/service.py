@@ -20,10 +20,14 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
+from fgam.attention import ROI
 from fgam.calibration import Calibration
+from fgam.draw import draw_result
 from fgam.errors import FgamError, InvalidImage
+from fgam.localizer import Localizer, Point, Rejection, Result
 from fgam.serve.decode import MAX_PIXELS, UnsupportedFormat, decode_image
 from fgam.serve.log import Record, ResultsLog
 from fgam.serve.store import ImageStore
@@ -118,7 +122,7 @@ class Answer:
     unit: str
 
 
-def alarm_reasons(result: Any) -> list[str]:
+def alarm_reasons(result: Result) -> list[str]:
     """Short codes of why a result is an alarm: the safeguards' reasons and ``few_rois``."""
     codes: list[str] = []
     if len(result.rois) < result.k:
@@ -135,10 +139,8 @@ def _build(cls: type, d: dict[str, Any]) -> Any:
     return cls(**{k: v for k, v in d.items() if k in names})
 
 
-def result_from_dict(d: dict[str, Any]) -> Any:
+def result_from_dict(d: dict[str, Any]) -> Result:
     """Rebuild a :class:`~fgam.localizer.Result` from its ``to_dict()`` (e.g. for drawing)."""
-    from fgam.attention import ROI
-    from fgam.localizer import Point, Rejection, Result
 
     def tup(v: Any) -> tuple:
         return tuple(v) if isinstance(v, list) else v
@@ -200,9 +202,6 @@ class CellService:
     """
 
     def __init__(self, config: ServeConfig):
-        from fgam.calibration import Calibration
-        from fgam.localizer import Localizer
-
         self.config = config
         for name in config.calibrations:
             if not _STATION.match(name):
@@ -225,7 +224,7 @@ class CellService:
         self.started = time.time()
         self._lock = threading.Lock()
         self._in_flight = 0
-        self._last: tuple[int, np.ndarray, Any] | None = None
+        self._last: tuple[int, np.ndarray, Result] | None = None
         self._last_overlay: tuple[int, bytes] | None = None
 
     # -- admission -------------------------------------------------------------------------
@@ -483,10 +482,6 @@ class CellService:
 
     def overlay_png(self, record_id: int) -> bytes | None:
         """The overlay of a request as PNG: the last one's, or a kept image's; else None."""
-        import cv2
-
-        from fgam.draw import draw_result
-
         cached = self._last_overlay
         if cached is not None and cached[0] == record_id:
             return cached[1]
