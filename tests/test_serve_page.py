@@ -92,3 +92,24 @@ def test_page_shows_the_last_result_and_a_newer_one(cell):
             assert "few_rois" in alarms
         finally:
             driver.quit()
+
+
+def test_page_sends_the_token_from_the_url_fragment(tmp_path):
+    token = "page-token-0123456789abcdef"
+    (tmp_path / "token").write_text(token)
+    server = Server(tmp_path, "--token-file", str(tmp_path / "token")).start()
+    try:
+        record = post_image(server.port, encode(scene_images(1)[0], ".png"), token=token)[2]
+        with tempfile.TemporaryDirectory() as profile:
+            driver = chromium(profile)
+            try:
+                wait = WebDriverWait(driver, 30, poll_frequency=0.2)
+                driver.get(f"http://127.0.0.1:{server.port}/")
+                wait.until(lambda d: "HTTP 401" in d.find_element("id", "conn").text)
+                driver.get(f"http://127.0.0.1:{server.port}/#token={token}")
+                driver.refresh()
+                wait.until(lambda d: _shows(d, record["id"]))
+            finally:
+                driver.quit()
+    finally:
+        server.stop()
