@@ -136,4 +136,5 @@ def run_server(
     finally:
         service.close()
     if not server.started:
-        raise FgamError(f"the server could not start on {host}:{port} (or TCP port {tcp_port})")
+        where = f"{host}:{port}" + (f" and TCP port {tcp_port}" if tcp_port is not None else "")
+        raise FgamError(f"the server could not listen on {where} (in use?)")
