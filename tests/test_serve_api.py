@@ -1,5 +1,6 @@
 """The HTTP API of ``fgam serve``: a real server (uvicorn) on loopback, real SQLite, real images."""
 
+import hashlib
 import json
 import socket
 import sqlite3
@@ -106,6 +107,7 @@ def test_localize_each_format_in_px_and_mm(cell, images, localizer, ext):
     assert body["ok"] and body["alarm"] is None and body["station"] == "a"
     assert body["image"]["format"] == {".jpg": "jpeg", ".tif": "tiff"}.get(ext, ext[1:])
     assert body["image"]["width"] == 1280 and body["image"]["height"] == 1024
+    assert body["image"]["sha256"] == hashlib.sha256(data).hexdigest()
     # The same pixels as the library on the same decoded image ...
     decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
     expected = localizer.localize(decoded)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import hmac
 import time
 from pathlib import Path
@@ -68,17 +69,19 @@ async def require_token(request: Request, service: Service) -> None:
     raise await _logged(service, exc, request, station=request.query_params.get("station"))
 
 
-async def _read_body(request: Request, limit: int) -> bytes:
-    chunks, total = [], 0
+async def _read_body(request: Request, limit: int) -> tuple[bytes, str]:
+    """The body and its SHA-256, hashed chunk by chunk while the rest is still arriving."""
+    chunks, total, sha = [], 0, hashlib.sha256()
     try:
         async for chunk in request.stream():
             total += len(chunk)
             if total > limit:
                 raise Refused(413, "too_large", f"the body is over the limit of {limit} bytes")
             chunks.append(chunk)
+            sha.update(chunk)
     except ClientDisconnect:
         raise Refused(400, "request", "the client went away before the body ended") from None
-    return b"".join(chunks)
+    return b"".join(chunks), sha.hexdigest()
 
 
 _IMAGE_BODY = {
@@ -126,7 +129,7 @@ def _localize_router() -> APIRouter:
             raise await _logged(service, exc, request, station=station, arrived=arrived) from None
         try:
             try:
-                data = await asyncio.wait_for(_read_body(request, limit), BODY_TIMEOUT_S)
+                data, digest = await asyncio.wait_for(_read_body(request, limit), BODY_TIMEOUT_S)
             except (TimeoutError, asyncio.TimeoutError):
                 raise Refused(
                     408, "timeout", f"the body did not arrive within {BODY_TIMEOUT_S:.0f} s"
@@ -142,6 +145,7 @@ def _localize_router() -> APIRouter:
                 _client(request),
                 arrived,
                 t0,
+                digest,
             )
         except Refused as exc:
             raise await _logged(service, exc, request, station=name, arrived=arrived) from None

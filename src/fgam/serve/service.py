@@ -352,6 +352,7 @@ class CellService:
         client: str | None,
         arrived: float,
         t0: float,
+        digest: str | None = None,
     ) -> Answer:
         """Decode, localize, map to mm, keep, log; runs on a worker thread.
 
@@ -361,13 +362,16 @@ class CellService:
             The image body.
         arrived, t0 : float
             Unix time and ``perf_counter`` when the request arrived.
+        digest : str, optional
+            The body's SHA-256 (hex) when the caller hashed it while it arrived.
 
         Raises
         ------
         Refused
             A body that is not an accepted image (logged).
         """
-        digest = hashlib.sha256(data).hexdigest()
+        if digest is None:
+            digest = hashlib.sha256(data).hexdigest()
         t1 = time.perf_counter()
         try:
             image = decode_image(data, self.config.max_pixels)
