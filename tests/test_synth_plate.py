@@ -11,7 +11,15 @@ import pytest
 
 from fgam.dataset import load_coco
 from fgam.scenes._raster import composite
-from fgam.scenes.plate import PART_KINDS, _Part, _part_layer, _part_sd, _tip_against
+from fgam.scenes.plate import (
+    BASE_KINDS,
+    PART_KINDS,
+    _layout,
+    _Part,
+    _part_layer,
+    _part_sd,
+    _tip_against,
+)
 from fgam.synth import (
     FAMILIES,
     IMAGE_SIZE,
@@ -188,12 +196,19 @@ def test_small_scenes_keep_their_labels_inside():
             assert 0 <= bx and bx + bw <= 480 and 0 <= by and by + bh <= 400
 
 
-def test_the_family_varies_its_geometry(scenes):
+def test_the_family_varies_its_geometry():
     small = [render_scene(scene_rng(11, i), (400, 400), family="plate") for i in range(40)]
     assert {s.side for s in small} == set(SIDES)
-    # Parts welded side by side, at right angles (the two legs of a bracket), and from
-    # both sides of a tube.
-    turns = [float(np.dot(s.labels[0].direction, s.labels[1].direction)) for s in scenes]
+    # Layouts alone (no drawing): every base, and parts welded side by side, at right
+    # angles (the two legs of a bracket) and from both sides of a tube.
+    kinds, turns = set(), []
+    for i in range(150):
+        base, _, joints = _layout(scene_rng(12, i), IMAGE_SIZE, 1.0, _part())
+        kinds.add(base.kind)
+        turns.append(float(np.dot(joints[0].direction, joints[1].direction)))
+        for j in joints:
+            assert 70 <= j.tip[0] <= IMAGE_SIZE[1] - 70 and 70 <= j.tip[1] <= IMAGE_SIZE[0] - 70
+    assert kinds == set(BASE_KINDS)
     assert max(turns) > 0.99 and min(np.abs(turns)) < 0.2 and min(turns) < -0.99
 
 

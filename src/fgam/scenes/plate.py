@@ -1,23 +1,29 @@
 """Family ``plate``: parts welded to the edge of a plate, a tube or an angle bracket.
 
 A camera looks down on a welding table. On it lies the *base*: a flat plate, a round tube
-lying across the view, or an L-shaped angle bracket. Two *parts* of one kind end against
-its edges, each with a gap of 0.2 to 1.2 px: round rods (8 to 24 px in radius, with a
-flat, chamfered or rounded end), flat bars, or square tubes with rounded corners. They come
-from one side, from opposite sides of a tube, or at right angles against the two legs of a
-bracket. The labelled point is the middle of a part's end face, on its axis: for a tilted
-part the end corner nearest the edge keeps the gap.
+lying across the view, or an L-shaped angle bracket, its faces ground bright. Two *parts*
+of one kind end against its edges, each with a gap of 0.2 to 1.2 px: round rods (21 to 30
+px across, with a flat, chamfered or rounded end), flat bars (19 to 28 px wide) or square
+tubes with rounded corners (20 to 29 px). They come from one side (160 to 300 px apart),
+from opposite sides of a tube, or at right angles against the two legs of a bracket. The
+labelled point is the middle of a part's end face, on its axis: for a tilted part the end
+corner nearest the edge keeps the gap.
 
 What it varies against :mod:`fgam.scenes.shelf`:
 
-- surfaces: a table with a grid of holes, brushed stainless, mottled mill scale, or a
-  scratched painted top; the base and parts brighter or darker than the table;
+- geometry: straight edges instead of a sleeve's ring; rods of other diameters and end
+  shapes, flat bars, square tubes; joints at right angles or facing each other;
+- surfaces: a dark table with a grid of holes, brushed steel, mottled mill scale, or a
+  scratched painted top; drawn-steel parts brighter than the table and darker than the
+  ground base;
 - distractors that look locally like a tip: loose parts and offcuts of the same kind with
   free ends, parts ending against a stop block, hex nuts, chalk marks, a cable;
-- light: one directional lamp (35 to 70 degrees up) with hard, long shadows, strong linear
-  gradients and a spot;
-- camera: scale 0.8 to 1.25 against the shelf's, more blur (sometimes motion blur), more
-  noise, row noise.
+- light: one directional lamp (65 to 85 degrees up; 35 to 60 in the harsh look) with
+  hard shadows, strong linear gradients and a spot;
+- camera: scale 0.9 to 1.1, more blur (sometimes motion blur), more noise, row noise.
+
+The joint's look is kept within what one set of tip templates can learn (one material
+pairing, widths within 30 %); the variety lies around it.
 
 Every shape is drawn from its exact signed distance (:mod:`fgam.scenes._raster`).
 """
@@ -75,6 +81,10 @@ class PlateLook:
     """Hex nuts, chalk marks and cables."""
     spatter: tuple[int, int]
     dust: tuple[int, int]
+    elevation: tuple[float, float]
+    """Height of the lamp above the table (degrees): the lower, the longer the shadows."""
+    shadow: tuple[float, float]
+    """How much of the lamp's light a shadow takes away."""
     gradient: tuple[float, float]
     """Linear gradient of the light across half the image."""
     spot: tuple[float, float]
@@ -97,6 +107,8 @@ LOOKS = {
         clutter=(2, 6),
         spatter=(0, 30),
         dust=(10, 50),
+        elevation=(65.0, 85.0),
+        shadow=(0.25, 0.45),
         gradient=(0.1, 0.35),
         spot=(0.1, 0.35),
         vignette=(0.1, 0.3),
@@ -112,6 +124,8 @@ LOOKS = {
         clutter=(6, 14),
         spatter=(20, 80),
         dust=(50, 160),
+        elevation=(35.0, 60.0),
+        shadow=(0.4, 0.7),
         gradient=(0.35, 0.7),
         spot=(0.3, 0.6),
         vignette=(0.4, 0.7),
@@ -444,7 +458,7 @@ def _base_layer(
         half /= np.linalg.norm(half)
         h_u = np.float32(n_dir[0] * half[0] + n_dir[1] * half[1])
         ndoth = np.maximum(u * h_u + n_z * np.float32(half[2]), 0.0)
-        value = level * (0.25 + 0.85 * ndotl) + rng.uniform(60.0, 160.0) * ndoth ** rng.uniform(
+        value = level * (0.5 + 0.6 * ndotl) + rng.uniform(60.0, 160.0) * ndoth ** rng.uniform(
             15.0, 70.0
         )
         value = value * (1.0 + 0.04 * upsampled_noise(rng, (max(2, hh // 64), 4), (hh, ww)))
@@ -465,7 +479,7 @@ def _table(rng: np.random.Generator, shape: tuple[int, int], scale: float, angle
     h, w = shape
     kind = ("grid", "brushed", "mottled", "painted")[int(rng.integers(0, 4))]
     if kind == "brushed":
-        level = rng.uniform(110.0, 190.0)
+        level = rng.uniform(80.0, 120.0)
         table = np.full(shape, level, np.float32)
         if rng.random() < 0.5:
             streaks = upsampled_noise(rng, (512, 8), shape)
@@ -474,14 +488,14 @@ def _table(rng: np.random.Generator, shape: tuple[int, int], scale: float, angle
         table += rng.uniform(5.0, 14.0) * streaks
         table += 6.0 * upsampled_noise(rng, (6, 8), shape)
     elif kind == "mottled":
-        level = rng.uniform(40.0, 110.0)
+        level = rng.uniform(40.0, 90.0)
         table = np.full(shape, level, np.float32)
         table += rng.uniform(10.0, 22.0) * upsampled_noise(rng, (16, 20), shape)
         patches = upsampled_noise(rng, (48, 60), shape)
         table -= rng.uniform(8.0, 20.0) * np.clip(patches - 0.8, 0.0, None)
         table += 3.0 * upsampled_noise(rng, (256, 320), shape)
     else:
-        level = rng.uniform(60.0, 150.0)
+        level = rng.uniform(50.0, 100.0)
         table = np.full(shape, level, np.float32)
         table += 8.0 * upsampled_noise(rng, (8, 10), shape)
         table += 2.5 * upsampled_noise(rng, (128, 160), shape)
@@ -595,32 +609,29 @@ def _nut_layer(
 def _pick_part(rng: np.random.Generator, scale: float, table_level: float) -> _Part:
     kind = PART_KINDS[int(rng.choice(3, p=[0.45, 0.3, 0.25]))]
     if kind == "rod":
-        hw = rng.uniform(10.0, 19.0) * scale
+        hw = rng.uniform(11.5, 13.5) * scale
         end = ("flat", "chamfer", "round")[int(rng.choice(3, p=[0.55, 0.25, 0.2]))]
-        shine, gloss = rng.uniform(50.0, 130.0), rng.uniform(12.0, 40.0)
+        shine, gloss = rng.uniform(20.0, 70.0), rng.uniform(12.0, 40.0)
         height = 2 * hw
     elif kind == "bar":
-        hw = rng.uniform(10.0, 26.0) * scale
+        hw = rng.uniform(10.5, 12.5) * scale
         end = "flat" if rng.random() < 0.8 else "chamfer"
         shine, gloss = rng.uniform(10.0, 50.0), rng.uniform(5.0, 15.0)
         height = rng.uniform(5.0, 12.0) * scale
     else:
-        hw = rng.uniform(12.0, 24.0) * scale
+        hw = rng.uniform(11.0, 13.0) * scale
         end = "flat"
         shine, gloss = rng.uniform(30.0, 90.0), rng.uniform(8.0, 25.0)
         height = 2 * hw
-    # The parts stand out from the table by at least 25 grey levels, darker or brighter.
-    delta = rng.uniform(25.0, 90.0) * (1 if rng.random() < 0.5 else -1)
-    albedo = table_level + delta
-    if not 30.0 <= albedo <= 200.0:
-        albedo = table_level - delta
+    # Drawn steel parts: brighter than the table, darker than the ground edges they meet.
+    albedo = rng.uniform(90.0, 130.0)
     return _Part(
         kind=kind,
         half_width=float(hw),
         end=end,
         chamfer=float(rng.uniform(1.5, max(1.6, 0.25 * hw))),
         corner=float(rng.uniform(2.0, min(6.0, 0.4 * hw))),
-        albedo=float(np.clip(albedo, 30.0, 200.0)),
+        albedo=float(albedo),
         shine=float(shine),
         gloss=float(gloss),
         height=float(height),
@@ -642,7 +653,7 @@ def _layout(rng: np.random.Generator, shape: tuple[int, int], scale: float, part
         centre = np.array([w / 2 + rng.uniform(-jit, jit), h / 2 + rng.uniform(-jit, jit)])
         centre = centre + normal * rng.uniform(-0.1, 0.1) * min(h, w) * (not last)
         base, edges = _base_geometry(rng, kind, centre, normal, scale)
-        spacing = max(rng.uniform(70.0, 230.0) * scale, 2 * part.half_width + 45.0)
+        spacing = rng.uniform(160.0, 300.0)
         if last:
             spacing = min(spacing, 0.3 * min(h, w))
         if kind == "tube" and rng.random() < 0.3:
@@ -698,8 +709,8 @@ def render(
         distractor part ends are.
     """
     h, w = shape
-    scale = rng.uniform(0.8, 1.25)
-    azimuth, elevation = rng.uniform(-np.pi, np.pi), np.deg2rad(rng.uniform(35.0, 70.0))
+    scale = rng.uniform(0.9, 1.1)
+    azimuth, elevation = rng.uniform(-np.pi, np.pi), np.deg2rad(rng.uniform(*look.elevation))
     light = np.array(
         [
             math.cos(elevation) * math.cos(azimuth),
@@ -710,9 +721,7 @@ def render(
     table, table_level = _table(rng, shape, scale, rng.uniform(-0.03, 0.03))
     part = _pick_part(rng, scale, table_level)
     base, normal, joints = _layout(rng, shape, scale, part)
-    base_level = part.albedo + rng.uniform(25.0, 80.0) * (1 if rng.random() < 0.5 else -1)
-    if not 40.0 <= base_level <= 210.0:
-        base_level = 2 * part.albedo - base_level
+    base_level = rng.uniform(165.0, 215.0)  # ground bright steel
     tips = [j.tip for j in joints]
     hw = part.half_width
 
@@ -829,8 +838,8 @@ def render(
     if longest > 90.0:
         offset = offset * 90.0 / longest
     shadow = cast_shadows(layers, shape, (float(offset[0]), float(offset[1])))
-    shadow = cv2.GaussianBlur(shadow, (0, 0), rng.uniform(1.5, 4.0))
-    canvas = table * (1.0 - rng.uniform(0.4, 0.7) * shadow)
+    shadow = cv2.GaussianBlur(shadow, (0, 0), rng.uniform(2.0, 5.0))
+    canvas = table * (1.0 - rng.uniform(*look.shadow) * shadow)
     composite(canvas, layers)
     for a, b, radius, value in chalk:
         _capsule(canvas, a, b, radius, value)
