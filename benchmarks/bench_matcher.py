@@ -1,27 +1,35 @@
 """Benchmark of fgam.matcher against the plain OpenCV pipeline (prints figures; not a test).
 
-For 2 ROIs of 100 x 100 uint8 and a 40 x 30 (h x w) template, median over N calls:
+The bundled model's templates (8 orientations, 40 x 30 and 30 x 40) on 2 ROIs of 100 x 100 of
+a 1024 x 1280 textured uint8 image, median over N calls:
 
-(a) ``fgam.matcher.locate`` with 2x2 pooling and sub-pixel refinement (both ROIs, one call);
-(b) the OpenCV pipeline per ROI in Python: ``cv2.matchTemplate`` -> ``cv2.blur`` 2x2 ->
-    ``cv2.minMaxLoc``;
-(c) ``fgam.matcher.match_template`` alone against ``cv2.matchTemplate`` alone on one ROI.
+(a) ``fgam.matcher.locate`` with 2x2 pooling and sub-pixel refinement (all templates, both
+    ROIs, one call), on each kernel path asked for;
+(b) the OpenCV pipeline in Python: per ROI and template ``cv2.matchTemplate`` ->
+    ``cv2.blur`` 2x2 -> ``cv2.minMaxLoc``, keeping the best;
+(c) ``fgam.matcher.match_template`` alone against ``cv2.matchTemplate`` alone, one ROI and
+    one 40 x 30 template.
 
-Each is timed warm (back-to-back calls) and frame-paced (a 33 ms pause before each call, as
-when a camera delivers frames; 1,000 paced calls of 4 cases take about 2.5 minutes).
-Run: ``python benchmarks/bench_matcher.py [--calls N] [--paced-calls N] [--path NAME]``.
+Each is timed warm (back-to-back calls); ``--paced-calls`` adds frame-paced figures (a 33 ms
+pause before each call, as when a camera delivers frames). The cases take turns call by call,
+and the whole measurement is repeated ``--repeat`` times: the figures are the medians of the
+repeats' medians, with their spread, since a shared machine is noisy.
+Run: ``python benchmarks/bench_matcher.py [--path NAME ...] [--calls N] [--repeat R]
+[--paced-calls N]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import platform
 import time
 from collections.abc import Callable
 
 import cv2
 import numpy as np
 
-from fgam.matcher import available_paths, kernel_path, locate, match_template
+from fgam.matcher import available_paths, locate, match_template
+from fgam.modeldir import default_model_dir, load_model_dir
 
 
 def median_us(cases: dict[str, Callable[[], object]], calls: int, pause_s: float) -> dict:
@@ -40,59 +48,91 @@ def median_us(cases: dict[str, Callable[[], object]], calls: int, pause_s: float
     return {name: float(np.median(t) * 1e6) for name, t in times.items()}
 
 
-def scene(seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A 1024 x 1280 textured uint8 image, a 40 x 30 template and 2 ROIs of 100 x 100."""
+def scene(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """A 1024 x 1280 textured uint8 image and 2 ROIs of 100 x 100."""
     rng = np.random.default_rng(seed)
     img = cv2.GaussianBlur(rng.integers(0, 256, (1024, 1280), dtype=np.uint8), (7, 7), 0)
-    tpl = img[500:540, 600:630].copy()
     rois = np.array([[560, 470, 660, 570], [200, 300, 300, 400]], dtype=np.int64)
-    return img, tpl, rois
+    return img, rois
 
 
-def opencv_pipeline(img: np.ndarray, tpl: np.ndarray, rois: np.ndarray) -> list:
+def opencv_pipeline(img: np.ndarray, templates: list[np.ndarray], rois: np.ndarray) -> list:
+    """Best pooled peak per ROI over all templates, with OpenCV calls only."""
     out = []
     for x0, y0, x1, y1 in rois:
-        ncc = cv2.matchTemplate(img[y0:y1, x0:x1], tpl, cv2.TM_CCOEFF_NORMED)
-        out.append(cv2.minMaxLoc(cv2.blur(ncc, (2, 2)))[3])
+        best = (-2.0, None)
+        for t in templates:
+            ncc = cv2.matchTemplate(img[y0:y1, x0:x1], t, cv2.TM_CCOEFF_NORMED)
+            _, mx, _, loc = cv2.minMaxLoc(cv2.blur(ncc, (2, 2)))
+            best = max(best, (mx, loc), key=lambda b: b[0])
+        out.append(best)
     return out
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--calls", type=int, default=1000, help="calls per figure (>= 1000)")
     parser.add_argument(
-        "--paced-calls", type=int, default=1000, help="calls per paced figure (33 ms each)"
+        "--path",
+        action="append",
+        choices=available_paths(),
+        help="kernel path to time (repeatable; default: every path this CPU has)",
     )
-    parser.add_argument("--path", default=None, help="kernel path (default: the fastest)")
+    parser.add_argument("--calls", type=int, default=300, help="calls per figure")
+    parser.add_argument("--repeat", type=int, default=5, help="repeats of the measurement")
+    parser.add_argument(
+        "--paced-calls", type=int, default=0, help="calls per paced figure (33 ms each)"
+    )
     args = parser.parse_args()
-    path = args.path or kernel_path()
-    img, tpl, rois = scene()
+    paths = args.path or list(reversed(available_paths()))
+    img, rois = scene()
+    model = load_model_dir(default_model_dir())
+    templates = model.templates
     roi = np.ascontiguousarray(img[470:570, 560:660])
-    print(f"kernel path: {path} (available: {', '.join(available_paths())})")
-    print(f"OpenCV {cv2.__version__}, threads {cv2.getNumThreads()}")
-    print("2 ROIs of 100x100 uint8, template 40x30; median over calls, microseconds")
-    cases = {
-        "(a) locate, pool 2 + sub-pixel": lambda: locate(img, tpl, rois, path=path),
-        "(b) OpenCV matchTemplate+blur+minMaxLoc": lambda: opencv_pipeline(img, tpl, rois),
-        "(c) match_template, 1 ROI": lambda: match_template(roi, tpl, path=path),
+    tpl = next(t for t in templates if t.shape == (40, 30))
+    print(f"CPU: {cpu_model()}; OpenCV {cv2.__version__}, threads {cv2.getNumThreads()}")
+    print(f"kernel paths timed: {', '.join(paths)} (available: {', '.join(available_paths())})")
+    shapes = ", ".join(f"{t.shape[0]}x{t.shape[1]}" for t in templates)
+    print(f"2 ROIs of 100x100 uint8, {len(templates)} templates ({shapes}); microseconds")
+    cases: dict[str, Callable[[], object]] = {
+        "(b) OpenCV pipeline": lambda: opencv_pipeline(img, templates, rois),
         "(c) cv2.matchTemplate, 1 ROI": lambda: cv2.matchTemplate(roi, tpl, cv2.TM_CCOEFF_NORMED),
     }
+    for p in paths:
+        cases[f"(a) locate [{p}]"] = lambda p=p: locate(img, templates, rois, path=p)
+        cases[f"(c) match_template [{p}]"] = lambda p=p: match_template(roi, tpl, path=p)
     for fn in cases.values():  # warm up
-        for _ in range(50):
+        for _ in range(20):
             fn()
-    results = {}
-    for mode, calls, pause in (("warm", args.calls, 0.0), ("paced", args.paced_calls, 0.033)):
-        for name, us in median_us(cases, calls, pause).items():
-            results[mode, name] = us
-    names = list(cases)
-    for mode in ("warm", "paced"):
-        print(f"\n{mode} ({args.calls if mode == 'warm' else args.paced_calls} calls):")
-        for name in names:
-            print(f"  {name:42s} {results[mode, name]:9.1f} us")
-        a, b = results[mode, names[0]], results[mode, names[1]]
-        c, d = results[mode, names[2]], results[mode, names[3]]
-        print(f"  ratio (b)/(a) = {b / a:.2f}x   (target >= 3 warm)")
-        print(f"  ratio cv2/match_template (c) = {d / c:.2f}x   (target >= 1)")
+    modes = [("warm", args.calls, 0.0)]
+    if args.paced_calls:
+        modes.append(("paced", args.paced_calls, 0.033))
+    for mode, calls, pause in modes:
+        runs = [median_us(cases, calls, pause) for _ in range(args.repeat)]
+        med = {name: float(np.median([r[name] for r in runs])) for name in cases}
+        print(f"\n{mode}: median of {args.repeat} repeats x {calls} calls")
+        print(f"  {'case':34s} {'median':>9s}   {'min..max of repeats':>21s}")
+        for name in cases:
+            vals = [r[name] for r in runs]
+            print(f"  {name:34s} {med[name]:9.1f}   {min(vals):9.1f}..{max(vals):<9.1f}")
+        print("  ratios (OpenCV time / fgam time; per-repeat ratios' median and range):")
+        for p in paths:
+            ra = [r["(b) OpenCV pipeline"] / r[f"(a) locate [{p}]"] for r in runs]
+            rc = [r["(c) cv2.matchTemplate, 1 ROI"] / r[f"(c) match_template [{p}]"] for r in runs]
+            print(
+                f"    {p:12s} (b)/(a) {np.median(ra):5.2f}x ({min(ra):.2f}..{max(ra):.2f})"
+                f"   (c) {np.median(rc):5.2f}x ({min(rc):.2f}..{max(rc):.2f})"
+            )
 
 
 if __name__ == "__main__":

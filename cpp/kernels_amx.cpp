@@ -59,9 +59,31 @@ FGAM_TARGET("amx-tile,amx-int8") FGAM_NOINLINE void amx_xcorr(const uint8_t* buf
       _tile_zero(1);
       _tile_zero(2);
       _tile_zero(3);
+      // A last block of at most 16 rows or columns needs only half of the products.
+      const bool rows2 = Ho - v0 > 16, cols2 = Wo - u0 > 16;
       for (const AmxChunk& ch : t.chunks) {
         const uint8_t* a = buf + v0 * bs + u0 + ch.k0;
-        if (ch.two_blocks) {
+        if (!rows2 || !cols2) {
+          for (int r = 0; r < h; ++r) {
+            const int32_t* q = ch.words.data() + r * ch.qstride + ch.qbase;
+            _tile_loadd(6, q, -16);
+            _tile_loadd(4, a + r * bs, bs);
+            _tile_dpbusd(0, 4, 6);
+            if (rows2) {
+              _tile_loadd(5, a + (r + 16) * bs, bs);
+              _tile_dpbusd(2, 5, 6);
+            }
+            if (cols2) {
+              if (ch.two_blocks) {
+                _tile_loadd(7, q + 16, -16);
+                _tile_dpbusd(1, 4, 7);
+              } else {
+                _tile_loadd(4, a + r * bs + 16, bs);
+                _tile_dpbusd(1, 4, 6);
+              }
+            }
+          }
+        } else if (ch.two_blocks) {
           for (int r = 0; r < h; ++r) {
             const int32_t* q = ch.words.data() + r * ch.qstride + ch.qbase;
             _tile_loadd(4, a + r * bs, bs);

@@ -1,11 +1,14 @@
-// AVX2 + FMA kernels: vpmaddwd on 16-bit pairs for uint8, 4-wide doubles for float.
+// AVX2 + FMA kernels: vpmaddubsw + vpmaddwd for uint8, 4-wide doubles for float.
 //
-// Why vpmaddwd and not vpmaddubsw: vpmaddubsw (32 u8 x s8 products per instruction) saturates
-// its 16-bit pair sums (255 * 128 * 2 > 2^15) unless the template is split, and its results
-// still need a vpmaddwd to reach 32 bits, so it issues the same two multiply uops per 32
-// products on ports 0 and 1 as two vpmaddwd do: no gain, and exactness at stake. The kernel
-// is instead register-blocked (8 accumulators per broadcast template word, aligned loads from
-// pre-shifted planes), which is what keeps it near the multiply ports' limit.
+// The uint8 kernel emulates vpdpbusd: vpmaddubsw multiplies 32 pixel bytes by 32 template
+// bytes and adds adjacent products into 16-bit lanes, vpmaddwd by ones adds those pairs into
+// 32-bit lanes, vpaddd accumulates: three uops per 32 products on ports 0, 1 and 5, against
+// vpmaddwd on 16-bit pairs (two uops per 16 products). vpmaddubsw saturates its 16-bit sums,
+// which stay exact only while each byte pair of the template holds at most 128 in either sign
+// (255 * 128 < 2^15); avx2_template moves the excess of the few pairs that hold more into
+// sparse residual words, matched in the same way. Each broadcast template word feeds 8 blocks
+// (4 output rows x 2 or 3 vectors of 8 columns), whose pixel operands are aligned loads at fixed
+// offsets.
 #include "platform.hpp"
 
 #if FGAM_X86
@@ -46,31 +49,75 @@ Planes pair_planes(const U8Region& g, int np, int lanes, AlignedBuffer<int32_t>&
   return P;
 }
 
-// RB output rows x NC vectors of 8 columns per block: each broadcast template word feeds 8
-// vpmaddwd, whose image operands are aligned loads at fixed offsets from four row pointers.
 FGAM_TARGET("avx2,fma")
-void xcorr_u8_avx2(const Planes& P, int Hr, int Wr, const int32_t* Tp, int h, int w, int32_t* C,
-                   std::ptrdiff_t cstride) {
-  constexpr int RB = 4, NC = 2, L = 8, NP = 4;
+Planes avx2_planes(const U8Region& g, AlignedBuffer<int32_t>& buf) {
+  constexpr int NP = 2, L = 8;
+  Planes P;
+  P.np = NP;
+  P.lanes = L;
+  const std::ptrdiff_t cols = planes_cols(g.Wr);
+  P.stride = cols * NP;
+  const int rows = g.Hr + kPadRows;
+  int32_t* out = buf.get(static_cast<std::size_t>(rows * P.stride));
+  for (int y = 0; y < rows; ++y) {
+    const uint8_t* src = g.I + y * g.istride;
+    int32_t* dst = out + y * P.stride;
+    for (std::ptrdiff_t j = 0; j < cols / L; ++j)
+      for (int p = 0; p < NP; ++p) {
+        const uint8_t* s = src + j * L + 4 * p;
+        __m256i w = _mm256_cvtepu8_epi32(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(s)));
+        for (int b = 1; b < 4; ++b)
+          w = _mm256_or_si256(w, _mm256_slli_epi32(_mm256_cvtepu8_epi32(_mm_loadl_epi64(
+                                                        reinterpret_cast<const __m128i*>(s + b))),
+                                                    8 * b));
+        _mm256_store_si256(reinterpret_cast<__m256i*>(dst + (j * NP + p) * L), w);
+      }
+  }
+  P.data = out;
+  return P;
+}
+
+namespace {
+
+// acc[b][c] += dot4(pixels at q + b rows + c vectors, t) for the RB x NC block.
+template <int RB, int NC>
+FGAM_TARGET("avx2,fma") FGAM_ALWAYS_INLINE void dot_block(__m256i (&acc)[RB][NC], const __m256i* q,
+                                                         std::ptrdiff_t rs, __m256i t,
+                                                         __m256i ones) {
+  for (int b = 0; b < RB; ++b)
+    for (int c = 0; c < NC; ++c) {
+      const __m256i x = _mm256_load_si256(q + b * rs + 2 * c);
+      acc[b][c] = _mm256_add_epi32(acc[b][c], _mm256_madd_epi16(_mm256_maddubs_epi16(x, t), ones));
+    }
+}
+
+}  // namespace
+
+template <int NC>
+FGAM_TARGET("avx2,fma")
+void xcorr_avx2_nc(const Planes& P, int Hr, int Wr, const Avx2Template& t, int h, int w,
+                   int32_t* C, std::ptrdiff_t cstride) {
+  constexpr int RB = 4, L = 8, NP = 2;
   const int Ho = Hr - h + 1, Wo = Wr - w + 1;
-  const int w2 = (w + 1) / 2;
+  const int w4 = (w + 3) / 4, w4p = quad_stride(w);
+  const std::ptrdiff_t rs = P.stride / L;  // vectors per row
+  const __m256i ones = _mm256_set1_epi16(1);
+  const std::size_t nres = t.resid.size() / 3;
   for (int v0 = 0; v0 < Ho; v0 += RB) {
     for (int u0 = 0; u0 < Wo; u0 += L * NC) {
       __m256i acc[RB][NC];
       for (int b = 0; b < RB; ++b)
         for (int c = 0; c < NC; ++c) acc[b][c] = _mm256_setzero_si256();
+      const __m256i* block = reinterpret_cast<const __m256i*>(P.data + v0 * P.stride + u0 * NP);
       for (int r = 0; r < h; ++r) {
-        const int32_t* trow = Tp + r * w2;
-        const __m256i* q0 =
-            reinterpret_cast<const __m256i*>(P.data + (v0 + r) * P.stride + u0 * NP);
-        const std::ptrdiff_t rs = P.stride / L;  // vectors per row
-        for (int k2 = 0; k2 < w2; ++k2, ++q0) {
-          const __m256i t = _mm256_set1_epi32(trow[k2]);
-          for (int b = 0; b < RB; ++b)
-            for (int c = 0; c < NC; ++c)
-              acc[b][c] = _mm256_add_epi32(
-                  acc[b][c], _mm256_madd_epi16(_mm256_load_si256(q0 + b * rs + c * NP), t));
-        }
+        const int32_t* trow = t.words.data() + r * w4p;
+        const __m256i* q = block + r * rs;
+        for (int k4 = 0; k4 < w4; ++k4)
+          dot_block<RB, NC>(acc, q + k4, rs, _mm256_set1_epi32(trow[k4]), ones);
+      }
+      for (std::size_t e = 0; e < nres; ++e) {
+        const int32_t* rk = t.resid.data() + 3 * e;
+        dot_block<RB, NC>(acc, block + rk[0] * rs + rk[1], rs, _mm256_set1_epi32(rk[2]), ones);
       }
       for (int b = 0; b < RB; ++b)
         for (int c = 0; c < NC; ++c)
@@ -80,12 +127,23 @@ void xcorr_u8_avx2(const Planes& P, int Hr, int Wr, const int32_t* Tp, int h, in
   }
 }
 
+// Blocks of 2 or 3 vectors across, whichever covers the output row with fewer.
+void xcorr_u8_avx2(const Planes& P, int Hr, int Wr, const Avx2Template& t, int h, int w,
+                   int32_t* C, std::ptrdiff_t cstride) {
+  const int Wo = Wr - w + 1;
+  if ((Wo + 23) / 24 * 3 < (Wo + 15) / 16 * 2)
+    xcorr_avx2_nc<3>(P, Hr, Wr, t, h, w, C, cstride);
+  else
+    xcorr_avx2_nc<2>(P, Hr, Wr, t, h, w, C, cstride);
+}
+
 FGAM_TARGET("avx2,fma") void window_sums_avx2(FGAM_WINDOW_SUMS_ARGS) {
   window_sums_impl(g, h, w, S, Q, sstride, scratch);
 }
 
 FGAM_TARGET("avx2,fma") long long normalize_u8_avx2(FGAM_NORMALIZE_U8_ARGS) {
-  return normalize_u8_impl(Ho, Wo, h, w, C, cstride, S, Q, sstride, st, sqrt_vart, out, ostride);
+  return normalize_u8_impl(Ho, Wo, h, w, C, cstride, S, Q, sstride, offset, st, sqrt_vart, out,
+                           ostride);
 }
 
 FGAM_TARGET("avx2,fma")

@@ -193,7 +193,7 @@ long long normalize_u8_avx512(FGAM_NORMALIZE_U8_ARGS) {
   const double n = static_cast<double>(h) * w;
   const __m512d vn = _mm512_set1_pd(n);
   const __m512d vst = _mm512_set1_pd(static_cast<double>(st));
-  const __m512d v128 = _mm512_set1_pd(128.0);
+  const __m512d voff = _mm512_set1_pd(static_cast<double>(offset));
   const __m512d vflat = _mm512_set1_pd(kFlatRel * kFlatRel);
   const __m512d vart = _mm512_set1_pd(sqrt_vart * sqrt_vart);
   const __m512d half_d = _mm512_set1_pd(0.5);
@@ -226,7 +226,7 @@ long long normalize_u8_avx512(FGAM_NORMALIZE_U8_ARGS) {
         const __m512d ss = _mm512_mul_pd(s, s);
         const __m512d vari = _mm512_sub_pd(_mm512_mul_pd(vn, q), ss);  // exact integers
         const __m512d num =
-            _mm512_sub_pd(_mm512_mul_pd(vn, _mm512_fmadd_pd(v128, s, cd)), _mm512_mul_pd(vst, s));
+            _mm512_sub_pd(_mm512_mul_pd(vn, _mm512_fmadd_pd(voff, s, cd)), _mm512_mul_pd(vst, s));
         const __mmask8 ok = _mm512_cmp_pd_mask(vari, _mm512_mul_pd(vflat, ss), _CMP_GT_OQ) &
                             _mm512_cmp_pd_mask(vari, zero, _CMP_GT_OQ);
         const __m512d x = _mm512_mul_pd(vart, _mm512_mask_mov_pd(one, ok, vari));
@@ -256,7 +256,7 @@ long long normalize_u8_avx512(FGAM_NORMALIZE_U8_ARGS) {
         while (!((bits >> j) & 1u)) ++j;
         const double sj = srow[u0 + j], qj = qrow[u0 + j];
         const double vari = n * qj - sj * sj;
-        const double num = n * (static_cast<double>(c[u0 + j]) + 128.0 * sj) -
+        const double num = n * (static_cast<double>(c[u0 + j]) + offset * sj) -
                            static_cast<double>(st) * sj;
         o[u0 + j] = static_cast<float>(num / (sqrt_vart * std::sqrt(vari)));
       }

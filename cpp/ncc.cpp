@@ -36,8 +36,10 @@ struct Prepared {
   int h = 0, w = 0;
   bool integer = false;  // exact uint8 path
   // integer path
-  std::vector<int8_t> t8;     // T - 128
+  std::vector<int8_t> t8;     // T - offset
+  int offset = 128;
   std::vector<int32_t> words;  // pair or quad words of t8 for the SIMD path (see ncc.hpp)
+  Avx2Template avx2;           // for the AVX2 path
   AmxTemplate amx;             // for the AMX path (empty otherwise)
   int shape = -1;              // index of (h, w) among the integer templates' shapes
   int64_t st = 0;          // sum T
@@ -60,13 +62,31 @@ Prepared prepare(const View& t, bool image_is_u8, int path, const std::string& w
   if (p.integer) {
     p.t8.resize(static_cast<std::size_t>(n));
     int64_t s = 0, s2 = 0;
+    int lo = 255, hi = 0;
     for (int r = 0; r < p.h; ++r)
       for (int k = 0; k < p.w; ++k) {
         const int v = *at(t, r, k);
         s += v;
         s2 += static_cast<int64_t>(v) * v;
-        p.t8[static_cast<std::size_t>(r) * p.w + k] = static_cast<int8_t>(v - 128);
+        lo = std::min(lo, v);
+        hi = std::max(hi, v);
       }
+    // The offset nearest the mean that keeps T - offset in int8: small values leave few byte
+    // pairs for the AVX2 kernel's residual. Any such offset gives the same NCC bits.
+    const int mean = static_cast<int>((2 * s + n) / (2 * n));
+    p.offset = std::min(std::max(mean, hi - 127), lo + 128);
+#if FGAM_X86
+    if (path == kAvx2) {
+      std::vector<uint8_t> raw(static_cast<std::size_t>(n));
+      for (int r = 0; r < p.h; ++r)
+        for (int k = 0; k < p.w; ++k) raw[static_cast<std::size_t>(r) * p.w + k] = *at(t, r, k);
+      p.offset = avx2_offset(raw.data(), p.h, p.w, hi - 127, lo + 128, p.offset);
+    }
+#endif
+    for (int r = 0; r < p.h; ++r)
+      for (int k = 0; k < p.w; ++k)
+        p.t8[static_cast<std::size_t>(r) * p.w + k] =
+            static_cast<int8_t>(*at(t, r, k) - p.offset);
     const int64_t vart = n * s2 - s * s;
     if (vart == 0 || static_cast<double>(vart) <= kFlatRel * kFlatRel * double(s) * double(s))
       throw std::invalid_argument(what +
@@ -77,7 +97,8 @@ Prepared prepare(const View& t, bool image_is_u8, int path, const std::string& w
     (void)path;  // only the portable path exists
 #else
     if (path == kAmx) p.amx = amx_template(p.t8.data(), p.h, p.w);
-    if (path == kAvx2 || path == kAvx512Bw) p.words = pair_words(p.t8.data(), p.h, p.w);
+    if (path == kAvx2) p.avx2 = avx2_template(p.t8.data(), p.h, p.w);
+    if (path == kAvx512Bw) p.words = pair_words(p.t8.data(), p.h, p.w);
     if (path == kAvx512Vnni) p.words = quad_words(p.t8.data(), p.h, p.w);
 #endif
     return p;
@@ -174,7 +195,7 @@ long long ncc_region(Workspace& ws, const Prepared& t, int path, float* out,
 #if FGAM_X86
     if (!ws.have_planes && (path == kAvx2 || path == kAvx512Bw || path == kAvx512Vnni)) {
       ws.planes = path == kAvx512Vnni ? quad_planes(g, ws.plane_buf)
-                  : path == kAvx2         ? pair_planes(g, 4, 8, ws.plane_buf)
+                  : path == kAvx2         ? avx2_planes(g, ws.plane_buf)
                                           : pair_planes(g, 8, 16, ws.plane_buf);
       ws.have_planes = true;
     }
@@ -188,7 +209,7 @@ long long ncc_region(Workspace& ws, const Prepared& t, int path, float* out,
       case kAvx512Bw:
         xcorr_u8_avx512bw(ws.planes, Hr, Wr, t.words.data(), h, w, Cm, cstride);
         break;
-      case kAvx2: xcorr_u8_avx2(ws.planes, Hr, Wr, t.words.data(), h, w, Cm, cstride); break;
+      case kAvx2: xcorr_u8_avx2(ws.planes, Hr, Wr, t.avx2, h, w, Cm, cstride); break;
       default: xcorr_u8_scalar(g, t.t8.data(), h, w, Cm, cstride); break;
     }
 #else
@@ -218,13 +239,13 @@ long long ncc_region(Workspace& ws, const Prepared& t, int path, float* out,
     }
 #if FGAM_X86
     if (wide)
-      return normalize_u8_avx512(Ho, Wo, h, w, Cm, cstride, S, Q, sstride, t.st, t.sqrt_vart, out,
+      return normalize_u8_avx512(Ho, Wo, h, w, Cm, cstride, S, Q, sstride, t.offset, t.st, t.sqrt_vart, out,
                                  ostride);
     if (path == kAvx2)
-      return normalize_u8_avx2(Ho, Wo, h, w, Cm, cstride, S, Q, sstride, t.st, t.sqrt_vart, out,
+      return normalize_u8_avx2(Ho, Wo, h, w, Cm, cstride, S, Q, sstride, t.offset, t.st, t.sqrt_vart, out,
                                ostride);
 #endif
-    return normalize_u8_scalar(Ho, Wo, h, w, Cm, cstride, S, Q, sstride, t.st, t.sqrt_vart, out,
+    return normalize_u8_scalar(Ho, Wo, h, w, Cm, cstride, S, Q, sstride, t.offset, t.st, t.sqrt_vart, out,
                                ostride);
   }
   // Float path: the region in double, padded with zeros for the vector lanes.
@@ -338,6 +359,38 @@ struct Peak {
   std::size_t idx;  // row-major index in its pooled map
 };
 
+// Appends every local maximum of the H x W map P (no 8-neighbour higher) to `out`, in row
+// order: the maxima of 3 along the rows (in `rowmax`), then of 3 such maxima down the
+// columns, as a byte flag per element (`flags`), skipped 8 at a time where all are 0.
+FGAM_NOINLINE void collect_local_maxima(const float* P, int H, int W, int ti,
+                                        std::vector<float>& rowmax, std::vector<uint8_t>& flags,
+                                        std::vector<Peak>& out) {
+  rowmax.resize(static_cast<std::size_t>(H) * W);
+  flags.assign(static_cast<std::size_t>(W) + 8, 0);
+  for (int i = 0; i < H; ++i) {
+    const float* p = P + static_cast<std::size_t>(i) * W;
+    float* m = rowmax.data() + static_cast<std::size_t>(i) * W;
+    m[0] = W > 1 ? std::max(p[0], p[1]) : p[0];
+    for (int j = 1; j + 1 < W; ++j) m[j] = std::max(std::max(p[j - 1], p[j]), p[j + 1]);
+    if (W > 1) m[W - 1] = std::max(p[W - 2], p[W - 1]);
+  }
+  uint8_t* f = flags.data();
+  for (int i = 0; i < H; ++i) {
+    const float* p = P + static_cast<std::size_t>(i) * W;
+    const float* up = rowmax.data() + static_cast<std::size_t>(i > 0 ? i - 1 : i) * W;
+    const float* mid = rowmax.data() + static_cast<std::size_t>(i) * W;
+    const float* down = rowmax.data() + static_cast<std::size_t>(i + 1 < H ? i + 1 : i) * W;
+    for (int j = 0; j < W; ++j) f[j] = p[j] >= std::max(std::max(up[j], mid[j]), down[j]);
+    for (int j0 = 0; j0 < W; j0 += 8) {
+      unsigned long long any;
+      std::memcpy(&any, f + j0, 8);  // zero past W
+      if (!any) continue;
+      for (int j = j0; j < j0 + 8 && j < W; ++j)
+        if (f[j]) out.push_back({p[j], ti, static_cast<std::size_t>(i) * W + j});
+    }
+  }
+}
+
 }  // namespace
 
 void match_template(const View& image, const View& templ, int path, float* out) {
@@ -392,6 +445,8 @@ void locate(const View& image, const std::vector<View>& templates, const int64_t
   out.cand_scores.assign(nm, ninf);
   out.cand_tindex.assign(nm, -1);
   std::vector<Peak> peaks;
+  std::vector<float> rowmax;
+  std::vector<uint8_t> flags;
   std::vector<double> kept;  // x, y of the candidates kept so far (ROI-local)
 
   const int p = params.pool;
@@ -399,7 +454,7 @@ void locate(const View& image, const std::vector<View>& templates, const int64_t
   const std::size_t n_shapes = number_shapes(prep);
   Workspace ws;
   AlignedBuffer<float> ncc;
-  std::vector<std::vector<float>> pooled(prep.size());
+  std::vector<std::vector<float>> pooled(prep.size()), rowmaxima(prep.size());
   std::vector<int> ph(prep.size()), pw(prep.size());
 
   for (std::size_t q = 0; q < n_rois; ++q) {
@@ -449,15 +504,18 @@ void locate(const View& image, const std::vector<View>& templates, const int64_t
       }
       ph[ti] = Hp;
       pw[ti] = Wp;
-      const std::size_t np = static_cast<std::size_t>(Hp) * Wp;
-      const float mx = max_of(P.data(), np);
+      // Row maxima: the map's maximum, its first row, and rows the rival search can skip.
+      std::vector<float>& R = rowmaxima[ti];
+      R.resize(static_cast<std::size_t>(Hp));
+      for (int i = 0; i < Hp; ++i) R[i] = max_of(P.data() + static_cast<std::size_t>(i) * Wp, Wp);
+      const float mx = max_of(R.data(), R.size());
       if (mx > best) {
-        const std::size_t at = static_cast<std::size_t>(
-            std::find(P.begin(), P.begin() + static_cast<std::ptrdiff_t>(np), mx) - P.begin());
+        const int i = static_cast<int>(std::find(R.begin(), R.end(), mx) - R.begin());
+        const float* row = P.data() + static_cast<std::size_t>(i) * Wp;
         best = mx;
         bt = static_cast<int>(ti);
-        bi = static_cast<int>(at / static_cast<std::size_t>(Wp));
-        bj = static_cast<int>(at % static_cast<std::size_t>(Wp));
+        bi = i;
+        bj = static_cast<int>(std::find(row, row + Wp, mx) - row);
       }
     }
     if (!any_fits) {
@@ -492,7 +550,9 @@ void locate(const View& image, const std::vector<View>& templates, const int64_t
       const double ox = half_pool + (prep[ti].w - 1) / 2.0 - bcx;
       const double oy = half_pool + (prep[ti].h - 1) / 2.0 - bcy;
       const float* P = pooled[ti].data();
+      const float* R = rowmaxima[ti].data();
       for (int i = 0; i < H; ++i) {
+        if (!(R[i] > second)) continue;
         const double ddy = i + oy;
         const float* row = P + static_cast<std::size_t>(i) * W;
         for (int j = 0; j < W; ++j) {
@@ -526,22 +586,21 @@ void locate(const View& image, const std::vector<View>& templates, const int64_t
       continue;
     }
     peaks.clear();
-    for (std::size_t ti = 0; ti < prep.size(); ++ti) {
-      const int H = ph[ti], W = pw[ti];
-      const float* P = pooled[ti].data();
-      for (int i = 0; i < H; ++i)
-        for (int j = 0; j < W; ++j)
-          if (is_local_max(P, H, W, i, j))
-            peaks.push_back({P[static_cast<std::size_t>(i) * W + j], static_cast<int>(ti),
-                             static_cast<std::size_t>(i) * W + j});
-    }
-    std::sort(peaks.begin(), peaks.end(), [](const Peak& a, const Peak& b) {
-      if (a.v != b.v) return a.v > b.v;
-      if (a.ti != b.ti) return a.ti < b.ti;
-      return a.idx < b.idx;
-    });
+    for (std::size_t ti = 0; ti < prep.size(); ++ti)
+      if (ph[ti] > 0)
+        collect_local_maxima(pooled[ti].data(), ph[ti], pw[ti], static_cast<int>(ti), rowmax,
+                             flags, peaks);
+    // A heap, not a sort: the greedy pass usually stops after a few dozen peaks.
+    const auto after = [](const Peak& a, const Peak& b) {
+      if (a.v != b.v) return a.v < b.v;
+      if (a.ti != b.ti) return a.ti > b.ti;
+      return a.idx > b.idx;
+    };
+    std::make_heap(peaks.begin(), peaks.end(), after);
     kept.clear();
-    for (const Peak& pk : peaks) {
+    for (auto end = peaks.end(); end != peaks.begin(); --end) {
+      std::pop_heap(peaks.begin(), end, after);
+      const Peak& pk = *(end - 1);
       const Prepared& t = prep[pk.ti];
       const int i = static_cast<int>(pk.idx / static_cast<std::size_t>(pw[pk.ti]));
       const int j = static_cast<int>(pk.idx % static_cast<std::size_t>(pw[pk.ti]));

@@ -88,13 +88,26 @@ std::vector<int32_t> quad_words(const int8_t* T, int h, int w);
 constexpr int quad_stride(int w) { return 4 * ((w + 15) / 16); }
 
 // Integer cross-correlation C[v * cstride + u] = sum_{r,k} T[r][k] * I[v + r][u + k] for
-// v < Ho = Hr - h + 1, u < Wo = Wr - w + 1, T int8 (T - 128 of the uint8 template). C has
+// v < Ho = Hr - h + 1, u < Wo = Wr - w + 1, T int8 (the uint8 template minus an offset). C has
 // round_up(Ho, 32) rows and cstride >= round_up(Wo, 32) + 32; the kernels may write junk into
 // its padding. Requires h * w * 255^2 < 2^31 (checked by the caller).
 void xcorr_u8_scalar(const U8Region& g, const int8_t* T, int h, int w, int32_t* C,
                      std::ptrdiff_t cstride);
-void xcorr_u8_avx2(const Planes& P, int Hr, int Wr, const int32_t* Tp, int h, int w, int32_t* C,
-                   std::ptrdiff_t cstride);
+// AVX2 emulates vpdpbusd with vpmaddubsw + vpmaddwd on quad planes (np = 2, L = 8). Its
+// 16-bit pair sums must not saturate, so the template is split (avx2_template): quad words
+// whose byte pairs hold at most 128 in either sign (exact in int16 against pixels <= 255),
+// plus sparse residual quads (r, k4, word) for the pairs that held more.
+struct Avx2Template {
+  std::vector<int32_t> words;  // h x quad_stride(w)
+  std::vector<int32_t> resid;  // (r, k4, word) triples
+};
+Avx2Template avx2_template(const int8_t* T, int h, int w);
+// The offset c in [lo, hi] (the range that keeps T - c in int8) with the fewest residual quads
+// for the uint8 template T (h x w); ties go to the one nearest `prefer`.
+int avx2_offset(const uint8_t* T, int h, int w, int lo, int hi, int prefer);
+Planes avx2_planes(const U8Region& g, AlignedBuffer<int32_t>& buf);
+void xcorr_u8_avx2(const Planes& P, int Hr, int Wr, const Avx2Template& t, int h, int w,
+                   int32_t* C, std::ptrdiff_t cstride);
 void xcorr_u8_avx512bw(const Planes& P, int Hr, int Wr, const int32_t* Tp, int h, int w,
                        int32_t* C, std::ptrdiff_t cstride);
 void xcorr_u8_vnni(const Planes& Q, int Hr, int Wr, const int32_t* Tq, int h, int w, int32_t* C,
@@ -124,12 +137,12 @@ void window_sums_scalar(FGAM_WINDOW_SUMS_ARGS);
 void window_sums_avx2(FGAM_WINDOW_SUMS_ARGS);
 void window_sums_avx512(FGAM_WINDOW_SUMS_ARGS);
 
-// NCC values from C = sum (T - 128) I and the window sums. S, Q and C must be readable up to
+// NCC values from C = sum (T - offset) I and the window sums. S, Q and C must be readable up to
 // round_up(Wo, 16) columns. Returns the number of windows with non-zero variance.
 #define FGAM_NORMALIZE_U8_ARGS                                                                  \
   int Ho, int Wo, int h, int w, const int32_t *C, std::ptrdiff_t cstride, const int32_t *S,     \
-      const int32_t *Q, std::ptrdiff_t sstride, int64_t st, double sqrt_vart, float *out,        \
-      std::ptrdiff_t ostride
+      const int32_t *Q, std::ptrdiff_t sstride, int offset, int64_t st, double sqrt_vart,        \
+      float *out, std::ptrdiff_t ostride
 long long normalize_u8_scalar(FGAM_NORMALIZE_U8_ARGS);
 long long normalize_u8_avx2(FGAM_NORMALIZE_U8_ARGS);
 long long normalize_u8_avx512(FGAM_NORMALIZE_U8_ARGS);

@@ -63,6 +63,7 @@ static FGAM_ALWAYS_INLINE long long normalize_u8_impl(FGAM_NORMALIZE_U8_ARGS) {
   const double n = static_cast<double>(h) * w;
   const double dst = static_cast<double>(st);
   const double flat2 = kFlatRel * kFlatRel;
+  const double off = offset;
   long long nonflat = 0;
   for (int v = 0; v < Ho; ++v) {
     const int32_t* c = C + v * cstride;
@@ -73,7 +74,7 @@ static FGAM_ALWAYS_INLINE long long normalize_u8_impl(FGAM_NORMALIZE_U8_ARGS) {
     for (int u = 0; u < Wo; ++u) {
       const double s = si[u], q = sq[u];
       const double vari = n * q - s * s;
-      const double num = n * (static_cast<double>(c[u]) + 128.0 * s) - dst * s;
+      const double num = n * (static_cast<double>(c[u]) + off * s) - dst * s;
       const bool ok = (vari > flat2 * s * s) & (vari > 0.0);
       // |num| <= sqrt(vart * vari) exactly (Cauchy-Schwarz); a few ulp above 1 in double
       // still round to 1.0f, so no clamp is needed.

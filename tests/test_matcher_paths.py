@@ -73,3 +73,20 @@ def test_bench_rejects_an_unknown_path(capsys, monkeypatch):
     assert cli.main(["bench", "--path", "sse9"]) == 2
     err = capsys.readouterr().err
     assert "sse9" in err and "scalar" in err and len(err.strip().splitlines()) == 1
+
+
+def test_extreme_templates_stay_exact():
+    # 0/255 templates put both bytes of every pair at the int8 limits: the AVX2 kernel's
+    # 16-bit pair sums would saturate without its residual words.
+    rng = np.random.default_rng(3)
+    img = (rng.integers(0, 2, (60, 70)) * 255).astype(np.uint8)
+    for tpl in (
+        (rng.integers(0, 2, (13, 21)) * 255).astype(np.uint8),
+        np.where(np.arange(22)[None, :] % 4 < 2, 0, 255).repeat(9, axis=0).astype(np.uint8),
+        np.array([[0, 255] * 8, [255, 0] * 8], dtype=np.uint8),
+    ):
+        ref = ncc_reference(img, tpl)
+        for p in PATHS:
+            got = match_template(img, tpl, path=p)
+            assert np.abs(got - ref).max() < 1e-6, p
+            assert np.array_equal(got, match_template(img, tpl, path="scalar")), p
