@@ -36,6 +36,7 @@ import math
 import os
 import subprocess
 import sys
+import textwrap
 import time
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -158,11 +159,12 @@ def _gallery_png(gray, result, labels, x: float, y: float, caption: str) -> byte
     x0 = int(min(max(round(x) - _CROP // 2, 0), max(w - _CROP, 0)))
     y0 = int(min(max(round(y) - _CROP // 2, 0), max(h - _CROP, 0)))
     crop = img[y0 : y0 + _CROP, x0 : x0 + _CROP]
-    lines = [caption, "ok" if result.ok else f"alarm: {result.alarm}"]
+    state = "ok" if result.ok else f"alarm: {result.alarm}"
+    lines = [caption] + textwrap.wrap(state, 52)[:4]
     strip = np.zeros((16 * len(lines) + 6, crop.shape[1], 3), np.uint8)
     for i, line in enumerate(lines):
         cv2.putText(
-            strip, line[:60], (4, 16 * i + 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1
+            strip, line, (4, 16 * i + 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1
         )
     crop = np.vstack([crop, strip])
     ok, buf = cv2.imencode(".png", crop)
