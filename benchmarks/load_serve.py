@@ -3,7 +3,7 @@ server adds over ``Localizer.localize`` on the same images.
 
 Usage::
 
-    python benchmarks/load_serve.py [--seconds 30] [--clients 8] [--model DIR]
+    python benchmarks/load_serve.py [--seconds 30] [--clients 8] [--model DIR] [--threads N]
                                     [--screenshot docs/operators-page.png] [--json]
 
 1. One request at a time (HTTP, then TCP; BMP, PNG, JPEG), each paired with the same body
@@ -43,6 +43,7 @@ from fgam.synth import render_scene, scene_rng
 
 FORMATS = (".bmp", ".png", ".jpg")
 SEQUENTIAL_RUNS = 60
+PARTS = ("body", "queue", "log", "return")
 
 
 def free_port() -> int:
@@ -85,7 +86,9 @@ class TcpClient:
         self.sock.close()
 
 
-def start_server(work: Path, model: str | None) -> tuple[subprocess.Popen, int, int]:
+def start_server(
+    work: Path, model: str | None, threads: int | None
+) -> tuple[subprocess.Popen, int, int]:
     port, tcp_port = free_port(), free_port()
     cmd = [sys.executable, "-m", "fgam.cli", "serve", "--port", str(port)]
     cmd += ["--tcp-port", str(tcp_port), "--db", str(work / "results.sqlite")]
@@ -93,6 +96,8 @@ def start_server(work: Path, model: str | None) -> tuple[subprocess.Popen, int, 
     cmd += ["--calibration", f"cell={work / 'cell.json'}"]
     if model:
         cmd += ["--model", model]
+    if threads:
+        cmd += ["--threads", str(threads)]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=open(work / "serve.log", "wb"))
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
@@ -117,7 +122,7 @@ def sequential(loc, port, tcp_port, bodies, names):
     for proto in ("http", "tcp"):
         client = HttpClient(port) if proto == "http" else TcpClient(tcp_port)
         for ext in FORMATS:
-            rt, dec, lo, added, inside = [], [], [], [], []
+            rt, dec, lo, added, inside, parts = [], [], [], [], [], []
             for i in range(SEQUENTIAL_RUNS):
                 k = i % len(bodies[ext])
                 t0 = time.perf_counter()
@@ -136,12 +141,20 @@ def sequential(loc, port, tcp_port, bodies, names):
                 if body is not None:
                     t = body["timings_ms"]
                     inside.append(t["server"] - t["image_decode"] - t["localize"]["total"])
+                    named = [t[k] for k in ("body", "queue", "log")]
+                    rest = inside[-1] - sum(named) - t["calibration"] - t["keep"] - t["hash"]
+                    parts.append([*named, rest])
             out[f"{proto} {ext}"] = {
                 "decode_p50": statistics.median(dec),
                 "localize_p50": statistics.median(lo),
                 "round_trip_p50": statistics.median(rt),
                 "added_p50": statistics.median(added),
                 "inside_server_p50": statistics.median(inside) if inside else None,
+                "inside_parts_p50": (
+                    dict(zip(PARTS, np.median(parts, axis=0).tolist(), strict=True))
+                    if parts
+                    else None
+                ),
             }
         client.close()
     return out
@@ -245,6 +258,9 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=30.0, help="load phase, HTTP + TCP")
     ap.add_argument("--clients", type=int, default=8)
     ap.add_argument("--model", help="model directory (default: the bundled model)")
+    ap.add_argument(
+        "--threads", type=int, help="onnxruntime threads, of the server and of the in-process run"
+    )
     ap.add_argument("--screenshot", type=Path, help="PNG of the operators' page after the load")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
@@ -270,10 +286,10 @@ def main() -> int:
                 (work / "images" / names[ext][-1]).write_bytes(data)
         corners = np.array([[0, 0], [1280, 0], [1280, 1024], [0, 1024.0]])
         fit_calibration(corners, corners * 0.2 + [400.0, -100.0]).save(work / "cell.json")
-        loc = Localizer.load(args.model)
+        loc = Localizer.load(args.model, threads=args.threads)
         for g in scenes:
             loc.localize(g)  # warm up
-        proc, port, tcp_port = start_server(work, args.model)
+        proc, port, tcp_port = start_server(work, args.model, args.threads)
         try:
             HttpClient(port).send(bodies[".bmp"][0])  # warm up the server's session
             seq = sequential(loc, port, tcp_port, bodies, names)
@@ -295,11 +311,12 @@ def main() -> int:
                 break
     except OSError:
         pass
-    figures = {"cpu": cpu, "sequential": seq, "load": loaded}
+    figures = {"cpu": cpu, "threads": args.threads, "sequential": seq, "load": loaded}
     if args.json:
         print(json.dumps(figures, indent=2))
         return 0
-    print(f"CPU: {cpu}; server and clients on loopback, on the same cores")
+    threads = args.threads or "default"
+    print(f"CPU: {cpu}; server and clients on loopback, on the same cores; threads {threads}")
     print("\none request at a time, each paired with decode + Localizer.localize here (median ms)")
     print("  request    decode  localize  round trip  added  (inside the server)")
     for key, r in seq.items():
@@ -309,6 +326,13 @@ def main() -> int:
             f"{r['round_trip_p50']:10.2f}  {r['added_p50']:5.2f}"
             + (f"  ({inside:.2f})" if inside is not None else "")
         )
+    print("  inside the server, HTTP (median ms): body = its arrival and hashing, queue = wait")
+    print("  for a worker, log = the row committed, return = back to the event loop")
+    for key, r in seq.items():
+        if r["inside_parts_p50"]:
+            print(
+                f"  {key:9s} " + "  ".join(f"{k} {v:.2f}" for k, v in r["inside_parts_p50"].items())
+            )
     print(f"\n{args.clients} clients at once, {args.seconds / 2:.0f} s per protocol, BMP/PNG/JPEG:")
     for proto, r in loaded.items():
         print(

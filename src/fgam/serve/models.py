@@ -52,8 +52,9 @@ class LocalizeResponse(BaseModel):
     points_mm: list[list[float]] | None
     scores: list[float]
     timings_ms: dict[str, Any] = Field(
-        description="queue, image_decode, localize (the localizer's stages), calibration, "
-        "keep, log and server (arrival to reply)"
+        description="body (its arrival and hashing), queue (waiting for a worker), hash, "
+        "image_decode, localize (the localizer's stages), calibration, keep, log (the row "
+        "committed) and server (arrival to reply)"
     )
     image: ImageInfo
     result: dict[str, Any] = Field(description="the localizer's full Result.to_dict()")

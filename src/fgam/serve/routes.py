@@ -134,6 +134,7 @@ def _localize_router() -> APIRouter:
                 raise Refused(
                     408, "timeout", f"the body did not arrive within {BODY_TIMEOUT_S:.0f} s"
                 ) from None
+            t_body = time.perf_counter()
             loop = asyncio.get_running_loop()
             answer = await loop.run_in_executor(
                 service.pool,
@@ -146,6 +147,7 @@ def _localize_router() -> APIRouter:
                 arrived,
                 t0,
                 digest,
+                t_body,
             )
         except Refused as exc:
             raise await _logged(service, exc, request, station=name, arrived=arrived) from None

@@ -353,6 +353,7 @@ class CellService:
         arrived: float,
         t0: float,
         digest: str | None = None,
+        t_body: float | None = None,
     ) -> Answer:
         """Decode, localize, map to mm, keep, log; runs on a worker thread.
 
@@ -364,12 +365,16 @@ class CellService:
             Unix time and ``perf_counter`` when the request arrived.
         digest : str, optional
             The body's SHA-256 (hex) when the caller hashed it while it arrived.
+        t_body : float, optional
+            ``perf_counter`` when the body had arrived (HTTP): the timings then give the
+            body's arrival (``body``) apart from the wait for a worker (``queue``).
 
         Raises
         ------
         Refused
             A body that is not an accepted image (logged).
         """
+        t_start = time.perf_counter()
         if digest is None:
             digest = hashlib.sha256(data).hexdigest()
         t1 = time.perf_counter()
@@ -401,7 +406,9 @@ class CellService:
         t5 = time.perf_counter()
         ms = 1000.0
         timings = {
-            "queue": (t1 - t0) * ms,
+            "body": ((t_body if t_body is not None else t0) - t0) * ms,
+            "queue": (t_start - (t_body if t_body is not None else t0)) * ms,
+            "hash": (t1 - t_start) * ms,
             "image_decode": (t2 - t1) * ms,
             "localize": dict(result.timings_ms),
             "calibration": (t4 - t3) * ms,
