@@ -8,7 +8,9 @@ a 1024 x 1280 textured uint8 image, median over N calls:
 (b) the OpenCV pipeline in Python: per ROI and template ``cv2.matchTemplate`` ->
     ``cv2.blur`` 2x2 -> ``cv2.minMaxLoc``, keeping the best;
 (c) ``fgam.matcher.match_template`` alone against ``cv2.matchTemplate`` alone, one ROI and
-    one 40 x 30 template.
+    one 40 x 30 template;
+(d) (a) with ``mask_level=250`` (masked NCC), on the same ROIs (no pixel clipped: the fast
+    path) and on a copy of the image with a saturated disc of radius 25 in each ROI.
 
 Each is timed warm (back-to-back calls); ``--paced-calls`` adds frame-paced figures (a 33 ms
 pause before each call, as when a camera delivers frames). The cases take turns call by call,
@@ -56,6 +58,15 @@ def scene(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return img, rois
 
 
+def with_glare(img: np.ndarray, rois: np.ndarray) -> np.ndarray:
+    """A copy of `img` with a saturated disc of radius 25 in each ROI."""
+    out = img.copy()
+    y, x = np.mgrid[0 : img.shape[0], 0 : img.shape[1]]
+    for x0, y0, x1, y1 in rois:
+        out[(x - (x0 + x1) / 2 - 10) ** 2 + (y - (y0 + y1) / 2) ** 2 < 25**2] = 255
+    return out
+
+
 def opencv_pipeline(img: np.ndarray, templates: list[np.ndarray], rois: np.ndarray) -> list:
     """Best pooled peak per ROI over all templates, with OpenCV calls only."""
     out = []
@@ -96,6 +107,7 @@ def main() -> None:
     args = parser.parse_args()
     paths = args.path or list(reversed(available_paths()))
     img, rois = scene()
+    glare = with_glare(img, rois)
     model = load_model_dir(default_model_dir())
     templates = model.templates
     roi = np.ascontiguousarray(img[470:570, 560:660])
@@ -111,6 +123,12 @@ def main() -> None:
     for p in paths:
         cases[f"(a) locate [{p}]"] = lambda p=p: locate(img, templates, rois, path=p)
         cases[f"(c) match_template [{p}]"] = lambda p=p: match_template(roi, tpl, path=p)
+        cases[f"(d) masked, no clipping [{p}]"] = lambda p=p: locate(
+            img, templates, rois, mask_level=250, path=p
+        )
+        cases[f"(d) masked, clipped disc [{p}]"] = lambda p=p: locate(
+            glare, templates, rois, mask_level=250, path=p
+        )
     for fn in cases.values():  # warm up
         for _ in range(20):
             fn()
@@ -121,17 +139,19 @@ def main() -> None:
         runs = [median_us(cases, calls, pause) for _ in range(args.repeat)]
         med = {name: float(np.median([r[name] for r in runs])) for name in cases}
         print(f"\n{mode}: median of {args.repeat} repeats x {calls} calls")
-        print(f"  {'case':34s} {'median':>9s}   {'min..max of repeats':>21s}")
+        print(f"  {'case':40s} {'median':>9s}   {'min..max of repeats':>21s}")
         for name in cases:
             vals = [r[name] for r in runs]
-            print(f"  {name:34s} {med[name]:9.1f}   {min(vals):9.1f}..{max(vals):<9.1f}")
+            print(f"  {name:40s} {med[name]:9.1f}   {min(vals):9.1f}..{max(vals):<9.1f}")
         print("  ratios (OpenCV time / fgam time; per-repeat ratios' median and range):")
         for p in paths:
             ra = [r["(b) OpenCV pipeline"] / r[f"(a) locate [{p}]"] for r in runs]
             rc = [r["(c) cv2.matchTemplate, 1 ROI"] / r[f"(c) match_template [{p}]"] for r in runs]
+            rd = [r[f"(d) masked, clipped disc [{p}]"] / r[f"(a) locate [{p}]"] for r in runs]
             print(
                 f"    {p:12s} (b)/(a) {np.median(ra):5.2f}x ({min(ra):.2f}..{max(ra):.2f})"
                 f"   (c) {np.median(rc):5.2f}x ({min(rc):.2f}..{max(rc):.2f})"
+                f"   masked clipped / (a) {np.median(rd):4.2f}"
             )
 
 

@@ -52,7 +52,7 @@ int path_from_name(const std::string& name) {
 }
 
 py::array_t<float> match_template(const py::array& image, const py::array& templ,
-                                  const std::string& path) {
+                                  const std::string& path, int mask_level) {
   const fgam::View iv = to_view(image, "image");
   const fgam::View tv = to_view(templ, "template");
   const int p = path_from_name(path);
@@ -62,14 +62,14 @@ py::array_t<float> match_template(const py::array& image, const py::array& templ
   float* o = out.mutable_data();
   {
     py::gil_scoped_release release;
-    fgam::match_template(iv, tv, p, o);
+    fgam::match_template(iv, tv, p, o, mask_level);
   }
   return out;
 }
 
 py::tuple locate(const py::array& image, const std::vector<py::array>& templates,
                  const py::array_t<int64_t, py::array::c_style>& rois, int pool, bool subpixel,
-                 double exclusion, const std::string& path, int candidates) {
+                 double exclusion, const std::string& path, int candidates, int mask_level) {
   const fgam::View iv = to_view(image, "image");
   std::vector<fgam::View> tv;
   tv.reserve(templates.size());
@@ -82,6 +82,7 @@ py::tuple locate(const py::array& image, const std::vector<py::array>& templates
   params.exclusion = exclusion;
   params.path = path_from_name(path);
   params.candidates = candidates;
+  params.mask_level = mask_level;
   const std::size_t n = static_cast<std::size_t>(rois.shape(0));
   const int64_t* r = rois.data();
   fgam::LocateOutput out;
@@ -125,10 +126,11 @@ PYBIND11_MODULE(_matcher, m) {
       },
       "Names of the kernel paths this CPU supports, slowest first.");
   m.def("match_template", &match_template, py::arg("image"), py::arg("template"),
-        py::arg("path") = std::string(), "Full TM_CCOEFF_NORMED map (float32).");
+        py::arg("path") = std::string(), py::arg("mask_level") = -1,
+        "Full TM_CCOEFF_NORMED map (float32); mask_level >= 1: masked NCC.");
   m.def("locate", &locate, py::arg("image"), py::arg("templates"), py::arg("rois"),
         py::arg("pool"), py::arg("subpixel"), py::arg("exclusion"),
-        py::arg("path") = std::string(), py::arg("candidates") = 1,
+        py::arg("path") = std::string(), py::arg("candidates") = 1, py::arg("mask_level") = -1,
         "Per-ROI peak search; returns (points, scores, template_index, second_scores, status, "
         "candidate_points, candidate_scores, candidate_templates).");
 }

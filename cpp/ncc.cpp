@@ -44,6 +44,12 @@ struct Prepared {
   int shape = -1;              // index of (h, w) among the integer templates' shapes
   int64_t st = 0;          // sum T
   double sqrt_vart = 0.0;  // sqrt(n * sum T^2 - (sum T)^2)
+  // Masked matching: the template's pixels, and (made on first use, by square_parts) T^2 >> 8
+  // and T^2 & 255 as templates, whose correlations with the mask give the sums of T^2 over
+  // each window's valid pixels.
+  std::vector<uint8_t> raw;
+  int path = kScalar;
+  mutable std::vector<Prepared> square;
   // float path
   std::vector<double> tc;  // T - mean(T)
   double sum_tc = 0.0, sst = 0.0;
@@ -52,7 +58,8 @@ struct Prepared {
 // Window sums of squares stay below 2^31 in int32.
 constexpr int64_t kMaxIntTerms = (int64_t{1} << 31) / (255 * 255);
 
-Prepared prepare(const View& t, bool image_is_u8, int path, const std::string& what) {
+Prepared prepare(const View& t, bool image_is_u8, int path, const std::string& what,
+                 bool masked = false, bool allow_constant = false) {
   Prepared p;
   p.h = t.rows;
   p.w = t.cols;
@@ -88,7 +95,8 @@ Prepared prepare(const View& t, bool image_is_u8, int path, const std::string& w
         p.t8[static_cast<std::size_t>(r) * p.w + k] =
             static_cast<int8_t>(*at(t, r, k) - p.offset);
     const int64_t vart = n * s2 - s * s;
-    if (vart == 0 || static_cast<double>(vart) <= kFlatRel * kFlatRel * double(s) * double(s))
+    if (!allow_constant &&
+        (vart == 0 || static_cast<double>(vart) <= kFlatRel * kFlatRel * double(s) * double(s)))
       throw std::invalid_argument(what +
                                   " is constant (up to float32 rounding): it can match nothing");
     p.st = s;
@@ -101,8 +109,18 @@ Prepared prepare(const View& t, bool image_is_u8, int path, const std::string& w
     if (path == kAvx512Bw) p.words = pair_words(p.t8.data(), p.h, p.w);
     if (path == kAvx512Vnni) p.words = quad_words(p.t8.data(), p.h, p.w);
 #endif
+    if (masked) {
+      p.raw.resize(static_cast<std::size_t>(n));
+      for (int r = 0; r < p.h; ++r)
+        for (int k = 0; k < p.w; ++k) p.raw[static_cast<std::size_t>(r) * p.w + k] = *at(t, r, k);
+      p.path = path;
+    }
     return p;
   }
+  if (masked)
+    throw std::invalid_argument("mask_level needs a uint8 image and uint8 templates of fewer than " +
+                                std::to_string(kMaxIntTerms) + " pixels; " + what +
+                                " is not");
   p.tc.resize(static_cast<std::size_t>(n));
   double mean = 0.0;
   for (int r = 0; r < p.h; ++r)
@@ -130,20 +148,34 @@ Prepared prepare(const View& t, bool image_is_u8, int path, const std::string& w
   return p;
 }
 
-// What one region (ROI) holds while its templates are matched: the pixels as the kernels read
-// them, the path's planes and the window sums of each template shape, each made on first use
-// and shared by every template of the region.
-struct Workspace {
-  const View* img = nullptr;
-  int y0 = 0, x0 = 0, Hr = 0, Wr = 0;
-  bool have_u8 = false, have_planes = false, have_f64 = false;
+// The uint8 pixels of a region as the kernels read them, with the SIMD path's planes and the
+// window sums of each template shape, made on first use and shared by its templates.
+struct U8Data {
   AlignedBuffer<uint8_t> u8;
   U8Region region;
   AlignedBuffer<int32_t> plane_buf;
   Planes planes;
+  bool have_planes = false;
   std::vector<AlignedBuffer<int32_t>> sums;  // per shape: S then Q, Ho x sstride each
   std::vector<char> have_sums;
-  AlignedBuffer<int32_t> scratch, corr;
+
+  void reset(std::size_t n_shapes) {
+    have_planes = false;
+    if (sums.size() < n_shapes) sums.resize(n_shapes);
+    have_sums.assign(n_shapes, 0);
+  }
+};
+
+// What one region (ROI) holds while its templates are matched. With a mask level, the pixels
+// at or above it are zeroed in `img` (so they leave every window's sums) and `mask` is 1 on
+// the others.
+struct Workspace {
+  const View* img = nullptr;
+  int y0 = 0, x0 = 0, Hr = 0, Wr = 0;
+  int mask_level = -1;
+  bool have_u8 = false, have_f64 = false, clipped = false;
+  U8Data pix, mask;
+  AlignedBuffer<int32_t> scratch, corr, corr_masked;
   AlignedBuffer<double> f64;
   std::ptrdiff_t dstride = 0;
 
@@ -153,9 +185,9 @@ struct Workspace {
     x0 = rx0;
     Hr = rHr;
     Wr = rWr;
-    have_u8 = have_planes = have_f64 = false;
-    if (sums.size() < n_shapes) sums.resize(n_shapes);
-    have_sums.assign(n_shapes, 0);
+    have_u8 = have_f64 = clipped = false;
+    pix.reset(n_shapes);
+    mask.reset(n_shapes);
   }
 };
 
@@ -163,7 +195,8 @@ void load_u8(Workspace& ws) {
   if (ws.have_u8) return;
   const View& img = *ws.img;
   const std::ptrdiff_t istride = region_stride(ws.Wr);
-  uint8_t* I = ws.u8.get(static_cast<std::size_t>(ws.Hr + kPadRows) * istride);
+  const std::size_t bytes = static_cast<std::size_t>(ws.Hr + kPadRows) * istride;
+  uint8_t* I = ws.pix.u8.get(bytes);
   for (int y = 0; y < ws.Hr; ++y) {
     uint8_t* dst = I + y * istride;
     if (img.stride_col == 1) {
@@ -175,8 +208,134 @@ void load_u8(Workspace& ws) {
   }
   std::memset(I + static_cast<std::size_t>(ws.Hr) * istride, 0,
               static_cast<std::size_t>(kPadRows) * istride);
-  ws.region = U8Region{I, istride, ws.Hr, ws.Wr};
+  ws.pix.region = U8Region{I, istride, ws.Hr, ws.Wr};
   ws.have_u8 = true;
+  if (ws.mask_level < 0) return;
+  const int level = ws.mask_level;
+  bool any = false;
+  for (int y = 0; y < ws.Hr && !any; ++y)
+    for (int x = 0; x < ws.Wr; ++x) any |= I[y * istride + x] >= level;
+  ws.clipped = any;
+  if (!any) return;
+  uint8_t* M = ws.mask.u8.get(bytes);
+  std::memset(M, 0, bytes);
+  for (int y = 0; y < ws.Hr; ++y)
+    for (int x = 0; x < ws.Wr; ++x) {
+      uint8_t& v = I[y * istride + x];
+      const bool valid = v < level;
+      M[y * istride + x] = valid;
+      v = valid ? v : 0;
+    }
+  ws.mask.region = U8Region{M, istride, ws.Hr, ws.Wr};
+}
+
+// Cross-correlation of d's pixels with t on `path` into C (see xcorr_u8_*).
+void xcorr(U8Data& d, const Prepared& t, int path, int32_t* C, std::ptrdiff_t cstride) {
+  const U8Region& g = d.region;
+  const int h = t.h, w = t.w;
+#if FGAM_X86
+  if (!d.have_planes && (path == kAvx2 || path == kAvx512Bw || path == kAvx512Vnni)) {
+    d.planes = path == kAvx512Vnni ? quad_planes(g, d.plane_buf)
+               : path == kAvx2     ? avx2_planes(g, d.plane_buf)
+                                   : pair_planes(g, 8, 16, d.plane_buf);
+    d.have_planes = true;
+  }
+  switch (path) {
+    case kAmx: xcorr_u8_amx(g, t.amx, h, w, C, cstride); break;
+    case kAvx512Vnni: xcorr_u8_vnni(d.planes, g.Hr, g.Wr, t.words.data(), h, w, C, cstride); break;
+    case kAvx512Bw:
+      xcorr_u8_avx512bw(d.planes, g.Hr, g.Wr, t.words.data(), h, w, C, cstride);
+      break;
+    case kAvx2: xcorr_u8_avx2(d.planes, g.Hr, g.Wr, t.avx2, h, w, C, cstride); break;
+    default: xcorr_u8_scalar(g, t.t8.data(), h, w, C, cstride); break;
+  }
+#else
+  (void)path;  // only the portable path exists
+  xcorr_u8_scalar(g, t.t8.data(), h, w, C, cstride);
+#endif
+}
+
+// Window sums (S, then Q) of d's pixels for t's shape, rows of sstride = round_up(Wo, 16).
+int32_t* window_sums(Workspace& ws, U8Data& d, const Prepared& t, int path) {
+  const int Ho = ws.Hr - t.h + 1, Wo = ws.Wr - t.w + 1;
+  const std::ptrdiff_t sstride = round_up(Wo, 16);
+  const std::size_t shape = static_cast<std::size_t>(t.shape);
+  int32_t* S = d.sums[shape].get(2 * static_cast<std::size_t>(Ho) * sstride);
+  if (d.have_sums[shape]) return S;
+  int32_t* Q = S + static_cast<std::size_t>(Ho) * sstride;
+  int32_t* scratch = ws.scratch.get(window_sums_scratch(ws.Wr));
+#if FGAM_X86
+  if (path == kAmx || path == kAvx512Vnni || path == kAvx512Bw)
+    window_sums_avx512(d.region, t.h, t.w, S, Q, sstride, scratch);
+  else if (path == kAvx2)
+    window_sums_avx2(d.region, t.h, t.w, S, Q, sstride, scratch);
+  else
+    window_sums_scalar(d.region, t.h, t.w, S, Q, sstride, scratch);
+#else
+  (void)path;
+  window_sums_scalar(d.region, t.h, t.w, S, Q, sstride, scratch);
+#endif
+  d.have_sums[shape] = 1;
+  return S;
+}
+
+// The two halves of T^2 as prepared templates (see Prepared::square), made once.
+void square_parts(const Prepared& t) {
+  if (!t.square.empty()) return;
+  std::vector<uint8_t> hi8(t.raw.size()), lo8(t.raw.size());
+  for (std::size_t i = 0; i < t.raw.size(); ++i) {
+    const int v = t.raw[i];
+    hi8[i] = static_cast<uint8_t>((v * v) >> 8);
+    lo8[i] = static_cast<uint8_t>((v * v) & 255);
+  }
+  for (const std::vector<uint8_t>* part : {&hi8, &lo8}) {
+    const View pv{part->data(), t.w, 1, t.h, t.w, false};
+    t.square.push_back(prepare(pv, true, t.path, "template", false, true));
+  }
+}
+
+// Masked NCC (Padfield 2012) over the valid pixels of every window that holds a masked one,
+// from exact integer sums over those pixels (n_M, sum I, sum I^2, sum T, sum T^2, sum T I),
+// written over the values of the unmasked normalisation. The same portable arithmetic on
+// every path. Returns the corrected count of windows with non-zero variance.
+long long apply_mask(Workspace& ws, const Prepared& t, int path, const int32_t* C,
+                     std::ptrdiff_t cstride, const int32_t* S, long long nonflat, float* out,
+                     std::ptrdiff_t ostride) {
+  const int h = t.h, w = t.w;
+  const int Ho = ws.Hr - h + 1, Wo = ws.Wr - w + 1;
+  const std::ptrdiff_t sstride = round_up(Wo, 16);
+  const int32_t* Q = S + static_cast<std::size_t>(Ho) * sstride;
+  const int32_t* NM = window_sums(ws, ws.mask, t, path);  // valid pixels per window
+  const std::size_t plane = static_cast<std::size_t>(round_up(Ho, 32)) * cstride;
+  int32_t* XM = ws.corr_masked.get(3 * plane);
+  int32_t* XA = XM + plane;
+  int32_t* XB = XA + plane;
+  square_parts(t);
+  xcorr(ws.mask, t, path, XM, cstride);
+  xcorr(ws.mask, t.square[0], path, XA, cstride);
+  xcorr(ws.mask, t.square[1], path, XB, cstride);
+  const double n = static_cast<double>(h) * w;
+  const double flat2 = kFlatRel * kFlatRel;
+  const double off = t.offset, off_a = t.square[0].offset, off_b = t.square[1].offset;
+  for (int v = 0; v < Ho; ++v)
+    for (int u = 0; u < Wo; ++u) {
+      const std::ptrdiff_t si = v * sstride + u, ci = v * cstride + u;
+      const double nm = NM[si];
+      if (nm == n) continue;  // no masked pixel: the unmasked value stands
+      const double s = S[si], q = Q[si];
+      const double vari_unmasked = n * q - s * s;
+      nonflat -= (vari_unmasked > flat2 * s * s) & (vari_unmasked > 0.0);
+      const double st = XM[ci] + off * nm;
+      const double st2 = 256.0 * (XA[ci] + off_a * nm) + (XB[ci] + off_b * nm);
+      const double num = nm * (C[ci] + off * s) - st * s;
+      const double vart = nm * st2 - st * st;
+      const double vari = nm * q - s * s;
+      const bool ok = (nm > 0.0) & (vart > flat2 * st * st) & (vart > 0.0) &
+                      (vari > flat2 * s * s) & (vari > 0.0);
+      out[v * ostride + u] = ok ? static_cast<float>(num / (std::sqrt(vart) * std::sqrt(vari))) : 0.0f;
+      nonflat += ok;
+    }
+  return nonflat;
 }
 
 // NCC of the current region against t into out (Ho x Wo, row stride ostride). Returns the
@@ -186,67 +345,28 @@ long long ncc_region(Workspace& ws, const Prepared& t, int path, float* out,
   const int h = t.h, w = t.w, Hr = ws.Hr, Wr = ws.Wr;
   const int Ho = Hr - h + 1, Wo = Wr - w + 1;
   if (Ho <= 0 || Wo <= 0) throw std::logic_error("ncc_region: template larger than region");
-#if !FGAM_X86
-  (void)path;  // only the portable path exists
-#endif
   if (t.integer) {
     load_u8(ws);
-    const U8Region& g = ws.region;
-#if FGAM_X86
-    if (!ws.have_planes && (path == kAvx2 || path == kAvx512Bw || path == kAvx512Vnni)) {
-      ws.planes = path == kAvx512Vnni ? quad_planes(g, ws.plane_buf)
-                  : path == kAvx2         ? avx2_planes(g, ws.plane_buf)
-                                          : pair_planes(g, 8, 16, ws.plane_buf);
-      ws.have_planes = true;
-    }
-#endif
     const std::ptrdiff_t cstride = round_up(Wo, 32) + 32;
     int32_t* Cm = ws.corr.get(static_cast<std::size_t>(round_up(Ho, 32)) * cstride);
-#if FGAM_X86
-    switch (path) {
-      case kAmx: xcorr_u8_amx(g, t.amx, h, w, Cm, cstride); break;
-      case kAvx512Vnni: xcorr_u8_vnni(ws.planes, Hr, Wr, t.words.data(), h, w, Cm, cstride); break;
-      case kAvx512Bw:
-        xcorr_u8_avx512bw(ws.planes, Hr, Wr, t.words.data(), h, w, Cm, cstride);
-        break;
-      case kAvx2: xcorr_u8_avx2(ws.planes, Hr, Wr, t.avx2, h, w, Cm, cstride); break;
-      default: xcorr_u8_scalar(g, t.t8.data(), h, w, Cm, cstride); break;
-    }
-#else
-    xcorr_u8_scalar(g, t.t8.data(), h, w, Cm, cstride);
-#endif
-    // Window sums of this shape, rows padded to 16 columns for the vector loads.
+    xcorr(ws.pix, t, path, Cm, cstride);
+    const int32_t* S = window_sums(ws, ws.pix, t, path);
     const std::ptrdiff_t sstride = round_up(Wo, 16);
-    int32_t* S = ws.sums[static_cast<std::size_t>(t.shape)].get(2 * static_cast<std::size_t>(Ho) *
-                                                               sstride);
-    int32_t* Q = S + static_cast<std::size_t>(Ho) * sstride;
+    const int32_t* Q = S + static_cast<std::size_t>(Ho) * sstride;
+    long long nonflat;
 #if FGAM_X86
-    const bool wide = path == kAmx || path == kAvx512Vnni || path == kAvx512Bw;
+    if (path == kAmx || path == kAvx512Vnni || path == kAvx512Bw)
+      nonflat = normalize_u8_avx512(Ho, Wo, h, w, Cm, cstride, S, Q, sstride, t.offset, t.st,
+                                    t.sqrt_vart, out, ostride);
+    else if (path == kAvx2)
+      nonflat = normalize_u8_avx2(Ho, Wo, h, w, Cm, cstride, S, Q, sstride, t.offset, t.st,
+                                  t.sqrt_vart, out, ostride);
+    else
 #endif
-    if (!ws.have_sums[static_cast<std::size_t>(t.shape)]) {
-      int32_t* scratch = ws.scratch.get(window_sums_scratch(Wr));
-#if FGAM_X86
-      if (wide)
-        window_sums_avx512(g, h, w, S, Q, sstride, scratch);
-      else if (path == kAvx2)
-        window_sums_avx2(g, h, w, S, Q, sstride, scratch);
-      else
-        window_sums_scalar(g, h, w, S, Q, sstride, scratch);
-#else
-      window_sums_scalar(g, h, w, S, Q, sstride, scratch);
-#endif
-      ws.have_sums[static_cast<std::size_t>(t.shape)] = 1;
-    }
-#if FGAM_X86
-    if (wide)
-      return normalize_u8_avx512(Ho, Wo, h, w, Cm, cstride, S, Q, sstride, t.offset, t.st, t.sqrt_vart, out,
-                                 ostride);
-    if (path == kAvx2)
-      return normalize_u8_avx2(Ho, Wo, h, w, Cm, cstride, S, Q, sstride, t.offset, t.st, t.sqrt_vart, out,
-                               ostride);
-#endif
-    return normalize_u8_scalar(Ho, Wo, h, w, Cm, cstride, S, Q, sstride, t.offset, t.st, t.sqrt_vart, out,
-                               ostride);
+      nonflat = normalize_u8_scalar(Ho, Wo, h, w, Cm, cstride, S, Q, sstride, t.offset, t.st,
+                                    t.sqrt_vart, out, ostride);
+    if (ws.clipped) nonflat = apply_mask(ws, t, path, Cm, cstride, S, nonflat, out, ostride);
+    return nonflat;
   }
   // Float path: the region in double, padded with zeros for the vector lanes.
   if (!ws.have_f64) {
@@ -291,6 +411,11 @@ std::size_t number_shapes(std::vector<Prepared>& prep) {
 void check_view(const View& v, const char* what) {
   if (v.data == nullptr || v.rows <= 0 || v.cols <= 0)
     throw std::invalid_argument(std::string(what) + " is empty");
+}
+
+void check_mask_level(int level) {
+  if (level != -1 && (level < 1 || level > 255))
+    throw std::invalid_argument("mask_level must be in [1, 255], got " + std::to_string(level));
 }
 
 void check_path(int path) {
@@ -393,15 +518,17 @@ FGAM_NOINLINE void collect_local_maxima(const float* P, int H, int W, int ti,
 
 }  // namespace
 
-void match_template(const View& image, const View& templ, int path, float* out) {
+void match_template(const View& image, const View& templ, int path, float* out, int mask_level) {
   check_view(image, "image");
   check_view(templ, "template");
   check_path(path);
   if (templ.rows > image.rows || templ.cols > image.cols)
     throw std::invalid_argument("template is larger than the image");
   std::vector<Prepared> prep;
-  prep.push_back(prepare(templ, !image.is_float, path, "template"));
+  check_mask_level(mask_level);
+  prep.push_back(prepare(templ, !image.is_float, path, "template", mask_level >= 0));
   Workspace ws;
+  ws.mask_level = mask_level;
   ws.begin(image, 0, 0, image.rows, image.cols, number_shapes(prep));
   const int Wo = image.cols - templ.cols + 1;
   ncc_region(ws, prep[0], path, out, Wo);
@@ -413,6 +540,7 @@ void locate(const View& image, const std::vector<View>& templates, const int64_t
   check_path(params.path);
   if (templates.empty()) throw std::invalid_argument("no template given");
   if (params.pool < 1) throw std::invalid_argument("pool must be >= 1");
+  check_mask_level(params.mask_level);
   if (params.candidates < 1 || params.candidates > kMaxCandidates)
     throw std::invalid_argument("candidates must be in [1, " + std::to_string(kMaxCandidates) +
                                 "]");
@@ -430,7 +558,7 @@ void locate(const View& image, const std::vector<View>& templates, const int64_t
     const std::string what =
         templates.size() == 1 ? std::string("template") : "template " + std::to_string(i);
     check_view(templates[i], what.c_str());
-    prep.push_back(prepare(templates[i], !image.is_float, params.path, what));
+    prep.push_back(prepare(templates[i], !image.is_float, params.path, what, params.mask_level >= 0));
   }
   const double nan = std::numeric_limits<double>::quiet_NaN();
   const double ninf = -std::numeric_limits<double>::infinity();
@@ -453,6 +581,7 @@ void locate(const View& image, const std::vector<View>& templates, const int64_t
   const double half_pool = (p - 1) / 2.0;
   const std::size_t n_shapes = number_shapes(prep);
   Workspace ws;
+  ws.mask_level = params.mask_level;
   AlignedBuffer<float> ncc;
   std::vector<std::vector<float>> pooled(prep.size()), rowmaxima(prep.size());
   std::vector<int> ph(prep.size()), pw(prep.size());

@@ -183,6 +183,7 @@ struct LocateParams {
   double exclusion = -1.0;  // < 0: half the smaller side of the winning template
   int path = kScalar;
   int candidates = 1;  // peaks kept per ROI (candidate 0 is the main peak)
+  int mask_level = -1;  // >= 0: image pixels at or above it leave every window (uint8 only)
 };
 
 constexpr int kMaxCandidates = 16;
@@ -199,8 +200,11 @@ struct LocateOutput {
   std::vector<int64_t> cand_tindex;
 };
 
-// Full NCC map of image against one template (valid part), float32 row-major Ho x Wo.
-void match_template(const View& image, const View& templ, int path, float* out);
+// Full NCC map of image against one template (valid part), float32 row-major Ho x Wo. With
+// mask_level in [1, 255] (uint8 only), image pixels at or above it leave the sums of every
+// window that holds them (masked NCC); -1: none.
+void match_template(const View& image, const View& templ, int path, float* out,
+                    int mask_level = -1);
 
 void locate(const View& image, const std::vector<View>& templates, const int64_t* rois,
             std::size_t n_rois, const LocateParams& params, LocateOutput& out);

@@ -28,6 +28,30 @@ def ncc_reference(image: np.ndarray, template: np.ndarray) -> np.ndarray:
     return np.clip(out, -1.0, 1.0)
 
 
+def masked_ncc_reference(image: np.ndarray, template: np.ndarray, level: int) -> np.ndarray:
+    """Masked NCC in float64 (Padfield 2012): each window scored on its pixels below `level`
+    only, from centred sums over those pixels; 0 where they or the template's pixels under
+    them have (near) zero variance."""
+    img = np.asarray(image, dtype=np.float64)
+    tpl = np.asarray(template, dtype=np.float64)
+    h, w = tpl.shape
+    win = sliding_window_view(img, (h, w))
+    valid = win < level
+    nm = valid.sum(axis=(2, 3)).astype(np.float64)
+    safe = np.maximum(nm, 1.0)[..., None, None]
+    mi = np.where(valid, win, 0.0).sum(axis=(2, 3))[..., None, None] / safe
+    mt = np.einsum("ijkl,kl->ij", valid.astype(np.float64), tpl)[..., None, None] / safe
+    di = np.where(valid, win - mi, 0.0)
+    dt = np.where(valid, tpl[None, None] - mt, 0.0)
+    num = (di * dt).sum(axis=(2, 3))
+    ssi, sst = (di * di).sum(axis=(2, 3)), (dt * dt).sum(axis=(2, 3))
+    m_i, m_t = mi[..., 0, 0], mt[..., 0, 0]
+    flat = (nm == 0) | (ssi <= FLAT_REL**2 * nm * m_i**2) | (sst <= FLAT_REL**2 * nm * m_t**2)
+    flat |= (ssi <= 0) | (sst <= 0)
+    out = np.where(flat, 0.0, num / np.sqrt(np.where(flat, 1.0, ssi * sst)))
+    return np.clip(out, -1.0, 1.0)
+
+
 def pool_reference(ncc: np.ndarray, pool: int) -> np.ndarray:
     """Mean over every pool x pool block (stride 1, valid part only)."""
     if pool == 1:

@@ -1,6 +1,7 @@
 // Stand-alone test of the matcher kernels without Python: every kernel path this CPU supports
-// against a plain double reference of TM_CCOEFF_NORMED, on a few shapes, uint8 and float32;
-// on uint8 every path must give the same bits as the portable one. Prints one line per case
+// against a plain double reference of TM_CCOEFF_NORMED (and of the masked NCC, clip level
+// 250), on a few shapes, uint8 and float32; on uint8 every path must give the same bits as
+// the portable one. Prints one line per case
 // and exits 1 on any failure. Built and run under qemu-aarch64 by cpp/tests/run_aarch64.sh.
 #include <cmath>
 #include <cstdint>
@@ -39,6 +40,40 @@ std::vector<double> reference(const std::vector<double>& img, int H, int W,
         }
       const bool flat = iss <= 0 || iss <= 1e-12 * n * m * m;
       out[static_cast<std::size_t>(v) * Wo + u] = flat ? 0.0 : num / std::sqrt(tss * iss);
+    }
+  return out;
+}
+
+// Masked NCC in double: each window scored on its pixels below `level` only.
+std::vector<double> masked_reference(const std::vector<double>& img, int H, int W,
+                                     const std::vector<double>& tpl, int h, int w, int level) {
+  const int Ho = H - h + 1, Wo = W - w + 1;
+  std::vector<double> out(static_cast<std::size_t>(Ho) * Wo, 0.0);
+  for (int v = 0; v < Ho; ++v)
+    for (int u = 0; u < Wo; ++u) {
+      double nm = 0, mi = 0, mt = 0;
+      for (int r = 0; r < h; ++r)
+        for (int k = 0; k < w; ++k)
+          if (img[(v + r) * W + u + k] < level) {
+            nm += 1;
+            mi += img[(v + r) * W + u + k];
+            mt += tpl[r * w + k];
+          }
+      if (nm == 0) continue;
+      mi /= nm;
+      mt /= nm;
+      double num = 0, ssi = 0, sst = 0;
+      for (int r = 0; r < h; ++r)
+        for (int k = 0; k < w; ++k)
+          if (img[(v + r) * W + u + k] < level) {
+            const double di = img[(v + r) * W + u + k] - mi, dt = tpl[r * w + k] - mt;
+            num += di * dt;
+            ssi += di * di;
+            sst += dt * dt;
+          }
+      const bool flat = ssi <= 1e-12 * nm * mi * mi || sst <= 1e-12 * nm * mt * mt || ssi <= 0 ||
+                        sst <= 0;
+      out[static_cast<std::size_t>(v) * Wo + u] = flat ? 0.0 : num / std::sqrt(ssi * sst);
     }
   return out;
 }
@@ -92,6 +127,18 @@ int main() {
                    true};
     std::vector<float> portable(ref.size());
     match_template(iv, tv, kScalar, portable.data());
+    // The same image with a saturated disc over part of the template's place.
+    std::vector<uint8_t> glare(img);
+    const double cx = tx + s.w * 0.7, cy = ty + s.h * 0.4, rad = 0.3 * (s.h + s.w) / 2 + 1;
+    for (int y = 0; y < s.H; ++y)
+      for (int x = 0; x < s.W; ++x)
+        if ((x - cx) * (x - cx) + (y - cy) * (y - cy) < rad * rad)
+          glare[static_cast<std::size_t>(y) * s.W + x] = 255;
+    const View gv{glare.data(), s.W, 1, s.H, s.W, false};
+    const std::vector<double> glared(glare.begin(), glare.end());
+    const std::vector<double> mref = masked_reference(glared, s.H, s.W, tpld, s.h, s.w, 250);
+    std::vector<float> mportable(ref.size());
+    match_template(gv, tv, kScalar, mportable.data(), 250);
     for (int p = 0; p < kNumPaths; ++p) {
       if (!path_supported(p)) continue;
       std::vector<float> got(ref.size()), gotf(ref.size());
@@ -106,6 +153,14 @@ int main() {
       check(errf < 1e-5, "float32 vs reference", s, path_name(p), errf);
       const bool same = std::memcmp(got.data(), portable.data(), got.size() * sizeof(float)) == 0;
       check(same, "uint8 bits equal portable", s, path_name(p), 0.0);
+      std::vector<float> masked(ref.size());
+      match_template(gv, tv, p, masked.data(), 250);
+      double merr = 0;
+      for (std::size_t i = 0; i < ref.size(); ++i)
+        merr = std::fmax(merr, std::fabs(masked[i] - mref[i]));
+      check(merr < 1e-6, "masked vs reference", s, path_name(p), merr);
+      check(std::memcmp(masked.data(), mportable.data(), masked.size() * sizeof(float)) == 0,
+            "masked bits equal portable", s, path_name(p), 0.0);
       // locate (no pooling, integer peak) gives the first maximum of the same map.
       const int64_t roi[4] = {0, 0, s.W, s.H};
       LocateParams lp;

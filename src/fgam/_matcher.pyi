@@ -13,8 +13,10 @@ def match_template(
     image: npt.NDArray[np.uint8] | npt.NDArray[np.float32],
     template: npt.NDArray[np.uint8] | npt.NDArray[np.float32],
     path: str = "",
+    mask_level: int = -1,
 ) -> npt.NDArray[np.float32]:
-    """Full TM_CCOEFF_NORMED map, float32 (H - h + 1, W - w + 1)."""
+    """Full TM_CCOEFF_NORMED map, float32 (H - h + 1, W - w + 1); masked NCC over the pixels
+    below `mask_level` where it is >= 1 (uint8 only)."""
 
 def locate(
     image: npt.NDArray[np.uint8] | npt.NDArray[np.float32],
@@ -25,6 +27,7 @@ def locate(
     exclusion: float,
     path: str = "",
     candidates: int = 1,
+    mask_level: int = -1,
 ) -> tuple[
     npt.NDArray[np.float64],
     npt.NDArray[np.float64],

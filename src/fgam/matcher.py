@@ -197,8 +197,24 @@ def _templates(template: object) -> tuple[list[np.ndarray], bool]:
     return [_as_plane(t, f"template {i}") for i, t in enumerate(seq)], False
 
 
+def _mask_level(level: object, image: np.ndarray, templates: list[np.ndarray]) -> int:
+    """`level` as the kernels take it (-1: no mask), checked: an integer in [1, 255] with a
+    uint8 image and uint8 templates."""
+    if level is None:
+        return -1
+    if isinstance(level, bool) or not isinstance(level, (int, np.integer)) or not 1 <= level <= 255:
+        raise ValueError(f"mask_level must be an integer in [1, 255] or None, got {level!r}")
+    if image.dtype != np.uint8 or any(t.dtype != np.uint8 for t in templates):
+        raise ValueError("mask_level needs a uint8 image and uint8 templates")
+    return int(level)
+
+
 def match_template(
-    image: np.ndarray, template: np.ndarray, *, path: str | None = None
+    image: np.ndarray,
+    template: np.ndarray,
+    *,
+    path: str | None = None,
+    mask_level: int | None = None,
 ) -> np.ndarray:
     """NCC map of `template` over every position of `image` (``cv2.TM_CCOEFF_NORMED``).
 
@@ -211,6 +227,11 @@ def match_template(
         2-D ``(h, w)`` with ``h <= H`` and ``w <= W``, same dtypes; not constant.
     path : str, optional
         Kernel path to use (one of :func:`available_paths`); default :func:`kernel_path`.
+    mask_level : int, optional
+        Clip level in [1, 255] (uint8 image and template only): image pixels at or above it
+        leave the sums of every window that holds them, which is then scored on its other
+        pixels only (masked normalised cross-correlation, Padfield 2012; exact integer sums).
+        Windows without such pixels score as without the mask, bit for bit.
 
     Returns
     -------
@@ -237,7 +258,8 @@ def match_template(
     tpl = _as_plane(template, "template")
     if tpl.shape[0] > img.shape[0] or tpl.shape[1] > img.shape[1]:
         raise InvalidImage(f"template {tpl.shape} is larger than the image {img.shape}")
-    return _matcher.match_template(img, tpl, _check_path(path))
+    level = _mask_level(mask_level, img, [tpl])
+    return _matcher.match_template(img, tpl, _check_path(path), level)
 
 
 def _rois(rois: object) -> np.ndarray:
@@ -271,6 +293,7 @@ def locate(
     exclusion: float | None = None,
     *,
     candidates: int = 1,
+    mask_level: int | None = None,
     path: str | None = None,
 ) -> LocateResult:
     """Find the best match of the template(s) in every ROI, in one C++ call without the GIL.
@@ -310,6 +333,8 @@ def locate(
     candidates : int, default 1
         Peaks to return per ROI in ``LocateResult.candidate_*``, 1 to
         :data:`MAX_CANDIDATES`.
+    mask_level : int, optional
+        Clip level in [1, 255]: masked NCC, as in :func:`match_template` (uint8 only).
     path : str, optional
         Kernel path (one of :func:`available_paths`); default :func:`kernel_path`.
 
@@ -324,7 +349,7 @@ def locate(
     ValueError
         On invalid arrays (as in :func:`match_template`; any template larger than the image
         or constant), a malformed ROI array or ROI (``x1 <= x0`` or ``y1 <= y0``, NaN), or
-        invalid `pool`, `exclusion` or `candidates`.
+        invalid `pool`, `exclusion`, `candidates` or `mask_level`.
     """
     img = _as_plane(image, "image")
     templates, single = _templates(template)
@@ -348,9 +373,18 @@ def locate(
         raise ValueError(
             f"candidates must be an integer in [1, {MAX_CANDIDATES}], got {candidates!r}"
         )
+    level = _mask_level(mask_level, img, templates)
     boxes = _rois(rois)
     points, scores, index, second, status, cpoints, cscores, cindex = _matcher.locate(
-        img, templates, boxes, int(pool), bool(subpixel), excl, _check_path(path), int(candidates)
+        img,
+        templates,
+        boxes,
+        int(pool),
+        bool(subpixel),
+        excl,
+        _check_path(path),
+        int(candidates),
+        level,
     )
     return LocateResult(
         points=points,
