@@ -39,6 +39,7 @@ import numpy as np
 from fgam.calibration import fit_calibration
 from fgam.localizer import Localizer
 from fgam.serve.decode import decode_image
+from fgam.serve.service import ServeConfig, localizer_threads
 from fgam.synth import render_scene, scene_rng
 
 FORMATS = (".bmp", ".png", ".jpg")
@@ -259,11 +260,16 @@ def main() -> int:
     ap.add_argument("--clients", type=int, default=8)
     ap.add_argument("--model", help="model directory (default: the bundled model)")
     ap.add_argument(
-        "--threads", type=int, help="onnxruntime threads, of the server and of the in-process run"
+        "--threads",
+        type=int,
+        help="onnxruntime threads, of the server and of the in-process run (default: the "
+        "server's, the physical cores over its 2 workers)",
     )
     ap.add_argument("--screenshot", type=Path, help="PNG of the operators' page after the load")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
+    if args.threads is None:
+        args.threads = localizer_threads(ServeConfig())
 
     scenes = [render_scene(scene_rng(4242, i)).image for i in range(3)]
     # One alarm among the images (a tip painted over), as a line has now and then.
@@ -315,8 +321,10 @@ def main() -> int:
     if args.json:
         print(json.dumps(figures, indent=2))
         return 0
-    threads = args.threads or "default"
-    print(f"CPU: {cpu}; server and clients on loopback, on the same cores; threads {threads}")
+    print(
+        f"CPU: {cpu}; server and clients on loopback, on the same cores; "
+        f"onnxruntime threads {args.threads}"
+    )
     print("\none request at a time, each paired with decode + Localizer.localize here (median ms)")
     print("  request    decode  localize  round trip  added  (inside the server)")
     for key, r in seq.items():

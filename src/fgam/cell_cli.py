@@ -198,7 +198,11 @@ def add_cell_commands(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--workers", type=_positive(int), default=2, help="localizing threads (2)")
     p.add_argument("--queue", type=int, default=16, help="requests queued beyond them (16)")
-    p.add_argument("--threads", type=_positive(int), help="onnxruntime threads")
+    p.add_argument(
+        "--threads",
+        type=_positive(int),
+        help="onnxruntime threads per request (default: the physical cores over --workers)",
+    )
     p.add_argument("--durable", action="store_true", help="fsync every row (power-cut safe)")
     p.set_defaults(func=_cmd_serve)
 

@@ -23,7 +23,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from fgam.attention import ROI
+from fgam.attention import ROI, physical_cores
 from fgam.calibration import Calibration
 from fgam.draw import draw_result
 from fgam.errors import FgamError, InvalidImage
@@ -32,7 +32,14 @@ from fgam.serve.decode import MAX_PIXELS, UnsupportedFormat, decode_image
 from fgam.serve.log import Record, ResultsLog
 from fgam.serve.store import ImageStore
 
-__all__ = ["ServeConfig", "CellService", "Refused", "Answer", "result_from_dict"]
+__all__ = [
+    "ServeConfig",
+    "CellService",
+    "Refused",
+    "Answer",
+    "result_from_dict",
+    "localizer_threads",
+]
 
 _STATION = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 
@@ -68,7 +75,8 @@ class ServeConfig:
     queue : int
         Requests admitted beyond the busy workers; more get 503 at once.
     threads : int or None
-        onnxruntime threads of the shared Localizer.
+        onnxruntime threads of the shared Localizer (None: the physical cores shared out
+        among the workers, see :func:`localizer_threads`).
     durable : bool
         ``synchronous=FULL`` in the log.
     """
@@ -120,6 +128,13 @@ class Answer:
     alarm: str | None
     points: list[list[float]]
     unit: str
+
+
+def localizer_threads(config: ServeConfig) -> int:
+    """onnxruntime threads per request: ``config.threads``, else the physical cores over the
+    workers (at least 1), so that busy workers do not oversubscribe the cores (onnxruntime's
+    idle threads spin, and would hold the cores the event loop needs to reply)."""
+    return config.threads or max(1, physical_cores() // max(1, config.workers))
 
 
 def alarm_reasons(result: Result) -> list[str]:
@@ -209,7 +224,7 @@ class CellService:
         self.calibrations: dict[str, Calibration] = {
             name: Calibration.load(path) for name, path in config.calibrations.items()
         }
-        self.localizer = Localizer.load(config.model, threads=config.threads)
+        self.localizer = Localizer.load(config.model, threads=localizer_threads(config))
         self.image_dir = None
         if config.image_dir is not None:
             self.image_dir = Path(os.path.realpath(config.image_dir))
