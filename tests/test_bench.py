@@ -18,7 +18,7 @@ def test_bench_json_has_every_stage_and_the_baseline(capsys):
     assert code == 0
     for mode in ("warm", "paced"):
         stages = out[mode]["stages_ms"]
-        assert set(stages) == {"read", "attention", "decode", "match", "total"}
+        assert set(stages) == {"read", "attention", "decode", "match", "verify", "total"}
         assert 0 < stages["total"]["median"] <= stages["total"]["p99"]
         assert out[mode]["ok_share"] == 1.0
         assert out[f"ratio_{mode}"] > 0

@@ -42,7 +42,7 @@ def test_result_fields_and_json(localizer, scenes):
         assert 0.85 <= p.confidence <= 1.0
         assert x0 - 40 <= p.x <= x1 + 40 and y0 - 40 <= p.y <= y1 + 40
         assert -1.0 <= p.score <= 1.0
-    assert set(result.timings_ms) == {"read", "attention", "decode", "match", "total"}
+    assert set(result.timings_ms) == {"read", "attention", "decode", "match", "verify", "total"}
     data = json.loads(result.to_json())
     assert data["ok"] is True and len(data["points"]) == 2
     assert data["points"][0]["x"] == pytest.approx(result.points[0].x)
@@ -161,3 +161,37 @@ def test_runtime_never_imports_torch(tmp_path, scenes):
     )
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "2"
+
+
+def test_json_is_strict_when_a_rejection_has_no_point(localizer):
+    from fgam.localizer import Rejection
+
+    result = localizer.localize(np.zeros((1024, 1280), np.uint8))
+    nan_rej = Rejection(
+        (0.0, 0.0, 10.0, 10.0), 0.9, float("nan"), float("nan"), float("-inf"), ("no_fit",)
+    )
+    odd = Result(
+        points=(),
+        ok=False,
+        alarm="x",
+        rejected=(nan_rej,),
+        rois=result.rois,
+        timings_ms=result.timings_ms,
+        image_size=result.image_size,
+        k=2,
+    )
+    text = odd.to_json()
+    assert "NaN" not in text and "Infinity" not in text
+    rej = json.loads(text)["rejected"][0]
+    assert rej["x"] is None and rej["score"] is None and rej["reasons"] == ["no_fit"]
+
+
+def test_load_refuses_an_empty_path_and_unbounded_threads():
+    from fgam.errors import InvalidModel
+    from fgam.localizer import Localizer
+
+    with pytest.raises(InvalidModel, match="empty path"):
+        Localizer.load("")
+    for threads in (0, 100000, True, 2.5):
+        with pytest.raises(ValueError, match="threads"):
+            Localizer.load(None, threads=threads)

@@ -17,9 +17,13 @@ SG = Safeguards(
 ROI_ = ROI(box=(100.0, 100.0, 200.0, 200.0), confidence=0.95)
 
 
+TEMPLATE = np.zeros((40, 30), np.uint8)
+TEMPLATE[:, 10:20] = 200  # a bright bar down the middle: the tip's structure
+
+
 def _evidence(point=(150.0, 150.0), score=0.9, second=0.3, window=(80, 80, 221, 221)):
     return PointEvidence(
-        point=point, score=score, second_score=second, template_shape=(40, 30), window=window
+        point=point, score=score, second_score=second, template=TEMPLATE, window=window
     )
 
 
@@ -52,6 +56,31 @@ def test_each_safeguard_fires(gray, kwargs, reason):
 def test_overexposure_fires(gray):
     gray[130:170, 135:165] = 255  # the whole template patch
     assert "overexposed" in assess(_evidence(), ROI_, gray, SG, pool=2)
+
+
+def test_masked_matching_judges_what_is_left_of_the_tip(gray):
+    from dataclasses import replace
+
+    from fgam.safeguards import visible_structure
+
+    masked = replace(SG, mask_clipped=True, min_valid_share=0.2, min_structure_share=0.4)
+    assert masked.mask_level == 250 and SG.mask_level is None
+    # The patch of a point at (150, 150) is rows 130..169 and columns 136..165 (rounded);
+    # its bar is columns 146..155.
+    half = gray.copy()
+    half[130:150, 130:170] = 255  # the top half clipped: half the bar is still seen
+    assert visible_structure(half, (150.0, 150.0), TEMPLATE, 250) == pytest.approx((0.5, 0.5))
+    assert "overexposed" in assess(_evidence(), ROI_, half, SG, pool=2)  # over 20 % clipped
+    assert "overexposed" not in assess(_evidence(), ROI_, half, masked, pool=2)
+    bar = gray.copy()
+    bar[130:170, 146:156] = 255  # a third of the patch, but all of the bar
+    valid, structure = visible_structure(bar, (150.0, 150.0), TEMPLATE, 250)
+    assert valid == pytest.approx(2 / 3) and structure == pytest.approx(1 / 3)
+    assert "overexposed" in assess(_evidence(), ROI_, bar, masked, pool=2)
+    most = gray.copy()
+    most[130:164, 130:170] = 255  # 85 % clipped
+    assert "overexposed" in assess(_evidence(), ROI_, most, masked, pool=2)
+    assert visible_structure(gray, (5.0, 5.0), TEMPLATE, 250) == (0.0, 0.0)  # off the image
 
 
 def test_saturated_fraction_counts_the_patch():

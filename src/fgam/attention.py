@@ -15,6 +15,9 @@ from fgam.modeldir import ModelConfig
 
 __all__ = ["ROI", "AttentionModel", "decode_heads", "nms", "physical_cores", "preprocess"]
 
+#: Most onnxruntime threads a session may be given (more only slows it down).
+MAX_THREADS = 256
+
 _OPT_LEVELS = {
     "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
     "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
@@ -237,7 +240,8 @@ class AttentionModel:
     config : ModelConfig
         Input size, strides, anchors and thresholds.
     threads : int, optional
-        Intra-op threads of the session (default: the physical cores).
+        Intra-op threads of the session, 1 to :data:`MAX_THREADS` (default: the
+        physical cores).
     optimization : {"all", "extended", "basic", "disable"}
         onnxruntime graph optimisation level.
 
@@ -257,8 +261,12 @@ class AttentionModel:
             raise ValueError(
                 f"optimization must be one of {sorted(_OPT_LEVELS)}, got {optimization!r}"
             )
-        if threads is not None and threads < 1:
-            raise ValueError(f"threads must be >= 1, got {threads}")
+        if threads is not None and (
+            isinstance(threads, bool)
+            or not isinstance(threads, (int, np.integer))
+            or not 1 <= threads <= MAX_THREADS
+        ):
+            raise ValueError(f"threads must be an integer from 1 to {MAX_THREADS}, got {threads!r}")
         self.config = config
         opts = ort.SessionOptions()
         opts.graph_optimization_level = _OPT_LEVELS[optimization]

@@ -19,7 +19,7 @@ from fgam.matcher import KERNEL_PATH_ENV, available_paths, kernel_path
 
 __all__ = ["percentiles", "time_localize", "time_forward", "resident_mb", "bench_command"]
 
-STAGES = ("read", "attention", "decode", "match", "total")
+STAGES = ("read", "attention", "decode", "match", "verify", "total")
 
 
 def percentiles(values: Sequence[float]) -> dict[str, float]:

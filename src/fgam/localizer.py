@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import json
 import os
+import threading
 import time
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -14,7 +15,7 @@ import numpy as np
 from fgam.attention import ROI, AttentionModel, preprocess
 from fgam.errors import FgamError, InvalidModel
 from fgam.imageio import ImageLike, as_gray
-from fgam.matcher import locate
+from fgam.matcher import LocateResult, locate
 from fgam.modeldir import ModelConfig, default_model_dir, load_model_dir
 from fgam.refine import Refiner
 from fgam.safeguards import REASONS, PointEvidence, assess
@@ -84,7 +85,8 @@ class Result:
         The detector's ROIs (after NMS, confidence and k).
     timings_ms : dict
         Milliseconds per stage: ``read``, ``attention`` (resize, normalise, network),
-        ``decode`` (heads, NMS), ``match`` (NCC and checks) and ``total``.
+        ``decode`` (heads, NMS), ``match`` (the NCC search), ``verify`` (the sub-pixel
+        refiner, the accept rule and the safeguards) and ``total``.
     image_size : (int, int)
         ``(height, width)`` of the image.
     k : int
@@ -101,14 +103,27 @@ class Result:
     k: int
 
     def to_dict(self) -> dict[str, Any]:
-        """The result as plain JSON-compatible types."""
+        """The result as plain JSON-compatible types (NaN and infinities become None)."""
         d = asdict(self)
-        d["rois"] = [{"box": list(r.box), "confidence": r.confidence} for r in self.rois]
-        return d
+        d["rois"] = [
+            {"box": list(r.box), "confidence": r.confidence, "point": r.point} for r in self.rois
+        ]
+        return _strict(d)
 
     def to_json(self, **kwargs: Any) -> str:
         """The result as a JSON string (keyword arguments go to :func:`json.dumps`)."""
-        return json.dumps(self.to_dict(), **kwargs)
+        return json.dumps(self.to_dict(), allow_nan=False, **kwargs)
+
+
+def _strict(value: Any) -> Any:
+    """`value` with every non-finite float replaced by None, for strict JSON."""
+    if isinstance(value, float):
+        return value if np.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _strict(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_strict(v) for v in value]
+    return value
 
 
 class LocalizationAlarm(FgamError):
@@ -194,7 +209,11 @@ class Localizer:
         InvalidModel
             A missing, corrupt or unknown model directory.
         """
-        files = load_model_dir(model_dir or default_model_dir())
+        if model_dir is not None and not str(model_dir).strip():
+            raise InvalidModel(
+                "the model directory is an empty path (None selects the bundled one)"
+            )
+        files = load_model_dir(default_model_dir() if model_dir is None else model_dir)
         attention = AttentionModel(
             files.onnx_path, files.config, threads=threads, optimization=optimization
         )
@@ -245,8 +264,10 @@ class Localizer:
             outputs, gray.shape, cfg.confidence, cfg.k, cfg.nms_iou
         )
         t3 = time.perf_counter()
-        points, rejected = self._match(gray, rois)
+        windows, res = self._search(gray, rois)
         t4 = time.perf_counter()
+        points, rejected = self._judge(gray, rois, windows, res)
+        t5 = time.perf_counter()
         points = _order(points)
         alarm = None
         if len(points) != cfg.k:
@@ -267,7 +288,8 @@ class Localizer:
             "attention": (t2 - t1) * ms,
             "decode": (t3 - t2) * ms,
             "match": (t4 - t3) * ms,
-            "total": (t4 - t0) * ms,
+            "verify": (t5 - t4) * ms,
+            "total": (t5 - t0) * ms,
         }
         return Result(
             points=points,
@@ -280,11 +302,13 @@ class Localizer:
             k=cfg.k,
         )
 
-    def _match(self, gray: np.ndarray, rois: list[ROI]) -> tuple[list[Point], list[Rejection]]:
+    def _search(
+        self, gray: np.ndarray, rois: list[ROI]
+    ) -> tuple[list[tuple[int, int, int, int]], LocateResult | None]:
+        """The NCC search: each ROI's window and the matcher's peaks in it."""
         if not rois:
-            return [], []
+            return [], None
         cfg = self.config
-        sg = cfg.safeguards
         radius = None if self.verifier is None else self.verifier.point_radius
         windows = [roi.search_window(self.search_margin, self._big, radius) for roi in rois]
         res = locate(
@@ -293,9 +317,23 @@ class Localizer:
             np.asarray(windows, dtype=np.float64),
             pool=cfg.pool,
             subpixel=True,
-            exclusion=sg.exclusion_px,
+            exclusion=cfg.safeguards.exclusion_px,
             candidates=1 if self.verifier is None else CANDIDATES,
+            mask_level=cfg.safeguards.mask_level,
         )
+        return windows, res
+
+    def _judge(
+        self,
+        gray: np.ndarray,
+        rois: list[ROI],
+        windows: list[tuple[int, int, int, int]],
+        res: LocateResult | None,
+    ) -> tuple[list[Point], list[Rejection]]:
+        """Refine, verify and check the peaks of every ROI; one point per ROI at most."""
+        if res is None:
+            return [], []
+        sg = self.config.safeguards
         accepted: list[tuple[Point, Rejection]] = []
         rejected: list[Rejection] = []
         h, w = gray.shape
@@ -331,13 +369,13 @@ class Localizer:
                 point=(x, y),
                 score=float(res.scores[i]),
                 second_score=float(res.second_scores[i]),
-                template_shape=self.templates[tidx].shape,
+                template=self.templates[tidx],
                 window=window,
                 refined=refined,
                 step=step,
                 refine_failed=self.refiner is not None and refined is None,
             )
-            reasons = assess(ev, roi, gray, sg, cfg.pool)
+            reasons = assess(ev, roi, gray, sg, self.config.pool)
             x, y = ev.final
             rej = Rejection(roi.box, roi.confidence, x, y, ev.score, tuple(reasons))
             if reasons:
@@ -372,6 +410,7 @@ class Localizer:
             self.refiner,
             v.contexts,
             v.point_radius,
+            sg.mask_level,
         )
         logits = v.logit(np.stack([c.features for c in cands]))
         judged: list[tuple[Candidate, list[str]]] = []
@@ -380,7 +419,7 @@ class Localizer:
                 point=c.ncc_point,
                 score=c.score,
                 second_score=float("-inf"),
-                template_shape=self.templates[c.template].shape,
+                template=self.templates[c.template],
                 window=window,
                 refined=None if self.refiner is None or c.refine_failed else c.point,
                 step=c.step,
@@ -403,9 +442,18 @@ class Localizer:
         return Point(x, y, best.score, roi.box, roi.confidence, best.template), rej
 
 
+_DEFAULT_LOCK = threading.Lock()
+
+
 @functools.lru_cache(maxsize=1)
-def _default_localizer() -> Localizer:
+def _load_default() -> Localizer:
     return Localizer.load()
+
+
+def _default_localizer() -> Localizer:
+    # lru_cache alone lets concurrent first calls load the model once each.
+    with _DEFAULT_LOCK:
+        return _load_default()
 
 
 def localize(image: ImageLike) -> tuple[Point, ...]:

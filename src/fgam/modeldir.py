@@ -84,9 +84,16 @@ class Safeguards:
     exclusion_px : float
         Radius around the peak that the second peak must lie outside of.
     saturation_level : int
-        Grey level counted as overexposed.
+        Grey level counted as overexposed (clipped).
     saturation_fraction : float
-        Largest accepted fraction of overexposed pixels under the matched template.
+        Without `mask_clipped`: largest accepted fraction of clipped pixels under the
+        matched template.
+    mask_clipped : bool
+        Match on the unclipped pixels only (masked NCC, :func:`fgam.matcher.locate`'s
+        ``mask_level``); a point is then judged by what is left: `min_valid_share` of its
+        template patch unclipped, carrying `min_structure_share` of the template's variance.
+    min_valid_share, min_structure_share : float
+        The exposure rule with `mask_clipped` (stated, not fitted).
     refine_max_step : float or None
         Longest sub-pixel refinement step in px that is trusted (None: no bound).
     """
@@ -99,6 +106,14 @@ class Safeguards:
     saturation_level: int = 250
     saturation_fraction: float = 0.5
     refine_max_step: float | None = None
+    mask_clipped: bool = False
+    min_valid_share: float = 0.2
+    min_structure_share: float = 0.4
+
+    @property
+    def mask_level(self) -> int | None:
+        """The matcher's ``mask_level``: the clip level when matching masks, else None."""
+        return int(self.saturation_level) if self.mask_clipped else None
 
 
 @dataclass

@@ -327,6 +327,7 @@ def fit_refiner(
     tolerance: float = 7.0,
     min_t: float = 2.0,
     seed: int = 0,
+    mask_level: int | None = None,
 ) -> RefinerFit:
     """Learn the sub-pixel refiner from labelled tips, and keep it only if it helps.
 
@@ -361,6 +362,9 @@ def fit_refiner(
         the test but do not hide a real gain as a ratio of mean errors would.
     seed : int
         Seed of the training offsets and of the folds.
+    mask_level : int, optional
+        Clip level of the runtime's masked matching (None: plain NCC), for NCC's own
+        matches that the gate compares on.
 
     Returns
     -------
@@ -440,7 +444,14 @@ def fit_refiner(
         if len(pts[i]) == 0:
             continue
         windows = [ROI((x, y, x, y), 1.0).search_window(search_margin, big) for x, y in pts[i]]
-        res = locate(imgs[i], templates, np.asarray(windows), pool=pool, subpixel=True)
+        res = locate(
+            imgs[i],
+            templates,
+            np.asarray(windows),
+            pool=pool,
+            subpixel=True,
+            mask_level=mask_level,
+        )
         for j, label in enumerate(pts[i]):
             if res.status[j] == 0 and np.hypot(*(res.points[j] - label)) <= tolerance:
                 found.append((i, label, res.points[j].copy(), int(res.template_index[j])))

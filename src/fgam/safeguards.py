@@ -28,6 +28,7 @@ __all__ = [
     "calibrate",
     "overexposed_labels",
     "saturated_fraction",
+    "visible_structure",
 ]
 
 #: Why a point was rejected, by code.
@@ -37,7 +38,7 @@ REASONS = {
     "low_ncc": "the NCC score is under the floor fitted on the training data",
     "ambiguous": "a second NCC peak is nearly as high as the first",
     "off_box": "the point is not where the training labels put points in their boxes",
-    "overexposed": "the matched patch is overexposed",
+    "overexposed": "too much of the matched patch is overexposed",
     "duplicate": "another ROI found the same point",
     "refine_far": "the sub-pixel refiner moves the point farther than it learned to trust",
     "refine_failed": "the patch at the point is flat, so the sub-pixel refiner cannot run",
@@ -61,7 +62,7 @@ class PointEvidence:
     point: tuple[float, float]
     score: float
     second_score: float
-    template_shape: tuple[int, int]
+    template: np.ndarray
     window: tuple[int, int, int, int]
     refined: tuple[float, float] | None = None
     step: float = 0.0
@@ -87,6 +88,32 @@ def saturated_fraction(
     if patch.size == 0:
         return 1.0
     return float(np.count_nonzero(patch >= level)) / patch.size
+
+
+def visible_structure(
+    gray: np.ndarray, point: tuple[float, float], template: np.ndarray, level: int
+) -> tuple[float, float]:
+    """What is left of a tip under a glare: the unclipped share of its patch and of its shape.
+
+    Returns
+    -------
+    valid : float
+        Share of the pixels of the template-sized patch centred on `point` below `level`.
+    structure : float
+        Share of the template's variance (its squared deviations from its mean) on
+        those pixels: how much of the tip's edges and shading the camera still sees.
+        Both are 0 when the patch leaves the image.
+    """
+    h, w = template.shape
+    x0 = int(round(point[0] - (w - 1) / 2))
+    y0 = int(round(point[1] - (h - 1) / 2))
+    if x0 < 0 or y0 < 0 or y0 + h > gray.shape[0] or x0 + w > gray.shape[1]:
+        return 0.0, 0.0
+    valid = gray[y0 : y0 + h, x0 : x0 + w] < level
+    t = template.astype(np.float64)
+    var = (t - t.mean()) ** 2
+    total = float(var.sum())
+    return float(valid.mean()), float(var[valid].sum() / total) if total > 0 else 0.0
 
 
 def overexposed_labels(
@@ -124,6 +151,16 @@ def _normalized_offset(point: tuple[float, float], box: tuple[float, ...]) -> np
     return np.array([(point[0] - 0.5 * (x0 + x1)) / w, (point[1] - 0.5 * (y0 + y1)) / h])
 
 
+def _overexposed(
+    gray: np.ndarray, point: tuple[float, float], template: np.ndarray, safeguards: Safeguards
+) -> bool:
+    if safeguards.mask_clipped:
+        valid, structure = visible_structure(gray, point, template, safeguards.saturation_level)
+        return valid < safeguards.min_valid_share or structure < safeguards.min_structure_share
+    frac = saturated_fraction(gray, point, template.shape, safeguards.saturation_level)
+    return frac > safeguards.saturation_fraction
+
+
 def assess(
     evidence: PointEvidence,
     roi: ROI,
@@ -134,7 +171,7 @@ def assess(
     """Reasons (keys of :data:`REASONS`) to reject one matched point; empty if it passes."""
     reasons = []
     x, y = evidence.point
-    th, tw = evidence.template_shape
+    th, tw = evidence.template.shape
     wx0, wy0, wx1, wy1 = evidence.window
     shift = (pool - 1) / 2
     lo_x, hi_x = wx0 + (tw - 1) / 2 + shift, wx1 - 1 - (tw - 1) / 2 - shift
@@ -154,10 +191,7 @@ def assess(
         off = _normalized_offset(evidence.final, roi.box) - np.asarray(safeguards.offset_mean)
         if float(np.hypot(*off)) > safeguards.offset_radius:
             reasons.append("off_box")
-    frac = saturated_fraction(
-        gray, evidence.final, evidence.template_shape, safeguards.saturation_level
-    )
-    if frac > safeguards.saturation_fraction:
+    if _overexposed(gray, evidence.final, evidence.template, safeguards):
         reasons.append("overexposed")
     if evidence.refine_failed:
         reasons.append("refine_failed")
@@ -202,8 +236,8 @@ def calibrate(
       their boxes, and 1.5 times the largest distance from it plus 0.05 box units;
     - ``exclusion_px``: half the smaller template side.
 
-    The thresholds it does not fit (overexposure, the refiner's step bound) are kept from
-    ``config.safeguards``.
+    The thresholds it does not fit (overexposure, the refiner's step bound, masking) are
+    kept from ``config.safeguards``, and matching masks clipped pixels as they say.
 
     Parameters
     ----------
@@ -256,6 +290,7 @@ def calibrate(
             pool=config.pool,
             subpixel=True,
             exclusion=exclusion,
+            mask_level=base.mask_level,
         )
         for i, (label, _) in enumerate(pairs):
             if res.status[i] != 0:
@@ -284,4 +319,7 @@ def calibrate(
         saturation_level=base.saturation_level,
         saturation_fraction=base.saturation_fraction,
         refine_max_step=base.refine_max_step,
+        mask_clipped=base.mask_clipped,
+        min_valid_share=base.min_valid_share,
+        min_structure_share=base.min_structure_share,
     )

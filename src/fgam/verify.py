@@ -90,6 +90,18 @@ class Candidate:
     features: np.ndarray
 
 
+def _clipped(
+    gray: np.ndarray, point: tuple[float, float], shape: tuple[int, int], level: int | None
+) -> bool:
+    """Whether the `shape` patch at `point` holds a pixel at or above `level` (None: no)."""
+    if level is None:
+        return False
+    h, w = shape
+    x0 = max(int(np.floor(point[0] - (w - 1) / 2)), 0)
+    y0 = max(int(np.floor(point[1] - (h - 1) / 2)), 0)
+    return bool((gray[y0 : y0 + h + 1, x0 : x0 + w + 1] >= level).any())
+
+
 def describe_candidates(
     gray: np.ndarray,
     points: np.ndarray,
@@ -99,6 +111,7 @@ def describe_candidates(
     refiner: Refiner | None,
     contexts: Sequence[np.ndarray],
     point_radius: float,
+    mask_level: int | None = None,
 ) -> list[Candidate]:
     """Refine and describe the matcher's candidates of one ROI.
 
@@ -117,6 +130,9 @@ def describe_candidates(
         Context template of each template.
     point_radius : float
         Unit of the ``net_dist`` feature.
+    mask_level : int, optional
+        With masked matching, the clip level: the refiner, which reads every pixel of the
+        patch, is not applied where the patch holds a clipped pixel (the NCC point stays).
 
     Returns
     -------
@@ -130,7 +146,7 @@ def describe_candidates(
         ncc_point = (float(points[j, 0]), float(points[j, 1]))
         tidx = int(templates[j])
         point, step, failed = ncc_point, 0.0, False
-        if refiner is not None:
+        if refiner is not None and not _clipped(gray, ncc_point, refiner.shapes[tidx], mask_level):
             refined = refiner.refine(gray, ncc_point, tidx)
             if refined is None:
                 failed = True

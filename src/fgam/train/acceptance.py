@@ -135,6 +135,7 @@ def fit_acceptance(
             subpixel=True,
             exclusion=config.safeguards.exclusion_px,
             candidates=CANDIDATES,
+            mask_level=config.safeguards.mask_level,
         )
         for i, roi in enumerate(rois):
             if res.status[i] != 0:
@@ -148,6 +149,7 @@ def fit_acceptance(
                 refiner,
                 contexts,
                 radius,
+                config.safeguards.mask_level,
             ):
                 feats.append(c.features)
                 ys.append(1.0 if _nearest_label(c.point, lab) <= tolerance else 0.0)

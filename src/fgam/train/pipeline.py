@@ -92,6 +92,7 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
         k=k,
         template_size=size,
     )
+    config.safeguards.mask_clipped = True  # match on what the camera measured
     refine = fit_refiner(
         images,
         points,
@@ -99,6 +100,7 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
         search_margin=config.search_margin,
         pool=config.pool,
         seed=options.seed,
+        mask_level=config.safeguards.mask_level,
     )
     if refine.refiner is not None:
         config.safeguards.refine_max_step = refine.refiner.max_step
