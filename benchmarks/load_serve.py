@@ -143,7 +143,7 @@ def sequential(loc, port, tcp_port, bodies, names):
                     t = body["timings_ms"]
                     inside.append(t["server"] - t["image_decode"] - t["localize"]["total"])
                     named = [t[k] for k in ("body", "queue", "log")]
-                    rest = inside[-1] - sum(named) - t["calibration"] - t["keep"] - t["hash"]
+                    rest = inside[-1] - sum(named) - t["calibration"] - t["keep"] - t["hash_wait"]
                     parts.append([*named, rest])
             out[f"{proto} {ext}"] = {
                 "decode_p50": statistics.median(dec),
@@ -334,7 +334,7 @@ def main() -> int:
             f"{r['round_trip_p50']:10.2f}  {r['added_p50']:5.2f}"
             + (f"  ({inside:.2f})" if inside is not None else "")
         )
-    print("  inside the server, HTTP (median ms): body = its arrival and hashing, queue = wait")
+    print("  inside the server, HTTP (median ms): body = its arrival, queue = wait")
     print("  for a worker, log = the row committed, return = back to the event loop")
     for key, r in seq.items():
         if r["inside_parts_p50"]:

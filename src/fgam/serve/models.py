@@ -52,7 +52,8 @@ class LocalizeResponse(BaseModel):
     points_mm: list[list[float]] | None
     scores: list[float]
     timings_ms: dict[str, Any] = Field(
-        description="body (its arrival and hashing), queue (waiting for a worker), hash, "
+        description="body (its arrival), queue (waiting for a worker), hash_wait (for the "
+        "SHA-256 computed beside decoding and localizing), "
         "image_decode, localize (the localizer's stages), calibration, keep, log (the row "
         "committed) and server (arrival to reply)"
     )

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import hashlib
 import hmac
 import time
 from pathlib import Path
@@ -69,19 +68,17 @@ async def require_token(request: Request, service: Service) -> None:
     raise await _logged(service, exc, request, station=request.query_params.get("station"))
 
 
-async def _read_body(request: Request, limit: int) -> tuple[bytes, str]:
-    """The body and its SHA-256, hashed chunk by chunk while the rest is still arriving."""
-    chunks, total, sha = [], 0, hashlib.sha256()
+async def _read_body(request: Request, limit: int) -> bytes:
+    chunks, total = [], 0
     try:
         async for chunk in request.stream():
             total += len(chunk)
             if total > limit:
                 raise Refused(413, "too_large", f"the body is over the limit of {limit} bytes")
             chunks.append(chunk)
-            sha.update(chunk)
     except ClientDisconnect:
         raise Refused(400, "request", "the client went away before the body ended") from None
-    return b"".join(chunks), sha.hexdigest()
+    return b"".join(chunks)
 
 
 _IMAGE_BODY = {
@@ -129,7 +126,7 @@ def _localize_router() -> APIRouter:
             raise await _logged(service, exc, request, station=station, arrived=arrived) from None
         try:
             try:
-                data, digest = await asyncio.wait_for(_read_body(request, limit), BODY_TIMEOUT_S)
+                data = await asyncio.wait_for(_read_body(request, limit), BODY_TIMEOUT_S)
             except (TimeoutError, asyncio.TimeoutError):
                 raise Refused(
                     408, "timeout", f"the body did not arrive within {BODY_TIMEOUT_S:.0f} s"
@@ -146,7 +143,6 @@ def _localize_router() -> APIRouter:
                 _client(request),
                 arrived,
                 t0,
-                digest,
                 t_body,
             )
         except Refused as exc:

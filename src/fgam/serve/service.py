@@ -130,6 +130,10 @@ class Answer:
     unit: str
 
 
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
 def localizer_threads(config: ServeConfig) -> int:
     """onnxruntime threads per request: ``config.threads``, else the physical cores over the
     workers (at least 1), so that busy workers do not oversubscribe the cores (onnxruntime's
@@ -236,6 +240,7 @@ class CellService:
         self.log = ResultsLog(config.db, durable=config.durable)
         self.capacity = config.workers + config.queue
         self.pool = ThreadPoolExecutor(config.workers, thread_name_prefix="fgam-localize")
+        self._hasher = ThreadPoolExecutor(config.workers, thread_name_prefix="fgam-sha256")
         self.started = time.time()
         self._lock = threading.Lock()
         self._in_flight = 0
@@ -338,6 +343,7 @@ class CellService:
         station: str | None = None,
         arrived: float | None = None,
         data: bytes | None = None,
+        digest: str | None = None,
     ) -> Refused:
         """Log a refusal (one row) and return `exc` with its ``record_id`` set."""
         rec = Record(
@@ -349,7 +355,7 @@ class CellService:
             client=client,
             reason=exc.code,
             message=exc.message[:500],
-            sha256=hashlib.sha256(data).hexdigest() if data else None,
+            sha256=digest or (_sha256(data) if data else None),
             image_bytes=len(data) if data is not None else None,
         )
         try:
@@ -367,7 +373,6 @@ class CellService:
         client: str | None,
         arrived: float,
         t0: float,
-        digest: str | None = None,
         t_body: float | None = None,
     ) -> Answer:
         """Decode, localize, map to mm, keep, log; runs on a worker thread.
@@ -378,8 +383,6 @@ class CellService:
             The image body.
         arrived, t0 : float
             Unix time and ``perf_counter`` when the request arrived.
-        digest : str, optional
-            The body's SHA-256 (hex) when the caller hashed it while it arrived.
         t_body : float, optional
             ``perf_counter`` when the body had arrived (HTTP): the timings then give the
             body's arrival (``body``) apart from the wait for a worker (``queue``).
@@ -390,8 +393,9 @@ class CellService:
             A body that is not an accepted image (logged).
         """
         t_start = time.perf_counter()
-        if digest is None:
-            digest = hashlib.sha256(data).hexdigest()
+        # The SHA-256 is computed beside decoding and localizing (hashlib lets go of the
+        # GIL), on a core the localizer leaves free, and waited for when the row is written.
+        hashing = self._hasher.submit(_sha256, data)
         t1 = time.perf_counter()
         try:
             image = decode_image(data, self.config.max_pixels)
@@ -405,6 +409,7 @@ class CellService:
                 station,
                 arrived,
                 data,
+                hashing.result(),
             ) from None
         t3 = time.perf_counter()
         px = [[p.x, p.y] for p in result.points]
@@ -412,6 +417,8 @@ class CellService:
         if calibration is not None:
             mm = calibration.to_robot(np.asarray(px).reshape(-1, 2)).tolist() if px else []
         t4 = time.perf_counter()
+        digest = hashing.result()
+        t_hash = time.perf_counter()
         kept = None
         if self.store is not None and (self.config.keep_all or not result.ok):
             try:
@@ -423,11 +430,11 @@ class CellService:
         timings = {
             "body": ((t_body if t_body is not None else t0) - t0) * ms,
             "queue": (t_start - (t_body if t_body is not None else t0)) * ms,
-            "hash": (t1 - t_start) * ms,
+            "hash_wait": (t_hash - t4) * ms,
             "image_decode": (t2 - t1) * ms,
             "localize": dict(result.timings_ms),
             "calibration": (t4 - t3) * ms,
-            "keep": (t5 - t4) * ms,
+            "keep": (t5 - t_hash) * ms,
         }
         result_dict = _json_safe(result.to_dict())
         rec = Record(
@@ -537,4 +544,5 @@ class CellService:
     def close(self) -> None:
         """Stop the workers and close the log."""
         self.pool.shutdown(wait=True)
+        self._hasher.shutdown(wait=True)
         self.log.close()
