@@ -143,6 +143,13 @@ def _cmd_review(args: argparse.Namespace) -> int:
     return 0
 
 
+def _non_negative(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+    return value
+
+
 def _positive(kind: type) -> type:
     def parse(text: str):  # noqa: ANN202
         value = kind(text)
@@ -197,7 +204,9 @@ def add_cell_commands(sub: argparse._SubParsersAction) -> None:
         "--max-body-mb", type=_positive(float), default=32.0, help="largest body (32 MB)"
     )
     p.add_argument("--workers", type=_positive(int), default=2, help="localizing threads (2)")
-    p.add_argument("--queue", type=int, default=16, help="requests queued beyond them (16)")
+    p.add_argument(
+        "--queue", type=_non_negative, default=16, help="requests queued beyond them (16)"
+    )
     p.add_argument(
         "--threads",
         type=_positive(int),
@@ -218,5 +227,7 @@ def add_cell_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--keep", type=Path, required=True, help="the server's --keep folder")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--since", help="only alarms since: 30m, 2h, 1d, ISO 8601 or unix seconds")
-    p.add_argument("--limit", type=int, default=0, help="at most this many, newest (0: all)")
+    p.add_argument(
+        "--limit", type=_non_negative, default=0, help="at most this many, newest (0: all)"
+    )
     p.set_defaults(func=_cmd_review)
