@@ -39,8 +39,7 @@ struct alignas(64) TileConfig {
 
 // Tiles: 0-3 accumulators (row block a, column block s -> tile 2 a + s), 4-5 A, 6-7 B.
 // noinline: GCC 12 may lose the tile configuration when this is inlined into a caller.
-FGAM_TARGET("amx-tile,amx-int8") FGAM_NOINLINE void amx_xcorr(const uint8_t* buf,
-                                                              std::ptrdiff_t bstride,
+FGAM_TARGET("amx-tile,amx-int8") FGAM_NOINLINE void amx_xcorr(const AmxImage& im,
                                                               const AmxTemplate& t, int h,
                                                               int Ho, int Wo, int32_t* C,
                                                               std::ptrdiff_t cstride) {
@@ -52,7 +51,12 @@ FGAM_TARGET("amx-tile,amx-int8") FGAM_NOINLINE void amx_xcorr(const uint8_t* buf
     cfg.colsb[i] = 64;
   }
   _tile_loadconfig(&cfg);
-  const std::ptrdiff_t bs = bstride, cs = cstride * 4;
+  const std::ptrdiff_t bs = im.stride, cs = cstride * 4;
+  // Image column X of row 0, from the copy in which it starts a 64-byte line.
+  const auto col = [&im](int X) {
+    const int j = (X >> 4) & 3;
+    return im.data + j * im.copy + (X - 16 * j);
+  };
   for (int v0 = 0; v0 < Ho; v0 += 32) {
     for (int u0 = 0; u0 < Wo; u0 += 32) {
       _tile_zero(0);
@@ -62,11 +66,14 @@ FGAM_TARGET("amx-tile,amx-int8") FGAM_NOINLINE void amx_xcorr(const uint8_t* buf
       // A last block of at most 16 rows or columns needs only half of the products.
       const bool rows2 = Ho - v0 > 16, cols2 = Wo - u0 > 16;
       for (const AmxChunk& ch : t.chunks) {
-        const uint8_t* a = buf + v0 * bs + u0 + ch.k0;
+        const uint8_t* a = col(u0 + ch.k0) + v0 * bs;
+        const uint8_t* a16 = col(u0 + ch.k0 + 16) + v0 * bs;  // one A tile per column block
+        const int32_t* bt = ch.btiles.data();
+        const std::ptrdiff_t step = ch.two_blocks ? 512 : 256;
         if (!rows2 || !cols2) {
           for (int r = 0; r < h; ++r) {
-            const int32_t* q = ch.words.data() + r * ch.qstride + ch.qbase;
-            _tile_loadd(6, q, -16);
+            const int32_t* q = bt + r * step;
+            _tile_loadd(6, q, 64);
             _tile_loadd(4, a + r * bs, bs);
             _tile_dpbusd(0, 4, 6);
             if (rows2) {
@@ -75,36 +82,36 @@ FGAM_TARGET("amx-tile,amx-int8") FGAM_NOINLINE void amx_xcorr(const uint8_t* buf
             }
             if (cols2) {
               if (ch.two_blocks) {
-                _tile_loadd(7, q + 16, -16);
+                _tile_loadd(7, q + 256, 64);
                 _tile_dpbusd(1, 4, 7);
               } else {
-                _tile_loadd(4, a + r * bs + 16, bs);
+                _tile_loadd(4, a16 + r * bs, bs);
                 _tile_dpbusd(1, 4, 6);
               }
             }
           }
         } else if (ch.two_blocks) {
           for (int r = 0; r < h; ++r) {
-            const int32_t* q = ch.words.data() + r * ch.qstride + ch.qbase;
+            const int32_t* q = bt + r * step;
             _tile_loadd(4, a + r * bs, bs);
-            _tile_loadd(5, a + (r + 16) * bs, bs);
-            _tile_loadd(6, q, -16);
-            _tile_loadd(7, q + 16, -16);
+            _tile_loadd(6, q, 64);
             _tile_dpbusd(0, 4, 6);
+            _tile_loadd(7, q + 256, 64);
             _tile_dpbusd(1, 4, 7);
+            _tile_loadd(5, a + (r + 16) * bs, bs);
             _tile_dpbusd(2, 5, 6);
             _tile_dpbusd(3, 5, 7);
           }
         } else {
           for (int r = 0; r < h; ++r) {
-            const int32_t* q = ch.words.data() + r * ch.qstride + ch.qbase;
-            _tile_loadd(6, q, -16);
+            const int32_t* q = bt + r * step;
+            _tile_loadd(6, q, 64);
             _tile_loadd(4, a + r * bs, bs);
             _tile_loadd(5, a + (r + 16) * bs, bs);
             _tile_dpbusd(0, 4, 6);
             _tile_dpbusd(2, 5, 6);
-            _tile_loadd(4, a + r * bs + 16, bs);
-            _tile_loadd(5, a + (r + 16) * bs + 16, bs);
+            _tile_loadd(4, a16 + r * bs, bs);
+            _tile_loadd(5, a16 + (r + 16) * bs, bs);
             _tile_dpbusd(1, 4, 6);
             _tile_dpbusd(3, 5, 6);
           }
@@ -122,10 +129,28 @@ FGAM_TARGET("amx-tile,amx-int8") FGAM_NOINLINE void amx_xcorr(const uint8_t* buf
 
 }  // namespace
 
-// Per chunk, QR[r][i] = the 4 bytes tp[M - i .. M - i + 3] of the chunk of template row r,
-// zero-padded by 64 (tp[j + 64] = T[r][k0 + j]). B_s row j4, column n =
-// T[r][k0 + 4 j4 + b - n - 16 s], b < 4, is then QR[r][M - 64 - 4 j4 + n + 16 s]: rows 16
-// bytes apart, going down.
+// Four copies of the region, copy j shifted left by 16 j bytes: every A tile row the kernel
+// loads (64 bytes from a column that is a multiple of 16) then starts a cache line.
+AmxImage amx_image(const U8Region& g, AlignedBuffer<uint8_t>& buf) {
+  AmxImage im;
+  im.stride = g.istride;
+  const int rows = g.Hr + kPadRows;
+  im.copy = g.istride * rows;
+  uint8_t* out = buf.get(static_cast<std::size_t>(4 * im.copy));
+  for (int j = 0; j < 4; ++j)
+    for (int y = 0; y < rows; ++y) {
+      uint8_t* dst = out + j * im.copy + y * g.istride;
+      std::memcpy(dst, g.I + y * g.istride + 16 * j, static_cast<std::size_t>(g.istride - 16 * j));
+      std::memset(dst + g.istride - 16 * j, 0, static_cast<std::size_t>(16 * j));
+    }
+  im.data = out;
+  return im;
+}
+
+// Per chunk, QR[i] = the 4 bytes tp[M - i .. M - i + 3] of the chunk of a template row,
+// zero-padded by 64 (tp[j + 64] = T[r][k0 + j]): B_s row j4, column n =
+// T[r][k0 + 4 j4 + b - n - 16 s], b < 4, is QR[M - 64 - 4 j4 + n + 16 s]. The B tiles are
+// stored as such, 16 rows of 16 words, 64-byte aligned: for row r, B_s at r * step + 256 s.
 AmxTemplate amx_template(const int8_t* T, int h, int w) {
   AmxTemplate t;
   const int nchunks = w <= 33 ? 1 : (w + 48) / 49;
@@ -134,25 +159,27 @@ AmxTemplate amx_template(const int8_t* T, int h, int w) {
     ch.k0 = c * w / nchunks;
     ch.wc = (c + 1) * w / nchunks - ch.k0;
     ch.two_blocks = ch.wc <= 33;
-    const int M = 127 + ch.wc;
-    ch.qstride = round_up(M + 1, 16);
-    ch.qbase = M - 64;
-    ch.words.assign(static_cast<std::size_t>(h * ch.qstride), 0);
+    const int S = ch.two_blocks ? 2 : 1, M = 127 + ch.wc;
+    std::vector<int32_t> qr(static_cast<std::size_t>(M + 1));
     std::vector<uint8_t> tp(static_cast<std::size_t>(M + 4), 0);
+    int32_t* bt = ch.btiles.get(static_cast<std::size_t>(h) * 256 * S);
     for (int r = 0; r < h; ++r) {
       std::memcpy(tp.data() + 64, T + r * w + ch.k0, static_cast<std::size_t>(ch.wc));
-      int32_t* qr = ch.words.data() + r * ch.qstride;
-      for (int i = 0; i <= M; ++i) std::memcpy(qr + i, tp.data() + (M - i), 4);
+      for (int i = 0; i <= M; ++i) std::memcpy(&qr[static_cast<std::size_t>(i)], tp.data() + (M - i), 4);
+      int32_t* dst = bt + r * 256 * S;
+      for (int s = 0; s < S; ++s)
+        for (int j4 = 0; j4 < 16; ++j4)
+          std::memcpy(dst + 256 * s + 16 * j4, &qr[static_cast<std::size_t>(M - 64 - 4 * j4 + 16 * s)],
+                      64);
     }
     t.chunks.push_back(std::move(ch));
   }
   return t;
 }
 
-void xcorr_u8_amx(const U8Region& g, const AmxTemplate& t, int h, int w, int32_t* C,
-                  std::ptrdiff_t cstride) {
-  const int Ho = g.Hr - h + 1, Wo = g.Wr - w + 1;
-  amx_xcorr(g.I, g.istride, t, h, Ho, Wo, C, cstride);
+void xcorr_u8_amx(const AmxImage& im, int Hr, int Wr, const AmxTemplate& t, int h, int w,
+                  int32_t* C, std::ptrdiff_t cstride) {
+  amx_xcorr(im, t, h, Hr - h + 1, Wr - w + 1, C, cstride);
 }
 
 }  // namespace fgam

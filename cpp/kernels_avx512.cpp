@@ -183,35 +183,58 @@ void window_sums_avx512(FGAM_WINDOW_SUMS_ARGS) {
   }
 }
 
-// The values of normalize_u8_impl, bit for bit, 16 windows per step: 1 / sqrt(vart * vari)
-// from a 14-bit estimate and two Newton steps (relative error a few 1e-16, cheaper than sqrt
-// and divide); where that leaves the value within 1e-13 of a float32 rounding boundary (about
-// one window in 10^7), the lane is recomputed exactly as normalize_u8_impl does.
+// Y = 1 / sqrt(n Q - S^2) per window (0 where the window is flat, as normalize_u8_impl
+// decides), from a 14-bit estimate and two Newton steps (relative error a few 1e-16). It
+// depends on the window only, so the templates of one shape share it.
 FGAM_TARGET("avx512f,avx512bw,avx512dq,avx512vl")
-long long normalize_u8_avx512(FGAM_NORMALIZE_U8_ARGS) {
+void inv_root_var_avx512(int Ho, int Wo, int h, int w, const int32_t* S, const int32_t* Q,
+                         std::ptrdiff_t sstride, double* Y) {
+  const __m512d vn = _mm512_set1_pd(static_cast<double>(h) * w);
+  const __m512d vflat = _mm512_set1_pd(kFlatRel * kFlatRel);
+  const __m512d half_d = _mm512_set1_pd(0.5), three_halves = _mm512_set1_pd(1.5);
+  const __m512d one = _mm512_set1_pd(1.0), zero = _mm512_setzero_pd();
+  const int wo16 = (Wo + 15) / 16 * 16;
+  for (int v = 0; v < Ho; ++v)
+    for (int u0 = 0; u0 < wo16; u0 += 8) {
+      const std::ptrdiff_t i = v * sstride + u0;
+      const __m512d s = _mm512_cvtepi32_pd(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(S + i)));
+      const __m512d q = _mm512_cvtepi32_pd(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(Q + i)));
+      const __m512d ss = _mm512_mul_pd(s, s);
+      const __m512d vari = _mm512_sub_pd(_mm512_mul_pd(vn, q), ss);  // exact integers
+      const __mmask8 ok = _mm512_cmp_pd_mask(vari, _mm512_mul_pd(vflat, ss), _CMP_GT_OQ) &
+                          _mm512_cmp_pd_mask(vari, zero, _CMP_GT_OQ);
+      const __m512d x = _mm512_mask_mov_pd(one, ok, vari);
+      const __m512d hx = _mm512_mul_pd(half_d, x);
+      __m512d y = _mm512_rsqrt14_pd(x);
+      y = _mm512_mul_pd(y, _mm512_fnmadd_pd(hx, _mm512_mul_pd(y, y), three_halves));
+      y = _mm512_mul_pd(y, _mm512_fnmadd_pd(hx, _mm512_mul_pd(y, y), three_halves));
+      _mm512_storeu_pd(Y + i, _mm512_maskz_mov_pd(ok, y));
+    }
+}
+
+// The values of normalize_u8_impl, bit for bit, 16 windows per step, from Y of
+// inv_root_var_avx512: r = num Y / sqrt_vart (relative error a few 1e-16); where a float32
+// rounding boundary lies within 1e-13 of r (about one window in 10^6), the lane is
+// recomputed exactly as normalize_u8_impl does.
+FGAM_TARGET("avx512f,avx512bw,avx512dq,avx512vl")
+long long normalize_u8_avx512(FGAM_NORMALIZE_U8_ARGS, const double* Y) {
   constexpr int L = 16;
   const double n = static_cast<double>(h) * w;
   const __m512d vn = _mm512_set1_pd(n);
   const __m512d vst = _mm512_set1_pd(static_cast<double>(st));
   const __m512d voff = _mm512_set1_pd(static_cast<double>(offset));
-  const __m512d vflat = _mm512_set1_pd(kFlatRel * kFlatRel);
-  const __m512d vart = _mm512_set1_pd(sqrt_vart * sqrt_vart);
-  const __m512d half_d = _mm512_set1_pd(0.5);
-  const __m512d three_halves = _mm512_set1_pd(1.5);
-  const __m512d one = _mm512_set1_pd(1.0);
+  const __m512d inv_t = _mm512_set1_pd(1.0 / sqrt_vart);
   const __m512d zero = _mm512_setzero_pd();
-  const __m512d tol = _mm512_set1_pd(1e-13);
-  const __m512d m24 = _mm512_set1_pd(-24.0);
-  const __m512d sign = _mm512_set1_pd(-0.0);
+  const __m512d below = _mm512_set1_pd(1.0 - 1e-13), above = _mm512_set1_pd(1.0 + 1e-13);
   long long nonflat = 0;
   for (int v = 0; v < Ho; ++v) {
     const int32_t* c = C + v * cstride;
     const int32_t* srow = S + v * sstride;
     const int32_t* qrow = Q + v * sstride;
+    const double* yrow = Y + v * sstride;
     float* o = out + v * ostride;
     for (int u0 = 0; u0 < Wo; u0 += L) {
       const __m512i si = _mm512_loadu_si512(srow + u0);
-      const __m512i sq = _mm512_loadu_si512(qrow + u0);
       const __m512i cc = _mm512_loadu_si512(c + u0);
       const int lanes = Wo - u0 < L ? Wo - u0 : L;
       const __mmask16 valid = static_cast<__mmask16>((1u << lanes) - 1u);
@@ -219,34 +242,22 @@ long long normalize_u8_avx512(FGAM_NORMALIZE_U8_ARGS) {
       __mmask8 okm[2], ambm[2];
       for (int part = 0; part < 2; ++part) {
         const __m256i s32 = part ? _mm512_extracti64x4_epi64(si, 1) : _mm512_castsi512_si256(si);
-        const __m256i q32 = part ? _mm512_extracti64x4_epi64(sq, 1) : _mm512_castsi512_si256(sq);
         const __m256i c32 = part ? _mm512_extracti64x4_epi64(cc, 1) : _mm512_castsi512_si256(cc);
-        const __m512d s = _mm512_cvtepi32_pd(s32), q = _mm512_cvtepi32_pd(q32);
-        const __m512d cd = _mm512_cvtepi32_pd(c32);
-        const __m512d ss = _mm512_mul_pd(s, s);
-        const __m512d vari = _mm512_sub_pd(_mm512_mul_pd(vn, q), ss);  // exact integers
+        const __m512d s = _mm512_cvtepi32_pd(s32), cd = _mm512_cvtepi32_pd(c32);
+        const __m512d y = _mm512_loadu_pd(yrow + u0 + 8 * part);
         const __m512d num =
             _mm512_sub_pd(_mm512_mul_pd(vn, _mm512_fmadd_pd(voff, s, cd)), _mm512_mul_pd(vst, s));
-        const __mmask8 ok = _mm512_cmp_pd_mask(vari, _mm512_mul_pd(vflat, ss), _CMP_GT_OQ) &
-                            _mm512_cmp_pd_mask(vari, zero, _CMP_GT_OQ);
-        const __m512d x = _mm512_mul_pd(vart, _mm512_mask_mov_pd(one, ok, vari));
-        const __m512d hx = _mm512_mul_pd(half_d, x);
-        __m512d y = _mm512_rsqrt14_pd(x);
-        y = _mm512_mul_pd(y, _mm512_fnmadd_pd(hx, _mm512_mul_pd(y, y), three_halves));
-        y = _mm512_mul_pd(y, _mm512_fnmadd_pd(hx, _mm512_mul_pd(y, y), three_halves));
-        const __m512d r = _mm512_maskz_mul_pd(ok, num, y);
-        const __m256 f = _mm512_cvtpd_ps(r);
-        // Distance of r from the float32 rounding boundary next to it: half a float32 spacing
-        // of r's binade, 2^(exponent - 24), against |r - f|.
-        const __m512d e = _mm512_andnot_pd(sign, _mm512_sub_pd(r, _mm512_cvtps_pd(f)));
-        const __m512d hs = _mm512_scalef_pd(one, _mm512_add_pd(_mm512_getexp_pd(r), m24));
-        const __m512d gap = _mm512_andnot_pd(sign, _mm512_sub_pd(e, hs));
-        const __m512d ar = _mm512_andnot_pd(sign, r);
-        ambm[part] = _mm512_mask_cmp_pd_mask(ok, gap, _mm512_mul_pd(tol, ar), _CMP_LT_OQ);
+        const __mmask8 ok = _mm512_cmp_pd_mask(y, zero, _CMP_NEQ_OQ);
+        const __m512d r = _mm512_mul_pd(_mm512_mul_pd(num, y), inv_t);
+        // r rounds to the same float32 as the exact quotient unless a rounding boundary lies
+        // within 1e-13 of it: r (1 - 1e-13) and r (1 + 1e-13) then round apart.
+        const __m256 f = _mm512_cvtpd_ps(_mm512_mul_pd(r, below));
+        const __m256 g = _mm512_cvtpd_ps(_mm512_mul_pd(r, above));
+        ambm[part] = static_cast<__mmask8>(ok & ~_mm256_cmp_ps_mask(f, g, _CMP_EQ_OQ));
         half[part] = f;
         okm[part] = ok;
       }
-      __m512 res = _mm512_insertf32x8(_mm512_castps256_ps512(half[0]), half[1], 1);
+      const __m512 res = _mm512_insertf32x8(_mm512_castps256_ps512(half[0]), half[1], 1);
       const __mmask16 ok16 = static_cast<__mmask16>((okm[1] << 8) | okm[0]) & valid;
       const unsigned amb = static_cast<unsigned>((ambm[1] << 8) | ambm[0]) & valid;
       nonflat += popcount32(static_cast<unsigned>(ok16));

@@ -155,14 +155,20 @@ struct U8Data {
   U8Region region;
   AlignedBuffer<int32_t> plane_buf;
   Planes planes;
+  AlignedBuffer<uint8_t> amx_buf;
+  AmxImage amx;
   bool have_planes = false;
   std::vector<AlignedBuffer<int32_t>> sums;  // per shape: S then Q, Ho x sstride each
   std::vector<char> have_sums;
+  std::vector<AlignedBuffer<double>> roots;  // per shape, AVX-512 paths: inv_root_var_avx512
+  std::vector<char> have_roots;
 
   void reset(std::size_t n_shapes) {
     have_planes = false;
     if (sums.size() < n_shapes) sums.resize(n_shapes);
     have_sums.assign(n_shapes, 0);
+    if (roots.size() < n_shapes) roots.resize(n_shapes);
+    have_roots.assign(n_shapes, 0);
   }
 };
 
@@ -234,14 +240,17 @@ void xcorr(U8Data& d, const Prepared& t, int path, int32_t* C, std::ptrdiff_t cs
   const U8Region& g = d.region;
   const int h = t.h, w = t.w;
 #if FGAM_X86
-  if (!d.have_planes && (path == kAvx2 || path == kAvx512Bw || path == kAvx512Vnni)) {
-    d.planes = path == kAvx512Vnni ? quad_planes(g, d.plane_buf)
-               : path == kAvx2     ? avx2_planes(g, d.plane_buf)
-                                   : pair_planes(g, 8, 16, d.plane_buf);
+  if (!d.have_planes && path != kScalar) {
+    if (path == kAmx)
+      d.amx = amx_image(g, d.amx_buf);
+    else
+      d.planes = path == kAvx512Vnni ? quad_planes(g, d.plane_buf)
+                 : path == kAvx2     ? avx2_planes(g, d.plane_buf)
+                                     : pair_planes(g, 8, 16, d.plane_buf);
     d.have_planes = true;
   }
   switch (path) {
-    case kAmx: xcorr_u8_amx(g, t.amx, h, w, C, cstride); break;
+    case kAmx: xcorr_u8_amx(d.amx, g.Hr, g.Wr, t.amx, h, w, C, cstride); break;
     case kAvx512Vnni: xcorr_u8_vnni(d.planes, g.Hr, g.Wr, t.words.data(), h, w, C, cstride); break;
     case kAvx512Bw:
       xcorr_u8_avx512bw(d.planes, g.Hr, g.Wr, t.words.data(), h, w, C, cstride);
@@ -355,10 +364,16 @@ long long ncc_region(Workspace& ws, const Prepared& t, int path, float* out,
     const int32_t* Q = S + static_cast<std::size_t>(Ho) * sstride;
     long long nonflat;
 #if FGAM_X86
-    if (path == kAmx || path == kAvx512Vnni || path == kAvx512Bw)
+    if (path == kAmx || path == kAvx512Vnni || path == kAvx512Bw) {
+      const std::size_t shape = static_cast<std::size_t>(t.shape);
+      double* Y = ws.pix.roots[shape].get(static_cast<std::size_t>(Ho) * sstride);
+      if (!ws.pix.have_roots[shape]) {
+        inv_root_var_avx512(Ho, Wo, h, w, S, Q, sstride, Y);
+        ws.pix.have_roots[shape] = 1;
+      }
       nonflat = normalize_u8_avx512(Ho, Wo, h, w, Cm, cstride, S, Q, sstride, t.offset, t.st,
-                                    t.sqrt_vart, out, ostride);
-    else if (path == kAvx2)
+                                    t.sqrt_vart, out, ostride, Y);
+    } else if (path == kAvx2)
       nonflat = normalize_u8_avx2(Ho, Wo, h, w, Cm, cstride, S, Q, sstride, t.offset, t.st,
                                   t.sqrt_vart, out, ostride);
     else

@@ -43,6 +43,7 @@ class AlignedBuffer {
     }
     return ptr_.get();
   }
+  const T* data() const { return ptr_.get(); }
 
  private:
   std::unique_ptr<T, AlignedDeleter> ptr_;
@@ -112,20 +113,25 @@ void xcorr_u8_avx512bw(const Planes& P, int Hr, int Wr, const int32_t* Tp, int h
                        int32_t* C, std::ptrdiff_t cstride);
 void xcorr_u8_vnni(const Planes& Q, int Hr, int Wr, const int32_t* Tq, int h, int w, int32_t* C,
                    std::ptrdiff_t cstride);
-// AMX (any width: columns in chunks of at most 49), the template prepared once.
+// AMX (any width: columns in chunks of at most 49), the template prepared once, the region
+// as four copies shifted by 16 bytes (amx_image) so that every tile row load is aligned.
 struct AmxChunk {
-  int k0 = 0, wc = 0;  // template columns k0 .. k0 + wc - 1
+  int k0 = 0, wc = 0;       // template columns k0 .. k0 + wc - 1
   bool two_blocks = false;  // wc <= 33: one A tile feeds two 16-column blocks
-  std::vector<int32_t> words;
-  std::ptrdiff_t qstride = 0;
-  int qbase = 0;
+  AlignedBuffer<int32_t> btiles;  // B tiles (see amx_template)
 };
 struct AmxTemplate {
   std::vector<AmxChunk> chunks;
 };
+struct AmxImage {
+  const uint8_t* data = nullptr;
+  std::ptrdiff_t stride = 0;  // bytes per row (the region's)
+  std::ptrdiff_t copy = 0;    // bytes per copy
+};
 AmxTemplate amx_template(const int8_t* T, int h, int w);
-void xcorr_u8_amx(const U8Region& g, const AmxTemplate& t, int h, int w, int32_t* C,
-                  std::ptrdiff_t cstride);
+AmxImage amx_image(const U8Region& g, AlignedBuffer<uint8_t>& buf);
+void xcorr_u8_amx(const AmxImage& im, int Hr, int Wr, const AmxTemplate& t, int h, int w,
+                  int32_t* C, std::ptrdiff_t cstride);
 
 // Window sums S = sum I and Q = sum I^2 over every h x w window (Ho x Wo, row stride sstride),
 // exact in int32. `scratch` holds window_sums_scratch(Wr) int32.
@@ -145,7 +151,11 @@ void window_sums_avx512(FGAM_WINDOW_SUMS_ARGS);
       float *out, std::ptrdiff_t ostride
 long long normalize_u8_scalar(FGAM_NORMALIZE_U8_ARGS);
 long long normalize_u8_avx2(FGAM_NORMALIZE_U8_ARGS);
-long long normalize_u8_avx512(FGAM_NORMALIZE_U8_ARGS);
+// AVX-512: 1 / sqrt(n Q - S^2) per window (0: flat), shared by a shape's templates (rows of
+// sstride doubles, readable to round_up(Wo, 16)), then the normalisation from it.
+void inv_root_var_avx512(int Ho, int Wo, int h, int w, const int32_t* S, const int32_t* Q,
+                         std::ptrdiff_t sstride, double* Y);
+long long normalize_u8_avx512(FGAM_NORMALIZE_U8_ARGS, const double* Y);
 
 // --- The float path ------------------------------------------------------------------------
 //
