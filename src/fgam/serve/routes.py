@@ -35,8 +35,9 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
 }
 
 
-def get_service(request: Request) -> CellService:
-    """The app's :class:`CellService` (set by its lifespan)."""
+async def get_service(request: Request) -> CellService:
+    """The app's :class:`CellService` (``async``: FastAPI would run a plain function on a
+    thread, a hand-off per request)."""
     return request.app.state.service
 
 
