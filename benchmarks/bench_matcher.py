@@ -12,12 +12,13 @@ a 1024 x 1280 textured uint8 image, median over N calls:
 (d) (a) with ``mask_level=250`` (masked NCC), on the same ROIs (no pixel clipped: the fast
     path) and on a copy of the image with a saturated disc of radius 25 in each ROI.
 
-Each is timed warm (back-to-back calls); ``--paced-calls`` adds frame-paced figures (a 33 ms
-pause before each call, as when a camera delivers frames). The cases take turns call by call,
-and the whole measurement is repeated ``--repeat`` times: the figures are the medians of the
-repeats' medians, with their spread, since a shared machine is noisy.
+Each is timed warm (back-to-back: the cases take turns, and each turn times the last of
+``--burst`` calls in a row); ``--paced-calls`` adds frame-paced figures (one call after a 33 ms
+pause, as when a camera delivers frames). The whole measurement is repeated ``--repeat``
+times: the figures are the medians of the repeats' medians, with their spread, since a shared
+machine is noisy.
 Run: ``python benchmarks/bench_matcher.py [--path NAME ...] [--calls N] [--repeat R]
-[--paced-calls N]``.
+[--burst B] [--paced-calls N]``.
 """
 
 from __future__ import annotations
@@ -34,14 +35,20 @@ from fgam.matcher import available_paths, locate, match_template
 from fgam.modeldir import default_model_dir, load_model_dir
 
 
-def median_us(cases: dict[str, Callable[[], object]], calls: int, pause_s: float) -> dict:
+def median_us(
+    cases: dict[str, Callable[[], object]], calls: int, pause_s: float, burst: int = 1
+) -> dict:
     """Median wall time of each case in microseconds, `pause_s` of sleep before each call.
 
-    The cases take turns call by call, so that load from other processes hits all alike.
+    The cases take turns, so that load from other processes hits all alike; each turn makes
+    `burst` calls in a row and times the last, so that a warm figure is one of back-to-back
+    calls rather than one after another case has run.
     """
     times = {name: np.empty(calls) for name in cases}
     for i in range(calls):
         for name, fn in cases.items():
+            for _ in range(burst - 1):
+                fn()
             if pause_s:
                 time.sleep(pause_s)
             t0 = time.perf_counter()
@@ -101,6 +108,7 @@ def main() -> None:
     )
     parser.add_argument("--calls", type=int, default=300, help="calls per figure")
     parser.add_argument("--repeat", type=int, default=5, help="repeats of the measurement")
+    parser.add_argument("--burst", type=int, default=3, help="calls in a row per warm turn")
     parser.add_argument(
         "--paced-calls", type=int, default=0, help="calls per paced figure (33 ms each)"
     )
@@ -132,11 +140,11 @@ def main() -> None:
     for fn in cases.values():  # warm up
         for _ in range(20):
             fn()
-    modes = [("warm", args.calls, 0.0)]
+    modes = [("warm", args.calls, 0.0, args.burst)]
     if args.paced_calls:
-        modes.append(("paced", args.paced_calls, 0.033))
-    for mode, calls, pause in modes:
-        runs = [median_us(cases, calls, pause) for _ in range(args.repeat)]
+        modes.append(("paced", args.paced_calls, 0.033, 1))
+    for mode, calls, pause, burst in modes:
+        runs = [median_us(cases, calls, pause, burst) for _ in range(args.repeat)]
         med = {name: float(np.median([r[name] for r in runs])) for name in cases}
         print(f"\n{mode}: median of {args.repeat} repeats x {calls} calls")
         print(f"  {'case':40s} {'median':>9s}   {'min..max of repeats':>21s}")

@@ -17,6 +17,11 @@
 #include <unistd.h>
 #endif
 
+#if FGAM_NEON_DOT
+#include <asm/hwcap.h>
+#include <sys/auxv.h>
+#endif
+
 namespace fgam {
 namespace {
 
@@ -25,6 +30,7 @@ struct Cpu {
   bool avx512bw = false;
   bool avx512vnni = false;
   bool amx = false;
+  bool neon_dot = false;
 };
 
 #if FGAM_X86
@@ -92,6 +98,14 @@ Cpu detect() {
   return cpu;
 }
 
+#elif FGAM_NEON_DOT
+
+Cpu detect() {
+  Cpu cpu;
+  cpu.neon_dot = (getauxval(AT_HWCAP) & HWCAP_ASIMDDP) != 0;
+  return cpu;
+}
+
 #else
 
 Cpu detect() { return Cpu{}; }
@@ -112,6 +126,7 @@ const char* path_name(int path) {
     case kAvx512Bw: return "avx512bw";
     case kAvx512Vnni: return "avx512_vnni";
     case kAmx: return "amx";
+    case kNeonDot: return "neon_dot";
     default: return "unknown";
   }
 }
@@ -123,6 +138,7 @@ bool path_supported(int path) {
     case kAvx512Bw: return cpu().avx512bw;
     case kAvx512Vnni: return cpu().avx512vnni;
     case kAmx: return cpu().amx;
+    case kNeonDot: return cpu().neon_dot;
     default: return false;
   }
 }

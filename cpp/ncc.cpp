@@ -36,8 +36,9 @@ struct Prepared {
   int h = 0, w = 0;
   bool integer = false;  // exact uint8 path
   // integer path
-  std::vector<int8_t> t8;     // T - offset
-  int offset = 128;
+  std::vector<int8_t> t8;  // T minus an offset that keeps it in int8, for the byte kernels
+  int offset = 128;        // C = sum (T - offset) I as the path's kernel computes it (kNeonDot:
+                           // 0, its kernel takes T itself)
   std::vector<int32_t> words;  // pair or quad words of t8 for the SIMD path (see ncc.hpp)
   Avx2Template avx2;           // for the AVX2 path
   AmxTemplate amx;             // for the AMX path (empty otherwise)
@@ -101,8 +102,18 @@ Prepared prepare(const View& t, bool image_is_u8, int path, const std::string& w
                                   " is constant (up to float32 rounding): it can match nothing");
     p.st = s;
     p.sqrt_vart = std::sqrt(static_cast<double>(vart));
+#if FGAM_NEON_DOT
+    if (path == kNeonDot) {
+      // UDOT multiplies unsigned bytes: the template as is, offset 0.
+      p.offset = 0;
+      std::vector<uint8_t> raw(static_cast<std::size_t>(n));
+      for (int r = 0; r < p.h; ++r)
+        for (int k = 0; k < p.w; ++k) raw[static_cast<std::size_t>(r) * p.w + k] = *at(t, r, k);
+      p.words = quad_words(reinterpret_cast<const int8_t*>(raw.data()), p.h, p.w);
+    }
+#endif
 #if !FGAM_X86
-    (void)path;  // only the portable path exists
+    (void)path;
 #else
     if (path == kAmx) p.amx = amx_template(p.t8.data(), p.h, p.w);
     if (path == kAvx2) p.avx2 = avx2_template(p.t8.data(), p.h, p.w);
@@ -257,6 +268,16 @@ void xcorr(U8Data& d, const Prepared& t, int path, int32_t* C, std::ptrdiff_t cs
       break;
     case kAvx2: xcorr_u8_avx2(d.planes, g.Hr, g.Wr, t.avx2, h, w, C, cstride); break;
     default: xcorr_u8_scalar(g, t.t8.data(), h, w, C, cstride); break;
+  }
+#elif FGAM_NEON_DOT
+  if (path == kNeonDot) {
+    if (!d.have_planes) {
+      d.planes = neon_planes(g, d.plane_buf);
+      d.have_planes = true;
+    }
+    xcorr_u8_neon_dot(d.planes, g.Hr, g.Wr, t.words.data(), h, w, C, cstride);
+  } else {
+    xcorr_u8_scalar(g, t.t8.data(), h, w, C, cstride);
   }
 #else
   (void)path;  // only the portable path exists

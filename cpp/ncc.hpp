@@ -12,9 +12,18 @@
 
 namespace fgam {
 
-// Kernel paths, slowest to fastest. One build holds all the paths of its architecture; the
-// CPU picks at run time. Only kScalar exists outside x86.
-enum Path : int { kScalar = 0, kAvx2 = 1, kAvx512Bw = 2, kAvx512Vnni = 3, kAmx = 4, kNumPaths = 5 };
+// Kernel paths, slowest to fastest per architecture. One build holds all the paths of its
+// architecture; the CPU picks at run time: x86 kAvx2 .. kAmx, aarch64 (Linux) kNeonDot, and
+// kScalar everywhere.
+enum Path : int {
+  kScalar = 0,
+  kAvx2 = 1,
+  kAvx512Bw = 2,
+  kAvx512Vnni = 3,
+  kAmx = 4,
+  kNeonDot = 5,
+  kNumPaths = 6
+};
 
 const char* path_name(int path);
 bool path_supported(int path);  // CPU and OS support it (AMX: permission granted too)
@@ -64,9 +73,9 @@ struct U8Region {
 
 // The region re-laid for one SIMD path, shared by every template matched in it. Plane p of
 // np holds words W_p[y][x]:
-//   pair planes (avx2: np = 4, L = 8; avx512bw: np = 8, L = 16): (I[y][x + 2p], I[y][x + 2p + 1])
-//   as 2 x int16;
-//   quad planes (VNNI: np = 4, L = 16): the 4 bytes I[y][x + 4p .. x + 4p + 3].
+//   pair planes (avx512bw: np = 8, L = 16): (I[y][x + 2p], I[y][x + 2p + 1]) as 2 x int16;
+//   quad planes (VNNI: np = 4, L = 16; AVX2: np = 2, L = 8): the 4 bytes
+//   I[y][x + 4p .. x + 4p + 3].
 // They are interleaved in blocks of L columns: W_p[y][jL + l] is at
 // data[y * stride + (j * np + p) * L + l]. The vector of tap group k (pair k2 or quad k4) for
 // output columns u0 .. u0 + L - 1 (u0 a multiple of L) is then at y * stride + u0 * np + k * L:
@@ -78,8 +87,9 @@ struct Planes {
 };
 // Columns (words) per plane row: enough for every kernel's blocks and taps.
 constexpr std::ptrdiff_t planes_cols(int Wr) { return (Wr + 48 + 15) / 16 * 16; }
-Planes pair_planes(const U8Region& g, int np, int lanes, AlignedBuffer<int32_t>& buf);  // avx2
-Planes quad_planes(const U8Region& g, AlignedBuffer<int32_t>& buf);                     // avx512
+// (Built with AVX2 and AVX-512 instructions respectively; avx2_planes below.)
+Planes pair_planes(const U8Region& g, int np, int lanes, AlignedBuffer<int32_t>& buf);
+Planes quad_planes(const U8Region& g, AlignedBuffer<int32_t>& buf);
 
 // Template words: pairs Tp[r][k2] = (T[r][2 k2], T[r][2 k2 + 1]) as 2 x int16 (h x w2,
 // w2 = (w + 1) / 2); quads Tq[r][k4] = the 4 int8 T[r][4 k4 .. 4 k4 + 3] (h x w4p,
@@ -113,6 +123,12 @@ void xcorr_u8_avx512bw(const Planes& P, int Hr, int Wr, const int32_t* Tp, int h
                        int32_t* C, std::ptrdiff_t cstride);
 void xcorr_u8_vnni(const Planes& Q, int Hr, int Wr, const int32_t* Tq, int h, int w, int32_t* C,
                    std::ptrdiff_t cstride);
+// aarch64 UDOT (ARMv8.2 dot product): uint8 x uint8 quads into uint32 lanes, so the template
+// is taken as is (offset 0: C = sum T I), on one quad plane (np = 1, L = 4).
+Planes neon_planes(const U8Region& g, AlignedBuffer<int32_t>& buf);
+void xcorr_u8_neon_dot(const Planes& P, int Hr, int Wr, const int32_t* Tq, int h, int w,
+                       int32_t* C, std::ptrdiff_t cstride);
+
 // AMX (any width: columns in chunks of at most 49), the template prepared once, the region
 // as four copies shifted by 16 bytes (amx_image) so that every tile row load is aligned.
 struct AmxChunk {

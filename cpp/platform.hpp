@@ -12,6 +12,14 @@
 #define FGAM_X86 0
 #endif
 
+// aarch64 with GCC or Clang on Linux: the dot-product path (ARMv8.2 UDOT), detected at run
+// time from the auxiliary vector.
+#if defined(__aarch64__) && (defined(__GNUC__) || defined(__clang__)) && defined(__linux__)
+#define FGAM_NEON_DOT 1
+#else
+#define FGAM_NEON_DOT 0
+#endif
+
 #if defined(__GNUC__) || defined(__clang__)
 // Per-function instruction sets (GCC, Clang): one build holds every x86 path.
 #define FGAM_TARGET(isa) __attribute__((target(isa)))

@@ -19,3 +19,8 @@ done
   -Wno-psabi -Wno-maybe-uninitialized -Icpp "${sources[@]}" cpp/tests/test_kernel.cpp -o "$out/test_kernel"
 echo "built $("$CXX" -dumpmachine) test_kernel"
 $RUN "$out/test_kernel"
+if [ -n "$RUN" ]; then
+  # A CPU without the dot-product extension: the portable path alone must be chosen.
+  echo "again on a Cortex-A53 (no dot product):"
+  $RUN -cpu cortex-a53 "$out/test_kernel"
+fi

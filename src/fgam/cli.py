@@ -265,8 +265,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the figures as JSON")
     p.add_argument(
         "--path",
-        help="force the matcher's kernel path (amx, avx512_vnni, avx512bw, avx2, scalar; "
-        "default: the fastest this CPU has)",
+        help="force the matcher's kernel path (amx, avx512_vnni, avx512bw, avx2, neon_dot, "
+        "scalar; default: the fastest this CPU has)",
     )
     p.set_defaults(func=_cmd_bench)
 

@@ -16,8 +16,8 @@ template is rejected.
 Coordinates follow OpenCV: ``x`` = column, ``y`` = row, pixel centres at integers. The
 kernel path is chosen at run time from the CPU (one build runs on any x86-64): ``amx``
 (Intel AMX tiles, any template width), ``avx512_vnni``, ``avx512bw`` (AVX-512 without VNNI),
-``avx2`` or ``scalar`` (the only one on other architectures, e.g. aarch64, where the compiler
-vectorises it). The environment variable ``FGAM_KERNEL_PATH`` names the path used wherever
+``avx2`` or ``scalar`` (portable, vectorised by the compiler); on aarch64 Linux ``neon_dot``
+(ARMv8.2 dot product) where the CPU has it, else ``scalar``. The environment variable ``FGAM_KERNEL_PATH`` names the path used wherever
 none is passed (``fgam bench --path`` sets it). On uint8 inputs the paths differ only in
 speed: all give the same bits. Constant templates (std at most 1e-6 times the mean level) are
 rejected with a ValueError.
@@ -125,7 +125,8 @@ def kernel_path() -> str:
     Returns
     -------
     str
-        One of ``"amx"``, ``"avx512_vnni"``, ``"avx512bw"``, ``"avx2"``, ``"scalar"``.
+        One of ``"amx"``, ``"avx512_vnni"``, ``"avx512bw"``, ``"avx2"``, ``"neon_dot"``,
+        ``"scalar"``.
 
     Raises
     ------
