@@ -34,5 +34,6 @@ def test_demo_prints_points_and_writes_overlay(tmp_path, capsys):
     code = main(["demo", "--out", str(out_png)])
     text = capsys.readouterr().out
     assert code == 0, text
-    assert "point 0" in text and "point 1" in text and "timings" in text
+    assert "point 0" in text and "point 1" in text
+    assert "median of 5 warm calls" in text and "first (cold) call: total=" in text
     assert cv2.imread(str(out_png)) is not None

@@ -32,9 +32,15 @@ def test_synth_split_train_evaluate_localize(tmp_path, capsys):
     assert code == 0
     for name in ("fgam.json", "model.onnx", "template_0.png", "best.pt", "loss.csv", "loss.png"):
         assert (model / name).is_file(), name
-    fit = json.loads((model / "fgam.json").read_text())["scores"]["refine"]
+    config = json.loads((model / "fgam.json").read_text())
+    fit = config["scores"]["refine"]
     assert fit["used"] and (model / "refine.npz").is_file()
     assert fit["refined_error_px"] < fit["ncc_error_px"]
+    # The network's points and the accept rule: fitted, with no false accept held out.
+    assert config["keypoints"] == 1 and (model / "context.npz").is_file()
+    cv = config["verifier"]["cv"]
+    assert cv["false_accepts"] == 0 and cv["negatives"] > 0 and cv["recall"] > 0.9
+    assert 0 < config["verifier"]["point_radius"] <= 20
     capsys.readouterr()
 
     report = tmp_path / "report"
@@ -68,6 +74,9 @@ def test_synth_split_train_evaluate_localize(tmp_path, capsys):
         assert (report / "failures" / (name.split("/")[-1].rsplit(".", 1)[0] + ".png")).is_file()
 
     image = data / "images" / "0000.png"
-    assert main(["localize", str(image), "--model", str(model), "--json"]) in (0, 3)
+    code = main(["localize", str(image), "--model", str(model), "--json"])
     out = json.loads(capsys.readouterr().out)
     assert out["k"] == 2
+    # exit 0 with k points, or 3 with an alarm saying why
+    assert (code, out["ok"]) in ((0, True), (3, False))
+    assert len(out["points"]) == 2 if out["ok"] else out["alarm"]

@@ -123,3 +123,16 @@ def test_overexposed_labels_judge_the_patch_of_the_best_template():
     got = overexposed_labels(img, [(60.0, 100.0), (205.0, 100.0)], templates, SG)
     assert got.tolist() == [False, True]
     assert overexposed_labels(img, np.zeros((0, 2)), templates, SG).shape == (0,)
+
+
+def test_with_the_network_point_the_verifier_replaces_the_positive_only_rules(gray):
+    from dataclasses import replace
+
+    weak = replace(_evidence(score=0.5, second=0.49), net_point=(152.0, 151.0), point_radius=6.0)
+    # no NCC floor, rival ratio or box prior: the verifier weighs them against wrong candidates
+    assert assess(weak, ROI_, gray, SG, pool=2) == []
+    far = replace(weak, net_point=(160.0, 150.0))
+    assert assess(far, ROI_, gray, SG, pool=2) == ["far_from_network"]
+    # the refined point is the one judged
+    moved = replace(weak, refined=(157.0, 150.0), step=7.0)
+    assert "far_from_network" in assess(moved, ROI_, gray, SG, pool=2)

@@ -18,6 +18,7 @@ from fgam.verify import (
     fit_verifier,
     load_context,
     save_context,
+    unit_context,
 )
 
 
@@ -122,7 +123,7 @@ def test_features_follow_their_definitions(rng):
     point = (100.0, 90.0)
     from fgam.templates import cut_patch
 
-    context = cut_patch(gray, point, context_shape((40, 30)))
+    context = unit_context(cut_patch(gray, point, context_shape((40, 30))))
     f = candidate_features(gray, point, 0.8, 0.4, (103.0, 94.0), 0.7, context, 10.0)
     assert f.shape == (len(FEATURES),)
     ncc, rival, dist, ctx, step = f
@@ -154,7 +155,7 @@ def test_describe_candidates_skips_padding_and_refers_rivals(rng):
         res.candidate_templates[0],
         (74.5, 69.5),
         None,
-        [np.ones(context_shape(tip.shape), np.float32) + np.eye(80, 60, dtype=np.float32)],
+        [unit_context(np.ones(context_shape(tip.shape)) + np.eye(80, 60))],
         10.0,
     )
     n_valid = int(np.isfinite(res.candidate_scores[0]).sum())

@@ -53,6 +53,10 @@ def _cmd_localize(args: argparse.Namespace) -> int:
     return status
 
 
+#: Warm calls that ``fgam demo`` times after the first.
+DEMO_WARM_CALLS = 5
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -69,8 +73,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         gray, labels = scene.image, [lab.point for lab in scene.labels]
         source = f"synthetic scene (seed {args.seed})"
     loc = Localizer.load(args.model)
-    loc.localize(gray)  # the first call warms up onnxruntime; time the second
-    result = loc.localize(gray)
+    cold = loc.localize(gray)  # the first call also warms up onnxruntime
+    warm = [loc.localize(gray) for _ in range(DEMO_WARM_CALLS)]
+    result = warm[-1]
     print(f"image: {source}, {gray.shape[1]}x{gray.shape[0]} px")
     print("result: " + ("ok" if result.ok else f"ALARM: {result.alarm}"))
     for i, p in enumerate(result.points):
@@ -79,7 +84,12 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             err = min(float(np.hypot(p.x - lx, p.y - ly)) for lx, ly in labels)
             line += f"  (label {err:.2f} px away)"
         print(line)
-    print("timings (ms): " + " ".join(f"{k}={v:.2f}" for k, v in result.timings_ms.items()))
+    median = {k: float(np.median([r.timings_ms[k] for r in warm])) for k in result.timings_ms}
+    print(
+        f"timings (ms, median of {DEMO_WARM_CALLS} warm calls): "
+        + " ".join(f"{k}={v:.2f}" for k, v in median.items())
+    )
+    print(f"first (cold) call: total={cold.timings_ms['total']:.2f} ms")
     path = write_overlay(args.out, gray, result, labels)
     print(f"overlay written to {path}")
     return 0 if result.ok else 3

@@ -408,7 +408,7 @@ class Localizer:
             res.candidate_templates[i],
             roi.point,
             self.refiner,
-            v.contexts,
+            v.unit_contexts,
             v.point_radius,
             sg.mask_level,
         )

@@ -108,7 +108,7 @@ class Safeguards:
     refine_max_step: float | None = None
     mask_clipped: bool = False
     min_valid_share: float = 0.2
-    min_structure_share: float = 0.4
+    min_structure_share: float = 0.2
 
     @property
     def mask_level(self) -> int | None:

@@ -56,7 +56,9 @@ class PointEvidence:
     there is no refiner, or it could not run) and `step` how far, in px. With the
     network's point `net_point` and the fitted `point_radius`, the reported point must lie
     within that radius of it; a candidate judged so is checked by the verifier, which
-    also weighs rival peaks, so the box prior and the rival-ratio rule are left out.
+    weighs its score and rival peaks against wrong training candidates as well as right
+    ones, so the NCC floor, the box prior and the rival-ratio rule (fitted on right
+    matches alone) are left out.
     """
 
     point: tuple[float, float]
@@ -178,14 +180,14 @@ def assess(
     lo_y, hi_y = wy0 + (th - 1) / 2 + shift, wy1 - 1 - (th - 1) / 2 - shift
     if min(x - lo_x, hi_x - x, y - lo_y, hi_y - y) < 1.0:
         reasons.append("peak_at_edge")
-    if evidence.score < safeguards.ncc_floor:
-        reasons.append("low_ncc")
     if evidence.net_point is not None and evidence.point_radius is not None:
         fx, fy = evidence.final
         nx, ny = evidence.net_point
         if float(np.hypot(fx - nx, fy - ny)) > evidence.point_radius:
             reasons.append("far_from_network")
     else:
+        if evidence.score < safeguards.ncc_floor:
+            reasons.append("low_ncc")
         if evidence.second_score >= safeguards.ambiguity_ratio * evidence.score:
             reasons.append("ambiguous")
         off = _normalized_offset(evidence.final, roi.box) - np.asarray(safeguards.offset_mean)

@@ -46,6 +46,7 @@ __all__ = [
     "describe_candidates",
     "Verifier",
     "context_score",
+    "unit_context",
     "fit_verifier",
     "build_context_templates",
     "load_context",
@@ -127,7 +128,7 @@ def describe_candidates(
         The network's point for the ROI.
     refiner : Refiner or None
     contexts : sequence of numpy.ndarray
-        Context template of each template.
+        :func:`unit_context` of each template's context template.
     point_radius : float
         Unit of the ``net_dist`` feature.
     mask_level : int, optional
@@ -164,10 +165,15 @@ def context_shape(template_shape: tuple[int, int]) -> tuple[int, int]:
     return (2 * int(template_shape[0]), 2 * int(template_shape[1]))
 
 
-def context_score(gray: np.ndarray, point: tuple[float, float], context: np.ndarray) -> float:
-    """NCC of the patch of ``context.shape`` centred on `point` with `context` (0 if flat)."""
-    patch = cut_patch(gray, point, context.shape)
-    return float(_normalized(patch[None])[0] @ _normalized(context[None])[0])
+def unit_context(context: np.ndarray) -> np.ndarray:
+    """`context` made zero-mean and unit-norm (float64, same shape), as scoring takes it."""
+    return _normalized(np.asarray(context)[None])[0].reshape(np.shape(context))
+
+
+def context_score(gray: np.ndarray, point: tuple[float, float], unit: np.ndarray) -> float:
+    """NCC of the patch of ``unit.shape`` centred on `point` with a :func:`unit_context`."""
+    patch = cut_patch(gray, point, unit.shape)
+    return float(_normalized(patch[None])[0] @ unit.ravel())
 
 
 def build_context_templates(
@@ -231,8 +237,10 @@ class Verifier:
     point_radius: float
     contexts: list[np.ndarray] = field(default_factory=list, repr=False)
     cv: dict[str, Any] = field(default_factory=dict)
+    unit_contexts: list[np.ndarray] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
+        self.unit_contexts = [unit_context(c) for c in self.contexts]
         n = len(FEATURES)
         if len(self.mean) != n or len(self.scale) != n or len(self.weights) != n + 1:
             raise InvalidModel(
@@ -308,7 +316,7 @@ def candidate_features(
     context: np.ndarray,
     point_radius: float,
 ) -> np.ndarray:
-    """Features of :data:`FEATURES` for one candidate.
+    """Features of :data:`FEATURES` for one candidate (`context`: a :func:`unit_context`).
 
     `rival` is the best other candidate's score in the window (-inf: none); without a
     network point the distance counts as the full radius.

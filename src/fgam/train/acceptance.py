@@ -25,7 +25,7 @@ from fgam.localizer import CANDIDATES
 from fgam.matcher import locate
 from fgam.modeldir import ModelConfig
 from fgam.refine import Refiner
-from fgam.verify import Verifier, describe_candidates, fit_verifier
+from fgam.verify import Verifier, describe_candidates, fit_verifier, unit_context
 
 __all__ = ["AcceptanceFit", "fit_acceptance", "point_radius_from_errors"]
 
@@ -117,6 +117,7 @@ def fit_acceptance(
         return AcceptanceFit(None, summary)
     summary["point_radius_px"] = round(radius, 3)
     # 2. candidates in every ROI down to a low confidence
+    units = [unit_context(c) for c in contexts]
     feats, ys, groups = [], [], []
     for idx, (gray, lab) in enumerate(zip(images, labels, strict=True)):
         rois = [
@@ -147,7 +148,7 @@ def fit_acceptance(
                 res.candidate_templates[i],
                 roi.point,
                 refiner,
-                contexts,
+                units,
                 radius,
                 config.safeguards.mask_level,
             ):
