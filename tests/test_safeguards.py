@@ -134,5 +134,5 @@ def test_with_the_network_point_the_verifier_replaces_the_positive_only_rules(gr
     far = replace(weak, net_point=(160.0, 150.0))
     assert assess(far, ROI_, gray, SG, pool=2) == ["far_from_network"]
     # the refined point is the one judged
-    moved = replace(weak, refined=(157.0, 150.0), step=7.0)
+    moved = replace(weak, refined=(159.0, 151.0), step=9.0)
     assert "far_from_network" in assess(moved, ROI_, gray, SG, pool=2)
