@@ -95,7 +95,7 @@ def test_export_checkpoint_writes_a_loadable_model_dir(tmp_path):
     ckpt, templates = _checkpoint(tmp_path, model)
     out = export_checkpoint(ckpt, tmp_path / "model")
     m = load_model_dir(out)
-    config, onnx_path, loaded, refiner = m.config, m.onnx_path, m.templates, m.refiner
+    config, onnx_path, loaded = m.config, m.onnx_path, m.templates
     assert config.arch == "fgam" and config.input_size == (64, 80)
     assert config.strides == (8, 4)
     assert config.anchors[0][0] == (10.0, 12.0)

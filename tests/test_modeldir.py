@@ -40,7 +40,7 @@ def _templates():
 def test_round_trip(tmp_path):
     out = save_model_dir(tmp_path / "m", b"onnx-bytes", _config(), _templates())
     m = load_model_dir(out)
-    config, onnx_path, templates, refiner = m.config, m.onnx_path, m.templates, m.refiner
+    config, onnx_path, templates = m.config, m.onnx_path, m.templates
     assert config.templates == ["template_0.png", "template_1.png"]
     assert config.anchors[1][2] == (26.0, 27.0)
     assert config.safeguards.ncc_floor == 0.61

@@ -42,7 +42,7 @@ def test_train_writes_a_complete_model_dir_and_export_rebuilds_it(tmp_path, scen
     assert run_train(_parse(add_train_arguments, argv)) == 0
     assert capsys.readouterr().out.strip() == str(out)
     m = load_model_dir(out)
-    config, onnx_path, templates, refiner = m.config, m.onnx_path, m.templates, m.refiner
+    config, templates, refiner = m.config, m.templates, m.refiner
     assert config.arch == "fgam" and config.input_size == (128, 160)
     assert config.image_size == (1024, 1280)
     assert (config.confidence, config.nms_iou, config.k) == (0.85, 0.5, 2)

@@ -54,7 +54,14 @@ def _run(out: Path, train, val, resume_state=None, **kw):
     torch.manual_seed(opts.seed)
     model = build_model(ArchConfig("fgam", 0.25, SIZE))
     res = train_network(
-        model, train, val, YoloLoss(ANCHORS, (8, 4), keypoints=1), opts, {"note": 1}, False, resume_state
+        model,
+        train,
+        val,
+        YoloLoss(ANCHORS, (8, 4), keypoints=1),
+        opts,
+        {"note": 1},
+        False,
+        resume_state,
     )
     return model, res
 

@@ -134,6 +134,7 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
             "lr_finetune": options.lr_finetune,
             "crop": list(c) if (c := options.resolved_crop()) else None,
             "template_size": list(size),
+            "glare_rate": options.glare_rate if options.augment else 0.0,
         },
         "scores": {},
     }
