@@ -138,3 +138,20 @@ def test_make_sample_scales_boxes_and_uses_the_runtime_resize():
     np.testing.assert_allclose(x.numpy(), preprocess(gray, SIZE), atol=1e-6)
     assert boxes[0] is s.boxes
     assert points[0] is s.points
+
+
+def test_the_glare_rate_reaches_the_augmentation(tmp_path):
+    train, val = _disc_samples(8), _disc_samples(2, seed=9)
+    runs = {}
+    for rate in (0.0, 0.0, 1.0):
+        _, res = _run(
+            tmp_path / f"g{rate}-{len(runs)}",
+            train,
+            val,
+            glare_rate=rate,
+            epochs_frozen=1,
+            epochs=0,
+        )
+        runs.setdefault(rate, []).append(res.history[0]["train_loss"])
+    assert runs[0.0][0] == runs[0.0][1]  # deterministic
+    assert runs[1.0][0] != runs[0.0][0]  # glare on every image changes what it trains on

@@ -23,7 +23,8 @@ import numpy as np
 import torch
 
 from fgam._progress import progress
-from fgam.train.checkpoint import load_checkpoint, save_checkpoint
+from fgam.train.augment import AugmentParams
+from fgam.train.checkpoint import save_checkpoint
 from fgam.train.curves import write_loss_csv, write_loss_png
 from fgam.train.data import Sample, make_batch
 from fgam.train.loss import YoloLoss
@@ -118,6 +119,7 @@ def train_network(
         elapsed = float(resume_state["elapsed"])
         opt_state, opt_stage = resume_state["optimizer"], resume_state["stage"]
     optimizer, stage = None, None
+    augment_params = AugmentParams(glare_rate=options.glare_rate)
     postfix: dict[str, float] = {}
     epochs = progress(
         range(start_epoch, total_epochs),
@@ -150,6 +152,7 @@ def train_network(
             x, boxes, points = make_batch(
                 [train[i] for i in idx],
                 rng if options.augment else None,
+                params=augment_params,
                 crop=options.resolved_crop() if options.augment else None,
             )
             loss, _ = loss_fn(model(x), boxes, points=points)
@@ -192,8 +195,3 @@ def train_network(
         raise FileNotFoundError(f"{out / BEST} is missing: the run has no finished epoch")
     write_loss_png(out / PNG, history)
     return TrainResult(out / BEST, out / LAST, history, best_epoch, best_val, elapsed)
-
-
-def load_best(out: Path) -> dict[str, Any]:
-    """The best checkpoint of a run directory."""
-    return load_checkpoint(Path(out) / BEST)
