@@ -8,6 +8,7 @@ InvalidModel, ValueError) propagate for the caller to report.
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from fgam.train.options import ARCHS, DEFAULT_INPUT, DEFAULT_WIDTH, ExportOptions, TrainOptions
@@ -122,7 +123,33 @@ def run_train(args: argparse.Namespace) -> int:
 
     out = train_model(options_from_args(args))
     print(out)
+    warning = acceptance_warning(out)
+    if warning:
+        print(f"fgam train: warning: {warning}", file=sys.stderr)
     return 0
+
+
+#: Below this cross-validated recall of the accept rule, ``fgam train`` warns.
+RECALL_WARNING = 0.9
+
+
+def acceptance_warning(model_dir) -> str | None:
+    """One line for the line engineer when the accept rule will turn most right points down."""
+    from fgam.modeldir import load_model_dir
+
+    config = load_model_dir(model_dir).config
+    if config.verifier is None:
+        why = config.scores.get("acceptance", {}).get("verifier", "no accept rule was fitted")
+        return f"the model has no accept rule ({why}); it runs with the older checks"
+    cv = config.verifier["cv"]
+    if cv["recall"] < RECALL_WARNING:
+        return (
+            f"at zero false accepts on the training images the accept rule keeps only "
+            f"{cv['recall']:.0%} of the right candidates (cross-validated, against "
+            f"{cv['negatives']} wrong ones): expect many alarms; more labelled images, or "
+            "fewer distractors that look like the joint, raise it"
+        )
+    return None
 
 
 def add_export_arguments(parser: argparse.ArgumentParser) -> None:
