@@ -193,3 +193,22 @@ def test_template_size_option_sets_the_templates(tmp_path, scenes):
     assert all(t.shape in ((24, 18), (18, 24)) for t in templates)
     if refiner is not None:
         assert refiner.shapes == tuple(t.shape for t in templates)
+
+
+def test_train_warns_when_the_accept_rule_keeps_few_right_points(tmp_path):
+    import shutil
+
+    from fgam.modeldir import default_model_dir
+    from fgam.train.cli import acceptance_warning
+
+    model = tmp_path / "m"
+    shutil.copytree(default_model_dir(), model)
+    assert acceptance_warning(model) is None  # the bundled rule keeps nearly every right one
+    data = json.loads((model / "fgam.json").read_text())
+    data["verifier"]["cv"]["recall"] = 0.4
+    (model / "fgam.json").write_text(json.dumps(data))
+    assert "keeps only 40% of the right candidates" in acceptance_warning(model)
+    data["verifier"], data["context"] = None, None
+    data["scores"]["acceptance"] = {"verifier": "not fitted: the detector found no ROI"}
+    (model / "fgam.json").write_text(json.dumps(data))
+    assert "no accept rule (not fitted: the detector found no ROI)" in acceptance_warning(model)
