@@ -23,9 +23,9 @@ def test_synth_split_train_evaluate_localize(tmp_path, capsys):
             "--out",
             str(model),
             "--epochs-frozen",
-            "90",
+            "150",
             "--epochs",
-            "40",
+            "60",
             "--quiet",
         ]
     )
