@@ -197,3 +197,28 @@ def test_two_acceptable_candidates_that_disagree_are_an_alarm(localizer, rng):
     point, rej = loc._judge_candidates(gray1, roi, res, 0, window)
     assert point is not None and rej.reasons == ()
     assert (point.x, point.y) == pytest.approx((74.5, 69.5), abs=0.05)
+
+
+def test_candidates_out_of_reach_are_not_described(rng):
+    gray, tip = _two_tips(rng)
+    res = locate(gray, [tip], [(40, 30, 140, 110)], pool=1, candidates=4, exclusion=10)
+    args = (
+        gray,
+        res.candidate_points[0],
+        res.candidate_scores[0],
+        res.candidate_templates[0],
+        (74.5, 69.5),  # the network's point on the first tip
+        None,
+        [unit_context(np.ones(context_shape(tip.shape)) + np.eye(80, 60))],
+        10.0,
+    )
+    full = describe_candidates(*args)
+    near = describe_candidates(*args, reach=12.0)
+    assert [c.score for c in near] == [c.score for c in full]
+    for a, b in zip(full, near, strict=True):
+        d = np.hypot(a.ncc_point[0] - 74.5, a.ncc_point[1] - 69.5)
+        if d > 12.0:
+            assert b.features is None and b.point == b.ncc_point
+        else:  # described as before: the rival still counts every candidate
+            np.testing.assert_array_equal(a.features, b.features)
+    assert any(c.features is None for c in near) and near[0].features is not None

@@ -401,6 +401,8 @@ class Localizer:
         """Judge the candidates of ROI `i`: exactly one must pass every check and the rule."""
         v = self.verifier
         sg = self.config.safeguards
+        # No refiner step brings a candidate farther than this within the radius.
+        longest = 0.0 if self.refiner is None else sg.refine_max_step
         cands = describe_candidates(
             gray,
             res.candidate_points[i],
@@ -411,10 +413,16 @@ class Localizer:
             v.unit_contexts,
             v.point_radius,
             sg.mask_level,
+            reach=None if longest is None else v.point_radius + longest,
         )
-        logits = v.logit(np.stack([c.features for c in cands]))
+        described = [c.features for c in cands if c.features is not None]
+        logits = iter(v.logit(np.stack(described)) if described else ())
         judged: list[tuple[Candidate, list[str]]] = []
-        for c, logit in zip(cands, logits, strict=True):
+        for c in cands:
+            if c.features is None:
+                judged.append((c, ["far_from_network"]))
+                continue
+            logit = next(logits)
             ev = PointEvidence(
                 point=c.ncc_point,
                 score=c.score,

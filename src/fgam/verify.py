@@ -78,8 +78,9 @@ class Candidate:
         Length in px of the refiner's correction (0 without a refiner).
     refine_failed : bool
         The model has a refiner and it could not run here (a flat patch).
-    features : numpy.ndarray
-        ``(len(FEATURES),)`` float64 in the order of :data:`FEATURES`.
+    features : numpy.ndarray or None
+        ``(len(FEATURES),)`` float64 in the order of :data:`FEATURES`; None for a candidate
+        beyond the `reach` of :func:`describe_candidates`.
     """
 
     ncc_point: tuple[float, float]
@@ -88,7 +89,7 @@ class Candidate:
     score: float
     step: float
     refine_failed: bool
-    features: np.ndarray
+    features: np.ndarray | None
 
 
 def _clipped(
@@ -113,6 +114,7 @@ def describe_candidates(
     contexts: Sequence[np.ndarray],
     point_radius: float,
     mask_level: int | None = None,
+    reach: float | None = None,
 ) -> list[Candidate]:
     """Refine and describe the matcher's candidates of one ROI.
 
@@ -134,6 +136,10 @@ def describe_candidates(
     mask_level : int, optional
         With masked matching, the clip level: the refiner, which reads every pixel of the
         patch, is not applied where the patch holds a clipped pixel (the NCC point stays).
+    reach : float, optional
+        A candidate whose NCC point lies farther than this from `net_point` is returned
+        unrefined and with ``features`` None (it cannot be accepted: give the agreement
+        radius plus the longest trusted refiner step). Default: describe every one.
 
     Returns
     -------
@@ -146,6 +152,13 @@ def describe_candidates(
         rival = max((float(scores[q]) for q in valid if q != j), default=float("-inf"))
         ncc_point = (float(points[j, 0]), float(points[j, 1]))
         tidx = int(templates[j])
+        if reach is not None and net_point is not None:
+            dist = float(np.hypot(ncc_point[0] - net_point[0], ncc_point[1] - net_point[1]))
+            if dist > reach:
+                out.append(
+                    Candidate(ncc_point, ncc_point, tidx, float(scores[j]), 0.0, False, None)
+                )
+                continue
         point, step, failed = ncc_point, 0.0, False
         if refiner is not None and not _clipped(gray, ncc_point, refiner.shapes[tidx], mask_level):
             refined = refiner.refine(gray, ncc_point, tidx)
