@@ -64,3 +64,27 @@ def test_command_is_installed():
     assert exe is not None, "the fgam console script is not installed"
     out = subprocess.run([exe, "--version"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and __version__ in out.stdout
+
+
+def test_split_refuses_to_overwrite_its_own_files(tmp_path, capsys):
+    data = tmp_path / "synth"
+    assert main(["synth", "--out", str(data), "--n", "3", "--seed", "5"]) == 0
+    ann = data / "annotations.json"
+    before = ann.read_bytes()
+    same = tmp_path / "both.json"
+    code = main(
+        ["split", str(ann), "--test", "1", "--out-train", str(same), "--out-test", str(same)]
+    )
+    assert code == 2 and "three different files" in capsys.readouterr().err
+    assert not same.exists()
+    code = main(["split", str(ann), "--test", "1", "--out-train", str(ann)])
+    assert code == 2 and ann.read_bytes() == before
+
+
+def test_bad_tolerance_and_a_directory_as_image_are_one_line_errors(tmp_path):
+    out = run("evaluate", "--data", "x.json", "--tol", "-1")
+    assert out.returncode == 2 and "positive number" in out.stderr
+    out = run("localize", str(tmp_path))
+    assert out.returncode == 2
+    assert "not image files but directories" in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1

@@ -95,3 +95,11 @@ def test_missing_and_corrupt_files(tmp_path):
 def test_to_uint8_rejects_other_dtypes():
     with pytest.raises(InvalidImage, match="float64 is not supported"):
         to_uint8(np.zeros((2, 2)))
+
+
+def test_a_directory_is_not_an_image(tmp_path):
+    from fgam.errors import InvalidImage
+    from fgam.imageio import as_gray
+
+    with pytest.raises(InvalidImage, match="is a directory"):
+        as_gray(tmp_path)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -20,6 +21,9 @@ def _cmd_localize(args: argparse.Namespace) -> int:
     from fgam.imageio import as_gray
     from fgam.localizer import Localizer
 
+    folders = [str(p) for p in args.images if Path(p).is_dir()]
+    if folders:
+        raise InvalidImage(f"not image files but directories: {', '.join(folders)}")
     missing = [str(p) for p in args.images if not Path(p).is_file()]
     if missing:
         raise InvalidImage(f"image file(s) not found: {', '.join(missing)}")
@@ -113,6 +117,12 @@ def _cmd_split(args: argparse.Namespace) -> int:
     stem = Path(args.data).with_suffix("")
     out_train = Path(args.out_train or f"{stem}-train.json")
     out_test = Path(args.out_test or f"{stem}-test.json")
+    paths = [Path(args.data).resolve(), out_train.resolve(), out_test.resolve()]
+    if len(set(paths)) < 3:
+        raise FgamError(
+            "the training file, the test file and the dataset must be three different files "
+            f"(got {out_train} and {out_test} for {args.data})"
+        )
     save_coco(train, out_train)
     save_coco(test, out_test)
     print(f"{len(train.images)} training images -> {out_train}")
@@ -142,6 +152,13 @@ def _cmd_export(args: argparse.Namespace) -> int:
     from fgam.train.cli import run_export
 
     return run_export(args)
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return value
 
 
 def _positive_int(text: str) -> int:
@@ -249,7 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="model directory of an original Tiny-YOLOv3 trained with "
         "`fgam train --arch yolov3-tiny` (adds its row)",
     )
-    p.add_argument("--tol", type=float, default=7.0, help="tolerance in px (default 7)")
+    p.add_argument("--tol", type=_positive_float, default=7.0, help="tolerance in px (default 7)")
     p.add_argument("--report", type=Path, help="directory for the table and failure overlays")
     p.add_argument("--no-references", action="store_true", help="evaluate FGAM alone")
     p.add_argument("--json", action="store_true", help="print the rows as JSON, by exposure too")

@@ -40,6 +40,8 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
         The file is missing, is not an image OpenCV can decode, or has an unsupported format.
     """
     p = Path(path)
+    if p.is_dir():
+        raise InvalidImage(f"{str(p)!r} is a directory, not an image file")
     if not p.is_file():
         raise InvalidImage(f"image file {str(p)!r} does not exist (no such file)")
     data = np.fromfile(p, dtype=np.uint8)
