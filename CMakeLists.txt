@@ -11,8 +11,16 @@ set(PYBIND11_FINDPYTHON ON)
 find_package(Python REQUIRED COMPONENTS Interpreter Development.Module)
 find_package(pybind11 CONFIG REQUIRED)
 
-file(GLOB MATCHER_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/cpp/*.cpp)
-pybind11_add_module(_matcher ${MATCHER_SOURCES})
+# cpp/tests/run_aarch64.sh builds the same sources, less bindings.cpp, for aarch64.
+pybind11_add_module(_matcher
+  cpp/bindings.cpp
+  cpp/cpu.cpp
+  cpp/ncc.cpp
+  cpp/kernels_scalar.cpp
+  cpp/kernels_avx2.cpp
+  cpp/kernels_avx512.cpp
+  cpp/kernels_amx.cpp
+  cpp/kernels_neon.cpp)
 target_include_directories(_matcher PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/cpp)
 # No -march / -m flags: on x86 the SIMD paths carry their own target attributes (cpp/platform.hpp)
 # and are chosen at run time; elsewhere (e.g. aarch64) only the portable path is compiled.

@@ -21,13 +21,12 @@
 #include <cstring>
 #include <vector>
 
+#include "aligned.hpp"
 #include "ncc.hpp"
 
 namespace fgam {
 
 namespace {
-
-inline std::ptrdiff_t round_up(std::ptrdiff_t x, std::ptrdiff_t m) { return (x + m - 1) / m * m; }
 
 struct alignas(64) TileConfig {
   uint8_t palette_id;

@@ -15,6 +15,7 @@
 
 #include <immintrin.h>
 
+#include "aligned.hpp"
 #include "ncc.hpp"
 #include "ncc_f64_impl.hpp"
 #include "ncc_u8_impl.hpp"
@@ -24,16 +25,12 @@ namespace fgam {
 FGAM_TARGET("avx2,fma")
 Planes pair_planes(const U8Region& g, int np, int lanes, AlignedBuffer<int32_t>& buf) {
   Planes P;
-  P.np = np;
-  P.lanes = lanes;
-  const std::ptrdiff_t cols = planes_cols(g.Wr);
-  P.stride = cols * np;
-  const int rows = g.Hr + kPadRows;
-  int32_t* out = buf.get(static_cast<std::size_t>(rows * P.stride));
-  for (int y = 0; y < rows; ++y) {
+  int32_t* out = plane_layout(g, np, lanes, buf, P);
+  const std::ptrdiff_t blocks = planes_cols(g.Wr) / lanes;
+  for (int y = 0; y < g.Hr + kPadRows; ++y) {
     const uint8_t* src = g.I + y * g.istride;
     int32_t* dst = out + y * P.stride;
-    for (std::ptrdiff_t j = 0; j < cols / lanes; ++j)
+    for (std::ptrdiff_t j = 0; j < blocks; ++j)
       for (int p = 0; p < np; ++p)
         for (int l = 0; l < lanes; l += 8) {
           const uint8_t* s = src + j * lanes + l + 2 * p;
@@ -45,35 +42,27 @@ Planes pair_planes(const U8Region& g, int np, int lanes, AlignedBuffer<int32_t>&
                              _mm256_or_si256(lo, _mm256_slli_epi32(hi, 16)));
         }
   }
-  P.data = out;
   return P;
 }
 
+// Quad words of 8 columns: lane l of plane p holds the bytes I[y][x + 4p .. x + 4p + 3].
 FGAM_TARGET("avx2,fma")
 Planes avx2_planes(const U8Region& g, AlignedBuffer<int32_t>& buf) {
   constexpr int NP = 2, L = 8;
   Planes P;
-  P.np = NP;
-  P.lanes = L;
-  const std::ptrdiff_t cols = planes_cols(g.Wr);
-  P.stride = cols * NP;
-  const int rows = g.Hr + kPadRows;
-  int32_t* out = buf.get(static_cast<std::size_t>(rows * P.stride));
-  for (int y = 0; y < rows; ++y) {
-    const uint8_t* src = g.I + y * g.istride;
-    int32_t* dst = out + y * P.stride;
-    for (std::ptrdiff_t j = 0; j < cols / L; ++j)
-      for (int p = 0; p < NP; ++p) {
-        const uint8_t* s = src + j * L + 4 * p;
-        __m256i w = _mm256_cvtepu8_epi32(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(s)));
-        for (int b = 1; b < 4; ++b)
-          w = _mm256_or_si256(w, _mm256_slli_epi32(_mm256_cvtepu8_epi32(_mm_loadl_epi64(
-                                                        reinterpret_cast<const __m128i*>(s + b))),
-                                                    8 * b));
-        _mm256_store_si256(reinterpret_cast<__m256i*>(dst + (j * NP + p) * L), w);
-      }
-  }
-  P.data = out;
+  int32_t* out = plane_layout(g, NP, L, buf, P);
+  const std::ptrdiff_t words = planes_cols(g.Wr) * NP;  // one row of all planes
+  for (std::ptrdiff_t y = 0; y < g.Hr + kPadRows; ++y)
+    for (std::ptrdiff_t i = 0; i < words; i += L) {
+      // Block j = i / (NP L), plane p = (i / L) % NP: source column j L + 4 p.
+      const uint8_t* s = g.I + y * g.istride + (i / (NP * L)) * L + 4 * ((i / L) % NP);
+      __m256i w = _mm256_cvtepu8_epi32(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(s)));
+      for (int b = 1; b < 4; ++b)
+        w = _mm256_or_si256(w, _mm256_slli_epi32(_mm256_cvtepu8_epi32(_mm_loadl_epi64(
+                                                      reinterpret_cast<const __m128i*>(s + b))),
+                                                  8 * b));
+      _mm256_store_si256(reinterpret_cast<__m256i*>(out + y * P.stride + i), w);
+    }
   return P;
 }
 

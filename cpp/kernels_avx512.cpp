@@ -8,43 +8,32 @@
 
 #include <cmath>
 
+#include "aligned.hpp"
 #include "ncc.hpp"
 #include "ncc_f64_impl.hpp"
 #include "ncc_u8_impl.hpp"
 
 namespace fgam {
 
+// Quad words of 16 columns: lane l of plane s holds the bytes I[y][x + 4s .. x + 4s + 3].
 FGAM_TARGET("avx512f,avx512bw")
 Planes quad_planes(const U8Region& g, AlignedBuffer<int32_t>& buf) {
   constexpr int NP = 4, L = 16;
   Planes P;
-  P.np = NP;
-  P.lanes = L;
-  const std::ptrdiff_t cols = planes_cols(g.Wr);
-  P.stride = cols * NP;
-  const int rows = g.Hr + kPadRows;
-  int32_t* out = buf.get(static_cast<std::size_t>(rows * P.stride));
-  for (int y = 0; y < rows; ++y) {
-    const uint8_t* src = g.I + y * g.istride;
-    int32_t* dst = out + y * P.stride;
-    for (std::ptrdiff_t j = 0; j < cols / L; ++j)
-      for (int s = 0; s < NP; ++s) {
-        const uint8_t* p = src + j * L + 4 * s;
-        __m512i b0 = _mm512_cvtepu8_epi32(_mm_loadu_si128(reinterpret_cast<const __m128i*>(p)));
-        __m512i b1 =
-            _mm512_cvtepu8_epi32(_mm_loadu_si128(reinterpret_cast<const __m128i*>(p + 1)));
-        __m512i b2 =
-            _mm512_cvtepu8_epi32(_mm_loadu_si128(reinterpret_cast<const __m128i*>(p + 2)));
-        __m512i b3 =
-            _mm512_cvtepu8_epi32(_mm_loadu_si128(reinterpret_cast<const __m128i*>(p + 3)));
-        b1 = _mm512_slli_epi32(b1, 8);
-        b2 = _mm512_slli_epi32(b2, 16);
-        b3 = _mm512_slli_epi32(b3, 24);
-        _mm512_store_si512(dst + (j * NP + s) * L,
-                           _mm512_or_si512(_mm512_or_si512(b0, b1), _mm512_or_si512(b2, b3)));
-      }
-  }
-  P.data = out;
+  int32_t* out = plane_layout(g, NP, L, buf, P);
+  const std::ptrdiff_t words = planes_cols(g.Wr) * NP;  // one row of all planes
+  for (std::ptrdiff_t y = 0; y < g.Hr + kPadRows; ++y)
+    for (std::ptrdiff_t i = 0; i < words; i += L) {
+      // Block j = i / (NP L), plane s = (i / L) % NP: source column j L + 4 s.
+      const uint8_t* p = g.I + y * g.istride + (i / (NP * L)) * L + 4 * ((i / L) % NP);
+      __m512i word = _mm512_cvtepu8_epi32(_mm_loadu_si128(reinterpret_cast<const __m128i*>(p)));
+      for (int b = 1; b < 4; ++b)
+        word = _mm512_or_si512(
+            word, _mm512_slli_epi32(
+                      _mm512_cvtepu8_epi32(_mm_loadu_si128(reinterpret_cast<const __m128i*>(p + b))),
+                      8 * b));
+      _mm512_store_si512(out + y * P.stride + i, word);
+    }
   return P;
 }
 
@@ -132,29 +121,17 @@ FGAM_TARGET("avx512f,avx512bw,avx512dq,avx512vl")
 void window_sums_avx512(FGAM_WINDOW_SUMS_ARGS) {
   constexpr int L = 16;
   const int Ho = g.Hr - h + 1, Wo = g.Wr - w + 1, Wr = g.Wr;
-  const int ccols = (Wr + L) / L * L;  // > Wr: the prefix sums reach index Wr
+  const int ccols = static_cast<int>(round_up(Wr + 1, L));  // > Wr: the prefix sums reach Wr
   int32_t* __restrict cs = scratch;
   int32_t* __restrict cq = cs + ccols;
   int32_t* __restrict ps = cq + ccols;  // ccols + L each
   int32_t* __restrict pq = ps + ccols + L;
   for (int x = 0; x < ccols; ++x) cs[x] = cq[x] = 0;
   for (int x = 0; x < ccols + L; ++x) ps[x] = pq[x] = 0;
-  for (int r = 0; r < h - 1; ++r) {
-    const uint8_t* row = g.I + r * g.istride;
-    for (int x = 0; x < Wr; ++x) {
-      const int32_t p = row[x];
-      cs[x] += p;
-      cq[x] += p * p;
-    }
-  }
+  for (int r = 0; r < h - 1; ++r) add_row<1>(g.I + r * g.istride, Wr, cs, cq);
   const __m512i last = _mm512_set1_epi32(15);
   for (int v = 0; v < Ho; ++v) {
-    const uint8_t* add = g.I + (v + h - 1) * g.istride;
-    for (int x = 0; x < Wr; ++x) {
-      const int32_t p = add[x];
-      cs[x] += p;
-      cq[x] += p * p;
-    }
+    add_row<1>(g.I + (v + h - 1) * g.istride, Wr, cs, cq);
     // Wrapping int32: differences below 2^31 stay exact.
     __m512i carry_s = _mm512_setzero_si512(), carry_q = _mm512_setzero_si512();
     for (int x0 = 0; x0 < ccols; x0 += L) {
@@ -174,12 +151,7 @@ void window_sums_avx512(FGAM_WINDOW_SUMS_ARGS) {
       _mm512_storeu_si512(q + u0, _mm512_sub_epi32(_mm512_loadu_si512(pq + u0 + w),
                                                    _mm512_loadu_si512(pq + u0)));
     }
-    const uint8_t* sub = g.I + v * g.istride;
-    for (int x = 0; x < Wr; ++x) {
-      const int32_t p = sub[x];
-      cs[x] -= p;
-      cq[x] -= p * p;
-    }
+    add_row<-1>(g.I + v * g.istride, Wr, cs, cq);
   }
 }
 
@@ -193,7 +165,7 @@ void inv_root_var_avx512(int Ho, int Wo, int h, int w, const int32_t* S, const i
   const __m512d vflat = _mm512_set1_pd(kFlatRel * kFlatRel);
   const __m512d half_d = _mm512_set1_pd(0.5), three_halves = _mm512_set1_pd(1.5);
   const __m512d one = _mm512_set1_pd(1.0), zero = _mm512_setzero_pd();
-  const int wo16 = (Wo + 15) / 16 * 16;
+  const std::ptrdiff_t wo16 = round_up(Wo, 16);
   for (int v = 0; v < Ho; ++v)
     for (int u0 = 0; u0 < wo16; u0 += 8) {
       const std::ptrdiff_t i = v * sstride + u0;

@@ -10,23 +10,19 @@
 
 #include <cstring>
 
+#include "aligned.hpp"
 #include "ncc.hpp"
 
 namespace fgam {
 
 Planes neon_planes(const U8Region& g, AlignedBuffer<int32_t>& buf) {
   Planes P;
-  P.np = 1;
-  P.lanes = 4;
-  P.stride = planes_cols(g.Wr);
-  const int rows = g.Hr + kPadRows;
-  int32_t* out = buf.get(static_cast<std::size_t>(rows * P.stride));
-  for (int y = 0; y < rows; ++y) {
+  int32_t* out = plane_layout(g, 1, 4, buf, P);
+  for (int y = 0; y < g.Hr + kPadRows; ++y) {
     const uint8_t* src = g.I + y * g.istride;
     int32_t* dst = out + y * P.stride;
     for (std::ptrdiff_t x = 0; x < P.stride; ++x) std::memcpy(dst + x, src + x, 4);
   }
-  P.data = out;
   return P;
 }
 

@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <cstdlib>
 
+#include "aligned.hpp"
 #include "ncc.hpp"
 #include "ncc_f64_impl.hpp"
 #include "ncc_u8_impl.hpp"
@@ -25,6 +26,16 @@ void xcorr_u8_scalar(const U8Region& g, const int8_t* T, int h, int w, int32_t* 
       }
     }
   }
+}
+
+int32_t* plane_layout(const U8Region& g, int np, int lanes, AlignedBuffer<int32_t>& buf,
+                      Planes& P) {
+  P.np = np;
+  P.lanes = lanes;
+  P.stride = planes_cols(g.Wr) * np;
+  int32_t* out = buf.get(static_cast<std::size_t>((g.Hr + kPadRows) * P.stride));
+  P.data = out;
+  return out;
 }
 
 std::vector<int32_t> pair_words(const int8_t* T, int h, int w) {

@@ -1,4 +1,5 @@
 // NCC maps (integer-exact for uint8, double-accumulated for float) and the per-ROI search.
+#include "aligned.hpp"
 #include "ncc.hpp"
 #include "platform.hpp"
 
@@ -14,8 +15,6 @@
 namespace fgam {
 
 namespace {
-
-inline std::ptrdiff_t round_up(std::ptrdiff_t x, std::ptrdiff_t m) { return (x + m - 1) / m * m; }
 
 inline const unsigned char* at(const View& v, std::ptrdiff_t y, std::ptrdiff_t x) {
   return v.data + y * v.stride_row + x * v.stride_col;

@@ -8,6 +8,7 @@
 #include <string>
 #include <vector>
 
+#include "aligned.hpp"
 #include "platform.hpp"
 
 namespace fgam {
@@ -39,32 +40,12 @@ struct View {
   bool is_float = false;  // false: uint8, true: float32
 };
 
-// A 64-byte aligned buffer that grows on demand and is reused (contents kept only up to the
-// next growth).
-template <class T>
-class AlignedBuffer {
- public:
-  T* get(std::size_t n) {
-    if (n > cap_) {
-      const std::size_t bytes = (std::max<std::size_t>(n, 1) * sizeof(T) + 63) / 64 * 64;
-      ptr_.reset(static_cast<T*>(aligned_alloc64(bytes)));
-      cap_ = bytes / sizeof(T);
-    }
-    return ptr_.get();
-  }
-  const T* data() const { return ptr_.get(); }
-
- private:
-  std::unique_ptr<T, AlignedDeleter> ptr_;
-  std::size_t cap_ = 0;
-};
-
 // --- The exact uint8 path ------------------------------------------------------------------
 //
 // A region of Hr x Wr uint8 pixels as the kernels read it: row stride istride (a multiple of
 // 64, at least region_stride(Wr)), each row zero from Wr on, and kPadRows zero rows below.
 constexpr int kPadRows = 32;
-constexpr std::ptrdiff_t region_stride(int Wr) { return (Wr + 96 + 63) / 64 * 64; }
+constexpr std::ptrdiff_t region_stride(int Wr) { return round_up(Wr + 96, 64); }
 struct U8Region {
   const uint8_t* I = nullptr;
   std::ptrdiff_t istride = 0;
@@ -86,7 +67,11 @@ struct Planes {
   int np = 0, lanes = 0;
 };
 // Columns (words) per plane row: enough for every kernel's blocks and taps.
-constexpr std::ptrdiff_t planes_cols(int Wr) { return (Wr + 48 + 15) / 16 * 16; }
+constexpr std::ptrdiff_t planes_cols(int Wr) { return round_up(Wr + 48, 16); }
+// Planes of np x lanes for g (g.Hr + kPadRows rows of planes_cols(g.Wr) * np words) in buf,
+// for a builder to fill: returns the rows' memory, which P.data points to.
+int32_t* plane_layout(const U8Region& g, int np, int lanes, AlignedBuffer<int32_t>& buf,
+                      Planes& P);
 // (Built with AVX2 and AVX-512 instructions respectively; avx2_planes below.)
 Planes pair_planes(const U8Region& g, int np, int lanes, AlignedBuffer<int32_t>& buf);
 Planes quad_planes(const U8Region& g, AlignedBuffer<int32_t>& buf);
@@ -197,10 +182,6 @@ enum Status : int8_t {
   kRoiOutside = 1,   // the ROI clipped to the image is empty
   kRoiTooSmall = 2,  // no template (plus pooling) fits in the clipped ROI
   kRoiFlat = 3,      // every window in the ROI has zero variance
-};
-
-struct Template {
-  View view;  // caller memory
 };
 
 struct LocateParams {

@@ -9,6 +9,17 @@
 
 namespace fgam {
 
+// Adds Sign times one row of Wr pixels (and their squares) to the running column sums.
+template <int Sign>
+static FGAM_ALWAYS_INLINE void add_row(const uint8_t* row, int Wr, int32_t* __restrict cs,
+                                       int32_t* __restrict cq) {
+  for (int x = 0; x < Wr; ++x) {
+    const int32_t p = row[x];
+    cs[x] += Sign * p;
+    cq[x] += Sign * p * p;
+  }
+}
+
 // Running column sums over the h rows of the current windows, then per row a prefix sum whose
 // differences are the window sums (int32 wraps only above 2^31, so the differences, which
 // are below 2^31, stay exact).
@@ -19,21 +30,9 @@ static FGAM_ALWAYS_INLINE void window_sums_impl(FGAM_WINDOW_SUMS_ARGS) {
   int32_t* __restrict ps = cq + Wr;       // Wr + 1 prefix sums each
   int32_t* __restrict pq = ps + Wr + 1;
   for (int x = 0; x < Wr; ++x) cs[x] = cq[x] = 0;
-  for (int r = 0; r < h - 1; ++r) {
-    const uint8_t* row = g.I + r * g.istride;
-    for (int x = 0; x < Wr; ++x) {
-      const int32_t p = row[x];
-      cs[x] += p;
-      cq[x] += p * p;
-    }
-  }
+  for (int r = 0; r < h - 1; ++r) add_row<1>(g.I + r * g.istride, Wr, cs, cq);
   for (int v = 0; v < Ho; ++v) {
-    const uint8_t* add = g.I + (v + h - 1) * g.istride;
-    for (int x = 0; x < Wr; ++x) {
-      const int32_t p = add[x];
-      cs[x] += p;
-      cq[x] += p * p;
-    }
+    add_row<1>(g.I + (v + h - 1) * g.istride, Wr, cs, cq);
     uint32_t a = 0, b = 0;
     ps[0] = pq[0] = 0;
     for (int x = 0; x < Wr; ++x) {
@@ -48,12 +47,7 @@ static FGAM_ALWAYS_INLINE void window_sums_impl(FGAM_WINDOW_SUMS_ARGS) {
       s[u] = static_cast<int32_t>(static_cast<uint32_t>(ps[u + w]) - static_cast<uint32_t>(ps[u]));
       q[u] = static_cast<int32_t>(static_cast<uint32_t>(pq[u + w]) - static_cast<uint32_t>(pq[u]));
     }
-    const uint8_t* sub = g.I + v * g.istride;
-    for (int x = 0; x < Wr; ++x) {
-      const int32_t p = sub[x];
-      cs[x] -= p;
-      cq[x] -= p * p;
-    }
+    add_row<-1>(g.I + v * g.istride, Wr, cs, cq);
   }
 }
 

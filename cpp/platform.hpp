@@ -2,10 +2,6 @@
 // macros and helpers instead of GCC-only attributes, builtins or x86-only headers.
 #pragma once
 
-#include <cstddef>
-#include <cstdlib>
-#include <new>
-
 #if defined(__x86_64__) || defined(_M_X64) || defined(__i386__) || defined(_M_IX86)
 #define FGAM_X86 1
 #else
@@ -36,37 +32,7 @@
 #define FGAM_NOINLINE
 #endif
 
-#if defined(_MSC_VER)
-#include <malloc.h>
-#endif
-
 namespace fgam {
-
-// 64-byte aligned allocation (std::aligned_alloc does not exist on MSVC); bytes is rounded up
-// to a multiple of 64. Throws std::bad_alloc.
-inline void* aligned_alloc64(std::size_t bytes) {
-  bytes = (bytes + 63) / 64 * 64;
-  if (bytes == 0) bytes = 64;
-#if defined(_MSC_VER)
-  void* p = _aligned_malloc(bytes, 64);
-#else
-  void* p = std::aligned_alloc(64, bytes);
-#endif
-  if (!p) throw std::bad_alloc();
-  return p;
-}
-
-inline void aligned_free64(void* p) {
-#if defined(_MSC_VER)
-  _aligned_free(p);
-#else
-  std::free(p);
-#endif
-}
-
-struct AlignedDeleter {
-  void operator()(void* p) const { aligned_free64(p); }
-};
 
 // Number of set bits (portable; the compilers turn it into popcnt where they may).
 inline int popcount32(unsigned x) {
