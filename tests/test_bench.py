@@ -2,8 +2,21 @@
 
 import json
 
-from fgam.bench import memory_profile, percentiles, sample_images
-from fgam.cli import main
+import numpy as np
+import pytest
+
+from fgam.bench import (
+    OPTIMIZATION_LEVELS,
+    load_baseline,
+    memory_profile,
+    percentiles,
+    resident_mb,
+    sample_images,
+    time_localize,
+)
+from fgam.cli import build_parser, main
+from fgam.errors import InvalidModel
+from fgam.modeldir import default_model_dir
 
 
 def test_percentiles():
@@ -12,22 +25,91 @@ def test_percentiles():
     assert 90 <= p["p90"] <= 91 and 99 <= p["p99"] <= 100
 
 
-def test_bench_json_has_every_stage_and_the_baseline(capsys):
-    code = main(["bench", "--runs", "5", "--pause-ms", "1", "--json", "--memory-calls", "20"])
+def test_bench_json_has_every_stage_the_baseline_and_a_torch_free_memory_figure(localizer, capsys):
+    code = main(
+        ["bench", "--runs", "5", "--pause-ms", "1", "--json", "--memory-calls", "20"]
+        + ["--optimization", "basic"]
+    )
     out = json.loads(capsys.readouterr().out)
     assert code == 0
+    stages = set(localizer.localize(sample_images(1)[0]).timings_ms)
     for mode in ("warm", "paced"):
-        stages = out[mode]["stages_ms"]
-        assert set(stages) == {"read", "attention", "decode", "match", "verify", "total"}
-        assert 0 < stages["total"]["median"] <= stages["total"]["p99"]
+        assert set(out[mode]["stages_ms"]) == stages
+        total = out[mode]["stages_ms"]["total"]
+        assert 0 < total["median"] <= total["p99"]
         assert out[mode]["ok_share"] == 1.0
         assert out[f"ratio_{mode}"] > 0
+    assert out["optimization"] == "basic"
     assert out["baseline_warm_ms"]["median"] > 0
-    assert [n for n, _ in out["memory"]["samples"]] == [0, 20]
+    memory = out["memory"]
+    assert [n for n, _ in memory["samples"]] == [0, 20]
+    assert memory["torch_loaded"] is False
+    # A process holding onnxruntime, OpenCV, the model and 8 1024x1280 images: tens of MiB
+    # at least, and far below what torch alone would add.
+    assert all(40 < mb < 400 for _, mb in memory["samples"])
 
 
-def test_memory_profile_samples(localizer):
+def test_bench_takes_every_optimization_level_the_localizer_takes(capsys):
+    parser = build_parser(training=False)
+    for level in OPTIMIZATION_LEVELS:
+        assert parser.parse_args(["bench", "--optimization", level]).optimization == level
+    with pytest.raises(SystemExit):
+        parser.parse_args(["bench", "--optimization", "max"])
+    assert str(OPTIMIZATION_LEVELS)[1:-1] in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("content", [None, b"", b"not an onnx file"])
+def test_bad_baseline_is_one_line_and_exit_2_before_any_run(tmp_path, capsys, content):
+    path = tmp_path / "base.onnx"
+    if content is not None:
+        path.write_bytes(content)
+    code = main(["bench", "--runs", "100000", "--baseline", str(path)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1
+    assert "does not exist" in err[0] if content is None else "not an ONNX model" in err[0]
+
+
+def test_baseline_must_have_a_static_float_input(tmp_path):
+    with pytest.raises(InvalidModel, match="is a directory"):
+        load_baseline(tmp_path, tmp_path, threads=1)
+    session = load_baseline(default_model_dir() / "model.onnx", tmp_path, threads=1)
+    assert session.get_inputs()[0].shape == [1, 1, 256, 320]
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--runs", "0"], "--runs: must be from 1 to 100000"),
+        (["--runs", "100001"], "--runs: must be from 1 to 100000"),
+        (["--pause-ms", "nan"], "--pause-ms: must be from 0 to 1000"),
+        (["--pause-ms", "-1"], "--pause-ms: must be from 0 to 1000"),
+        (["--memory-calls", "-1"], "--memory-calls: must be from 0 to 1000000"),
+        (["--optimization", "max"], "invalid choice"),
+    ],
+)
+def test_bench_counts_are_bounded(args, message, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["bench", *args])
+    assert exc.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_time_localize_and_memory_profile_reject_bad_counts(localizer):
+    images = sample_images(1)
+    for kwargs in ({"runs": 0}, {"runs": 1, "pause_s": -0.1}, {"runs": 1, "pause_s": np.inf}):
+        with pytest.raises(ValueError):
+            time_localize(localizer, images, **kwargs)
+    with pytest.raises(ValueError, match="at least one image"):
+        time_localize(localizer, [], 1)
+    with pytest.raises(ValueError, match="calls"):
+        memory_profile(localizer, images, calls=0)
+
+
+def test_memory_profile_samples_grow_with_what_the_process_holds(localizer):
     images = sample_images(2)
     prof = memory_profile(localizer, images, calls=6, every=3)
     assert [n for n, _ in prof["samples"]] == [0, 3, 6]
-    assert all(mb >= 0 for _, mb in prof["samples"])
+    assert all(mb > 0 for _, mb in prof["samples"])
+    before = resident_mb()
+    block = np.ones(64 * 2**20, np.uint8)  # 64 MiB, touched
+    assert resident_mb() - before > 60
+    del block

@@ -175,6 +175,43 @@ def _non_negative_int(text: str) -> int:
     return value
 
 
+def _int_in(low: int, high: int):
+    """An argparse type: an integer from `low` to `high`."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"must be from {low} to {high}, got {value}")
+        return value
+
+    return parse
+
+
+def _float_in(low: float, high: float):
+    """An argparse type: a finite number from `low` to `high`."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+        if not (math.isfinite(value) and low <= value <= high):
+            raise argparse.ArgumentTypeError(f"must be from {low:g} to {high:g}, got {text}")
+        return value
+
+    return parse
+
+
+#: Most calls per mode ``fgam bench --runs`` and ``--memory-calls`` take.
+BENCH_MAX_RUNS = 100_000
+BENCH_MAX_MEMORY_CALLS = 1_000_000
+#: Longest ``fgam bench --pause-ms`` (a frame period of 1 s).
+BENCH_MAX_PAUSE_MS = 1000.0
+
+
 def _fraction(text: str) -> float:
     try:
         value = float(text)
@@ -185,10 +222,25 @@ def _fraction(text: str) -> float:
     return value
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of the ``fgam`` command."""
-    from fgam.train.cli import add_export_arguments, add_train_arguments
+#: Subcommands whose arguments and code live on the training side (``fgam.train``, torch).
+TRAINING_COMMANDS = ("train", "export")
 
+
+def _command_of(argv: Sequence[str]) -> str | None:
+    """The subcommand named in `argv` (its first word that is not an option), if any."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
+def build_parser(training: bool = True) -> argparse.ArgumentParser:
+    """The argument parser of the ``fgam`` command.
+
+    Parameters
+    ----------
+    training : bool
+        Fill in the options of ``fgam train`` and ``fgam export``, which imports
+        ``fgam.train``. Without, both are listed with their help line only, and the parser
+        is fit for every other command: the runtime never imports the training side.
+    """
     parser = argparse.ArgumentParser(
         prog="fgam",
         description="Locate weld points in camera images with the Fine-Grained Attention Model.",
@@ -245,13 +297,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out-test", type=Path, help="default: DATA-test.json")
     p.set_defaults(func=_cmd_split)
 
-    p = sub.add_parser("train", help="train a model on a COCO dataset (needs the train extra)")
-    add_train_arguments(p)
-    p.set_defaults(func=_cmd_train)
+    train = sub.add_parser("train", help="train a model on a COCO dataset (needs the train extra)")
+    train.set_defaults(func=_cmd_train)
+    export = sub.add_parser("export", help="export a checkpoint to a model directory")
+    export.set_defaults(func=_cmd_export)
+    if training:
+        from fgam.train.cli import add_export_arguments, add_train_arguments
 
-    p = sub.add_parser("export", help="export a checkpoint to a model directory")
-    add_export_arguments(p)
-    p.set_defaults(func=_cmd_export)
+        add_train_arguments(train)
+        add_export_arguments(export)
 
     p = sub.add_parser(
         "evaluate",
@@ -274,9 +328,26 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="latency of localize on in-memory images")
     p.add_argument("--model", type=Path, help="model directory (default: the bundled model)")
-    p.add_argument("--runs", type=_positive_int, default=300, help="calls per mode")
+    p.add_argument(
+        "--runs",
+        type=_int_in(1, BENCH_MAX_RUNS),
+        default=300,
+        help=f"calls per mode, 1 to {BENCH_MAX_RUNS} (default 300)",
+    )
     p.add_argument("--threads", type=_positive_int, help="onnxruntime threads")
-    p.add_argument("--pause-ms", type=float, default=33.0, help="frame period of the paced mode")
+    p.add_argument(
+        "--pause-ms",
+        type=_float_in(0.0, BENCH_MAX_PAUSE_MS),
+        default=33.0,
+        help=f"pause before each call of the paced mode, 0 to {BENCH_MAX_PAUSE_MS:g} ms "
+        "(default 33, a 30 fps frame period)",
+    )
+    p.add_argument(
+        "--optimization",
+        choices=("disable", "basic", "extended", "all"),
+        default="all",
+        help="onnxruntime graph optimisation level of both networks (default all)",
+    )
     p.add_argument(
         "--baseline",
         type=Path,
@@ -285,9 +356,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--memory-calls",
-        type=int,
+        type=_int_in(0, BENCH_MAX_MEMORY_CALLS),
         default=0,
-        help="also call localize this many times and report resident memory",
+        help="also report the resident memory of a fresh process (no torch) that loads the "
+        f"model and calls localize this many times, 0 to {BENCH_MAX_MEMORY_CALLS}",
     )
     p.add_argument("--json", action="store_true", help="print the figures as JSON")
     p.add_argument(
@@ -308,7 +380,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     0: success; 2: bad input or usage (one line on stderr); 3: an image gave an alarm.
     """
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(training=_command_of(argv) in TRAINING_COMMANDS)
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
