@@ -1,9 +1,13 @@
+import os
+import struct
+import zlib
+
 import cv2
 import numpy as np
 import pytest
 
 from fgam.errors import InvalidImage
-from fgam.imageio import as_gray, read_image, to_uint8
+from fgam.imageio import MAX_PIXELS, as_gray, header_size, read_image, to_uint8
 
 
 @pytest.fixture
@@ -103,3 +107,59 @@ def test_a_directory_is_not_an_image(tmp_path):
 
     with pytest.raises(InvalidImage, match="is a directory"):
         as_gray(tmp_path)
+
+
+def _chunk(kind: bytes, data: bytes, crc: int | None = None) -> bytes:
+    crc = zlib.crc32(kind + data) if crc is None else crc
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", crc)
+
+
+def _with_chunk_after_ihdr(png: bytes, chunk: bytes) -> bytes:
+    return png[:33] + chunk + png[33:]  # signature (8) + IHDR (25)
+
+
+def test_a_header_claiming_a_huge_image_is_refused_before_decoding(tmp_path):
+    ihdr = struct.pack(">IIBBBBB", 100_000, 100_000, 8, 0, 0, 0, 0)
+    png = b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", ihdr) + _chunk(b"IDAT", zlib.compress(b"\0" * 99))
+    path = tmp_path / "huge.png"
+    path.write_bytes(png + _chunk(b"IEND", b""))
+    with pytest.raises(InvalidImage, match=r"declares 100000x100000 px, more than the"):
+        read_image(path)
+    assert MAX_PIXELS == 64 * 1024 * 1024
+
+
+@pytest.mark.parametrize("ext", [".png", ".bmp", ".tif", ".jpg"])
+def test_header_size_reads_every_format(gray, ext):
+    assert header_size(cv2.imencode(ext, gray)[1].tobytes()) == (64, 48)
+    assert header_size(b"GIF89a" + bytes(20)) is None
+    assert header_size(b"\x89PNG\r\n\x1a\n") is None  # too short to hold the size
+
+
+@pytest.mark.parametrize("shape", [(0, 0, 3), (0, 0), (0, 7), (7, 0), (0, 5, 3)])
+def test_empty_arrays_are_invalid_images(shape):
+    with pytest.raises(InvalidImage, match="empty"):
+        as_gray(np.zeros(shape, np.uint8))
+
+
+def test_decoder_warnings_stay_off_stderr(tmp_path, gray, capfd):
+    png = cv2.imencode(".png", gray)[1].tobytes()
+    warned = tmp_path / "bad-text-crc.png"  # libpng: "tEXt: CRC error", and decodes
+    warned.write_bytes(_with_chunk_after_ihdr(png, _chunk(b"tEXt", b"k\0v", crc=1)))
+    np.testing.assert_array_equal(read_image(warned), gray)
+    broken = bytearray(png)
+    at = png.find(b"IDAT")
+    broken[at + 4 + struct.unpack(">I", png[at - 4 : at])[0]] ^= 0xFF  # the IDAT's CRC
+    path = tmp_path / "bad-idat-crc.png"
+    path.write_bytes(bytes(broken))
+    with pytest.raises(InvalidImage, match="libpng error: IDAT: CRC error"):
+        read_image(path)
+    assert capfd.readouterr().err == ""
+
+
+def test_other_writers_lines_are_written_back(capfd):
+    from fgam.imageio import _decoder_messages
+
+    with _decoder_messages() as messages:
+        os.write(2, b"libpng warning: iCCP: known incorrect sRGB profile\nanother thread\n")
+    assert messages == ["libpng warning: iCCP: known incorrect sRGB profile"]
+    assert capfd.readouterr().err == "another thread\n"

@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
+import logging
 import os
+import struct
+import tempfile
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import cv2
@@ -10,9 +16,129 @@ import numpy as np
 
 from fgam.errors import InvalidImage
 
-__all__ = ["ImageLike", "as_gray", "read_image", "to_uint8"]
+__all__ = ["ImageLike", "MAX_PIXELS", "as_gray", "header_size", "read_image", "to_uint8"]
 
 ImageLike = str | os.PathLike | np.ndarray
+
+MAX_PIXELS = 64 * 1024 * 1024
+"""Largest image file :func:`read_image` decodes, in pixels (64 Mpx: 8192x8192).
+
+The size is read from the file's header before anything is decoded, so a small file
+whose header claims a huge image is refused without allocating it."""
+
+_log = logging.getLogger(__name__)
+
+# Lines the image libraries under OpenCV write to stderr: libpng, libjpeg, OpenCV's log.
+_DECODER_PREFIXES = ("libpng ", "Corrupt JPEG", "Premature end of JPEG", "[ERROR:", "[ WARN:")
+# Serialises the redirection of file descriptor 2 (process-wide) around a decode.
+_STDERR_LOCK = threading.Lock()
+
+
+def _jpeg_size(data: bytes) -> tuple[int, int] | None:
+    # Walk the markers to the first start-of-frame; (width, height) or None.
+    i, n = 2, len(data)
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:
+            i += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            i += 2
+            continue
+        (length,) = struct.unpack(">H", data[i + 2 : i + 4])
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            if i + 9 > n:
+                return None
+            h, w = struct.unpack(">HH", data[i + 5 : i + 9])
+            return w, h
+        i += 2 + length
+    return None
+
+
+def _tiff_size(data: bytes) -> tuple[int, int] | None:
+    # ImageWidth (256) and ImageLength (257) of the first directory; (width, height) or None.
+    order = "<" if data[:2] == b"II" else ">"
+    (ifd,) = struct.unpack(order + "I", data[4:8])
+    if ifd + 2 > len(data):
+        return None
+    (count,) = struct.unpack(order + "H", data[ifd : ifd + 2])
+    found: dict[int, int] = {}
+    for k in range(count):
+        at = ifd + 2 + 12 * k
+        if at + 12 > len(data):
+            return None
+        tag, kind = struct.unpack(order + "HH", data[at : at + 4])
+        if tag in (256, 257) and kind in (3, 4):
+            fmt = order + ("H" if kind == 3 else "I")
+            found[tag] = struct.unpack(fmt, data[at + 8 : at + 8 + struct.calcsize(fmt)])[0]
+    return (found[256], found[257]) if len(found) == 2 else None
+
+
+def header_size(data: bytes) -> tuple[int, int] | None:
+    """``(width, height)`` that a PNG, BMP, TIFF or JPEG file's header declares.
+
+    Reads only the header; None for other formats and for headers too short to hold
+    the size.
+    """
+    if data.startswith(b"\x89PNG\r\n\x1a\n") and len(data) >= 24:
+        return struct.unpack(">II", data[16:24])
+    if data.startswith(b"BM") and len(data) >= 26:
+        w, h = struct.unpack("<ii", data[18:26])
+        return abs(w), abs(h)
+    if data[:4] in (b"II*\x00", b"MM\x00*") and len(data) >= 8:
+        return _tiff_size(data)
+    if data.startswith(b"\xff\xd8\xff"):
+        return _jpeg_size(data)
+    return None
+
+
+@contextmanager
+def _decoder_messages() -> Iterator[list[str]]:
+    """Collect what the decoders write to file descriptor 2 meanwhile, instead of showing it.
+
+    libpng, libjpeg and OpenCV's log print warnings on a slightly corrupt file straight to
+    stderr; they are gathered into the yielded list, for the caller to put in its error.
+    Other lines written to stderr meanwhile (another thread's) are written back after.
+    """
+    lines: list[str] = []
+    with _STDERR_LOCK, tempfile.TemporaryFile() as sink:
+        saved = os.dup(2)
+        os.dup2(sink.fileno(), 2)
+        try:
+            yield lines
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            sink.seek(0)
+            other = []
+            for line in sink.read().decode(errors="replace").splitlines():
+                (lines if line.startswith(_DECODER_PREFIXES) else other).append(line)
+            if other:
+                os.write(2, ("\n".join(other) + "\n").encode())
+
+
+def _decode(data: np.ndarray, name: str) -> np.ndarray:
+    """``cv2.imdecode`` of a file's bytes, its size checked first; InvalidImage on failure."""
+    size = header_size(data.tobytes())
+    if size is not None and size[0] * size[1] > MAX_PIXELS:
+        raise InvalidImage(
+            f"{name} declares {size[0]}x{size[1]} px, more than the {MAX_PIXELS} px "
+            "(fgam.imageio.MAX_PIXELS) accepted"
+        )
+    img = None
+    with _decoder_messages() as messages:
+        try:
+            img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+        except cv2.error as exc:
+            messages.append(str(exc).strip().splitlines()[-1])
+    if img is None or img.size == 0:
+        why = f" ({messages[-1]})" if messages else ""
+        raise InvalidImage(f"{name} could not be decoded: not an image OpenCV can read{why}")
+    for line in messages:
+        _log.debug("%s: %s", name, line)
+    return img
 
 
 def to_uint8(image: np.ndarray) -> np.ndarray:
@@ -34,20 +160,21 @@ def to_uint8(image: np.ndarray) -> np.ndarray:
 def read_image(path: str | os.PathLike) -> np.ndarray:
     """Read an image file (BMP, PNG, TIFF, JPEG; 8 or 16 bit; gray or colour) as uint8 gray.
 
+    The header's size is checked against :data:`MAX_PIXELS` before decoding. What the
+    decoders say of a slightly corrupt file is kept off stderr (and logged at debug level).
+
     Raises
     ------
     InvalidImage
-        The file is missing, is not an image OpenCV can decode, or has an unsupported format.
+        The file is missing, is not an image OpenCV can decode, declares more than
+        :data:`MAX_PIXELS` pixels, or has an unsupported format.
     """
     p = Path(path)
     if p.is_dir():
         raise InvalidImage(f"{str(p)!r} is a directory, not an image file")
     if not p.is_file():
         raise InvalidImage(f"image file {str(p)!r} does not exist (no such file)")
-    data = np.fromfile(p, dtype=np.uint8)
-    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
-    if img is None:
-        raise InvalidImage(f"{str(p)!r} could not be decoded: not an image OpenCV can read")
+    img = _decode(np.fromfile(p, dtype=np.uint8), repr(str(p)))
     if img.ndim == 3:
         if img.shape[2] == 4:
             img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY)
@@ -86,6 +213,8 @@ def as_gray(image: ImageLike, min_size: tuple[int, int] = (1, 1)) -> np.ndarray:
             raise InvalidImage(
                 f"image arrays must be uint8, got {image.dtype} (read 16-bit files by path)"
             )
+        if image.size == 0:
+            raise InvalidImage(f"the image array is empty (shape {image.shape})")
         if image.ndim == 2:
             gray = image
         elif image.ndim == 3 and image.shape[2] == 3:
