@@ -1,3 +1,4 @@
+import json
 import subprocess
 import sys
 
@@ -88,3 +89,100 @@ def test_bad_tolerance_and_a_directory_as_image_are_one_line_errors(tmp_path):
     assert out.returncode == 2
     assert "not image files but directories" in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
+
+
+# Runs the fgam command in this interpreter, then prints the training-side modules loaded.
+_GUARD = """
+import json, sys
+from fgam.cli import main
+try:
+    code = main(sys.argv[1:])
+except SystemExit as exc:
+    code = exc.code
+loaded = sorted(m for m in sys.modules if m.split(".")[0] == "torch" or m.startswith("fgam.train"))
+print("TRAINING-SIDE " + json.dumps(loaded))
+sys.exit(code)
+"""
+
+
+def _training_side_loaded(*args):
+    out = subprocess.run(
+        [sys.executable, "-c", _GUARD, *args], capture_output=True, text=True, timeout=300
+    )
+    lines = [x for x in out.stdout.splitlines() if x.startswith("TRAINING-SIDE ")]
+    assert lines, out.stderr
+    line = lines[-1]
+    return out, json.loads(line.split(" ", 1)[1])
+
+
+def test_runtime_commands_never_import_torch_or_fgam_train(tmp_path):
+    import cv2
+    import numpy as np
+
+    png = tmp_path / "blank.png"
+    cv2.imwrite(str(png), np.full((1024, 1280), 80, np.uint8))
+    for args, status in [
+        (["--help"], 0),
+        (["localize", str(png), "--json"], 3),
+        # The default baseline is built by a child interpreter with torch, not by this one.
+        (["bench", "--runs", "2", "--pause-ms", "0", "--memory-calls", "2"], 0),
+    ]:
+        out, loaded = _training_side_loaded(*args)
+        assert out.returncode == status, out.stderr
+        assert loaded == [], f"fgam {args[0]} imported {loaded}"
+
+
+def test_training_commands_keep_their_options():
+    out, loaded = _training_side_loaded("train", "--help")
+    assert out.returncode == 0 and "--data" in out.stdout and "--epochs" in out.stdout
+    assert "fgam.train.cli" in loaded
+    out = run("export", "--help")
+    assert out.returncode == 0 and "--checkpoint" in out.stdout
+    out = run("train")
+    assert out.returncode == 2 and "--data" in out.stderr
+
+
+@pytest.mark.parametrize("name", ["overlay", "overlay.xyz"])
+def test_overlay_without_a_known_extension_is_refused_before_the_work(tmp_path, capsys, name):
+    import cv2
+    import numpy as np
+
+    image = tmp_path / "x.png"
+    cv2.imwrite(str(image), np.zeros((64, 64), np.uint8))
+    out = tmp_path / name
+    # No model: were the overlay checked after localizing, the model's error would come first.
+    for argv in (
+        ["localize", str(image), "--draw", str(out), "--model", str(tmp_path)],
+        ["demo", "--out", str(out), "--model", str(tmp_path)],
+    ):
+        code = main(argv)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1, err
+        assert "cannot write an overlay" in err[0] and "OpenCV writes" in err[0]
+    assert list(tmp_path.iterdir()) == [image]
+
+
+def test_overlay_api_raises_a_typed_error(tmp_path):
+    from fgam.draw import write_overlay
+    from fgam.errors import InvalidOutput
+
+    with pytest.raises(InvalidOutput, match="has no extension"):
+        write_overlay(tmp_path / "out", None, None)  # checked before anything is drawn
+    blocker = tmp_path / "a-file"
+    blocker.write_bytes(b"")
+    with pytest.raises(InvalidOutput, match="is not a directory"):
+        write_overlay(blocker / "out.png", None, None)
+
+
+def test_unwritable_report_fails_before_the_evaluation(tmp_path, capsys):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    # The dataset does not exist either: the report's error must come first.
+    code = main(
+        ["evaluate", "--data", str(tmp_path / "absent.json"), "--report", str(blocker / "r")]
+    )
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "is not a directory" in err[0]
+    code = main(["evaluate", "--data", str(tmp_path / "absent.json"), "--report", str(blocker)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and "exists and is not a directory" in err[0]

@@ -8,7 +8,9 @@ import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_write_with"]
+from fgam.errors import InvalidOutput
+
+__all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_write_with", "check_writable"]
 
 
 def _umask() -> int:
@@ -23,6 +25,32 @@ def _umask() -> int:
     mask = os.umask(0o022)  # elsewhere: read it by setting it, then put it back
     os.umask(mask)
     return mask
+
+
+def check_writable(path: str | os.PathLike, directory: bool = False) -> Path:
+    """Check, before any work, that `path` can be written (a file, or a `directory` of them).
+
+    The nearest existing folder on the way to `path` must be a writable directory (the
+    missing ones are created on writing, as :func:`atomic_write_with` does).
+
+    Raises
+    ------
+    InvalidOutput
+        `path` is a directory where a file is wanted or a file where a directory is, a file
+        stands where a folder is needed, or the folder is not writable.
+    """
+    path = Path(path)
+    if path.exists() and path.is_dir() != directory:
+        kind = "a file" if path.is_dir() else "a directory"
+        raise InvalidOutput(f"{str(path)!r} exists and is not {kind}")
+    folder = path if directory else path.parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not folder.is_dir():
+        raise InvalidOutput(f"cannot write {str(path)!r}: {str(folder)!r} is not a directory")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise InvalidOutput(f"cannot write {str(path)!r}: {str(folder)!r} is not writable")
+    return path
 
 
 def atomic_write_with(path: str | os.PathLike, write: Callable[[Path], None]) -> Path:

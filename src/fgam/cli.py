@@ -16,7 +16,7 @@ __all__ = ["main", "build_parser"]
 
 
 def _cmd_localize(args: argparse.Namespace) -> int:
-    from fgam.draw import write_overlay
+    from fgam.draw import check_overlay_path, write_overlay
     from fgam.errors import InvalidImage
     from fgam.imageio import as_gray
     from fgam.localizer import Localizer
@@ -27,9 +27,11 @@ def _cmd_localize(args: argparse.Namespace) -> int:
     missing = [str(p) for p in args.images if not Path(p).is_file()]
     if missing:
         raise InvalidImage(f"image file(s) not found: {', '.join(missing)}")
-    loc = Localizer.load(args.model, threads=args.threads)
     if args.draw and len(args.images) > 1:
         raise FgamError("--draw takes one image; localize images one at a time to draw each")
+    if args.draw:
+        check_overlay_path(args.draw)
+    loc = Localizer.load(args.model, threads=args.threads)
     status = 0
     results = []
     for image in args.images:
@@ -64,11 +66,12 @@ DEMO_WARM_CALLS = 5
 def _cmd_demo(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from fgam.draw import write_overlay
+    from fgam.draw import check_overlay_path, write_overlay
     from fgam.imageio import as_gray
     from fgam.localizer import Localizer
     from fgam.synth import render_scene, scene_rng
 
+    check_overlay_path(args.out)
     if args.image:
         gray, labels = as_gray(args.image), []
         source = str(args.image)
@@ -131,8 +134,11 @@ def _cmd_split(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from fgam._atomic import check_writable
     from fgam.evaluate import evaluate_command
 
+    if args.report is not None:
+        check_writable(args.report, directory=True)  # before the evaluation, not after it
     return evaluate_command(args)
 
 

@@ -9,10 +9,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from fgam._atomic import atomic_write_with
+from fgam._atomic import atomic_write_with, check_writable
+from fgam.errors import InvalidOutput
 from fgam.localizer import Result
 
-__all__ = ["draw_result", "write_overlay"]
+__all__ = ["check_overlay_path", "draw_result", "write_overlay"]
 
 _GREEN = (60, 220, 60)
 _RED = (40, 40, 235)
@@ -76,13 +77,39 @@ def draw_result(
     return img
 
 
+def check_overlay_path(path: str | os.PathLike) -> Path:
+    """Check that an overlay can be written to `path`, before the work that draws it.
+
+    Raises
+    ------
+    InvalidOutput
+        The name has no extension, or one OpenCV writes no image for (such as ``.png``,
+        ``.jpg``, ``.bmp``, ``.tif``), or the location is not writable.
+    """
+    p = Path(path)
+    if not cv2.haveImageWriter(str(p)):
+        what = f"its extension {p.suffix!r} is none" if p.suffix else "it has no extension"
+        raise InvalidOutput(
+            f"cannot write an overlay to {str(p)!r}: {what} of the image formats OpenCV "
+            "writes (use .png, .jpg, .bmp or .tif)"
+        )
+    return check_writable(p)
+
+
 def write_overlay(
     path: str | os.PathLike,
     gray: np.ndarray,
     result: Result,
     labels: Sequence[tuple[float, float]] = (),
 ) -> Path:
-    """Write :func:`draw_result` to `path` (PNG recommended) atomically."""
+    """Write :func:`draw_result` to `path` (PNG recommended) atomically.
+
+    Raises
+    ------
+    InvalidOutput
+        See :func:`check_overlay_path`, which is called first.
+    """
+    check_overlay_path(path)
     img = draw_result(gray, result, labels)
 
     def _write(p: Path) -> None:

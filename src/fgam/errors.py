@@ -7,7 +7,7 @@ caller can catch one type; each subclass is also a :class:`ValueError` (or
 
 from __future__ import annotations
 
-__all__ = ["FgamError", "InvalidImage", "InvalidModel", "DatasetError"]
+__all__ = ["FgamError", "InvalidImage", "InvalidModel", "InvalidOutput", "DatasetError"]
 
 
 class FgamError(Exception):
@@ -20,6 +20,10 @@ class InvalidImage(FgamError, ValueError):
 
 class InvalidModel(FgamError, ValueError):
     """A model directory that is missing a file, is corrupt or has an unknown format."""
+
+
+class InvalidOutput(FgamError, ValueError):
+    """An output path fgam cannot write: an unknown image extension, a folder in a file's way."""
 
 
 class DatasetError(FgamError, ValueError):
