@@ -15,7 +15,7 @@ import os
 import sqlite3
 import threading
 from contextlib import closing
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -106,6 +106,12 @@ class Record:
     id: int | None = None
 
 
+_COLUMNS = tuple(f.name for f in fields(Record) if f.name != "id")
+_INSERT = (
+    f"INSERT INTO results ({', '.join(_COLUMNS)}) VALUES ({', '.join(':' + c for c in _COLUMNS)})"
+)
+
+
 def _row_dict(cursor: sqlite3.Cursor, row: tuple) -> dict[str, Any]:
     d = {col[0]: value for col, value in zip(cursor.description, row, strict=True)}
     for key in _JSON_COLUMNS:
@@ -154,15 +160,14 @@ class ResultsLog:
 
     def insert(self, record: Record) -> int:
         """Write `record` and commit; returns its id (also set on `record`)."""
-        values = asdict(record)
-        values.pop("id")
+        # Read the fields as they are (dataclasses.asdict would deep-copy the whole result,
+        # a third of a millisecond per request): the JSON columns are serialised right away.
+        values = {name: getattr(record, name) for name in _COLUMNS}
         for key in _JSON_COLUMNS:
             if values[key] is not None:
                 values[key] = json.dumps(values[key], allow_nan=False, separators=(",", ":"))
-        cols = ", ".join(values)
-        marks = ", ".join(f":{k}" for k in values)
         with self._lock:
-            cur = self._conn.execute(f"INSERT INTO results ({cols}) VALUES ({marks})", values)
+            cur = self._conn.execute(_INSERT, values)
             self._conn.commit()
         record.id = int(cur.lastrowid)
         return record.id

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import hmac
+import sys
 import time
 from pathlib import Path
 from typing import Annotated, Any
@@ -11,7 +12,6 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import FileResponse, JSONResponse, Response
 from starlette.concurrency import run_in_threadpool
-from starlette.requests import ClientDisconnect
 
 from fgam import __version__
 from fgam.errors import FgamError
@@ -70,16 +70,30 @@ async def require_token(request: Request, service: Service) -> None:
 
 
 async def _read_body(request: Request, limit: int) -> bytes:
+    """The body, from the ASGI messages themselves (Starlette's ``request.stream()``, an
+    async generator over the same messages, costs 0.4 ms more on a 1.3 MB body)."""
     chunks, total = [], 0
-    try:
-        async for chunk in request.stream():
-            total += len(chunk)
-            if total > limit:
-                raise Refused(413, "too_large", f"the body is over the limit of {limit} bytes")
+    while True:
+        message = await request.receive()
+        if message["type"] == "http.disconnect":
+            raise Refused(400, "request", "the client went away before the body ended")
+        chunk = message.get("body", b"")
+        total += len(chunk)
+        if total > limit:
+            raise Refused(413, "too_large", f"the body is over the limit of {limit} bytes")
+        if chunk:
             chunks.append(chunk)
-    except ClientDisconnect:
-        raise Refused(400, "request", "the client went away before the body ended") from None
-    return b"".join(chunks)
+        if not message.get("more_body", False):
+            return b"".join(chunks)
+
+
+async def _read_body_within(request: Request, limit: int, timeout: float) -> bytes:
+    """:func:`_read_body` under a time limit (``asyncio.timeout`` where there is one: unlike
+    ``wait_for`` it runs the read in this task, not in a new one)."""
+    if sys.version_info >= (3, 11):
+        async with asyncio.timeout(timeout):
+            return await _read_body(request, limit)
+    return await asyncio.wait_for(_read_body(request, limit), timeout)
 
 
 _IMAGE_BODY = {
@@ -127,7 +141,7 @@ def _localize_router() -> APIRouter:
             raise await _logged(service, exc, request, station=station, arrived=arrived) from None
         try:
             try:
-                data = await asyncio.wait_for(_read_body(request, limit), BODY_TIMEOUT_S)
+                data = await _read_body_within(request, limit, BODY_TIMEOUT_S)
             except (TimeoutError, asyncio.TimeoutError):
                 raise Refused(
                     408, "timeout", f"the body did not arrive within {BODY_TIMEOUT_S:.0f} s"
