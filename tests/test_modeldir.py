@@ -71,7 +71,7 @@ def test_saving_leaves_other_files_and_no_temporaries(tmp_path):
         (lambda d: _edit(d, format_version=99), "unknown model format version 99"),
         (lambda d: _edit(d, strides=[8]), "one list per stride"),
         (lambda d: _edit(d, input_size=[250, 320]), "not divisible"),
-        (lambda d: _edit(d, anchors="x"), "malformed"),
+        (lambda d: _edit(d, anchors="x"), "anchors must be a list"),
     ],
 )
 def test_damaged_directories_raise_clear_errors(tmp_path, damage, match):
@@ -107,7 +107,7 @@ def test_corrupt_onnx_is_an_invalid_model(tmp_path):
         Localizer.load(out)
 
 
-def _refiner(shapes, step=2.0):
+def _refiner(shapes):
     from fgam.refine import Refiner
 
     rng = np.random.default_rng(5)
@@ -117,7 +117,7 @@ def _refiner(shapes, step=2.0):
         for _ in range(stages)
     )
     biases = tuple(rng.normal(0, 0.1, (len(shapes), 2)).astype(np.float32) for _ in range(stages))
-    return Refiner(weights, biases, max_step=step)
+    return Refiner(weights, biases)
 
 
 def test_refiner_round_trip(tmp_path):

@@ -85,7 +85,7 @@ def test_refiner_undoes_the_shading_error_on_new_images(fitted):
     for (p, t), label in zip(_ncc_points(images, points, orientations), points, strict=True):
         img = images[len(before)]
         (x, y), step = fit.refiner.refine(img, p, t)
-        assert step <= fit.refiner.max_step
+        assert step <= fit.max_step
         before.append(np.hypot(*(np.subtract(p, label[0]))))
         after.append(np.hypot(x - label[0][0], y - label[0][1]))
     assert np.mean(before) > 0.25  # the shading does bias NCC
@@ -162,7 +162,6 @@ def test_save_and_load_round_trip(tmp_path, fitted):
     path = save_refiner(tmp_path / "refine.npz", fit.refiner)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["refine.npz"]
     back = load_refiner(path, [o.template.shape for o in orientations])
-    assert back.max_step == fit.refiner.max_step
     for t in range(len(orientations)):
         assert back.refine(images[0], (60.3, 59.6), t) == fit.refiner.refine(
             images[0], (60.3, 59.6), t
@@ -179,6 +178,11 @@ def test_load_refuses_other_templates_and_corrupt_files(tmp_path, fitted):
         load_refiner(tmp_path / "bad.npz", [o.template.shape for o in orientations])
     with pytest.raises(InvalidModel, match="missing.npz"):
         load_refiner(tmp_path / "missing.npz", [(40, 30)])
+    data = path.read_bytes()
+    for cut in (len(data) // 2, len(data) - 30):
+        (tmp_path / "cut.npz").write_bytes(data[:cut])
+        with pytest.raises(InvalidModel, match="cut.npz"):
+            load_refiner(tmp_path / "cut.npz", [o.template.shape for o in orientations])
     arrays = fit.refiner.to_arrays()
     arrays["weight_0_0"] = np.full_like(arrays["weight_0_0"], np.nan)
     with pytest.raises(InvalidModel, match="finite"):
@@ -187,6 +191,14 @@ def test_load_refuses_other_templates_and_corrupt_files(tmp_path, fitted):
     del arrays["bias_1"]
     with pytest.raises(InvalidModel, match="bias_1"):
         Refiner.from_arrays(arrays)
+
+
+def test_files_with_the_old_step_bound_still_load(tmp_path, fitted):
+    images, _, orientations, fit = fitted
+    arrays = {**fit.refiner.to_arrays(), "max_step": np.array(2.5)}
+    np.savez(tmp_path / "old.npz", **arrays)
+    back = load_refiner(tmp_path / "old.npz", [o.template.shape for o in orientations])
+    assert back.refine(images[0], (60.3, 59.6), 0) == fit.refiner.refine(images[0], (60.3, 59.6), 0)
 
 
 def test_fit_rejects_bad_arguments(fitted):

@@ -57,11 +57,7 @@ def test_train_writes_a_complete_model_dir_and_export_rebuilds_it(tmp_path, scen
     assert fit["used"] == (refiner is not None) == (config.refiner is not None)
     assert fit["n_points"] > 0 and fit["ncc_error_px"] > 0
     if refiner is not None:
-        assert (
-            config.safeguards.refine_max_step
-            == fit["max_step_px"]
-            == pytest.approx(refiner.max_step, abs=1e-4)
-        )
+        assert fit["max_step_px"] == pytest.approx(config.safeguards.refine_max_step, abs=1e-4)
     for name in ("best.pt", "last.pt", "loss.csv", "loss.png"):
         assert (out / name).is_file()
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -11,7 +10,7 @@ import numpy as np
 import onnxruntime as ort
 
 from fgam.errors import InvalidModel
-from fgam.modeldir import ModelConfig
+from fgam.types import ROI, ModelConfig, box_iou
 
 __all__ = ["ROI", "AttentionModel", "decode_heads", "nms", "physical_cores", "preprocess"]
 
@@ -24,82 +23,6 @@ _OPT_LEVELS = {
     "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
     "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
 }
-
-
-@dataclass(frozen=True)
-class ROI:
-    """A region of interest found by the detector, in full-image pixels.
-
-    Attributes
-    ----------
-    box : (x0, y0, x1, y1)
-        Corners in full-image pixel coordinates (not clipped to the image).
-    confidence : float
-        Objectness times class probability, in [0, 1].
-    point : (x, y) or None
-        Where the network puts the box's point of interest (full-image pixels), when the
-        model predicts one.
-    """
-
-    box: tuple[float, float, float, float]
-    confidence: float
-    point: tuple[float, float] | None = None
-
-    @property
-    def center(self) -> tuple[float, float]:
-        """Box centre ``(x, y)``."""
-        x0, y0, x1, y1 = self.box
-        return (0.5 * (x0 + x1), 0.5 * (y0 + y1))
-
-    @property
-    def size(self) -> tuple[float, float]:
-        """Box ``(width, height)``."""
-        x0, y0, x1, y1 = self.box
-        return (x1 - x0, y1 - y0)
-
-    def search_window(
-        self, margin: float, template_shape: tuple[int, int], point_radius: float | None = None
-    ) -> tuple[int, int, int, int]:
-        """Where the matcher searches: around the network's point, or the widened box.
-
-        Parameters
-        ----------
-        margin : float
-            Search radius around the box centre, in px (when there is no network point).
-        template_shape : (int, int)
-            Largest ``(height, width)`` of the templates that will be tried.
-        point_radius : float, optional
-            With a network point: the template's centre may move this far from it, and
-            the window is that neighbourhood alone.
-
-        Returns
-        -------
-        (x0, y0, x1, y1) : int
-            The window, with 2 px to spare for pooling and the sub-pixel fit; x1, y1
-            exclusive. Without a network point (or `point_radius`), the union of the box
-            and the centre's neighbourhood. Not clipped to the image.
-        """
-        th, tw = template_shape
-        if self.point is not None and point_radius is not None:
-            px, py = self.point
-            rx = point_radius + (tw - 1) / 2 + 2
-            ry = point_radius + (th - 1) / 2 + 2
-            return (
-                int(np.floor(px - rx)),
-                int(np.floor(py - ry)),
-                int(np.ceil(px + rx)) + 1,
-                int(np.ceil(py + ry)) + 1,
-            )
-        cx, cy = self.center
-        rx = margin + (tw - 1) / 2 + 2
-        ry = margin + (th - 1) / 2 + 2
-        x0, y0, x1, y1 = self.box
-        return (
-            int(np.floor(min(x0, cx - rx))),
-            int(np.floor(min(y0, cy - ry))),
-            int(np.ceil(max(x1, cx + rx))) + 1,
-            int(np.ceil(max(y1, cy + ry))) + 1,
-        )
 
 
 def physical_cores() -> int:
@@ -214,18 +137,12 @@ def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.ndarr
     its IoU with an already kept box is above `iou_threshold`.
     """
     order = np.argsort(-scores, kind="stable")
-    areas = np.maximum(boxes[:, 2] - boxes[:, 0], 0) * np.maximum(boxes[:, 3] - boxes[:, 1], 0)
     keep = []
     while order.size:
         i = order[0]
         keep.append(i)
         rest = order[1:]
-        xx0 = np.maximum(boxes[i, 0], boxes[rest, 0])
-        yy0 = np.maximum(boxes[i, 1], boxes[rest, 1])
-        xx1 = np.minimum(boxes[i, 2], boxes[rest, 2])
-        yy1 = np.minimum(boxes[i, 3], boxes[rest, 3])
-        inter = np.maximum(xx1 - xx0, 0) * np.maximum(yy1 - yy0, 0)
-        iou = inter / np.maximum(areas[i] + areas[rest] - inter, 1e-12)
+        iou = box_iou(boxes[i : i + 1], boxes[rest])[0]
         order = rest[iou <= iou_threshold]
     return np.asarray(keep, dtype=np.int64)
 

@@ -1,9 +1,10 @@
 """Evaluation as in the paper's table I (section V-C): TP, FP, FN at a pixel tolerance.
 
 Beyond the table, every labelled tip is put in an exposure class by the clipped share of
-its patch (:data:`EXPOSURE_CLASSES`, :func:`clipped_shares`), and recall and mean error
-are given per class, for FGAM, for template matching alone and for FGAM's detector (a
-label is found by the detector when one of its ROIs holds it, :func:`match_rois`).
+its patch (:data:`EXPOSURE_CLASSES`, :func:`fgam.safeguards.clipped_shares`), and recall
+and mean error are given per class, for FGAM, for template matching alone and for FGAM's
+detector (a label is found by the detector when one of its ROIs holds it,
+:func:`match_rois`).
 """
 
 from __future__ import annotations
@@ -22,8 +23,8 @@ from fgam._atomic import atomic_write_text
 from fgam._progress import progress
 from fgam.localizer import Localizer, Result
 from fgam.matcher import locate
-from fgam.safeguards import overexposed_labels, saturated_fraction
-from fgam.templates import _ncc, cut_patch
+from fgam.safeguards import clipped_shares, overexposed_labels
+from fgam.types import search_window
 
 __all__ = [
     "DETECTOR",
@@ -64,39 +65,6 @@ def exposure_class(share: float) -> int:
     if not 0.0 <= share <= 1.0:
         raise ValueError(f"a clipped share lies in [0, 1], got {share}")
     return next(i for i, (_, low, high) in enumerate(EXPOSURE_CLASSES) if low < share <= high)
-
-
-def clipped_shares(
-    gray: np.ndarray, labels: np.ndarray, templates: Sequence[np.ndarray], level: int
-) -> np.ndarray:
-    """The clipped share of each label's patch: how much of the tip the camera lost.
-
-    The patch has the shape of the template that correlates best with the image at the
-    label (as :func:`fgam.safeguards.overexposed_labels` chooses it) and is centred on
-    the label; its clipped share is the fraction of its pixels at or above `level`
-    (:func:`fgam.safeguards.saturated_fraction`).
-
-    Parameters
-    ----------
-    gray : ndarray, uint8 (H, W)
-    labels : ndarray, shape (n, 2)
-        ``(x, y)`` of the labelled points.
-    templates : sequence of ndarray
-        The model's templates.
-    level : int
-        The clip level, the model's ``safeguards.saturation_level``.
-
-    Returns
-    -------
-    ndarray, float64 (n,)
-        Shares in [0, 1].
-    """
-    labels = np.asarray(labels, dtype=np.float64).reshape(-1, 2)
-    out = np.zeros(len(labels))
-    for i, (x, y) in enumerate(labels):
-        best = max(templates, key=lambda t: _ncc(cut_patch(gray, (x, y), t.shape), t))
-        out[i] = saturated_fraction(gray, (float(x), float(y)), best.shape, level)
-    return out
 
 
 @dataclass
@@ -185,20 +153,29 @@ def match_points(
     labels = np.asarray(labels, dtype=np.float64).reshape(-1, 2)
     if len(predictions) and len(labels):
         d = np.hypot(*(predictions[:, None, :] - labels[None, :, :]).transpose(2, 0, 1))
-        cand = sorted((float(d[i, j]), i, j) for i, j in zip(*np.nonzero(d <= tol), strict=True))
+        cand = [
+            (float(d[i, j]), int(i), int(j)) for i, j in zip(*np.nonzero(d <= tol), strict=True)
+        ]
     else:
         cand = []
-    used_p: set[int] = set()
+    return _one_to_one(cand, len(predictions), len(labels))
+
+
+def _one_to_one(
+    cand: list[tuple[float, int, int]], n_found: int, n_labels: int
+) -> tuple[list[tuple[int, int, float]], list[int], list[int]]:
+    """Greedy one-to-one matching of ``(distance, found, label)`` pairs, nearest first."""
+    used_f: set[int] = set()
     used_l: set[int] = set()
     pairs = []
-    for dist, i, j in cand:
-        if i in used_p or j in used_l:
+    for dist, i, j in sorted(cand):
+        if i in used_f or j in used_l:
             continue
-        used_p.add(i)
+        used_f.add(i)
         used_l.add(j)
-        pairs.append((int(i), int(j), dist))
-    fps = [i for i in range(len(predictions)) if i not in used_p]
-    fns = [j for j in range(len(labels)) if j not in used_l]
+        pairs.append((i, j, dist))
+    fps = [i for i in range(n_found) if i not in used_f]
+    fns = [j for j in range(n_labels) if j not in used_l]
     return pairs, fps, fns
 
 
@@ -220,19 +197,7 @@ def match_rois(
         for j, (x, y) in enumerate(labels):
             if x0 <= x <= x1 and y0 <= y <= y1:
                 cand.append((float(np.hypot(x - 0.5 * (x0 + x1), y - 0.5 * (y0 + y1))), i, j))
-    cand.sort()
-    used_b: set[int] = set()
-    used_l: set[int] = set()
-    pairs = []
-    for dist, i, j in cand:
-        if i in used_b or j in used_l:
-            continue
-        used_b.add(i)
-        used_l.add(j)
-        pairs.append((i, j, dist))
-    fps = [i for i in range(len(boxes)) if i not in used_b]
-    fns = [j for j in range(len(labels)) if j not in used_l]
-    return pairs, fps, fns
+    return _one_to_one(cand, len(boxes), len(labels))
 
 
 def _image_score(
@@ -402,9 +367,9 @@ def template_peaks(
     if not chosen:
         return np.zeros((0, 2))
     big = max(max(t.shape) for t in templates)
-    half = big // 2 + 3
-    windows = np.array([[x - half, y - half, x + half + 1, y + half + 1] for x, y in chosen])
-    res = locate(gray, list(templates), np.round(windows), pool=pool, subpixel=True)
+    # The pixel peak, 1.5 px around it: where the pooled, sub-pixel peak lies.
+    windows = np.array([search_window((x, y), 1.5, (big, big)) for x, y in chosen], np.float64)
+    res = locate(gray, list(templates), windows, pool=pool, subpixel=True)
     pts = np.where(np.isfinite(res.points), res.points, np.asarray(chosen))
     return pts
 
@@ -461,7 +426,7 @@ def evaluate(
     k = localizer.k
     for rec in progress(dataset.images, desc="evaluate", enabled=show_progress):
         gray = dataset.read(rec)
-        labels = np.array([a.point for a in rec.annotations], dtype=np.float64).reshape(-1, 2)
+        labels = dataset.points(rec)
         names.append(rec.file_name)
         guards = localizer.config.safeguards
         over = overexposed_labels(gray, labels, localizer.templates, guards)
@@ -603,7 +568,7 @@ def _write_report(root: Path, rows, dataset, results: list[Result], tol: float) 
     fail_dir = root / "failures"
     for rec, result in zip(dataset.images, results, strict=True):
         if rec.file_name in failed:
-            labels = [a.point for a in rec.annotations]
+            labels = dataset.points(rec)
             name = Path(rec.file_name).stem + ".png"
             write_overlay(fail_dir / name, dataset.read(rec), result, labels)
 

@@ -3,127 +3,36 @@
 from __future__ import annotations
 
 import functools
-import json
 import os
 import threading
 import time
-from dataclasses import asdict, dataclass
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 
-from fgam.attention import ROI, AttentionModel, preprocess
+from fgam.attention import AttentionModel, preprocess
 from fgam.errors import FgamError, InvalidModel
 from fgam.imageio import ImageLike, as_gray
 from fgam.matcher import LocateResult, locate
-from fgam.modeldir import ModelConfig, default_model_dir, load_model_dir
+from fgam.modeldir import default_model_dir, load_model_dir
 from fgam.refine import Refiner
 from fgam.safeguards import REASONS, PointEvidence, assess
+from fgam.types import (
+    ROI,
+    ModelConfig,
+    Point,
+    Rejection,
+    Result,
+    Window,
+    clip_window,
+    largest_shape,
+)
 from fgam.verify import Candidate, Verifier, describe_candidates
 
 __all__ = ["Point", "Rejection", "Result", "Localizer", "LocalizationAlarm", "localize"]
 
 #: Candidate peaks per ROI that the verifier judges.
 CANDIDATES = 4
-
-
-@dataclass(frozen=True)
-class Point:
-    """One localized point of interest.
-
-    Attributes
-    ----------
-    x, y : float
-        Full-image pixel coordinates (x = column, y = row, pixel centres at integers),
-        after the model's sub-pixel refiner when it has one.
-    score : float
-        Pooled NCC score of the template at its peak.
-    box : (x0, y0, x1, y1)
-        The detector's ROI in full-image pixels.
-    confidence : float
-        The detector's confidence for the ROI.
-    template : int
-        Index of the template (tip orientation) that matched.
-    """
-
-    x: float
-    y: float
-    score: float
-    box: tuple[float, float, float, float]
-    confidence: float
-    template: int
-
-
-@dataclass(frozen=True)
-class Rejection:
-    """A candidate point that a safeguard turned down, kept for diagnosis and drawing."""
-
-    box: tuple[float, float, float, float]
-    confidence: float
-    x: float
-    y: float
-    score: float
-    reasons: tuple[str, ...]
-
-
-@dataclass(frozen=True)
-class Result:
-    """The outcome of localizing one image.
-
-    Attributes
-    ----------
-    points : tuple of Point
-        Accepted points, ordered along the axis on which they spread most: left to right
-        when their x-range is at least their y-range, else top to bottom.
-    ok : bool
-        True when exactly ``k`` points were accepted.
-    alarm : str or None
-        Why not, when not ok (one line for a person); None when ok.
-    rejected : tuple of Rejection
-        Candidates turned down by a safeguard.
-    rois : tuple of ROI
-        The detector's ROIs (after NMS, confidence and k).
-    timings_ms : dict
-        Milliseconds per stage: ``read``, ``attention`` (resize, normalise, network),
-        ``decode`` (heads, NMS), ``match`` (the NCC search), ``verify`` (the sub-pixel
-        refiner, the accept rule and the safeguards) and ``total``.
-    image_size : (int, int)
-        ``(height, width)`` of the image.
-    k : int
-        Number of points expected.
-    """
-
-    points: tuple[Point, ...]
-    ok: bool
-    alarm: str | None
-    rejected: tuple[Rejection, ...]
-    rois: tuple[ROI, ...]
-    timings_ms: dict[str, float]
-    image_size: tuple[int, int]
-    k: int
-
-    def to_dict(self) -> dict[str, Any]:
-        """The result as plain JSON-compatible types (NaN and infinities become None)."""
-        d = asdict(self)
-        d["rois"] = [
-            {"box": list(r.box), "confidence": r.confidence, "point": r.point} for r in self.rois
-        ]
-        return _strict(d)
-
-    def to_json(self, **kwargs: Any) -> str:
-        """The result as a JSON string (keyword arguments go to :func:`json.dumps`)."""
-        return json.dumps(self.to_dict(), allow_nan=False, **kwargs)
-
-
-def _strict(value: Any) -> Any:
-    """`value` with every non-finite float replaced by None, for strict JSON."""
-    if isinstance(value, float):
-        return value if np.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _strict(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_strict(v) for v in value]
-    return value
 
 
 class LocalizationAlarm(FgamError):
@@ -178,10 +87,7 @@ class Localizer:
         if self.refiner is not None and self.refiner.shapes != shapes:
             raise InvalidModel("the refiner does not fit the templates' shapes")
         # The largest template extent: search windows hold it, images must too.
-        self._big = (
-            max(t.shape[0] for t in self.templates),
-            max(t.shape[1] for t in self.templates),
-        )
+        self._big = largest_shape(self.templates)
 
     @classmethod
     def load(
@@ -304,7 +210,7 @@ class Localizer:
 
     def _search(
         self, gray: np.ndarray, rois: list[ROI]
-    ) -> tuple[list[tuple[int, int, int, int]], LocateResult | None]:
+    ) -> tuple[list[Window], LocateResult | None]:
         """The NCC search: each ROI's window and the matcher's peaks in it."""
         if not rois:
             return [], None
@@ -327,7 +233,7 @@ class Localizer:
         self,
         gray: np.ndarray,
         rois: list[ROI],
-        windows: list[tuple[int, int, int, int]],
+        windows: list[Window],
         res: LocateResult | None,
     ) -> tuple[list[Point], list[Rejection]]:
         """Refine, verify and check the peaks of every ROI; one point per ROI at most."""
@@ -336,7 +242,6 @@ class Localizer:
         sg = self.config.safeguards
         accepted: list[tuple[Point, Rejection]] = []
         rejected: list[Rejection] = []
-        h, w = gray.shape
         for i, roi in enumerate(rois):
             if res.status[i] != 0:
                 reason = "no_fit"
@@ -351,8 +256,7 @@ class Localizer:
                     )
                 )
                 continue
-            wx0, wy0, wx1, wy1 = windows[i]
-            window = (max(wx0, 0), max(wy0, 0), min(wx1, w), min(wy1, h))
+            window = clip_window(windows[i], gray.shape)
             if self.verifier is not None and roi.point is not None:
                 point, rej = self._judge_candidates(gray, roi, res, i, window)
                 if point is None:
@@ -396,7 +300,7 @@ class Localizer:
         return points, rejected
 
     def _judge_candidates(
-        self, gray: np.ndarray, roi: ROI, res, i: int, window: tuple[int, int, int, int]
+        self, gray: np.ndarray, roi: ROI, res: LocateResult, i: int, window: Window
     ) -> tuple[Point | None, Rejection]:
         """Judge the candidates of ROI `i`: exactly one must pass every check and the rule."""
         v = self.verifier

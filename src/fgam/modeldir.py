@@ -31,9 +31,10 @@ directories of formats 1 and 2 are still read.
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -43,6 +44,7 @@ import numpy as np
 from fgam._atomic import atomic_write_text, atomic_write_with
 from fgam.errors import InvalidModel
 from fgam.refine import Refiner, load_refiner, save_refiner
+from fgam.types import FORMAT_VERSION, ONNX_NAME, ModelConfig, Safeguards
 from fgam.verify import Verifier, load_context, save_context
 
 __all__ = [
@@ -51,158 +53,225 @@ __all__ = [
     "ModelConfig",
     "ModelFiles",
     "Safeguards",
+    "check_config",
+    "check_template",
     "default_model_dir",
     "load_model_dir",
+    "parse_config",
     "save_model_dir",
 ]
 
-FORMAT_VERSION = 3
 READABLE_VERSIONS = (1, 2, 3)
 CONFIG_NAME = "fgam.json"
-ONNX_NAME = "model.onnx"
 REFINER_NAME = "refine.npz"
 CONTEXT_NAME = "context.npz"
 
 
-@dataclass
-class Safeguards:
-    """Thresholds, fitted on the training data, that turn doubtful points into alarms.
+def _is_int(value: Any) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
 
-    Attributes
-    ----------
-    ncc_floor : float
-        A point whose pooled NCC score is below this is rejected.
-    offset_mean : tuple of float
-        Mean of ``((x - cx) / w, (y - cy) / h)`` over the training labels: where the
-        point sits in its box, in box units.
-    offset_radius : float
-        Largest accepted distance, in box units, of a point's offset from
-        `offset_mean` (the training spread with a margin).
-    ambiguity_ratio : float
-        A second NCC peak (farther than `exclusion_px` from the first) scoring at least
-        this fraction of the first makes the point ambiguous.
-    exclusion_px : float
-        Radius around the peak that the second peak must lie outside of.
-    saturation_level : int
-        Grey level counted as overexposed (clipped).
-    saturation_fraction : float
-        Without `mask_clipped`: largest accepted fraction of clipped pixels under the
-        matched template.
-    mask_clipped : bool
-        Match on the unclipped pixels only (masked NCC, :func:`fgam.matcher.locate`'s
-        ``mask_level``); a point is then judged by what is left: `min_valid_share` of its
-        template patch unclipped, carrying `min_structure_share` of the template's variance.
-    min_valid_share, min_structure_share : float
-        The exposure rule with `mask_clipped` (stated, not fitted).
-    refine_max_step : float or None
-        Longest sub-pixel refinement step in px that is trusted (None: no bound).
+
+def _is_number(value: Any) -> bool:
+    return (
+        isinstance(value, (int, float, np.integer, np.floating))
+        and not isinstance(value, (bool, np.bool_))
+        and math.isfinite(value)
+    )
+
+
+def _bad(name: str, expected: str, value: Any) -> InvalidModel:
+    return InvalidModel(f"{CONFIG_NAME}: {name} must be {expected}, got {value!r}")
+
+
+def _integer(value: Any, name: str, lo: int, hi: int | None = None) -> int:
+    if not _is_int(value) or value < lo or (hi is not None and value > hi):
+        span = f"from {lo} to {hi}" if hi is not None else f">= {lo}"
+        raise _bad(name, f"an integer {span}", value)
+    return int(value)
+
+
+def _number(value: Any, name: str, lo: float = -math.inf, hi: float = math.inf) -> Any:
+    """`value` itself (an int stays an int) when it is a finite number in [lo, hi]."""
+    if not _is_number(value) or not lo <= value <= hi:
+        if math.isinf(lo) and math.isinf(hi):
+            span = ""
+        elif math.isinf(hi):
+            span = f" >= {lo:g}"
+        else:
+            span = f" in [{lo:g}, {hi:g}]"
+        raise _bad(name, f"a finite number{span}", value)
+    return value.item() if isinstance(value, np.generic) else value
+
+
+def _sequence(value: Any, name: str, length: int | None = None) -> list[Any]:
+    if not isinstance(value, (list, tuple)) or (length is not None and len(value) != length):
+        what = f"a list of {length} values" if length is not None else "a list"
+        raise _bad(name, what, value)
+    return list(value)
+
+
+def _text(value: Any, name: str, optional: bool = False) -> str | None:
+    if value is None and optional:
+        return None
+    if not isinstance(value, str) or not value:
+        raise _bad(name, "a non-empty string" + (" or null" if optional else ""), value)
+    return value
+
+
+def _known(data: dict[str, Any], cls: type, where: str) -> None:
+    unknown = sorted(set(data) - {f.name for f in fields(cls)})
+    if unknown:
+        raise InvalidModel(f"{CONFIG_NAME}: unknown field(s) {', '.join(unknown)} in {where}")
+
+
+def _parse_safeguards(data: Any) -> Safeguards:
+    if not isinstance(data, dict):
+        raise _bad("safeguards", "a JSON object", data)
+    _known(data, Safeguards, "safeguards")
+    d = dict(data)
+    checks = {
+        "ncc_floor": lambda v, n: _number(v, n, -1.0, 1.0),
+        "offset_radius": lambda v, n: _number(v, n, 0.0),
+        "ambiguity_ratio": lambda v, n: _number(v, n, 0.0),
+        "exclusion_px": lambda v, n: _number(v, n, 0.0),
+        "saturation_level": lambda v, n: _integer(v, n, 1, 255),
+        "saturation_fraction": lambda v, n: _number(v, n, 0.0, 1.0),
+        "min_valid_share": lambda v, n: _number(v, n, 0.0, 1.0),
+        "min_structure_share": lambda v, n: _number(v, n, 0.0, 1.0),
+    }
+    for key, check in checks.items():
+        if key in d:
+            d[key] = check(d[key], f"safeguards.{key}")
+    if "offset_mean" in d:
+        pair = _sequence(d["offset_mean"], "safeguards.offset_mean", 2)
+        d["offset_mean"] = tuple(float(_number(v, "safeguards.offset_mean")) for v in pair)
+    if d.get("refine_max_step") is not None:
+        step = d["refine_max_step"]
+        if not _is_number(step) or step <= 0:
+            raise _bad("safeguards.refine_max_step", "a positive number or null", step)
+        d["refine_max_step"] = float(step)
+    if "mask_clipped" in d and not isinstance(d["mask_clipped"], bool):
+        raise _bad("safeguards.mask_clipped", "true or false", d["mask_clipped"])
+    return Safeguards(**d)
+
+
+def parse_config(data: Any) -> ModelConfig:
+    """Build a :class:`ModelConfig` from parsed ``fgam.json``, checking every field.
+
+    Fields missing from an older format get their defaults; the result has
+    ``format_version`` :data:`FORMAT_VERSION`.
+
+    Raises
+    ------
+    InvalidModel
+        An unknown format version or field, a missing required field, a field of the
+        wrong type or out of its range (the message names it), or fields that disagree.
+
+    Examples
+    --------
+    >>> cfg = parse_config({"format_version": 3, "arch": "fgam", "input_size": [64, 80],
+    ...                     "strides": [8], "anchors": [[[20, 24]]], "templates": ["t.png"]})
+    >>> cfg.input_size, cfg.anchors, cfg.k
+    ((64, 80), [[(20.0, 24.0)]], 2)
+    >>> parse_config({**cfg.__dict__, "format_version": 3, "k": "2"})
+    Traceback (most recent call last):
+    ...
+    fgam.errors.InvalidModel: fgam.json: k must be an integer >= 1, got '2'
     """
+    if not isinstance(data, dict):
+        raise InvalidModel(f"{CONFIG_NAME} must hold a JSON object")
+    version = data.get("format_version")
+    if not _is_int(version) or version not in READABLE_VERSIONS:
+        raise InvalidModel(
+            f"unknown model format version {version!r} "
+            f"(this fgam reads {', '.join(map(str, READABLE_VERSIONS))})"
+        )
+    _known(data, ModelConfig, CONFIG_NAME)
+    missing = [
+        k for k in ("arch", "input_size", "strides", "anchors", "templates") if k not in data
+    ]
+    if missing:
+        raise InvalidModel(f"{CONFIG_NAME}: required field(s) {', '.join(missing)} missing")
+    d = dict(data)
+    d["format_version"] = FORMAT_VERSION
+    d["arch"] = _text(d["arch"], "arch")
+    for key, lo in (("input_size", 1), ("image_size", 1), ("template_size", 1)):
+        if key in d:
+            pair = _sequence(d[key], key, 2)
+            d[key] = tuple(_integer(v, key, lo) for v in pair)
+    d["strides"] = tuple(_integer(v, "strides", 1) for v in _sequence(d["strides"], "strides"))
+    heads = []
+    for head in _sequence(d["anchors"], "anchors"):
+        anchors = []
+        for a in _sequence(head, "anchors (one list per stride)"):
+            pair = _sequence(a, "anchors (each a [width, height] pair)", 2)
+            anchors.append(tuple(float(_number(v, "anchors", 1e-6)) for v in pair))
+        if not anchors:
+            raise _bad("anchors", "one non-empty list per stride", d["anchors"])
+        heads.append(anchors)
+    d["anchors"] = heads
+    d["templates"] = [_text(t, "templates") for t in _sequence(d["templates"], "templates")]
+    ints = {"num_classes": (1, None), "k": (1, None), "keypoints": (0, 1), "pool": (1, None)}
+    for key, (lo, hi) in ints.items():
+        if key in d:
+            d[key] = _integer(d[key], key, lo, hi)
+    for key, (lo, hi) in {
+        "width": (1e-6, math.inf),
+        "confidence": (0.0, 1.0),
+        "nms_iou": (0.0, 1.0),
+        "search_margin": (0.0, math.inf),
+    }.items():
+        if key in d:
+            d[key] = _number(d[key], key, lo, hi)
+    d["safeguards"] = _parse_safeguards(d.get("safeguards", {}))
+    for key in ("training", "scores"):
+        if key in d and not isinstance(d[key], dict):
+            raise _bad(key, "a JSON object", d[key])
+    d["model"] = _text(d.get("model", ONNX_NAME), "model")
+    for key in ("refiner", "context"):
+        d[key] = _text(d.get(key), key, optional=True)
+    if d.get("verifier") is not None and not isinstance(d["verifier"], dict):
+        raise _bad("verifier", "a JSON object or null", d["verifier"])
+    config = ModelConfig(**d)
+    _check_consistency(config)
+    return config
 
-    ncc_floor: float = 0.5
-    offset_mean: tuple[float, float] = (0.0, 0.0)
-    offset_radius: float = 0.5
-    ambiguity_ratio: float = 0.95
-    exclusion_px: float = 10.0
-    saturation_level: int = 250
-    saturation_fraction: float = 0.5
-    refine_max_step: float | None = None
-    mask_clipped: bool = False
-    min_valid_share: float = 0.2
-    min_structure_share: float = 0.2
 
-    @property
-    def mask_level(self) -> int | None:
-        """The matcher's ``mask_level``: the clip level when matching masks, else None."""
-        return int(self.saturation_level) if self.mask_clipped else None
+def _check_consistency(config: ModelConfig) -> None:
+    """The checks across fields, raising :class:`InvalidModel`."""
+    if len(config.anchors) != len(config.strides):
+        raise InvalidModel("anchors must hold one list per stride")
+    for s in config.strides:
+        if config.input_size[0] % s or config.input_size[1] % s:
+            raise InvalidModel(f"input_size {config.input_size} is not divisible by stride {s}")
+    if not config.templates:
+        raise InvalidModel("a model needs at least one template")
+    if config.verifier is not None and not config.keypoints:
+        raise InvalidModel("a verifier needs the network's keypoints (keypoints = 1)")
 
 
-@dataclass
-class ModelConfig:
-    """Everything the runtime needs besides the ONNX file and the templates.
+def check_config(config: ModelConfig) -> None:
+    """Check `config` as :func:`load_model_dir` would check it, raising :class:`InvalidModel`."""
+    parse_config(json.loads(config.to_json()))
 
-    Sizes are ``(height, width)``; anchors are ``(width, height)`` in network-input pixels,
-    one list of anchors per head in the order of `strides`.
+
+def check_template(name: str, template: np.ndarray, pool: int) -> None:
+    """A template the matcher can use: uint8 2-D, at least `pool` px a side, not constant.
+
+    Raises
+    ------
+    InvalidModel
+        Naming the template.
     """
-
-    arch: str
-    input_size: tuple[int, int]
-    strides: tuple[int, ...]
-    anchors: list[list[tuple[float, float]]]
-    templates: list[str]
-    image_size: tuple[int, int] = (1024, 1280)
-    num_classes: int = 1
-    width: float = 1.0
-    confidence: float = 0.85
-    nms_iou: float = 0.5
-    k: int = 2
-    keypoints: int = 0
-    template_size: tuple[int, int] = (40, 30)
-    pool: int = 2
-    search_margin: int = 20
-    safeguards: Safeguards = field(default_factory=Safeguards)
-    training: dict[str, Any] = field(default_factory=dict)
-    scores: dict[str, Any] = field(default_factory=dict)
-    format_version: int = FORMAT_VERSION
-    model: str = ONNX_NAME
-    refiner: str | None = None
-    verifier: dict[str, Any] | None = None
-    context: str | None = None
-
-    def to_json(self) -> str:
-        """The configuration as indented JSON."""
-        return json.dumps(asdict(self), indent=2, sort_keys=False) + "\n"
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
-        """Build a configuration from parsed JSON, raising :class:`InvalidModel` on bad fields."""
-        if not isinstance(data, dict):
-            raise InvalidModel(f"{CONFIG_NAME} must hold a JSON object")
-        version = data.get("format_version")
-        if version not in READABLE_VERSIONS:
-            raise InvalidModel(
-                f"unknown model format version {version!r} "
-                f"(this fgam reads {', '.join(map(str, READABLE_VERSIONS))})"
-            )
-        try:
-            d = dict(data)
-            d["input_size"] = tuple(int(v) for v in d["input_size"])
-            d["image_size"] = tuple(int(v) for v in d.get("image_size", (1024, 1280)))
-            d["strides"] = tuple(int(v) for v in d["strides"])
-            d["anchors"] = [[(float(a[0]), float(a[1])) for a in head] for head in d["anchors"]]
-            d["templates"] = [str(t) for t in d["templates"]]
-            d["template_size"] = tuple(int(v) for v in d.get("template_size", (40, 30)))
-            d["format_version"] = FORMAT_VERSION
-            sg = dict(d.get("safeguards", {}))
-            if sg.get("refine_max_step") is not None:
-                sg["refine_max_step"] = float(sg["refine_max_step"])
-            if "offset_mean" in sg:
-                sg["offset_mean"] = tuple(float(v) for v in sg["offset_mean"])
-            d["safeguards"] = Safeguards(**sg)
-            config = cls(**d)
-        except (KeyError, TypeError, ValueError, IndexError) as exc:
-            raise InvalidModel(f"{CONFIG_NAME} is malformed: {exc}") from exc
-        config.validate()
-        return config
-
-    def validate(self) -> None:
-        """Check internal consistency, raising :class:`InvalidModel`."""
-        if len(self.input_size) != 2 or min(self.input_size) <= 0:
-            raise InvalidModel(f"input_size must be two positive ints, got {self.input_size}")
-        if len(self.strides) == 0 or len(self.anchors) != len(self.strides):
-            raise InvalidModel("anchors must hold one list per stride")
-        for s in self.strides:
-            if s <= 0 or self.input_size[0] % s or self.input_size[1] % s:
-                raise InvalidModel(f"input_size {self.input_size} is not divisible by stride {s}")
-        if not self.templates:
-            raise InvalidModel("a model needs at least one template")
-        if not (0.0 <= self.confidence <= 1.0 and 0.0 <= self.nms_iou <= 1.0):
-            raise InvalidModel("confidence and nms_iou must lie in [0, 1]")
-        if self.k < 1 or self.pool < 1 or self.search_margin < 0 or self.num_classes < 1:
-            raise InvalidModel("k, pool and num_classes must be >= 1, search_margin >= 0")
-        if self.keypoints not in (0, 1):
-            raise InvalidModel(f"keypoints must be 0 or 1, got {self.keypoints!r}")
-        if self.verifier is not None and not self.keypoints:
-            raise InvalidModel("a verifier needs the network's keypoints (keypoints = 1)")
+    t = np.asarray(template)
+    if t.ndim != 2 or t.dtype != np.uint8:
+        raise InvalidModel(f"template {name} must be a 2-D uint8 array, got {t.dtype} {t.shape}")
+    if min(t.shape) < max(pool, 2):
+        raise InvalidModel(
+            f"template {name} of shape {t.shape} is smaller than the pooling ({pool} px)"
+        )
+    if int(t.min()) == int(t.max()):
+        raise InvalidModel(f"template {name} is constant: NCC against it is undefined")
 
 
 def default_model_dir() -> Path:
@@ -240,12 +309,13 @@ class ModelFiles:
 
 
 def load_model_dir(model_dir: str | os.PathLike) -> ModelFiles:
-    """Read and check a model directory.
+    """Read and check a model directory: every field and file, before anything runs.
 
     Raises
     ------
     InvalidModel
-        A missing, unreadable or inconsistent file, or an unknown format version.
+        A missing, unreadable or inconsistent file, an unknown format version, or a field
+        of the wrong type or range (the message names it).
     """
     root = Path(model_dir)
     if not root.is_dir():
@@ -257,7 +327,9 @@ def load_model_dir(model_dir: str | os.PathLike) -> ModelFiles:
         data = json.loads(cfg_path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise InvalidModel(f"{cfg_path} is corrupt: {exc}") from exc
-    config = ModelConfig.from_dict(data)
+    except RecursionError as exc:
+        raise InvalidModel(f"{cfg_path} is corrupt: nested too deeply") from exc
+    config = parse_config(data)
     onnx_path = root / config.model
     if not onnx_path.is_file() or onnx_path.stat().st_size == 0:
         raise InvalidModel(f"{onnx_path} is missing or empty")
@@ -267,18 +339,20 @@ def load_model_dir(model_dir: str | os.PathLike) -> ModelFiles:
         img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.is_file() else None
         if img is None or img.ndim != 2 or img.dtype != np.uint8:
             raise InvalidModel(f"template {path} is missing or not an 8-bit grayscale image")
+        check_template(str(path), img, config.pool)
         templates.append(img)
+    shapes = [t.shape for t in templates]
     refiner = None
     if config.refiner is not None:
         path = root / config.refiner
         if not path.is_file():
             raise InvalidModel(f"refiner {path} is missing")
-        refiner = load_refiner(path, [t.shape for t in templates])
+        refiner = load_refiner(path, shapes)
     verifier = None
     if config.verifier is not None:
         if config.context is None or not (root / config.context).is_file():
             raise InvalidModel(f"the verifier's context templates are missing in {root}")
-        contexts = load_context(root / config.context, [t.shape for t in templates])
+        contexts = load_context(root / config.context, shapes)
         verifier = Verifier.from_dict(config.verifier, contexts)
     return ModelFiles(config, onnx_path, templates, refiner, verifier)
 
@@ -292,6 +366,8 @@ def save_model_dir(
     verifier: Verifier | None = None,
 ) -> Path:
     """Write a complete model directory; every file atomically, ``fgam.json`` last.
+
+    Everything is checked as :func:`load_model_dir` checks it before a file is written.
 
     Parameters
     ----------
@@ -308,36 +384,34 @@ def save_model_dir(
     verifier : Verifier, optional
         The accept rule; ``config.verifier`` and ``config.context`` are set to match.
     """
-    root = Path(out_dir)
-    root.mkdir(parents=True, exist_ok=True)
     if not templates:
         raise InvalidModel("a model needs at least one template")
-    names = []
-    for i, t in enumerate(templates):
-        t = np.asarray(t)
-        if t.ndim != 2 or t.dtype != np.uint8:
-            raise InvalidModel(f"template {i} must be a 2-D uint8 array, got {t.dtype} {t.shape}")
-        name = f"template_{i}.png"
+    arrays = [np.asarray(t) for t in templates]
+    names = [f"template_{i}.png" for i in range(len(arrays))]
+    for name, t in zip(names, arrays, strict=True):
+        check_template(name, t, config.pool)
+    if refiner is not None and refiner.shapes != tuple(t.shape for t in arrays):
+        raise InvalidModel("the refiner does not fit the templates' shapes")
+    config.templates = names
+    config.model = ONNX_NAME
+    config.refiner = None if refiner is None else REFINER_NAME
+    config.verifier, config.context = None, None
+    if verifier is not None:
+        config.verifier, config.context = verifier.to_dict(), CONTEXT_NAME
+    check_config(config)
+    root = Path(out_dir)
+    root.mkdir(parents=True, exist_ok=True)
+    for name, t in zip(names, arrays, strict=True):
 
         def _write(p: Path, t: np.ndarray = t) -> None:
             if not cv2.imwrite(str(p), t):
                 raise OSError(f"could not write {p}")
 
         atomic_write_with(root / name, _write)
-        names.append(name)
-    config.templates = names
-    config.model = ONNX_NAME
-    config.refiner = None
     if refiner is not None:
-        if refiner.shapes != tuple(np.asarray(t).shape for t in templates):
-            raise InvalidModel("the refiner does not fit the templates' shapes")
         save_refiner(root / REFINER_NAME, refiner)
-        config.refiner = REFINER_NAME
-    config.verifier, config.context = None, None
     if verifier is not None:
         save_context(root / CONTEXT_NAME, verifier.contexts)
-        config.verifier, config.context = verifier.to_dict(), CONTEXT_NAME
-    config.validate()
     if isinstance(onnx_model, bytes):
         atomic_write_with(root / ONNX_NAME, lambda p: p.write_bytes(onnx_model))
     else:

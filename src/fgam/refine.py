@@ -28,6 +28,8 @@ from __future__ import annotations
 import io
 import math
 import os
+import zipfile
+import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,7 +38,9 @@ import numpy as np
 
 from fgam._atomic import atomic_write_with
 from fgam.errors import InvalidModel
+from fgam.matcher import locate
 from fgam.templates import OrientationTemplate, _dihedral, _inverse, cut_patch
+from fgam.types import largest_shape, search_window
 
 __all__ = ["Refiner", "RefinerFit", "fit_refiner", "load_refiner", "save_refiner"]
 
@@ -56,14 +60,13 @@ class Refiner:
         ``biases[s][t]``.
     biases : tuple of numpy.ndarray
         ``biases[s]``: float32 ``(n_templates, 2)``.
-    max_step : float
-        Longest total correction in px that is trusted; a longer one means the patch does
-        not look like the tips the refiner learned from.
+
+    The longest correction that is trusted is not the refiner's to judge: it is
+    ``Safeguards.refine_max_step`` (from :attr:`RefinerFit.max_step`).
     """
 
     weights: tuple[tuple[np.ndarray, ...], ...]
     biases: tuple[np.ndarray, ...]
-    max_step: float
 
     def __post_init__(self) -> None:
         if not self.weights or len(self.weights) != len(self.biases):
@@ -77,14 +80,11 @@ class Refiner:
         arrays = [a for ws in self.weights for a in ws] + list(self.biases)
         if not all(np.all(np.isfinite(a)) for a in arrays):
             raise ValueError("refiner weights and biases must be finite")
-        if not (self.max_step > 0):
-            raise ValueError(f"max_step must be positive, got {self.max_step}")
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The refiner as named arrays (the ``.npz`` layout; also kept in checkpoints)."""
         arrays: dict[str, np.ndarray] = {
             "version": np.array(_FILE_VERSION),
-            "max_step": np.array(self.max_step, dtype=np.float64),
             "stages": np.array(len(self.weights)),
             "templates": np.array(len(self.shapes)),
         }
@@ -99,6 +99,9 @@ class Refiner:
         cls, arrays: Mapping[str, np.ndarray], shapes: Sequence[tuple[int, int]] | None = None
     ) -> Refiner:
         """Rebuild a refiner from :meth:`to_arrays`, checked against template `shapes`.
+
+        A ``max_step`` array (files written before the bound moved to the safeguards) is
+        ignored.
 
         Raises
         ------
@@ -120,7 +123,7 @@ class Refiner:
             biases = tuple(
                 np.ascontiguousarray(arrays[f"bias_{s}"], np.float32) for s in range(n_stages)
             )
-            refiner = cls(weights, biases, float(arrays["max_step"]))
+            refiner = cls(weights, biases)
         except InvalidModel:
             raise
         except (KeyError, TypeError, ValueError) as exc:
@@ -188,6 +191,9 @@ class RefinerFit:
     t_statistic : float
         Paired t statistic of the held-out squared errors, NCC's less the refined ones
         (NaN where there was nothing to measure).
+    max_step : float or None
+        Longest correction in px to trust (``Safeguards.refine_max_step``): 1.5 times the
+        longest held-out step, at least 1 px; None without a refiner.
     """
 
     refiner: Refiner | None
@@ -196,6 +202,7 @@ class RefinerFit:
     n_points: int
     penalties: tuple[float, ...]
     t_statistic: float = math.nan
+    max_step: float | None = None
 
     def summary(self) -> dict[str, object]:
         """The figures as plain JSON types."""
@@ -206,7 +213,7 @@ class RefinerFit:
             "n_points": self.n_points,
             "penalties": list(self.penalties),
             "t_statistic": _rounded(self.t_statistic),
-            "max_step_px": _rounded(self.refiner.max_step) if self.refiner else None,
+            "max_step_px": _rounded(self.max_step) if self.max_step is not None else None,
         }
 
 
@@ -375,9 +382,6 @@ def fit_refiner(
     ValueError
         If the orientations hold no member or the templates disagree with each other.
     """
-    from fgam.attention import ROI
-    from fgam.matcher import locate
-
     if folds < 2:
         raise ValueError(f"folds must be at least 2, got {folds}")
     if not steps or min(steps) <= 0:
@@ -435,15 +439,15 @@ def fit_refiner(
             tw, tb = _to_template_frames(w, b, ref_shape, transforms)
             ws.append(tw)
             bs.append(tb)
-        return Refiner(tuple(ws), tuple(bs), max_step=math.inf)
+        return Refiner(tuple(ws), tuple(bs))
 
     # NCC's own matches on the training images, as the runtime would search them.
-    big = (max(s[0] for s in shapes), max(s[1] for s in shapes))
+    big = largest_shape(templates)
     found: list[tuple[int, np.ndarray, np.ndarray, int]] = []
     for i in image_ids:
         if len(pts[i]) == 0:
             continue
-        windows = [ROI((x, y, x, y), 1.0).search_window(search_margin, big) for x, y in pts[i]]
+        windows = [search_window((x, y), search_margin, big) for x, y in pts[i]]
         res = locate(
             imgs[i],
             templates,
@@ -480,12 +484,13 @@ def fit_refiner(
         t_stat = float(np.mean(gain)) / (spread / math.sqrt(len(gain)))
     else:
         t_stat = math.inf if float(np.mean(gain)) > 0 else 0.0
-    final = None
-    if t_stat >= min_t:
-        # Trust corrections up to half again the longest seen on held-out images.
-        full = predictor(None)
-        final = Refiner(full.weights, full.biases, max_step=max(1.0, 1.5 * max(moves)))
-    return RefinerFit(final, ncc_err, refined_err, len(before), tuple(chosen), t_stat)
+    if t_stat < min_t:
+        return RefinerFit(None, ncc_err, refined_err, len(before), tuple(chosen), t_stat)
+    # Trust corrections up to half again the longest seen on held-out images.
+    max_step = max(1.0, 1.5 * max(moves))
+    return RefinerFit(
+        predictor(None), ncc_err, refined_err, len(before), tuple(chosen), t_stat, max_step
+    )
 
 
 def save_refiner(path: str | os.PathLike, refiner: Refiner) -> Path:
@@ -509,5 +514,5 @@ def load_refiner(path: str | os.PathLike, shapes: Sequence[tuple[int, int]]) -> 
             return Refiner.from_arrays(z, shapes)
     except InvalidModel as exc:
         raise InvalidModel(f"{path}: {exc}") from exc
-    except (OSError, ValueError, EOFError) as exc:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
         raise InvalidModel(f"{path} is not a readable refiner: {exc}") from exc

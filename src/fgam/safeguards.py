@@ -16,9 +16,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fgam.attention import ROI
-from fgam.modeldir import ModelConfig, Safeguards
-from fgam.templates import _ncc, cut_patch
+from fgam.matcher import locate
+from fgam.templates import cut_patch, ncc
+from fgam.types import ROI, ModelConfig, Safeguards, centre_range, largest_shape, patch_box
 
 __all__ = [
     "REASONS",
@@ -26,6 +26,7 @@ __all__ = [
     "assess",
     "assign_boxes",
     "calibrate",
+    "clipped_shares",
     "overexposed_labels",
     "saturated_fraction",
     "visible_structure",
@@ -81,12 +82,12 @@ class PointEvidence:
 def saturated_fraction(
     gray: np.ndarray, point: tuple[float, float], shape: tuple[int, int], level: int
 ) -> float:
-    """Fraction of pixels at or above `level` in the `shape` patch centred on `point`."""
-    h, w = shape
-    x, y = point
-    x0 = max(int(round(x - (w - 1) / 2)), 0)
-    y0 = max(int(round(y - (h - 1) / 2)), 0)
-    patch = gray[y0 : y0 + h, x0 : x0 + w]
+    """Fraction of pixels at or above `level` in the `shape` patch centred on `point`.
+
+    The patch is cut to the image; one wholly outside it counts as clipped (1.0).
+    """
+    x0, y0, x1, y1 = patch_box(point, shape, image_shape=gray.shape)
+    patch = gray[y0:y1, x0:x1]
     if patch.size == 0:
         return 1.0
     return float(np.count_nonzero(patch >= level)) / patch.size
@@ -106,16 +107,47 @@ def visible_structure(
         those pixels: how much of the tip's edges and shading the camera still sees.
         Both are 0 when the patch leaves the image.
     """
-    h, w = template.shape
-    x0 = int(round(point[0] - (w - 1) / 2))
-    y0 = int(round(point[1] - (h - 1) / 2))
-    if x0 < 0 or y0 < 0 or y0 + h > gray.shape[0] or x0 + w > gray.shape[1]:
+    box = patch_box(point, template.shape)
+    if patch_box(point, template.shape, image_shape=gray.shape) != box:
         return 0.0, 0.0
-    valid = gray[y0 : y0 + h, x0 : x0 + w] < level
+    x0, y0, x1, y1 = box
+    valid = gray[y0:y1, x0:x1] < level
     t = template.astype(np.float64)
     var = (t - t.mean()) ** 2
     total = float(var.sum())
     return float(valid.mean()), float(var[valid].sum() / total) if total > 0 else 0.0
+
+
+def clipped_shares(
+    gray: np.ndarray, labels: np.ndarray, templates: Sequence[np.ndarray], level: int
+) -> np.ndarray:
+    """The clipped share of each label's patch: how much of the tip the camera lost.
+
+    The patch has the shape of the template that correlates best with the image at the
+    label and is centred on the label; its clipped share is the fraction of its pixels
+    at or above `level` (:func:`saturated_fraction`).
+
+    Parameters
+    ----------
+    gray : ndarray, uint8 (H, W)
+    labels : ndarray, shape (n, 2)
+        ``(x, y)`` of the labelled points.
+    templates : sequence of ndarray
+        The model's templates.
+    level : int
+        The clip level, the model's ``safeguards.saturation_level``.
+
+    Returns
+    -------
+    ndarray, float64 (n,)
+        Shares in [0, 1].
+    """
+    labels = np.asarray(labels, dtype=np.float64).reshape(-1, 2)
+    out = np.zeros(len(labels))
+    for i, (x, y) in enumerate(labels):
+        best = max(templates, key=lambda t: ncc(cut_patch(gray, (x, y), t.shape), t))
+        out[i] = saturated_fraction(gray, (float(x), float(y)), best.shape, level)
+    return out
 
 
 def overexposed_labels(
@@ -126,24 +158,16 @@ def overexposed_labels(
 ) -> np.ndarray:
     """Which labelled points the overexposure check would reject if matched exactly.
 
-    For each label, the template that correlates best with the image at the label gives
-    the patch shape; the label counts as overexposed when more than
-    ``safeguards.saturation_fraction`` of that patch is at ``saturation_level`` or above.
-    An evaluation uses it to tell the alarms the safeguards must raise from real misses.
+    A label counts as overexposed when its :func:`clipped_shares` at
+    ``safeguards.saturation_level`` is above ``safeguards.saturation_fraction``. An
+    evaluation uses it to tell the alarms the safeguards must raise from real misses.
 
     Returns
     -------
     numpy.ndarray of bool, shape (n,)
     """
-    labels = np.asarray(labels, dtype=np.float64).reshape(-1, 2)
-    out = np.zeros(len(labels), dtype=bool)
-    for i, (x, y) in enumerate(labels):
-        best = max(templates, key=lambda t: _ncc(cut_patch(gray, (x, y), t.shape), t))
-        frac = saturated_fraction(
-            gray, (float(x), float(y)), best.shape, safeguards.saturation_level
-        )
-        out[i] = frac > safeguards.saturation_fraction
-    return out
+    shares = clipped_shares(gray, labels, templates, safeguards.saturation_level)
+    return shares > safeguards.saturation_fraction
 
 
 def _normalized_offset(point: tuple[float, float], box: tuple[float, ...]) -> np.ndarray:
@@ -173,11 +197,7 @@ def assess(
     """Reasons (keys of :data:`REASONS`) to reject one matched point; empty if it passes."""
     reasons = []
     x, y = evidence.point
-    th, tw = evidence.template.shape
-    wx0, wy0, wx1, wy1 = evidence.window
-    shift = (pool - 1) / 2
-    lo_x, hi_x = wx0 + (tw - 1) / 2 + shift, wx1 - 1 - (tw - 1) / 2 - shift
-    lo_y, hi_y = wy0 + (th - 1) / 2 + shift, wy1 - 1 - (th - 1) / 2 - shift
+    lo_x, lo_y, hi_x, hi_y = centre_range(evidence.window, evidence.template.shape, pool)
     if min(x - lo_x, hi_x - x, y - lo_y, hi_y - y) < 1.0:
         reasons.append("peak_at_edge")
     if evidence.net_point is not None and evidence.point_radius is not None:
@@ -260,10 +280,8 @@ def calibrate(
     ValueError
         If the dataset holds no point, or no point's match lands within `tolerance`.
     """
-    from fgam.matcher import locate
-
     templates = [np.asarray(t) for t in templates]
-    big = (max(t.shape[0] for t in templates), max(t.shape[1] for t in templates))
+    big = largest_shape(templates)
     exclusion = 0.5 * min(min(t.shape) for t in templates)
     base = config.safeguards
     scores, ratios, offsets = [], [], []
@@ -271,7 +289,7 @@ def calibrate(
     for rec in dataset.images:
         if not rec.annotations:
             continue
-        labels = [ann.point for ann in rec.annotations]
+        labels = dataset.points(rec)
         n_points += len(labels)
         if boxes is None:
             rois = [(x, y, x + w, y + h) for x, y, w, h in (ann.bbox for ann in rec.annotations)]

@@ -53,6 +53,9 @@ __all__ = [
     "cut_patch",
     "find_orientations",
     "build_templates",
+    "ncc",
+    "ncc_with_unit",
+    "unit_vector",
 ]
 
 DIHEDRAL_NAMES = (
@@ -127,8 +130,32 @@ def _normalized(stack: np.ndarray) -> np.ndarray:
     return np.divide(flat, norm, out=np.zeros_like(flat), where=norm > 1e-9)
 
 
-def _ncc(a: np.ndarray, b: np.ndarray) -> float:
-    return float(_normalized(a[None])[0] @ _normalized(b[None])[0])
+def unit_vector(a: np.ndarray) -> np.ndarray:
+    """`a` flattened, zero-mean and unit-norm (float64); a constant `a` gives zeros."""
+    return _normalized(np.asarray(a)[None])[0]
+
+
+def ncc_with_unit(a: np.ndarray, unit: np.ndarray) -> float:
+    """:func:`ncc` of `a` with a patch given as its :func:`unit_vector` (of `a`'s size).
+
+    For a reference that is scored against many patches: normalise it once.
+    """
+    return float(unit_vector(a) @ np.ravel(unit))
+
+
+def ncc(a: np.ndarray, b: np.ndarray) -> float:
+    """Normalized cross-correlation of two patches of one size, in [-1, 1].
+
+    The zero-mean, unit-norm patches' dot product (``TM_CCOEFF_NORMED`` at one place);
+    0 when either is constant. :mod:`fgam.matcher` computes the same over whole images.
+
+    Examples
+    --------
+    >>> a = np.array([[0, 1], [2, 3]], np.uint8)
+    >>> ncc(a, 2 * a + 7), ncc(a, 3 - a), ncc(a, np.ones((2, 2)))
+    (1.0, -1.0, 0.0)
+    """
+    return ncc_with_unit(a, unit_vector(b))
 
 
 def _crop_centre(a: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -230,7 +257,7 @@ def find_orientations(
         reference = aligned.mean(axis=0)
 
     # Crop shape in the reference frame: the long side runs across the tips' mirror axis.
-    axis_horizontal = _ncc(reference, reference[::-1]) >= _ncc(reference, reference[:, ::-1])
+    axis_horizontal = ncc(reference, reference[::-1]) >= ncc(reference, reference[:, ::-1])
     ref_shape = size if (size[0] >= size[1]) == axis_horizontal else (size[1], size[0])
 
     groups = {int(t): list(np.flatnonzero(assign == t)) for t in np.unique(assign)}
@@ -239,7 +266,7 @@ def find_orientations(
     for t in order:
         mean = stack[groups[t]].mean(axis=0)
         for entry in merged:
-            if _ncc(stack[entry[1]].mean(axis=0), mean) >= merge_ncc:
+            if ncc(stack[entry[1]].mean(axis=0), mean) >= merge_ncc:
                 entry[1].extend(groups[t])
                 break
         else:

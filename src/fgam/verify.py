@@ -38,7 +38,8 @@ import numpy as np
 from fgam._atomic import atomic_write_with
 from fgam.errors import InvalidModel
 from fgam.refine import Refiner
-from fgam.templates import _normalized, cut_patch
+from fgam.templates import cut_patch, ncc_with_unit, unit_vector
+from fgam.types import patch_box
 
 __all__ = [
     "FEATURES",
@@ -95,13 +96,12 @@ class Candidate:
 def _clipped(
     gray: np.ndarray, point: tuple[float, float], shape: tuple[int, int], level: int | None
 ) -> bool:
-    """Whether the `shape` patch at `point` holds a pixel at or above `level` (None: no)."""
+    """Whether the pixels a bilinear `shape` patch at `point` reads hold one at or above
+    `level` (None: no)."""
     if level is None:
         return False
-    h, w = shape
-    x0 = max(int(np.floor(point[0] - (w - 1) / 2)), 0)
-    y0 = max(int(np.floor(point[1] - (h - 1) / 2)), 0)
-    return bool((gray[y0 : y0 + h + 1, x0 : x0 + w + 1] >= level).any())
+    x0, y0, x1, y1 = patch_box(point, shape, bilinear=True, image_shape=gray.shape)
+    return bool((gray[y0:y1, x0:x1] >= level).any())
 
 
 def describe_candidates(
@@ -180,13 +180,12 @@ def context_shape(template_shape: tuple[int, int]) -> tuple[int, int]:
 
 def unit_context(context: np.ndarray) -> np.ndarray:
     """`context` made zero-mean and unit-norm (float64, same shape), as scoring takes it."""
-    return _normalized(np.asarray(context)[None])[0].reshape(np.shape(context))
+    return unit_vector(context).reshape(np.shape(context))
 
 
 def context_score(gray: np.ndarray, point: tuple[float, float], unit: np.ndarray) -> float:
     """NCC of the patch of ``unit.shape`` centred on `point` with a :func:`unit_context`."""
-    patch = cut_patch(gray, point, unit.shape)
-    return float(_normalized(patch[None])[0] @ unit.ravel())
+    return ncc_with_unit(cut_patch(gray, point, unit.shape), unit)
 
 
 def build_context_templates(

@@ -23,8 +23,8 @@ import numpy as np
 from fgam.attention import AttentionModel
 from fgam.localizer import CANDIDATES
 from fgam.matcher import locate
-from fgam.modeldir import ModelConfig
 from fgam.refine import Refiner
+from fgam.types import ModelConfig, largest_shape
 from fgam.verify import Verifier, describe_candidates, fit_verifier, unit_context
 
 __all__ = ["AcceptanceFit", "fit_acceptance", "point_radius_from_errors"]
@@ -94,7 +94,7 @@ def fit_acceptance(
     tolerance : float
         A candidate within this many px of a label is right.
     """
-    big = (max(t.shape[0] for t in templates), max(t.shape[1] for t in templates))
+    big = largest_shape(templates)
     images = [dataset.read(rec) for rec in dataset.images]
     labels = [dataset.points(rec) for rec in dataset.images]
     # 1. the network's points at the runtime's confidence

@@ -102,8 +102,7 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
         seed=options.seed,
         mask_level=config.safeguards.mask_level,
     )
-    if refine.refiner is not None:
-        config.safeguards.refine_max_step = refine.refiner.max_step
+    config.safeguards.refine_max_step = refine.max_step
     safeguards = calibrate(dataset, templates, config)
     data = Path(options.data)
     return {
