@@ -69,7 +69,8 @@ py::array_t<float> match_template(const py::array& image, const py::array& templ
 
 py::tuple locate(const py::array& image, const std::vector<py::array>& templates,
                  const py::array_t<int64_t, py::array::c_style>& rois, int pool, bool subpixel,
-                 double exclusion, const std::string& path, int candidates, int mask_level) {
+                 double exclusion, const std::string& path, int candidates, int mask_level,
+                 int preselect) {
   const fgam::View iv = to_view(image, "image");
   std::vector<fgam::View> tv;
   tv.reserve(templates.size());
@@ -83,6 +84,7 @@ py::tuple locate(const py::array& image, const std::vector<py::array>& templates
   params.path = path_from_name(path);
   params.candidates = candidates;
   params.mask_level = mask_level;
+  params.preselect = preselect;
   const std::size_t n = static_cast<std::size_t>(rois.shape(0));
   const int64_t* r = rois.data();
   fgam::LocateOutput out;
@@ -131,6 +133,9 @@ PYBIND11_MODULE(_matcher, m) {
   m.def("locate", &locate, py::arg("image"), py::arg("templates"), py::arg("rois"),
         py::arg("pool"), py::arg("subpixel"), py::arg("exclusion"),
         py::arg("path") = std::string(), py::arg("candidates") = 1, py::arg("mask_level") = -1,
+        py::arg("preselect") = 0,
         "Per-ROI peak search; returns (points, scores, template_index, second_scores, status, "
         "candidate_points, candidate_scores, candidate_templates).");
+  m.attr("MAX_ROI_PIXELS") = fgam::kMaxRoiPixels;
+  m.attr("MAX_POOL") = fgam::kMaxPool;
 }

@@ -512,6 +512,40 @@ inline bool is_local_max(const float* P, int H, int W, int i, int j) {
   return true;
 }
 
+// The 2 x 2 box averages of rows y0 .. y0 + 2 rows - 1 and columns x0 .. x0 + 2 cols - 1 of v,
+// as a contiguous rows x cols view (in buf) of v's type. uint8 averages are rounded half up,
+// so that the exact integer kernel applies; with mask_level >= 1 the average is 255 (clipped
+// too) where any of its four pixels is at or above the level, and below it otherwise.
+View half_resolution(const View& v, std::ptrdiff_t y0, std::ptrdiff_t x0, int rows, int cols,
+                     int mask_level, AlignedBuffer<unsigned char>& buf) {
+  const std::ptrdiff_t item = v.is_float ? static_cast<std::ptrdiff_t>(sizeof(float)) : 1;
+  unsigned char* out = buf.get(static_cast<std::size_t>(rows) * cols * item);
+  for (int i = 0; i < rows; ++i)
+    for (int j = 0; j < cols; ++j) {
+      const std::ptrdiff_t y = y0 + 2 * i, x = x0 + 2 * j;
+      unsigned char* o = out + (static_cast<std::ptrdiff_t>(i) * cols + j) * item;
+      if (v.is_float) {
+        const double sum = read_value(v, y, x) + read_value(v, y, x + 1) +
+                           read_value(v, y + 1, x) + read_value(v, y + 1, x + 1);
+        const float f = static_cast<float>(0.25 * sum);
+        std::memcpy(o, &f, sizeof f);
+      } else {
+        const int a = *at(v, y, x), b = *at(v, y, x + 1), c = *at(v, y + 1, x),
+                  d = *at(v, y + 1, x + 1);
+        const bool clipped =
+            mask_level >= 0 && std::max(std::max(a, b), std::max(c, d)) >= mask_level;
+        *o = clipped ? 255 : static_cast<unsigned char>((a + b + c + d + 2) >> 2);
+      }
+    }
+  return View{out, cols * item, item, rows, cols, v.is_float};
+}
+
+// A template and its score in the half-resolution pass.
+struct CoarseScore {
+  float v;
+  std::size_t ti;
+};
+
 // A local maximum of one template's pooled map.
 struct Peak {
   float v;
@@ -574,7 +608,9 @@ void locate(const View& image, const std::vector<View>& templates, const int64_t
   check_view(image, "image");
   check_path(params.path);
   if (templates.empty()) throw std::invalid_argument("no template given");
-  if (params.pool < 1) throw std::invalid_argument("pool must be >= 1");
+  if (params.pool < 1 || params.pool > kMaxPool)
+    throw std::invalid_argument("pool must be in [1, " + std::to_string(kMaxPool) + "]");
+  if (params.preselect < 0) throw std::invalid_argument("preselect must be >= 0");
   check_mask_level(params.mask_level);
   if (params.candidates < 1 || params.candidates > kMaxCandidates)
     throw std::invalid_argument("candidates must be in [1, " + std::to_string(kMaxCandidates) +
@@ -586,6 +622,13 @@ void locate(const View& image, const std::vector<View>& templates, const int64_t
                                   std::to_string(r[1]) + ", " + std::to_string(r[2]) + ", " +
                                   std::to_string(r[3]) +
                                   ") is malformed: need x1 > x0 and y1 > y0");
+    const int64_t w = std::min<int64_t>(r[2], image.cols) - std::max<int64_t>(r[0], 0);
+    const int64_t h = std::min<int64_t>(r[3], image.rows) - std::max<int64_t>(r[1], 0);
+    if (w > 0 && h > 0 && w * h > kMaxRoiPixels)
+      throw std::invalid_argument("ROI " + std::to_string(q) + " clipped to the image is " +
+                                  std::to_string(w) + " x " + std::to_string(h) +
+                                  " pixels; at most " + std::to_string(kMaxRoiPixels) +
+                                  " are matched in one ROI");
   }
   std::vector<Prepared> prep;
   prep.reserve(templates.size());
@@ -621,6 +664,32 @@ void locate(const View& image, const std::vector<View>& templates, const int64_t
   std::vector<std::vector<float>> pooled(prep.size()), rowmaxima(prep.size());
   std::vector<int> ph(prep.size()), pw(prep.size());
 
+  // Preselection: every template at half resolution, prepared once (h = 0: it cannot be
+  // scored there, a side being under 2 px or the template constant at that scale; it then
+  // ranks after every scored one).
+  const std::size_t n_keep =
+      params.preselect > 0 ? static_cast<std::size_t>(params.preselect) : prep.size();
+  const bool preselect = n_keep < prep.size();
+  std::vector<Prepared> coarse(preselect ? prep.size() : 0);
+  AlignedBuffer<unsigned char> coarse_pixels;
+  for (std::size_t ti = 0; ti < coarse.size(); ++ti) {
+    const View& t = templates[ti];
+    if (t.rows < 2 || t.cols < 2) continue;
+    const View half = half_resolution(t, 0, 0, t.rows / 2, t.cols / 2, -1, coarse_pixels);
+    try {
+      coarse[ti] =
+          prepare(half, !image.is_float, params.path, "template", params.mask_level >= 0);
+    } catch (const std::invalid_argument&) {
+      coarse[ti] = Prepared();  // constant at half resolution
+    }
+  }
+  const std::size_t n_coarse_shapes = number_shapes(coarse);
+  Workspace coarse_ws;
+  coarse_ws.mask_level = params.mask_level;
+  View coarse_roi;
+  std::vector<CoarseScore> ranking;
+  std::vector<char> fits(prep.size()), keep(prep.size());
+
   for (std::size_t q = 0; q < n_rois; ++q) {
     const int64_t* roi = rois + 4 * q;
     const int64_t x0 = std::max<int64_t>(roi[0], 0), y0 = std::max<int64_t>(roi[1], 0);
@@ -632,6 +701,35 @@ void locate(const View& image, const std::vector<View>& templates, const int64_t
     }
     const int Hr = static_cast<int>(y1 - y0), Wr = static_cast<int>(x1 - x0);
     ws.begin(image, static_cast<int>(y0), static_cast<int>(x0), Hr, Wr, n_shapes);
+    std::size_t n_fit = 0;
+    for (std::size_t ti = 0; ti < prep.size(); ++ti) {
+      fits[ti] = Hr >= prep[ti].h + p - 1 && Wr >= prep[ti].w + p - 1;
+      n_fit += fits[ti];
+    }
+    keep = fits;
+    if (preselect && n_fit > n_keep) {
+      // A template that fits the ROI fits its half (Hr >= h gives Hr / 2 >= h / 2).
+      const int Hc = Hr / 2, Wc = Wr / 2;
+      coarse_roi = half_resolution(image, y0, x0, Hc, Wc, params.mask_level, coarse_pixels);
+      coarse_ws.begin(coarse_roi, 0, 0, Hc, Wc, n_coarse_shapes);
+      ranking.clear();
+      for (std::size_t ti = 0; ti < prep.size(); ++ti) {
+        if (!fits[ti]) continue;
+        const Prepared& c = coarse[ti];
+        float v = -std::numeric_limits<float>::infinity();
+        if (c.h > 0) {
+          const int Ho = Hc - c.h + 1, Wo = Wc - c.w + 1;
+          float* m = ncc.get(static_cast<std::size_t>(Ho) * Wo);
+          ncc_region(coarse_ws, c, params.path, m, Wo);
+          v = max_of(m, static_cast<std::size_t>(Ho) * Wo);
+        }
+        ranking.push_back({v, ti});
+      }
+      // Best first; ties keep the lower template index.
+      std::stable_sort(ranking.begin(), ranking.end(),
+                       [](const CoarseScore& a, const CoarseScore& b) { return a.v > b.v; });
+      for (std::size_t k = n_keep; k < ranking.size(); ++k) keep[ranking[k].ti] = 0;
+    }
     double best = ninf;
     int bt = -1, bi = 0, bj = 0;
     long long nonflat = 0;
@@ -639,8 +737,9 @@ void locate(const View& image, const std::vector<View>& templates, const int64_t
     for (std::size_t ti = 0; ti < prep.size(); ++ti) {
       const Prepared& t = prep[ti];
       ph[ti] = pw[ti] = 0;
-      if (Hr < t.h + p - 1 || Wr < t.w + p - 1) continue;
+      if (!fits[ti]) continue;
       any_fits = true;
+      if (!keep[ti]) continue;  // left out by the preselection
       const int Ho = Hr - t.h + 1, Wo = Wr - t.w + 1;
       float* m = ncc.get(static_cast<std::size_t>(Ho) * Wo);
       nonflat += ncc_region(ws, t, params.path, m, Wo);

@@ -191,9 +191,16 @@ struct LocateParams {
   int path = kScalar;
   int candidates = 1;  // peaks kept per ROI (candidate 0 is the main peak)
   int mask_level = -1;  // >= 0: image pixels at or above it leave every window (uint8 only)
+  // > 0: a pass at half resolution (2 x 2 box averages) scores each template by its NCC
+  // maximum there, and only the `preselect` best get the full match; 0: all of them.
+  int preselect = 0;
 };
 
 constexpr int kMaxCandidates = 16;
+// Largest pooling window (its cost is pool^2 additions per NCC value).
+constexpr int kMaxPool = 16;
+// Most pixels of one ROI clipped to the image (2048 x 2048): time and memory grow with it.
+constexpr int64_t kMaxRoiPixels = int64_t{1} << 22;
 
 struct LocateOutput {
   std::vector<double> points;  // n * 2

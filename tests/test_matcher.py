@@ -17,6 +17,8 @@ from test_matcher_reference import (
 
 from fgam.errors import InvalidImage
 from fgam.matcher import (
+    MAX_POOL,
+    MAX_ROI_PIXELS,
     STATUS_OK,
     STATUS_REASONS,
     STATUS_ROI_FLAT,
@@ -242,6 +244,60 @@ def test_bad_parameters_are_rejected():
             locate(img, tpl, rois, exclusion=excl)
     with pytest.raises(ValueError, match="no template"):
         locate(img, [], rois)
+
+
+def test_pool_is_bounded():
+    img, tpl, rois = structured((20, 30)), structured((4, 4)), [[0, 0, 30, 20]]
+    for pool in [MAX_POOL + 1, 2**31, 2**40, np.int64(2**62)]:
+        with pytest.raises(ValueError, match=rf"pool must be an integer in \[1, {MAX_POOL}\]"):
+            locate(img, tpl, rois, pool=pool)
+    assert locate(img, tpl, rois, pool=MAX_POOL).status.tolist() == [STATUS_OK]
+    assert locate(img, tpl, [[0, 0, 18, 18]], pool=MAX_POOL).status.tolist() == [
+        STATUS_ROI_TOO_SMALL
+    ]
+
+
+@pytest.mark.parametrize("bad", ["no", "", 1, 0, None, 1.0, np.array([True])])
+def test_subpixel_must_be_a_bool(bad):
+    img, tpl = structured((20, 20)), structured((4, 4))
+    with pytest.raises(ValueError, match="subpixel must be a bool"):
+        locate(img, tpl, [[0, 0, 20, 20]], subpixel=bad)
+
+
+def test_numpy_bools_choose_subpixel():
+    img, tpl = structured((40, 40)), structured((40, 40))[5:14, 7:19]
+    rois = [[0, 0, 40, 40]]
+    for flag in (True, False):
+        want = locate(img, tpl, rois, subpixel=flag)
+        got = locate(img, tpl, rois, subpixel=np.bool_(flag))
+        assert np.array_equal(got.points, want.points)
+    assert not np.array_equal(
+        locate(img, tpl, rois, subpixel=True).points, locate(img, tpl, rois, subpixel=False).points
+    )
+
+
+@pytest.mark.parametrize("rois", [[], (), np.empty((0, 4)), np.empty((0, 4), dtype=np.int32)])
+def test_no_roi_gives_an_empty_result(rois):
+    img, tpl = structured((20, 20)), structured((4, 4))
+    res = locate(img, [tpl, tpl.T.copy()], rois, candidates=3)
+    assert len(res) == 0
+    assert res.points.shape == (0, 2) and res.scores.shape == (0,)
+    assert res.candidate_points.shape == (0, 3, 2) and res.candidate_templates.shape == (0, 3)
+    assert res.status.dtype == np.int8 and res.template_index.dtype == np.int64
+    with pytest.raises(ValueError, match="constant"):  # the templates are still checked
+        locate(img, np.zeros((4, 4), np.uint8), rois)
+
+
+def test_roi_area_is_bounded_after_clipping():
+    side = int(np.ceil(np.sqrt(MAX_ROI_PIXELS))) + 1
+    img = np.zeros((side, side), np.uint8)
+    tpl = structured((8, 8))
+    with pytest.raises(ValueError, match=f"ROI 1 .* at most {MAX_ROI_PIXELS}"):
+        locate(img, tpl, [[0, 0, 10, 10], [-5, -5, side + 5, side + 5]])
+    # A huge box over a small image is clipped first.
+    small = structured((50, 60))
+    res = locate(small, tpl, [[-(2**40), -(2**40), 2**40, 2**40]])
+    assert res.status.tolist() == [STATUS_OK]
 
 
 @pytest.mark.parametrize("path", PATHS)

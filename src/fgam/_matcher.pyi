@@ -3,6 +3,12 @@
 import numpy as np
 import numpy.typing as npt
 
+MAX_ROI_PIXELS: int
+"""Most pixels of one ROI clipped to the image that ``locate`` matches."""
+
+MAX_POOL: int
+"""Largest ``pool`` of ``locate``."""
+
 def kernel_path() -> str:
     """Name of the fastest kernel path this CPU supports."""
 
@@ -28,6 +34,7 @@ def locate(
     path: str = "",
     candidates: int = 1,
     mask_level: int = -1,
+    preselect: int = 0,
 ) -> tuple[
     npt.NDArray[np.float64],
     npt.NDArray[np.float64],
@@ -41,5 +48,6 @@ def locate(
     """Per-ROI peak search: (points, scores, template_index, second_scores, status,
     candidate_points (n, m, 2), candidate_scores (n, m), candidate_templates (n, m)).
 
-    `exclusion` < 0 means half the smaller side of the winning template; m = `candidates`.
+    `exclusion` < 0 means half the smaller side of the winning template; m = `candidates`;
+    `preselect` > 0: only that many templates, the best of a half-resolution pass, are matched.
     """

@@ -44,6 +44,8 @@ __all__ = [
     "KERNEL_PATH_ENV",
     "LocateResult",
     "MAX_CANDIDATES",
+    "MAX_POOL",
+    "MAX_ROI_PIXELS",
     "available_paths",
     "kernel_path",
     "locate",
@@ -60,6 +62,13 @@ KERNEL_PATH_ENV = "FGAM_KERNEL_PATH"
 
 #: Most candidates :func:`locate` returns per ROI.
 MAX_CANDIDATES = 16
+
+#: Largest `pool` of :func:`locate` (the pooling costs pool^2 additions per NCC value).
+MAX_POOL: int = _matcher.MAX_POOL
+
+#: Most pixels :func:`locate` matches in one ROI clipped to the image (2048 x 2048): its time
+#: and memory grow with the ROI's area (about 40 bytes a pixel while the ROI is matched).
+MAX_ROI_PIXELS: int = _matcher.MAX_ROI_PIXELS
 
 #: What each ``LocateResult.status`` code means.
 STATUS_REASONS: dict[int, str] = {
@@ -265,8 +274,11 @@ def match_template(
 
 
 def _rois(rois: object) -> np.ndarray:
-    """ROIs as a C-contiguous int64 (n, 4) array; the compiled code checks x1 > x0, y1 > y0."""
+    """ROIs as a C-contiguous int64 (n, 4) array; the compiled code checks x1 > x0, y1 > y0
+    and the clipped area (at most :data:`MAX_ROI_PIXELS`). An empty sequence is (0, 4)."""
     r = rois if isinstance(rois, np.ndarray) else np.asarray(rois)
+    if r.size == 0 and r.ndim == 1:
+        return np.empty((0, 4), dtype=np.int64)
     if r.ndim != 2 or r.shape[1] != 4:
         raise ValueError(f"rois must have shape (n, 4) as (x0, y0, x1, y1), got {r.shape}")
     if r.dtype == np.int64 and r.flags.c_contiguous:
@@ -296,6 +308,7 @@ def locate(
     *,
     candidates: int = 1,
     mask_level: int | None = None,
+    preselect: int = 0,
     path: str | None = None,
 ) -> LocateResult:
     """Find the best match of the template(s) in every ROI, in one C++ call without the GIL.
@@ -313,6 +326,18 @@ def locate(
     from every candidate kept before, up to `candidates` of them. Each is refined like the
     main peak, which is candidate 0.
 
+    With ``preselect = n >= 1``, a coarse pass chooses the templates first: the ROI and every
+    template are taken at half resolution (2 x 2 box averages, ``floor(side / 2)`` px, uint8
+    rounded half up so that the exact integer kernel applies; with `mask_level`, a coarse
+    pixel is clipped where any of its four is), each template that fits the ROI is scored by
+    the maximum of its unpooled NCC map there, and only the ``n`` best (ties: lower index)
+    get the full-resolution search above: pooling, sub-pixel fit, masked NCC, the rival
+    score and the candidates all come from those templates alone. A template that cannot be
+    scored at half resolution (a side under 2 px, or constant there) ranks after every
+    scored one. Where ``n`` is at least the number of templates that fit, the coarse pass is
+    skipped and the result is that of ``preselect=0`` bit for bit. The preselection is the
+    same on every kernel path (the same bits).
+
     Parameters
     ----------
     image : numpy.ndarray
@@ -323,11 +348,13 @@ def locate(
         kernel.
     rois : array_like
         ``(n, 4)`` boxes ``(x0, y0, x1, y1)``, ``x1`` and ``y1`` exclusive. Float boxes are
-        rounded outwards. Boxes may reach outside the image; they are clipped.
+        rounded outwards. Boxes may reach outside the image; they are clipped, and the
+        clipped box may hold at most :data:`MAX_ROI_PIXELS` pixels. No box (``[]`` or a
+        ``(0, 4)`` array) gives an empty result.
     pool : int, default 2
-        Side of the average pooling window; 1 turns pooling off.
+        Side of the average pooling window, 1 (no pooling) to :data:`MAX_POOL`.
     subpixel : bool, default True
-        Refine the peak to sub-pixel precision.
+        Refine the peak to sub-pixel precision (a bool).
     exclusion : float, optional
         Radius in px around the peak that `LocateResult.second_scores` ignores, and the
         least distance between two candidates; default half the smaller side of the
@@ -337,6 +364,9 @@ def locate(
         :data:`MAX_CANDIDATES`.
     mask_level : int, optional
         Clip level in [1, 255]: masked NCC, as in :func:`match_template` (uint8 only).
+    preselect : int, default 0
+        Templates kept per ROI by the half-resolution pass (see above); 0 matches every
+        template at full resolution.
     path : str, optional
         Kernel path (one of :func:`available_paths`); default :func:`kernel_path`.
 
@@ -350,8 +380,19 @@ def locate(
     ------
     ValueError
         On invalid arrays (as in :func:`match_template`; any template larger than the image
-        or constant), a malformed ROI array or ROI (``x1 <= x0`` or ``y1 <= y0``, NaN), or
-        invalid `pool`, `exclusion`, `candidates` or `mask_level`.
+        or constant), a malformed ROI array or ROI (``x1 <= x0`` or ``y1 <= y0``, NaN, more
+        than :data:`MAX_ROI_PIXELS` pixels inside the image), or invalid `pool`,
+        `subpixel`, `exclusion`, `candidates`, `mask_level` or `preselect`.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> img = np.random.default_rng(0).integers(0, 256, (64, 64), dtype=np.uint8)
+    >>> tip = img[20:30, 30:44]
+    >>> rois = [[16, 16, 56, 48]]
+    >>> res = locate(img, [tip.T.copy(), tip], rois, pool=1, subpixel=False, preselect=1)
+    >>> res.points.tolist(), res.template_index.tolist(), res.scores.tolist()
+    ([[36.5, 24.5]], [1], [1.0])
     """
     img = _as_plane(image, "image")
     templates, single = _templates(template)
@@ -359,8 +400,20 @@ def locate(
         what = "template" if single else f"template {i}"
         if t.shape[0] > img.shape[0] or t.shape[1] > img.shape[1]:
             raise InvalidImage(f"{what} {t.shape} is larger than the image {img.shape}")
-    if isinstance(pool, bool) or not isinstance(pool, (int, np.integer)) or pool < 1:
-        raise ValueError(f"pool must be an integer >= 1, got {pool!r}")
+    if (
+        isinstance(pool, bool)
+        or not isinstance(pool, (int, np.integer))
+        or not 1 <= pool <= MAX_POOL
+    ):
+        raise ValueError(f"pool must be an integer in [1, {MAX_POOL}], got {pool!r}")
+    if not isinstance(subpixel, (bool, np.bool_)):
+        raise ValueError(f"subpixel must be a bool, got {subpixel!r}")
+    if (
+        isinstance(preselect, (bool, np.bool_))
+        or not isinstance(preselect, (int, np.integer))
+        or preselect < 0
+    ):
+        raise ValueError(f"preselect must be an integer >= 0, got {preselect!r}")
     if exclusion is None:
         excl = -1.0
     else:
@@ -387,6 +440,7 @@ def locate(
         _check_path(path),
         int(candidates),
         level,
+        int(min(preselect, len(templates))),
     )
     return LocateResult(
         points=points,
