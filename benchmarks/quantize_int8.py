@@ -6,14 +6,18 @@ Usage::
         --calibration data/synth/annotations-train.json --test data/synth/annotations-test.json
 
 Calibrates activations on the calibration images (min-max), writes a copy of the model
-directory with the quantised ``model.onnx`` to ``--out``, then prints the forward time of
-both networks and table I's FGAM row for both. Needs the ``test`` extra (onnx).
+directory with the quantised ``model.onnx`` to ``--out`` (replacing an earlier copy there),
+then prints the forward time of both networks, timed in alternation so that a shared
+machine's load falls on both alike, and table I's FGAM row for both. Needs the ``test``
+extra (onnx).
 """
 
 from __future__ import annotations
 
 import argparse
+import platform
 import shutil
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -46,33 +50,65 @@ class _Images(CalibrationDataReader):
         return next(self._items, None)
 
 
-def _forward_ms(path: Path, threads: int, runs: int) -> float:
+def _session(path: Path, threads: int) -> ort.InferenceSession:
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
     opts.log_severity_level = 3
-    sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-    inp = sess.get_inputs()[0]
-    x = np.random.default_rng(0).random(inp.shape, dtype=np.float32)
+    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+
+def _forward_ms(paths: list[Path], threads: int, runs: int) -> list[float]:
+    """Median ms of one forward pass of each network, the networks run in turn."""
+    sessions = [_session(p, threads) for p in paths]
+    feeds = []
+    for sess in sessions:
+        inp = sess.get_inputs()[0]
+        feeds.append({inp.name: np.random.default_rng(0).random(inp.shape, dtype=np.float32)})
     for _ in range(10):
-        sess.run(None, {inp.name: x})
-    t = []
+        for sess, feed in zip(sessions, feeds, strict=True):
+            sess.run(None, feed)
+    times: list[list[float]] = [[] for _ in sessions]
     for _ in range(runs):
-        t0 = time.perf_counter()
-        sess.run(None, {inp.name: x})
-        t.append((time.perf_counter() - t0) * 1000)
-    return float(np.median(t))
+        for sess, feed, t in zip(sessions, feeds, times, strict=True):
+            t0 = time.perf_counter()
+            sess.run(None, feed)
+            t.append((time.perf_counter() - t0) * 1000)
+    return [float(np.median(t)) for t in times]
 
 
-def main() -> None:
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", type=Path, required=True)
     ap.add_argument("--calibration", type=Path, required=True, help="COCO JSON of training images")
     ap.add_argument("--test", type=Path, required=True, help="COCO JSON of test images")
     ap.add_argument("--out", type=Path, default=Path("runs/int8-model"))
-    ap.add_argument("--calibration-images", type=int, default=50)
-    ap.add_argument("--threads", type=int, default=physical_cores())
-    ap.add_argument("--runs", type=int, default=300)
+    ap.add_argument("--calibration-images", type=_positive, default=50)
+    ap.add_argument("--threads", type=_positive, default=physical_cores())
+    ap.add_argument("--runs", type=_positive, default=300)
     args = ap.parse_args()
+    model, out = args.model.resolve(), args.out.resolve()
+    if out == model or out in model.parents or model in out.parents:
+        print("error: --out must be a directory apart from --model", file=sys.stderr)
+        return 2
 
     files = load_model_dir(args.model)
     config, onnx_path = files.config, files.onnx_path
@@ -96,8 +132,11 @@ def main() -> None:
             per_channel=True,
             calibrate_method=CalibrationMethod.MinMax,
         )
-    fp32 = _forward_ms(onnx_path, args.threads, args.runs)
-    int8 = _forward_ms(args.out / "model.onnx", args.threads, args.runs)
+    fp32, int8 = _forward_ms([onnx_path, args.out / "model.onnx"], args.threads, args.runs)
+    print(
+        f"CPU: {_cpu_model()}; onnxruntime {ort.__version__}, {args.threads} thread(s), "
+        f"{args.calibration_images} calibration images, {args.runs} runs each"
+    )
     print(f"forward median: fp32 {fp32:.2f} ms, int8 QDQ {int8:.2f} ms ({fp32 / int8:.2f}x)")
     test = load_coco(args.test)
     for label, model_dir in (("fp32", args.model), ("int8", args.out)):
@@ -108,7 +147,8 @@ def main() -> None:
             show_progress=False,
         )
         print(f"{label}:\n" + format_table(rows))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
