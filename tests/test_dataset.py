@@ -15,11 +15,11 @@ from fgam.dataset import (
     Dataset,
     ImageRecord,
     load_coco,
-    read_gray_u8,
     save_coco,
     split_dataset,
 )
 from fgam.errors import DatasetError, InvalidImage
+from fgam.imageio import read_image
 
 H, W = 40, 50
 
@@ -183,16 +183,16 @@ def test_read_converts_colour_and_16_bit(tmp_path):
     bgr = np.zeros((4, 5, 3), np.uint8)
     bgr[..., 2] = 255  # red
     cv2.imwrite(str(tmp_path / "c.png"), bgr)
-    assert read_gray_u8(tmp_path / "c.png")[0, 0] == round(0.299 * 255)
+    assert read_image(tmp_path / "c.png")[0, 0] == round(0.299 * 255)
     twelve = np.array([[0, 4095, 2048]], np.uint16)
     cv2.imwrite(str(tmp_path / "d.png"), twelve)
-    np.testing.assert_array_equal(read_gray_u8(tmp_path / "d.png"), [[0, 255, 128]])
+    np.testing.assert_array_equal(read_image(tmp_path / "d.png"), [[0, 255, 128]])
     sixteen = np.array([[0, 65535, 256]], np.uint16)
     cv2.imwrite(str(tmp_path / "e.tiff"), sixteen)
-    np.testing.assert_array_equal(read_gray_u8(tmp_path / "e.tiff"), [[0, 255, 1]])
+    np.testing.assert_array_equal(read_image(tmp_path / "e.tiff"), [[0, 255, 1]])
     cv2.imwrite(str(tmp_path / "f.tiff"), np.ones((3, 3), np.float32))
     with pytest.raises(InvalidImage, match="not supported"):
-        read_gray_u8(tmp_path / "f.tiff")
+        read_image(tmp_path / "f.tiff")
 
 
 def test_read_checks_the_size(tmp_path):

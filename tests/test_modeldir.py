@@ -1,5 +1,6 @@
 import json
 
+import cv2
 import numpy as np
 import pytest
 
@@ -159,3 +160,154 @@ def test_format_1_directories_still_load(tmp_path):
     config, refiner = m.config, m.refiner
     assert refiner is None and config.refiner is None
     assert config.safeguards.refine_max_step is None
+
+
+def _edit_safeguards(d, **fields):
+    path = d / CONFIG_NAME
+    data = json.loads(path.read_text())
+    data["safeguards"].update(fields)
+    path.write_text(json.dumps(data))
+
+
+@pytest.mark.parametrize(
+    "fields, match",
+    [
+        ({"k": "2"}, "k must be an integer >= 1, got '2'"),
+        ({"k": 2.5}, "k must be an integer"),
+        ({"k": True}, "k must be an integer"),
+        ({"k": 0}, "k must be an integer >= 1"),
+        ({"pool": "2"}, "pool must be an integer"),
+        ({"pool": 0}, "pool must be an integer >= 1"),
+        ({"pool": 31}, "smaller than the pooling"),
+        ({"confidence": "0.85"}, "confidence must be a finite number in \\[0, 1\\]"),
+        ({"confidence": 1.5}, "confidence must be"),
+        ({"nms_iou": None}, "nms_iou must be"),
+        ({"keypoints": 2}, "keypoints must be an integer from 0 to 1"),
+        ({"search_margin": -1}, "search_margin must be"),
+        ({"format_version": True}, "unknown model format version True"),
+        ({"format_version": "3"}, "unknown model format version '3'"),
+        ({"templates": [7]}, "templates must be a non-empty string"),
+        ({"templates": []}, "at least one template"),
+        ({"input_size": [256]}, "input_size must be a list of 2 values"),
+        ({"strides": [8, "4"]}, "strides must be an integer"),
+        ({"anchors": [[[30, 31]], [[20, "x"]]]}, "anchors must be a finite number"),
+        ({"anchors": [[], [[20, 21]]]}, "anchors must be one non-empty list per stride"),
+        ({"safeguards": "strict"}, "safeguards must be a JSON object"),
+        ({"training": []}, "training must be a JSON object"),
+        ({"verifier": [1]}, "verifier must be a JSON object or null"),
+        ({"refiner": 3}, "refiner must be a non-empty string or null"),
+        ({"colour": "red"}, "unknown field\\(s\\) colour"),
+        ({"arch": None}, "arch must be a non-empty string"),
+    ],
+)
+def test_fields_of_the_wrong_type_are_named_at_load_time(tmp_path, fields, match):
+    out = save_model_dir(tmp_path / "m", b"x", _config(), _templates())
+    _edit(out, **fields)
+    with pytest.raises(InvalidModel, match=match):
+        load_model_dir(out)
+
+
+@pytest.mark.parametrize(
+    "fields, match",
+    [
+        ({"ncc_floor": "high"}, "safeguards.ncc_floor must be a finite number in \\[-1, 1\\]"),
+        ({"offset_mean": [0.1]}, "safeguards.offset_mean must be a list of 2 values"),
+        ({"offset_mean": [0.1, None]}, "safeguards.offset_mean must be a finite number"),
+        ({"exclusion_px": -1.0}, "safeguards.exclusion_px must be a finite number >= 0"),
+        ({"offset_radius": float("nan")}, "safeguards.offset_radius must be"),
+        ({"saturation_level": 300}, "safeguards.saturation_level must be an integer from 1"),
+        ({"saturation_fraction": 2}, "safeguards.saturation_fraction must be"),
+        ({"mask_clipped": "yes"}, "safeguards.mask_clipped must be true or false"),
+        ({"refine_max_step": 0}, "safeguards.refine_max_step must be a positive number"),
+        ({"min_valid_share": [0.2]}, "safeguards.min_valid_share must be"),
+        ({"glare": 1}, "unknown field\\(s\\) glare in safeguards"),
+    ],
+)
+def test_safeguards_of_the_wrong_type_are_named_at_load_time(tmp_path, fields, match):
+    out = save_model_dir(tmp_path / "m", b"x", _config(), _templates())
+    _edit_safeguards(out, **fields)
+    with pytest.raises(InvalidModel, match=match):
+        load_model_dir(out)
+
+
+def test_a_constant_template_is_refused_on_load_and_save(tmp_path):
+    out = save_model_dir(tmp_path / "m", b"x", _config(), _templates())
+    cv2.imwrite(str(out / "template_1.png"), np.full((30, 40), 128, np.uint8))
+    with pytest.raises(InvalidModel, match="template_1.png is constant"):
+        load_model_dir(out)
+    flat = [_templates()[0], np.full((30, 40), 7, np.uint8)]
+    with pytest.raises(InvalidModel, match="template_1.png is constant"):
+        save_model_dir(tmp_path / "n", b"x", _config(), flat)
+    assert not (tmp_path / "n").exists()  # nothing written
+
+
+def test_an_invalid_config_is_refused_before_anything_is_written(tmp_path):
+    config = _config()
+    config.safeguards.exclusion_px = -3.0
+    with pytest.raises(InvalidModel, match="safeguards.exclusion_px"):
+        save_model_dir(tmp_path / "m", b"x", config, _templates())
+    assert not (tmp_path / "m").exists()
+
+
+def _verifier(shapes):
+    from fgam.verify import FEATURES, Verifier
+
+    n = len(FEATURES)
+    contexts = [
+        np.random.default_rng(2).random((2 * h, 2 * w)).astype(np.float32) for h, w in shapes
+    ]
+    return Verifier((0.0,) * n, (1.0,) * n, (0.5,) * (n + 1), -1.0, 0.0, 6.0, contexts)
+
+
+def _truncate(path):
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+
+
+def test_truncated_refiner_and_context_files_are_invalid_models(tmp_path):
+    templates = _templates()
+    shapes = [t.shape for t in templates]
+    config = _config()
+    config.keypoints = 1
+    out = save_model_dir(
+        tmp_path / "m", b"x", config, templates, _refiner(shapes), _verifier(shapes)
+    )
+    m = load_model_dir(out)
+    assert m.refiner is not None and m.verifier is not None
+    _truncate(out / "context.npz")
+    with pytest.raises(InvalidModel, match="context"):
+        load_model_dir(out)
+    _truncate(out / "refine.npz")
+    with pytest.raises(InvalidModel, match="refine.npz is not a readable refiner"):
+        load_model_dir(out)
+
+
+def test_the_bundled_model_passes_every_check():
+    from fgam.modeldir import default_model_dir
+
+    m = load_model_dir(default_model_dir())
+    assert m.refiner is not None and m.verifier is not None
+    assert m.config.format_version == FORMAT_VERSION
+
+
+def test_the_cli_says_what_is_wrong_in_one_line(tmp_path):
+    import shutil
+    import subprocess
+    import sys
+
+    from fgam.modeldir import default_model_dir
+
+    out = tmp_path / "bad"
+    shutil.copytree(default_model_dir(), out)
+    _edit(out, pool="2")
+    image = tmp_path / "img.png"
+    cv2.imwrite(str(image), np.zeros((64, 64), np.uint8))
+    run = subprocess.run(
+        [sys.executable, "-m", "fgam.cli", "localize", "--model", str(out), str(image)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert run.returncode == 2
+    assert run.stderr.count("\n") == 1 and "pool must be an integer" in run.stderr
+    assert run.stdout == ""

@@ -21,23 +21,17 @@ __version__ = "0.1.0"
 _LAZY = {
     "localize": "fgam.localizer",
     "Localizer": "fgam.localizer",
-    "Result": "fgam.localizer",
-    "Point": "fgam.localizer",
-    "Rejection": "fgam.localizer",
+    "Result": "fgam.types",
+    "Point": "fgam.types",
+    "Rejection": "fgam.types",
     "LocalizationAlarm": "fgam.localizer",
 }
 
 __all__ = ["__version__", "FgamError", "InvalidImage", "InvalidModel", "DatasetError", *_LAZY]
 
 if TYPE_CHECKING:
-    from fgam.localizer import (  # noqa: F401
-        LocalizationAlarm,
-        Localizer,
-        Point,
-        Rejection,
-        Result,
-        localize,
-    )
+    from fgam.localizer import LocalizationAlarm, Localizer, localize  # noqa: F401
+    from fgam.types import Point, Rejection, Result  # noqa: F401
 
 
 def __getattr__(name: str) -> Any:

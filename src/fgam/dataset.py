@@ -54,7 +54,6 @@ __all__ = [
     "Annotation",
     "ImageRecord",
     "Dataset",
-    "read_gray_u8",
     "load_coco",
     "save_coco",
     "split_dataset",
@@ -146,7 +145,7 @@ class Dataset:
         InvalidImage
             If the file cannot be read or its size differs from the record.
         """
-        img = read_gray_u8(self.path(rec))
+        img = read_image(self.path(rec))
         if img.shape != (rec.height, rec.width):
             raise InvalidImage(
                 f"image {rec.id} {rec.file_name!r}: file is {img.shape[1]}x{img.shape[0]} "
@@ -160,15 +159,6 @@ class Dataset:
 
     def __len__(self) -> int:
         return len(self.images)
-
-
-def read_gray_u8(path: str | os.PathLike) -> np.ndarray:
-    """Read an image file as uint8 2-D: :func:`fgam.imageio.read_image` (module docstring).
-
-    Raises :class:`~fgam.errors.InvalidImage` naming the file if it is missing, unreadable
-    or of an unsupported type (e.g. floating point).
-    """
-    return read_image(path)
 
 
 def _is_int(v: Any) -> bool:
@@ -261,7 +251,7 @@ def load_coco(path: str | os.PathLike, check_files: bool = True) -> Dataset:
         images[img["id"]] = img
         if ok and check_files:
             try:
-                arr = read_gray_u8(root / name)
+                arr = read_image(root / name)
             except InvalidImage as exc:
                 problems.append(f"{tag}: {exc}")
                 continue

@@ -21,6 +21,8 @@ import numpy as np
 
 from fgam._atomic import atomic_write_text
 from fgam._progress import progress
+from fgam.dataset import load_coco
+from fgam.draw import write_overlay
 from fgam.localizer import Localizer, Result
 from fgam.matcher import locate
 from fgam.safeguards import clipped_shares, overexposed_labels
@@ -558,8 +560,6 @@ def rows_json(rows: Sequence[Row]) -> str:
 
 
 def _write_report(root: Path, rows, dataset, results: list[Result], tol: float) -> None:
-    from fgam.draw import write_overlay
-
     root.mkdir(parents=True, exist_ok=True)
     atomic_write_text(root / "table.md", format_table(rows, tol))
     atomic_write_text(root / "table.json", rows_json(rows) + "\n")
@@ -575,8 +575,6 @@ def _write_report(root: Path, rows, dataset, results: list[Result], tol: float) 
 
 def evaluate_command(args: argparse.Namespace) -> int:
     """``fgam evaluate``: print table I for a test set."""
-    from fgam.dataset import load_coco
-
     dataset = load_coco(args.data)
     localizer = Localizer.load(args.model)
     baseline = Localizer.load(args.baseline) if args.baseline else None

@@ -9,17 +9,9 @@ import torch
 
 from fgam.attention import decode_heads, nms
 from fgam.train.data import Sample, make_batch
+from fgam.types import box_iou
 
 __all__ = ["detection_scores"]
-
-
-def _iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    lt = np.maximum(a[:, None, :2], b[None, :, :2])
-    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
-    inter = np.clip(rb - lt, 0, None).prod(axis=-1)
-    area_a = np.clip(a[:, 2:] - a[:, :2], 0, None).prod(axis=-1)
-    area_b = np.clip(b[:, 2:] - b[:, :2], 0, None).prod(axis=-1)
-    return inter / np.maximum(area_a[:, None] + area_b[None, :] - inter, 1e-12)
 
 
 def detection_scores(
@@ -63,7 +55,7 @@ def detection_scores(
             if s.boxes.shape[0] == 0:
                 false_pos += det.shape[0]
                 continue
-            m = _iou(det, s.boxes)
+            m = box_iou(det, s.boxes)
             used = set()
             for d in np.argsort(-m.max(axis=1)):
                 g = int(np.argmax(np.where([j in used for j in range(m.shape[1])], -1, m[d])))
