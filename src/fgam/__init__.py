@@ -1,9 +1,16 @@
 """fgam: the Fine-Grained Attention Model for locating weld points in camera images.
 
+``fgam.localize(path_or_array)`` gives the points of one image with the bundled model, or
+raises :class:`LocalizationAlarm`; ``fgam.Localizer.load(model_dir)`` a model to call
+``localize`` on, which gives a :class:`Result` with the reasons for any alarm.
+
 >>> import fgam
->>> points = fgam.localize("image.bmp")        # doctest: +SKIP
->>> loc = fgam.Localizer.load()                # doctest: +SKIP
->>> result = loc.localize("image.bmp")         # doctest: +SKIP
+>>> from fgam.synth import render_scene, scene_rng
+>>> scene = render_scene(scene_rng(1, 0))          # a synthetic image of two rod tips
+>>> points = fgam.localize(scene.image)
+>>> labels = sorted(lab.point for lab in scene.labels)
+>>> all(abs(p.x - x) < 1 and abs(p.y - y) < 1 for p, (x, y) in zip(points, labels))
+True
 
 The localizer names are loaded on first use, so ``import fgam.dataset`` (say) does not pay
 for onnxruntime.

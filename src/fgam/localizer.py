@@ -68,9 +68,13 @@ class Localizer:
 
     Examples
     --------
-    >>> loc = Localizer.load()                       # doctest: +SKIP
-    >>> result = loc.localize("image.bmp")           # doctest: +SKIP
-    >>> [(p.x, p.y) for p in result.points] if result.ok else result.alarm  # doctest: +SKIP
+    >>> import numpy as np
+    >>> loc = Localizer.load()                       # the bundled model
+    >>> loc.k, len(loc.templates)
+    (2, 8)
+    >>> result = loc.localize(np.full((1024, 1280), 90, np.uint8))   # nothing to find
+    >>> result.ok, result.alarm
+    (False, '0 of 2 points found, the detector found 0 ROI(s) with confidence >= 0.85')
     """
 
     config: ModelConfig
