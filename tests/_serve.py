@@ -7,6 +7,7 @@ import json
 import os
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import time
@@ -169,3 +170,18 @@ def alarm_image() -> np.ndarray:
     patch = img[max(y - 60, 0) : y + 60, max(x - 60, 0) : x + 60]
     patch[:] = int(np.median(img))
     return img
+
+
+def tiff_claiming(data: bytes, width: int, height: int) -> bytes:
+    """`data` (a TIFF) with its first directory's ImageWidth and ImageLength rewritten as
+    LONG values."""
+    out = bytearray(data)
+    order = "<" if out[:2] == b"II" else ">"
+    (ifd,) = struct.unpack_from(order + "I", out, 4)
+    (count,) = struct.unpack_from(order + "H", out, ifd)
+    for k in range(count):
+        at = ifd + 2 + 12 * k
+        (tag,) = struct.unpack_from(order + "H", out, at)
+        if tag in (256, 257):
+            struct.pack_into(order + "HHII", out, at, tag, 4, 1, width if tag == 256 else height)
+    return bytes(out)

@@ -24,6 +24,7 @@ from _serve import (  # noqa: E402
     post_image,
     request,
     scene_images,
+    tiff_claiming,
 )
 
 from fgam.calibration import Calibration, fit_calibration  # noqa: E402
@@ -183,9 +184,10 @@ def _bad_bodies(images):
         ("truncated-png", png[: len(png) // 2], "a", 400, "could not be decoded"),
         ("truncated-bmp", bmp[: len(bmp) // 2], "a", 400, "BMP is truncated"),
         ("truncated-jpeg", jpg[: len(jpg) // 2], "a", 400, "JPEG is truncated"),
-        ("truncated-tiff", tif[: len(tif) // 3], "a", 400, "could not be decoded"),
+        ("truncated-tiff", tif[: len(tif) // 3], "a", 400, "TIFF header is truncated"),
         ("header-only-png", png[:20], "a", 400, "header is truncated"),
         ("bomb", bytes(bomb), "a", 400, "more than"),
+        ("tiff-bomb", tiff_claiming(tif, 100000, 100000), "a", 400, "declares 100000x100000 px"),
         ("oversized", b"\x89PNG\r\n\x1a\n" + bytes(MAX_BODY_MB << 20), "a", 413, "over the limit"),
         ("unknown-station", png, "zz", 404, "unknown station 'zz' (known: a, b)"),
         ("bad-station", png, "a%2Fb", 400, "station names are"),
@@ -285,9 +287,9 @@ def test_token_is_required_but_for_health(guarded, images):
     assert client.send(f"AUTH {TOKEN}") == "OK\r\n"
     reply = client.send("LOCALIZE - s.png").split()
     client.close()
-    assert reply[0] == "OK"
+    assert reply[0] == "OK" and reply[-1].startswith("id=")
     np.testing.assert_allclose(
-        [float(v) for v in reply[1:]], np.ravel(body["points_px"]), atol=6e-4
+        [float(v) for v in reply[1:-1]], np.ravel(body["points_px"]), atol=6e-4
     )
     assert _auth_refusals(guarded) - before == 2 + 4 + 2
 

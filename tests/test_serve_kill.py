@@ -46,7 +46,7 @@ def _tcp_client(port, names, answered, stop):
             if not reply:
                 break
             if reply.startswith("OK"):
-                answered.append(("tcp", name, None))
+                answered.append(("tcp", int(reply.rsplit("id=", 1)[1]), name))
     except OSError:
         pass
 
@@ -86,10 +86,15 @@ def test_sigkill_loses_no_answered_request(tmp_path):
 
     restarted = Server(tmp_path, "--image-dir", str(tmp_path / "images")).start()
     try:
-        for kind, key, sha in answered:
-            if kind == "http":
-                status, row = get_json(restarted.port, f"/v1/results/{key}")
-                assert status == 200 and row["sha256"] == sha and row["status"] == "ok"
+        # Every answer, by the id its reply carried, is its row: the image it named or sent.
+        digests = {
+            n: hashlib.sha256((tmp_path / "images" / n).read_bytes()).hexdigest() for n in names
+        }
+        for kind, key, what in answered:
+            status, row = get_json(restarted.port, f"/v1/results/{key}")
+            sha = what if kind == "http" else digests[what]
+            assert status == 200 and row["sha256"] == sha and row["status"] == "ok"
+            assert row["protocol"] == kind
         # The log goes on after the restart, with new ids.
         status, rows = get_json(restarted.port, "/v1/results?limit=1")
         last_before = rows[0]["id"]
@@ -103,11 +108,6 @@ def test_sigkill_loses_no_answered_request(tmp_path):
         tcp_ok = conn.execute(
             "SELECT sha256 FROM results WHERE protocol = 'tcp' AND status = 'ok'"
         ).fetchall()
-    # Every TCP answer, by the image it named, is in the log (plus the one after restart).
-    digests = {n: hashlib.sha256((tmp_path / "images" / n).read_bytes()).hexdigest() for n in names}
-    logged = [row[0] for row in tcp_ok]
-    for kind, name, _ in answered:
-        if kind == "tcp":
-            assert digests[name] in logged
+    # The TCP answers are rows of their own (plus the one after the restart).
     n_tcp = sum(kind == "tcp" for kind, _, _ in answered)
-    assert len(logged) >= n_tcp + 1
+    assert len(tcp_ok) >= n_tcp + 1

@@ -1,5 +1,6 @@
 """The TCP line protocol of ``fgam serve``: real sockets to a real server on loopback."""
 
+import re
 import socket
 import sqlite3
 
@@ -10,7 +11,15 @@ import pytest
 pytest.importorskip("fastapi")
 pytest.importorskip("uvicorn")
 
-from _serve import LineClient, Server, alarm_image, encode, post_image, scene_images  # noqa: E402
+from _serve import (  # noqa: E402
+    LineClient,
+    Server,
+    alarm_image,
+    encode,
+    get_json,
+    post_image,
+    scene_images,
+)
 
 from fgam.calibration import Calibration, fit_calibration  # noqa: E402
 
@@ -43,14 +52,22 @@ def test_ok_line_in_mm_matches_http(cell):
         assert client.file.readline() == b""
     finally:
         client.close()
-    assert reply.endswith("\r\n") and reply == again
-    fields = reply.split()
-    assert fields[0] == "OK" and len(fields) == 5
+    assert reply.endswith("\r\n")
+    # The documented fields first, then the log row's id: each request has its own row.
+    fields, other = reply.split(), again.split()
+    assert fields[0] == "OK" and len(fields) == 6 and fields[:5] == other[:5]
+    first, second = (int(re.fullmatch(r"id=(\d+)", f[5]).group(1)) for f in (fields, other))
+    assert second > first
+    status, row = get_json(cell.port, f"/v1/results/{first}")
+    assert status == 200 and row["protocol"] == "tcp" and row["status"] == "ok"
+    np.testing.assert_allclose(
+        [float(v) for v in fields[1:5]], np.ravel(row["points_mm"]), atol=6e-4
+    )
     data = (cell.workdir / "images" / "part 0.bmp").read_bytes()
     status, _, body = post_image(cell.port, data, station="line1")
     assert status == 200
     np.testing.assert_allclose(
-        [float(v) for v in fields[1:]], np.ravel(body["points_mm"]), atol=6e-4
+        [float(v) for v in fields[1:5]], np.ravel(body["points_mm"]), atol=6e-4
     )
     calib = Calibration.load(cell.workdir / "line1.json")
     np.testing.assert_allclose(body["points_mm"], calib.to_robot(body["points_px"]), atol=1e-9)
@@ -84,6 +101,13 @@ def test_each_bad_line_gets_an_ng_and_the_connection_goes_on(cell, line, reply):
         assert client.send("PING") == "OK\r\n"
     finally:
         client.close()
+    # The reply ends in the id of the row that logs it.
+    record_id = int(re.search(r" id=(\d+)\r\n$", got).group(1))
+    status, row = get_json(cell.port, f"/v1/results/{record_id}")
+    assert status == 200 and row["protocol"] == "tcp"
+    assert row["status"] == ("alarm" if reply.startswith("NG alarm") else "refused")
+    code = "alarm" if row["status"] == "alarm" else row["reason"]
+    assert got.startswith(f"NG {code}: ")
 
 
 def test_garbage_long_lines_and_half_lines(cell):
@@ -109,11 +133,17 @@ def test_garbage_long_lines_and_half_lines(cell):
 
 def test_tcp_requests_are_logged(cell):
     client = LineClient(cell.tcp_port)
-    client.send("LOCALIZE line1 part 1.bmp")
-    client.send("LOCALIZE line1 ../secret.bmp")
+    replies = [
+        client.send("LOCALIZE line1 part 1.bmp"),
+        client.send("LOCALIZE line1 ../secret.bmp"),
+    ]
     client.close()
+    ids = [int(r.rsplit("id=", 1)[1]) for r in replies]
     with sqlite3.connect(cell.db) as conn:
-        rows = conn.execute(
-            "SELECT status, reason, station, protocol FROM results ORDER BY id DESC LIMIT 2"
-        ).fetchall()
-    assert rows == [("refused", "path", "line1", "tcp"), ("ok", None, "line1", "tcp")]
+        rows = [
+            conn.execute(
+                "SELECT status, reason, station, protocol FROM results WHERE id = ?", (i,)
+            ).fetchone()
+            for i in ids
+        ]
+    assert rows == [("ok", None, "line1", "tcp"), ("refused", "path", "line1", "tcp")]

@@ -1,9 +1,11 @@
 """Image bodies -> gray uint8 arrays, with the checks a server needs before decoding.
 
 Only PNG, BMP, TIFF and JPEG are accepted, told apart by their first bytes. Before OpenCV
-decodes anything, the header's width and height are checked against a pixel limit (a small
-file must not make the server allocate gigabytes), and a BMP or JPEG cut short is refused
-(OpenCV would decode what is there and fill the rest).
+decodes anything, the width and height that the header declares
+(:func:`fgam.imageio.header_size`: PNG's IHDR, BMP's info header, TIFF's first directory,
+JPEG's start of frame) are checked against a pixel limit, so that a small file cannot make
+the server allocate gigabytes; a header without them is refused too. A BMP or JPEG cut
+short is refused (OpenCV would decode what is there and fill the rest).
 """
 
 from __future__ import annotations
@@ -15,12 +17,9 @@ import cv2
 import numpy as np
 
 from fgam.errors import InvalidImage
-from fgam.imageio import to_uint8
+from fgam.imageio import MAX_PIXELS, header_size, to_uint8
 
 __all__ = ["DecodedImage", "UnsupportedFormat", "decode_image", "sniff_format", "MAX_PIXELS"]
-
-MAX_PIXELS = 64 * 1024 * 1024
-"""Default largest image accepted, in pixels (64 Mpx)."""
 
 _EXT = {"png": "png", "bmp": "bmp", "tiff": "tif", "jpeg": "jpg"}
 
@@ -51,41 +50,6 @@ def sniff_format(data: bytes) -> str | None:
     return None
 
 
-def _jpeg_size(data: bytes) -> tuple[int, int] | None:
-    # Walk the markers to the first start-of-frame; (width, height) or None.
-    i, n = 2, len(data)
-    while i + 4 <= n:
-        if data[i] != 0xFF:
-            return None
-        marker = data[i + 1]
-        if marker == 0xFF:
-            i += 1
-            continue
-        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-            i += 2
-            continue
-        (length,) = struct.unpack(">H", data[i + 2 : i + 4])
-        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-            if i + 9 > n:
-                return None
-            h, w = struct.unpack(">HH", data[i + 5 : i + 9])
-            return w, h
-        i += 2 + length
-    return None
-
-
-def _header_size(data: bytes, fmt: str) -> tuple[int, int] | None:
-    """(width, height) from the header, or None where it cannot be read cheaply."""
-    if fmt == "png" and len(data) >= 24:
-        return struct.unpack(">II", data[16:24])
-    if fmt == "bmp" and len(data) >= 26:
-        w, h = struct.unpack("<ii", data[18:26])
-        return abs(w), abs(h)
-    if fmt == "jpeg":
-        return _jpeg_size(data)
-    return None
-
-
 def decode_image(data: bytes, max_pixels: int = MAX_PIXELS) -> DecodedImage:
     """Decode an image body (PNG, BMP, TIFF or JPEG; 8 or 16 bit; gray or colour) to gray uint8.
 
@@ -100,12 +64,19 @@ def decode_image(data: bytes, max_pixels: int = MAX_PIXELS) -> DecodedImage:
     fmt = sniff_format(data)
     if fmt is None:
         raise UnsupportedFormat("the body is not a PNG, BMP, TIFF or JPEG image")
-    size = _header_size(data, fmt)
-    if fmt in ("png", "bmp", "jpeg") and size is None:
-        raise InvalidImage(f"the {fmt.upper()} header is truncated or malformed")
-    if size is not None and size[0] * size[1] > max_pixels:
+    size = header_size(data)
+    if size is None:
         raise InvalidImage(
-            f"the image is {size[0]}x{size[1]} px, more than the {max_pixels} px accepted"
+            f"the {fmt.upper()} header is truncated or malformed (no width and height in it)"
+        )
+    if size[0] == 0 or size[1] == 0:
+        raise InvalidImage(
+            f"the {fmt.upper()} header declares an empty image ({size[0]}x{size[1]})"
+        )
+    if size[0] * size[1] > max_pixels:
+        raise InvalidImage(
+            f"the {fmt.upper()} header declares {size[0]}x{size[1]} px, more than the "
+            f"{max_pixels} px accepted"
         )
     if fmt == "bmp" and len(data) < struct.unpack("<I", data[2:6])[0]:
         raise InvalidImage(
@@ -121,6 +92,6 @@ def decode_image(data: bytes, max_pixels: int = MAX_PIXELS) -> DecodedImage:
         raise InvalidImage(f"the {fmt.upper()} could not be decoded: {str(exc).strip()}") from None
     if img is None or img.ndim != 2 or img.size == 0:
         raise InvalidImage(f"the {fmt.upper()} could not be decoded (truncated or corrupt)")
-    if size is None and img.size > max_pixels:
+    if img.shape[0] * img.shape[1] > max_pixels:  # e.g. an orientation or page the header hid
         raise InvalidImage(f"the image has {img.size} px, more than the {max_pixels} accepted")
     return DecodedImage(np.ascontiguousarray(to_uint8(img)), fmt, _EXT[fmt])

@@ -4,7 +4,7 @@ ASCII lines ending in ``\\n`` (a ``\\r`` before it is ignored); one reply line p
 line, on a connection kept open as long as the robot likes (up to an idle timeout)::
 
     AUTH <token>                  -> OK            (first line, when the server has a token)
-    LOCALIZE <station> <file>     -> OK X1 Y1 X2 Y2 | NG <reason>
+    LOCALIZE <station> <file>     -> OK X1 Y1 X2 Y2 id=N | NG <code>: <reason> id=N
     PING                          -> OK
     QUIT                          -> OK, and the server closes the connection
 
@@ -13,7 +13,10 @@ line, a path relative to the server's image folder (``--image-dir``) of an image
 software wrote. Coordinates are in mm with the station's calibration, in px without, with
 3 decimals, in the order of :class:`fgam.localizer.Result`'s points. ``NG`` is followed by
 a reason code, a colon and one line for a person (``NG alarm: 1 of 2 points found, ...``).
-Every ``LOCALIZE`` and every refusal is one row of the results log.
+Every ``LOCALIZE`` and every refusal is one row of the results log, and its reply ends in
+the token ``id=N``, the row's id (``GET /v1/results/N``); a controller that reads the
+documented fields first and ignores what follows them is unaffected. The ``OK`` of
+``AUTH``, ``PING`` and ``QUIT`` has no row and no id.
 """
 
 from __future__ import annotations
@@ -37,8 +40,14 @@ def _clean(text: str, limit: int = 400) -> str:
     return " ".join(out.split())[:limit]
 
 
-def _ng(code: str, message: str) -> bytes:
-    return f"NG {code}: {_clean(message)}\r\n".encode("ascii")
+def _with_id(fields: str, record_id: int | None) -> bytes:
+    """A reply line: `fields`, then `` id=N`` where a log row records the request."""
+    tail = f" id={record_id}" if record_id is not None else ""
+    return f"{fields}{tail}\r\n".encode("ascii")
+
+
+def _ng(code: str, message: str, record_id: int | None = None) -> bytes:
+    return _with_id(f"NG {code}: {_clean(message)}", record_id)
 
 
 class TcpServer:
@@ -86,7 +95,7 @@ class TcpServer:
         if exc.record_id is None:
             loop = asyncio.get_running_loop()
             await loop.run_in_executor(None, self.service.refuse, exc, "tcp", client, station)
-        return _ng(exc.code, exc.message)
+        return _ng(exc.code, exc.message, exc.record_id)
 
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         peer = writer.get_extra_info("peername")
@@ -180,9 +189,9 @@ class TcpServer:
         finally:
             svc.release()
         if not answer.ok:
-            return _ng("alarm", answer.alarm or "no trusted points")
+            return _ng("alarm", answer.alarm or "no trusted points", answer.id)
         coords = " ".join(f"{v:.3f}" for pt in answer.points for v in pt)
-        return f"OK {coords}\r\n".encode("ascii")
+        return _with_id(f"OK {coords}", answer.id)
 
     def _run(
         self,
