@@ -13,7 +13,7 @@ from _serve import alarm_image, encode, scene_images
 from fgam.cli import main
 from fgam.dataset import load_coco
 from fgam.errors import FgamError
-from fgam.serve.log import Record, ResultsLog, open_readonly
+from fgam.serve.log import PRUNE_BATCH, PRUNE_EVERY, Record, ResultsLog, Retention, open_readonly
 from fgam.serve.service import CellService, ServeConfig
 from fgam.serve.stats import compute_stats, parse_since
 from fgam.serve.store import ImageStore
@@ -45,6 +45,77 @@ def test_log_round_trip_in_wal_mode(tmp_path):
         ResultsLog(tmp_path / "r.sqlite").insert(
             Record(time=0.0, protocol="http", status="maybe", http_status=200)
         )
+
+
+def _ids(path):
+    with sqlite3.connect(path) as conn:
+        return [r[0] for r in conn.execute("SELECT id FROM results ORDER BY id")]
+
+
+def _row(t, status="ok"):
+    return Record(time=t, protocol="http", status=status, http_status=200)
+
+
+def test_retention_by_rows_deletes_the_oldest(tmp_path):
+    db = tmp_path / "r.sqlite"
+    log = ResultsLog(db)
+    for i in range(30):
+        log.insert(_row(1000.0 + i))
+    log.close()
+    # Opened with a limit, the log is pruned at once, oldest first; ids are not reused.
+    log = ResultsLog(db, retention=Retention(rows=10))
+    assert _ids(db) == list(range(21, 31))
+    assert log.retention.every == 1  # an eighth of 10, at least 1
+    new = log.insert(_row(2000.0))
+    assert new == 31
+    deadline = time.monotonic() + 10
+    while len(_ids(db)) > 10 and time.monotonic() < deadline:
+        time.sleep(0.02)  # the pruning thread, woken by the insert
+    assert _ids(db) == list(range(22, 32))
+    log.close()
+    # Batches: more rows to delete than one transaction takes.
+    log = ResultsLog(db)
+    for i in range(PRUNE_BATCH + 50):
+        log.insert(_row(3000.0 + i))
+    log.retention = Retention(rows=5)
+    assert log.prune() == PRUNE_BATCH + 50 + 10 - 5
+    assert len(_ids(db)) == 5 and _ids(db)[-1] == 31 + PRUNE_BATCH + 50
+    log.close()
+
+
+def test_retention_by_age_and_both(tmp_path):
+    db = tmp_path / "r.sqlite"
+    log = ResultsLog(db)
+    day = 86400.0
+    for t in (0.0, 1 * day, 2 * day, 3 * day, 3.5 * day, 4 * day):
+        log.insert(_row(t, "refused"))  # refusals are rows like any other
+    log.retention = Retention(days=1.5)
+    assert log.prune(now=4 * day) == 3  # older than 2.5 days: times 0, 1 and 2 days
+    assert _ids(db) == [4, 5, 6]
+    log.retention = Retention(rows=2, days=10)
+    assert log.prune(now=4 * day) == 1 and _ids(db) == [5, 6]
+    log.close()
+    assert Retention(rows=800).every == 100 and Retention(rows=10**6).every == PRUNE_EVERY
+    for bad in (dict(rows=0), dict(days=0), dict(days=-1.0)):
+        with pytest.raises(FgamError):
+            Retention(**bad)
+
+
+def test_serve_retain_rows_caps_the_log(tmp_path):
+    pytest.importorskip("fastapi")
+    from _serve import Server, post_image
+
+    server = Server(tmp_path, "--retain-rows", "4").start()
+    try:
+        body = encode(scene_images(1)[0], ".bmp")
+        ids = [post_image(server.port, body)[2]["id"] for _ in range(6)]
+        ids.append(post_image(server.port, b"not an image")[2]["id"])  # a refusal counts too
+        deadline = time.monotonic() + 10
+        while len(_ids(server.db)) > 4 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert _ids(server.db) == ids[-4:]
+    finally:
+        server.stop()
 
 
 def test_not_a_database_is_one_error(tmp_path):

@@ -106,6 +106,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         queue=args.queue,
         threads=args.threads,
         durable=args.durable,
+        retain_rows=args.retain_rows,
+        retain_days=args.retain_days,
     )
     if args.keep_all and args.keep is None:
         raise FgamError("--keep-all needs --keep DIR")
@@ -213,6 +215,18 @@ def add_cell_commands(sub: argparse._SubParsersAction) -> None:
         help="onnxruntime threads per request (default: the physical cores over --workers)",
     )
     p.add_argument("--durable", action="store_true", help="fsync every row (power-cut safe)")
+    p.add_argument(
+        "--retain-rows",
+        type=_positive(int),
+        metavar="N",
+        help="keep the newest N rows of the log, delete older ones (default: all)",
+    )
+    p.add_argument(
+        "--retain-days",
+        type=_positive(float),
+        metavar="D",
+        help="delete log rows older than D days (default: none)",
+    )
     p.set_defaults(func=_cmd_serve)
 
     p = sub.add_parser("stats", help="production statistics from a results log")

@@ -14,6 +14,7 @@ import json
 import os
 import sqlite3
 import threading
+import time
 from contextlib import closing
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -21,7 +22,7 @@ from typing import Any
 
 from fgam.errors import FgamError
 
-__all__ = ["Record", "ResultsLog", "open_readonly", "STATUSES"]
+__all__ = ["Record", "ResultsLog", "Retention", "open_readonly", "STATUSES"]
 
 STATUSES = ("ok", "alarm", "refused")
 
@@ -132,6 +133,49 @@ def open_readonly(path: str | os.PathLike) -> sqlite3.Connection:
     return conn
 
 
+@dataclass(frozen=True)
+class Retention:
+    """How many log rows a server keeps: the oldest beyond either limit are deleted.
+
+    Attributes
+    ----------
+    rows : int or None
+        Keep the newest `rows` rows (None: no limit on the count).
+    days : float or None
+        Keep the rows of the last `days` days (None: no limit on the age).
+    """
+
+    rows: int | None = None
+    days: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.rows is not None and self.rows < 1:
+            raise FgamError(f"the log must keep at least 1 row, not {self.rows}")
+        if self.days is not None and not self.days > 0:
+            raise FgamError(f"the log's retention in days must be > 0, not {self.days}")
+
+    @property
+    def limited(self) -> bool:
+        """True when either limit is set."""
+        return self.rows is not None or self.days is not None
+
+    @property
+    def every(self) -> int:
+        """Inserts between two prunes: an eighth of `rows` (1 to :data:`PRUNE_EVERY`), so
+        the log holds at most ``rows + rows // 8`` rows, and never 256 more than `rows`."""
+        if self.rows is None:
+            return PRUNE_EVERY
+        return max(1, min(PRUNE_EVERY, self.rows // 8))
+
+
+PRUNE_EVERY = 256
+"""Most inserts between two prunes of a log with a retention limit."""
+PRUNE_INTERVAL_S = 60.0
+"""Seconds between two prunes when few rows come in (the age limit still applies)."""
+PRUNE_BATCH = 1000
+"""Rows deleted per transaction: a request waits for one batch at most."""
+
+
 class ResultsLog:
     """The SQLite results log of a server.
 
@@ -142,21 +186,91 @@ class ResultsLog:
     durable : bool
         ``synchronous=FULL`` (survives a power cut) instead of ``NORMAL`` (survives a
         killed process).
+    retention : Retention, optional
+        Limits on the rows kept. The log is pruned to them when opened, then on a
+        background thread every :attr:`Retention.every` inserts and every
+        :data:`PRUNE_INTERVAL_S` seconds, oldest rows first, :data:`PRUNE_BATCH` per
+        transaction. Freed pages are reused, so the file stops growing at about the size
+        of the rows kept (it does not shrink). Ids are never reused.
     """
 
-    def __init__(self, path: str | os.PathLike, durable: bool = False):
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        durable: bool = False,
+        retention: Retention | None = None,
+    ):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
             conn = sqlite3.connect(self.path, timeout=10.0, check_same_thread=False)
             conn.execute("PRAGMA journal_mode=WAL")
             conn.execute(f"PRAGMA synchronous={'FULL' if durable else 'NORMAL'}")
+            # The WAL file is cut back to 64 MB after a checkpoint (it would stay at its
+            # largest size otherwise).
+            conn.execute("PRAGMA journal_size_limit=67108864")
             conn.executescript(_SCHEMA)
             conn.commit()
         except sqlite3.DatabaseError as exc:
             raise FgamError(f"results database {str(self.path)!r}: {exc}") from None
         self._conn = conn
         self._lock = threading.Lock()
+        self.retention = retention or Retention()
+        self._since_prune = 0
+        self._wake = threading.Event()
+        self._closing = False
+        self._pruner: threading.Thread | None = None
+        if self.retention.limited:
+            self.prune()
+            self._pruner = threading.Thread(
+                target=self._prune_loop, name="fgam-log-prune", daemon=True
+            )
+            self._pruner.start()
+
+    def prune(self, now: float | None = None) -> int:
+        """Delete the rows beyond the retention limits, oldest first; returns how many.
+
+        Parameters
+        ----------
+        now : float, optional
+            Unix time the age limit counts back from (default: now).
+        """
+        rows, days = self.retention.rows, self.retention.days
+        start = None if days is None else (time.time() if now is None else now) - days * 86400
+        deleted = 0
+        while not self._closing:
+            with self._lock:
+                n = 0
+                if rows is not None:  # older than the newest `rows`
+                    n += self._delete(
+                        "id <= (SELECT id FROM results ORDER BY id DESC LIMIT 1 OFFSET ?)", rows
+                    )
+                if start is not None:
+                    n += self._delete("time < ?", start)
+                self._conn.commit()
+            deleted += n
+            if n < PRUNE_BATCH:
+                break
+        return deleted
+
+    def _delete(self, where: str, arg: float) -> int:
+        # The oldest PRUNE_BATCH rows matching `where` (called under the lock).
+        return self._conn.execute(
+            "DELETE FROM results WHERE id IN "
+            f"(SELECT id FROM results WHERE {where} ORDER BY id LIMIT {PRUNE_BATCH})",
+            (arg,),
+        ).rowcount
+
+    def _prune_loop(self) -> None:
+        while not self._closing:
+            self._wake.wait(PRUNE_INTERVAL_S)
+            self._wake.clear()
+            if self._closing:
+                break
+            try:
+                self.prune()
+            except sqlite3.Error:
+                pass  # tried again at the next wake-up; the requests go on meanwhile
 
     def insert(self, record: Record) -> int:
         """Write `record` and commit; returns its id (also set on `record`)."""
@@ -169,6 +283,10 @@ class ResultsLog:
         with self._lock:
             cur = self._conn.execute(_INSERT, values)
             self._conn.commit()
+            self._since_prune += 1
+            if self._pruner is not None and self._since_prune >= self.retention.every:
+                self._since_prune = 0
+                self._wake.set()
         record.id = int(cur.lastrowid)
         return record.id
 
@@ -188,7 +306,11 @@ class ResultsLog:
         return query_rows(self.reader(), since=since, status=status, limit=limit)
 
     def close(self) -> None:
-        """Close the writer connection."""
+        """Stop the pruning thread and close the writer connection."""
+        self._closing = True
+        self._wake.set()
+        if self._pruner is not None:
+            self._pruner.join(30)
         with self._lock:
             self._conn.close()
 

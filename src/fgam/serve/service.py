@@ -29,7 +29,7 @@ from fgam.draw import draw_result
 from fgam.errors import FgamError, InvalidImage
 from fgam.localizer import Localizer, Point, Rejection, Result
 from fgam.serve.decode import MAX_PIXELS, UnsupportedFormat, decode_image
-from fgam.serve.log import Record, ResultsLog
+from fgam.serve.log import Record, ResultsLog, Retention
 from fgam.serve.store import ImageStore
 
 __all__ = [
@@ -79,6 +79,9 @@ class ServeConfig:
         among the workers, see :func:`localizer_threads`).
     durable : bool
         ``synchronous=FULL`` in the log.
+    retain_rows, retain_days : int, float or None
+        Keep at most the newest `retain_rows` rows of the log, and only those of the last
+        `retain_days` days (None: no limit; see :class:`~fgam.serve.log.Retention`).
     """
 
     model: str | os.PathLike | None = None
@@ -95,6 +98,8 @@ class ServeConfig:
     queue: int = 16
     threads: int | None = None
     durable: bool = False
+    retain_rows: int | None = None
+    retain_days: float | None = None
 
 
 class Refused(FgamError):
@@ -237,7 +242,11 @@ class CellService:
         self.store = (
             ImageStore(config.keep, config.keep_max_bytes) if config.keep is not None else None
         )
-        self.log = ResultsLog(config.db, durable=config.durable)
+        self.log = ResultsLog(
+            config.db,
+            durable=config.durable,
+            retention=Retention(config.retain_rows, config.retain_days),
+        )
         self.capacity = config.workers + config.queue
         self.pool = ThreadPoolExecutor(config.workers, thread_name_prefix="fgam-localize")
         self._hasher = ThreadPoolExecutor(config.workers, thread_name_prefix="fgam-sha256")
