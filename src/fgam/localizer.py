@@ -324,13 +324,13 @@ class Localizer:
             reach=None if longest is None else v.point_radius + longest,
         )
         described = [c.features for c in cands if c.features is not None]
-        logits = iter(v.logit(np.stack(described)) if described else ())
+        accepts = iter(v.accepts(np.stack(described)) if described else ())
         judged: list[tuple[Candidate, list[str]]] = []
         for c in cands:
             if c.features is None:
                 judged.append((c, ["far_from_network"]))
                 continue
-            logit = next(logits)
+            accepted = bool(next(accepts))
             ev = PointEvidence(
                 point=c.ncc_point,
                 score=c.score,
@@ -344,7 +344,7 @@ class Localizer:
                 point_radius=v.point_radius,
             )
             reasons = assess(ev, roi, gray, sg, self.config.pool)
-            if logit <= v.threshold:
+            if not accepted:
                 reasons.append("verifier")
             judged.append((c, reasons))
         passing = [c for c, reasons in judged if not reasons]

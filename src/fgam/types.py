@@ -345,12 +345,6 @@ class ROI:
         x0, y0, x1, y1 = self.box
         return (0.5 * (x0 + x1), 0.5 * (y0 + y1))
 
-    @property
-    def size(self) -> tuple[float, float]:
-        """Box ``(width, height)``."""
-        x0, y0, x1, y1 = self.box
-        return (x1 - x0, y1 - y0)
-
     def search_window(
         self, margin: float, template_shape: tuple[int, int], point_radius: float | None = None
     ) -> Window:
