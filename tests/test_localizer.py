@@ -195,3 +195,6 @@ def test_load_refuses_an_empty_path_and_unbounded_threads():
     for threads in (0, 100000, True, 2.5):
         with pytest.raises(ValueError, match="threads"):
             Localizer.load(None, threads=threads)
+    for margin in (-1, float("nan"), float("inf"), "20", True, 1e6):
+        with pytest.raises(ValueError, match="search_margin"):
+            Localizer.load(None, search_margin=margin)

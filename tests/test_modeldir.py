@@ -184,6 +184,7 @@ def _edit_safeguards(d, **fields):
         ({"nms_iou": None}, "nms_iou must be"),
         ({"keypoints": 2}, "keypoints must be an integer from 0 to 1"),
         ({"search_margin": -1}, "search_margin must be"),
+        ({"search_margin": 1e9}, "search_margin must be a finite number in \\[0, 1000\\]"),
         ({"format_version": True}, "unknown model format version True"),
         ({"format_version": "3"}, "unknown model format version '3'"),
         ({"templates": [7]}, "templates must be a non-empty string"),

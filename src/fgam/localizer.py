@@ -18,6 +18,7 @@ from fgam.modeldir import default_model_dir, load_model_dir
 from fgam.refine import Refiner
 from fgam.safeguards import REASONS, PointEvidence, assess
 from fgam.types import (
+    MAX_SEARCH_MARGIN,
     ROI,
     ModelConfig,
     Point,
@@ -87,6 +88,16 @@ class Localizer:
     def __post_init__(self) -> None:
         if self.search_margin is None:
             self.search_margin = float(self.config.search_margin)
+        margin = self.search_margin
+        if (
+            isinstance(margin, bool)
+            or not isinstance(margin, (int, float, np.integer, np.floating))
+            or not 0 <= margin <= MAX_SEARCH_MARGIN
+        ):
+            raise ValueError(
+                f"search_margin must be a number of px from 0 to {MAX_SEARCH_MARGIN}, "
+                f"got {margin!r}"
+            )
         shapes = tuple(t.shape for t in self.templates)
         if self.refiner is not None and self.refiner.shapes != shapes:
             raise InvalidModel("the refiner does not fit the templates' shapes")

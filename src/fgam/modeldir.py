@@ -44,7 +44,7 @@ import numpy as np
 from fgam._atomic import atomic_write_text, atomic_write_with
 from fgam.errors import InvalidModel
 from fgam.refine import Refiner, load_refiner, save_refiner
-from fgam.types import FORMAT_VERSION, ONNX_NAME, ModelConfig, Safeguards
+from fgam.types import FORMAT_VERSION, MAX_SEARCH_MARGIN, ONNX_NAME, ModelConfig, Safeguards
 from fgam.verify import Verifier, load_context, save_context
 
 __all__ = [
@@ -219,7 +219,7 @@ def parse_config(data: Any) -> ModelConfig:
         "width": (1e-6, math.inf),
         "confidence": (0.0, 1.0),
         "nms_iou": (0.0, 1.0),
-        "search_margin": (0.0, math.inf),
+        "search_margin": (0.0, MAX_SEARCH_MARGIN),
     }.items():
         if key in d:
             d[key] = _number(d[key], key, lo, hi)

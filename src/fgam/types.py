@@ -24,6 +24,7 @@ import numpy as np
 
 __all__ = [
     "FORMAT_VERSION",
+    "MAX_SEARCH_MARGIN",
     "ONNX_NAME",
     "Window",
     "ModelConfig",
@@ -48,6 +49,9 @@ ONNX_NAME = "model.onnx"
 
 #: ``(x0, y0, x1, y1)`` in whole pixels, ``x1, y1`` exclusive.
 Window = tuple[int, int, int, int]
+
+#: Largest search margin (px) around a box centre: a window beyond it is most of an image.
+MAX_SEARCH_MARGIN = 1000
 
 #: Pixels a search window keeps beyond the template's reach, for pooling and the
 #: sub-pixel fit around the peak.
