@@ -113,3 +113,26 @@ def test_memory_profile_samples_grow_with_what_the_process_holds(localizer):
     block = np.ones(64 * 2**20, np.uint8)  # 64 MiB, touched
     assert resident_mb() - before > 60
     del block
+
+
+def test_without_the_train_extra_the_bench_says_so(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    # A torch that cannot be imported, first on the path of the bench and of its children.
+    (tmp_path / "torch").mkdir()
+    (tmp_path / "torch" / "__init__.py").write_text(
+        "raise ModuleNotFoundError(\"No module named 'torch'\", name='torch')\n"
+    )
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), *sys.path])}
+    out = subprocess.run(
+        [sys.executable, "-m", "fgam.cli", "bench", "--runs", "2", "--pause-ms", "0"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
+    assert out.returncode == 0, out.stderr
+    assert "the baseline needs the train extra (torch missing)" in out.stdout
+    assert "original Tiny-YOLOv3" not in out.stdout
