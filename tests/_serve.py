@@ -1,16 +1,21 @@
-"""Helpers of the server tests: a real ``fgam serve`` on loopback ports, HTTP and TCP clients."""
+"""Helpers of the server tests (and of ``benchmarks/load_serve.py``): a real ``fgam serve`` on
+loopback ports, HTTP and TCP clients, and a headless Chromium for the operators' page."""
 
 from __future__ import annotations
 
 import http.client
 import json
 import os
+import shutil
 import signal
 import socket
 import struct
 import subprocess
 import sys
+import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import cv2
@@ -185,3 +190,49 @@ def tiff_claiming(data: bytes, width: int, height: int) -> bytes:
         if tag in (256, 257):
             struct.pack_into(order + "HHII", out, at, tag, 4, 1, width if tag == 256 else height)
     return bytes(out)
+
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+CHROMEDRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
+CHROMIUM_FLAGS = (
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--disable-dev-shm-usage",
+    "--hide-scrollbars",
+)
+
+
+def have_chromium() -> bool:
+    """Debian's chromium and chromium-driver are installed."""
+    return Path(CHROMIUM).exists() and Path(CHROMEDRIVER).exists()
+
+
+@contextmanager
+def headless_chromium(width: int = 1200, height: int = 900) -> Iterator:
+    """A headless Chromium driven by its chromedriver (selenium), with a fresh profile that
+    is deleted after; the browser is quit on leaving the block."""
+    from selenium import webdriver
+    from selenium.webdriver.chrome.options import Options
+    from selenium.webdriver.chrome.service import Service
+
+    options = Options()
+    options.binary_location = CHROMIUM
+    with tempfile.TemporaryDirectory() as profile:
+        for flag in (
+            *CHROMIUM_FLAGS,
+            f"--window-size={width},{height}",
+            f"--user-data-dir={profile}",
+        ):
+            options.add_argument(flag)
+        driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
+        try:
+            driver.set_page_load_timeout(30)
+            yield driver
+        finally:
+            driver.quit()

@@ -21,7 +21,8 @@ import io
 import json
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -136,17 +137,11 @@ class CameraModel:
     @classmethod
     def from_dict(cls, d: Any, source: str = "camera model") -> CameraModel:
         """Build from :meth:`to_dict`'s form; :class:`CalibrationError` if malformed."""
-        try:
-            if d.get("format") != CAMERA_FORMAT:
-                raise CalibrationError(f"{source} is not an fgam camera file (format)")
+        with _reading(source, CAMERA_FORMAT, d, "camera file"):
             k = np.asarray(d["camera_matrix"], dtype=np.float64)
             dist = np.asarray(d["dist_coeffs"], dtype=np.float64).ravel()
             h, w = (int(v) for v in d["image_size"])
             rms = float(d.get("rms_px", float("nan")))
-        except CalibrationError:
-            raise
-        except (AttributeError, KeyError, TypeError, ValueError) as exc:
-            raise CalibrationError(f"{source} is malformed: {exc}") from None
         if k.shape != (3, 3) or not np.isfinite(k).all() or dist.size not in (4, 5, 8, 12, 14):
             raise CalibrationError(f"{source} has a malformed camera matrix or coefficients")
         if not np.isfinite(dist).all():
@@ -258,9 +253,7 @@ class Calibration:
         """
         source = f"calibration file {str(path)!r}"
         d = _read_json(path)
-        try:
-            if d.get("format") != CALIBRATION_FORMAT:
-                raise CalibrationError(f"{source} is not an fgam calibration (format)")
+        with _reading(source, CALIBRATION_FORMAT, d, "calibration"):
             h = np.asarray(d["homography"], dtype=np.float64)
             camera = d.get("camera")
             residuals = tuple(
@@ -273,28 +266,44 @@ class Calibration:
                 for p in d.get("pairs", ())
             )
             rms = float(d.get("rms_mm", float("nan")))
-        except CalibrationError:
-            raise
-        except (AttributeError, KeyError, TypeError, ValueError) as exc:
-            raise CalibrationError(f"{source} is malformed: {exc}") from None
         if h.shape != (3, 3) or not np.isfinite(h).all() or abs(np.linalg.det(h)) < 1e-300:
             raise CalibrationError(f"{source} has a malformed homography")
         cam = None if camera is None else CameraModel.from_dict(camera, source)
         return cls(h, cam, residuals, rms)
 
 
-def _read_json(path: str | os.PathLike) -> Any:
-    p = Path(path)
+def _read_text(path: str | os.PathLike, what: str = "", encoding: str = "utf-8") -> str:
+    """The text of a file; :class:`CalibrationError` naming `what` and the path if it is
+    missing or unreadable."""
+    name = f"{what} {str(path)!r}" if what else repr(str(path))
     try:
-        text = p.read_text(encoding="utf-8")
+        return Path(path).read_text(encoding=encoding)
     except FileNotFoundError:
-        raise CalibrationError(f"{str(p)!r} does not exist") from None
+        raise CalibrationError(f"{name} does not exist") from None
     except (OSError, UnicodeDecodeError) as exc:
-        raise CalibrationError(f"{str(p)!r} cannot be read: {exc}") from None
+        raise CalibrationError(f"{name} cannot be read: {exc}") from None
+
+
+def _read_json(path: str | os.PathLike) -> Any:
+    text = _read_text(path)
     try:
         return json.loads(text)
     except json.JSONDecodeError as exc:
-        raise CalibrationError(f"{str(p)!r} is not JSON: {exc}") from None
+        raise CalibrationError(f"{str(path)!r} is not JSON: {exc}") from None
+
+
+@contextmanager
+def _reading(source: str, fmt: str, d: Any, kind: str) -> Iterator[None]:
+    """Check that `d` (from `source`) is an fgam file of format `fmt`, and turn a missing
+    key or a value of the wrong type met in the block into one :class:`CalibrationError`."""
+    try:
+        if d.get("format") != fmt:
+            raise CalibrationError(f"{source} is not an fgam {kind} (format)")
+        yield
+    except CalibrationError:
+        raise
+    except (AttributeError, KeyError, TypeError, ValueError) as exc:
+        raise CalibrationError(f"{source} is malformed: {exc}") from None
 
 
 def _apply_homography(h: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -318,12 +327,7 @@ def read_pairs(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
         (naming the line).
     """
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise CalibrationError(f"pairs file {str(p)!r} does not exist") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise CalibrationError(f"pairs file {str(p)!r} cannot be read: {exc}") from None
+    text = _read_text(p, "pairs file", encoding="utf-8-sig")
     rows: list[list[float]] = []
     first = True
     for lineno, fields in enumerate(csv.reader(io.StringIO(text)), start=1):
