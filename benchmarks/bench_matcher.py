@@ -10,7 +10,16 @@ a 1024 x 1280 textured uint8 image, median over N calls:
 (c) ``fgam.matcher.match_template`` alone against ``cv2.matchTemplate`` alone, one ROI and
     one 40 x 30 template;
 (d) (a) with ``mask_level=250`` (masked NCC), on the same ROIs (no pixel clipped: the fast
-    path) and on a copy of the image with a saturated disc of radius 25 in each ROI.
+    path) and on a copy of the image with a saturated disc of radius 25 in each ROI;
+(e) (a) with ``preselect=1`` and ``preselect=2``: a half-resolution pass keeps the best one or
+    two of the 8 templates per ROI for the full match (against the same OpenCV pipeline of all
+    8 templates).
+
+``--agreement N`` adds what the preselection costs in accuracy: on N synthetic ROIs of the
+bench's kind, each holding one of the 8 templates pasted at a random place (turned by up to
+15 degrees either way, contrast x0.7..1.3, offset -20..20, Gaussian noise of sigma 10), how
+often ``preselect=1`` and ``2`` return the full match's template and point, and how often
+each returns the pasted template within 1.5 px of its place.
 
 Each is timed warm (back-to-back: the cases take turns, and each turn times the last of
 ``--burst`` calls in a row); ``--paced-calls`` adds frame-paced figures (one call after a 33 ms
@@ -18,7 +27,7 @@ pause, as when a camera delivers frames). The whole measurement is repeated ``--
 times: the figures are the medians of the repeats' medians, with their spread, since a shared
 machine is noisy.
 Run: ``python benchmarks/bench_matcher.py [--path NAME ...] [--calls N] [--repeat R]
-[--burst B] [--paced-calls N]``.
+[--burst B] [--paced-calls N] [--agreement N]``.
 """
 
 from __future__ import annotations
@@ -87,6 +96,47 @@ def opencv_pipeline(img: np.ndarray, templates: list[np.ndarray], rois: np.ndarr
     return out
 
 
+def agreement(templates: list[np.ndarray], n: int, path: str | None, seed: int = 1) -> None:
+    """Prints how often ``preselect=1`` and ``2`` agree with the full match (same template and
+    point) and find the pasted template, on `n` synthetic ROIs of 100 x 100 (see the
+    module's docstring)."""
+    rng = np.random.default_rng(seed)
+    same = {1: 0, 2: 0}
+    found = {0: 0, 1: 0, 2: 0}
+    for _ in range(n):
+        img, _ = scene(int(rng.integers(1 << 30)))
+        k = int(rng.integers(len(templates)))
+        t = templates[k]
+        x0, y0 = 200, 300
+        ty, tx = int(rng.integers(0, 100 - t.shape[0])), int(rng.integers(0, 100 - t.shape[1]))
+        turn = cv2.getRotationMatrix2D(
+            ((t.shape[1] - 1) / 2, (t.shape[0] - 1) / 2), float(rng.uniform(-15, 15)), 1.0
+        )
+        turned = cv2.warpAffine(t, turn, t.shape[::-1], borderMode=cv2.BORDER_REFLECT)
+        gain, offset = rng.uniform(0.7, 1.3), rng.uniform(-20, 20)
+        patch = gain * turned.astype(np.float64) + offset + rng.normal(0, 10, t.shape)
+        img[y0 + ty : y0 + ty + t.shape[0], x0 + tx : x0 + tx + t.shape[1]] = np.clip(
+            patch, 0, 255
+        ).astype(np.uint8)
+        want = np.array([x0 + tx + (t.shape[1] - 1) / 2, y0 + ty + (t.shape[0] - 1) / 2])
+        roi = [[x0, y0, x0 + 100, y0 + 100]]
+        res = {m: locate(img, templates, roi, preselect=m, path=path) for m in (0, 1, 2)}
+        for m, r in res.items():
+            found[m] += int(r.template_index[0] == k and np.hypot(*(r.points[0] - want)) <= 1.5)
+            if m:
+                same[m] += int(
+                    r.template_index[0] == res[0].template_index[0]
+                    and np.array_equal(r.points, res[0].points)
+                )
+    print(f"\npreselect agreement on {n} synthetic ROIs (one turned, noisy template each):")
+    print(f"  full match (8 templates) finds the pasted one: {found[0] / n:6.1%}")
+    for m in (1, 2):
+        print(
+            f"  preselect={m}: same template and point as the full match {same[m] / n:6.1%};"
+            f" finds the pasted one {found[m] / n:6.1%}"
+        )
+
+
 def cpu_model() -> str:
     try:
         with open("/proc/cpuinfo") as f:
@@ -112,6 +162,9 @@ def main() -> None:
     parser.add_argument(
         "--paced-calls", type=int, default=0, help="calls per paced figure (33 ms each)"
     )
+    parser.add_argument(
+        "--agreement", type=int, default=0, help="synthetic ROIs for the preselect accuracy"
+    )
     args = parser.parse_args()
     paths = args.path or list(reversed(available_paths()))
     img, rois = scene()
@@ -131,6 +184,10 @@ def main() -> None:
     for p in paths:
         cases[f"(a) locate [{p}]"] = lambda p=p: locate(img, templates, rois, path=p)
         cases[f"(c) match_template [{p}]"] = lambda p=p: match_template(roi, tpl, path=p)
+        for n in (1, 2):
+            cases[f"(e) locate preselect={n} [{p}]"] = lambda p=p, n=n: locate(
+                img, templates, rois, preselect=n, path=p
+            )
         cases[f"(d) masked, no clipping [{p}]"] = lambda p=p: locate(
             img, templates, rois, mask_level=250, path=p
         )
@@ -156,11 +213,22 @@ def main() -> None:
             ra = [r["(b) OpenCV pipeline"] / r[f"(a) locate [{p}]"] for r in runs]
             rc = [r["(c) cv2.matchTemplate, 1 ROI"] / r[f"(c) match_template [{p}]"] for r in runs]
             rd = [r[f"(d) masked, clipped disc [{p}]"] / r[f"(a) locate [{p}]"] for r in runs]
+            re = {
+                n: [r["(b) OpenCV pipeline"] / r[f"(e) locate preselect={n} [{p}]"] for r in runs]
+                for n in (1, 2)
+            }
             print(
                 f"    {p:12s} (b)/(a) {np.median(ra):5.2f}x ({min(ra):.2f}..{max(ra):.2f})"
                 f"   (c) {np.median(rc):5.2f}x ({min(rc):.2f}..{max(rc):.2f})"
                 f"   masked clipped / (a) {np.median(rd):4.2f}"
             )
+            print(
+                f"    {'':12s} (b)/(e) preselect=1 {np.median(re[1]):5.2f}x"
+                f" ({min(re[1]):.2f}..{max(re[1]):.2f})"
+                f"   preselect=2 {np.median(re[2]):5.2f}x ({min(re[2]):.2f}..{max(re[2]):.2f})"
+            )
+    if args.agreement:
+        agreement(templates, args.agreement, paths[0])
 
 
 if __name__ == "__main__":

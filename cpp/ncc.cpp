@@ -30,25 +30,34 @@ inline double read_value(const View& v, std::ptrdiff_t y, std::ptrdiff_t x) {
   return *p;
 }
 
-// A template prepared once per call.
-struct Prepared {
-  int h = 0, w = 0;
-  bool integer = false;  // exact uint8 path
-  // integer path
-  std::vector<int8_t> t8;  // T minus an offset that keeps it in int8, for the byte kernels
+// The integer path's form of a template for one kernel path: T minus an offset that keeps it
+// in int8, and that kernel's words of it. Made on first use (kernel_words): a template the
+// preselection leaves out never needs it.
+struct KernelWords {
+  bool ready = false;
+  std::vector<int8_t> t8;  // T - offset, for the byte kernels
   int offset = 128;        // C = sum (T - offset) I as the path's kernel computes it (kNeonDot:
                            // 0, its kernel takes T itself)
   std::vector<int32_t> words;  // pair or quad words of t8 for the SIMD path (see ncc.hpp)
   Avx2Template avx2;           // for the AVX2 path
   AmxTemplate amx;             // for the AMX path (empty otherwise)
-  int shape = -1;              // index of (h, w) among the integer templates' shapes
-  int64_t st = 0;          // sum T
-  double sqrt_vart = 0.0;  // sqrt(n * sum T^2 - (sum T)^2)
-  // Masked matching: the template's pixels, and (made on first use, by square_parts) T^2 >> 8
-  // and T^2 & 255 as templates, whose correlations with the mask give the sums of T^2 over
-  // each window's valid pixels.
-  std::vector<uint8_t> raw;
+};
+
+// A template prepared once per call.
+struct Prepared {
+  int h = 0, w = 0;
+  bool integer = false;  // exact uint8 path
+  // integer path
+  std::vector<uint8_t> raw;  // the template's pixels, row-major
+  int lo = 0, hi = 0;        // their range
   int path = kScalar;
+  mutable KernelWords kw;    // see kernel_words
+  int shape = -1;            // index of (h, w) among the integer templates' shapes
+  int64_t st = 0;            // sum T
+  double sqrt_vart = 0.0;    // sqrt(n * sum T^2 - (sum T)^2)
+  // Masked matching: (made on first use, by square_parts) T^2 >> 8 and T^2 & 255 as
+  // templates, whose correlations with the mask give the sums of T^2 over each window's
+  // valid pixels.
   mutable std::vector<Prepared> square;
   // float path
   std::vector<double> tc;  // T - mean(T)
@@ -57,6 +66,37 @@ struct Prepared {
 
 // Window sums of squares stay below 2^31 in int32.
 constexpr int64_t kMaxIntTerms = (int64_t{1} << 31) / (255 * 255);
+
+// The kernel words of integer template t for its path, made on the first call.
+const KernelWords& kernel_words(const Prepared& t) {
+  KernelWords& k = t.kw;
+  if (k.ready) return k;
+  const int64_t n = static_cast<int64_t>(t.h) * t.w;
+  // The offset nearest the mean that keeps T - offset in int8: small values leave few byte
+  // pairs for the AVX2 kernel's residual. Any such offset gives the same NCC bits.
+  const int mean = static_cast<int>((2 * t.st + n) / (2 * n));
+  k.offset = std::min(std::max(mean, t.hi - 127), t.lo + 128);
+#if FGAM_X86
+  if (t.path == kAvx2) k.offset = avx2_offset(t.raw.data(), t.h, t.w, t.hi - 127, t.lo + 128, k.offset);
+#endif
+  k.t8.resize(t.raw.size());
+  for (std::size_t i = 0; i < t.raw.size(); ++i) k.t8[i] = static_cast<int8_t>(t.raw[i] - k.offset);
+#if FGAM_NEON_DOT
+  if (t.path == kNeonDot) {
+    // UDOT multiplies unsigned bytes: the template as is, offset 0.
+    k.offset = 0;
+    k.words = quad_words(reinterpret_cast<const int8_t*>(t.raw.data()), t.h, t.w);
+  }
+#endif
+#if FGAM_X86
+  if (t.path == kAmx) k.amx = amx_template(k.t8.data(), t.h, t.w);
+  if (t.path == kAvx2) k.avx2 = avx2_template(k.t8.data(), t.h, t.w);
+  if (t.path == kAvx512Bw) k.words = pair_words(k.t8.data(), t.h, t.w);
+  if (t.path == kAvx512Vnni) k.words = quad_words(k.t8.data(), t.h, t.w);
+#endif
+  k.ready = true;
+  return k;
+}
 
 Prepared prepare(const View& t, bool image_is_u8, int path, const std::string& what,
                  bool masked = false, bool allow_constant = false) {
@@ -67,64 +107,34 @@ Prepared prepare(const View& t, bool image_is_u8, int path, const std::string& w
   if (n <= 0) throw std::invalid_argument(what + " is empty");
   p.integer = image_is_u8 && !t.is_float && n < kMaxIntTerms;
   if (p.integer) {
-    p.t8.resize(static_cast<std::size_t>(n));
+    p.raw.resize(static_cast<std::size_t>(n));
     int64_t s = 0, s2 = 0;
     int lo = 255, hi = 0;
-    for (int r = 0; r < p.h; ++r)
+    for (int r = 0; r < p.h; ++r) {
+      uint8_t* dst = p.raw.data() + static_cast<std::size_t>(r) * p.w;
+      if (t.stride_col == 1) {
+        std::memcpy(dst, at(t, r, 0), static_cast<std::size_t>(p.w));
+      } else {
+        for (int k = 0; k < p.w; ++k) dst[k] = *at(t, r, k);
+      }
       for (int k = 0; k < p.w; ++k) {
-        const int v = *at(t, r, k);
+        const int v = dst[k];
         s += v;
-        s2 += static_cast<int64_t>(v) * v;
+        s2 += v * v;
         lo = std::min(lo, v);
         hi = std::max(hi, v);
       }
-    // The offset nearest the mean that keeps T - offset in int8: small values leave few byte
-    // pairs for the AVX2 kernel's residual. Any such offset gives the same NCC bits.
-    const int mean = static_cast<int>((2 * s + n) / (2 * n));
-    p.offset = std::min(std::max(mean, hi - 127), lo + 128);
-#if FGAM_X86
-    if (path == kAvx2) {
-      std::vector<uint8_t> raw(static_cast<std::size_t>(n));
-      for (int r = 0; r < p.h; ++r)
-        for (int k = 0; k < p.w; ++k) raw[static_cast<std::size_t>(r) * p.w + k] = *at(t, r, k);
-      p.offset = avx2_offset(raw.data(), p.h, p.w, hi - 127, lo + 128, p.offset);
     }
-#endif
-    for (int r = 0; r < p.h; ++r)
-      for (int k = 0; k < p.w; ++k)
-        p.t8[static_cast<std::size_t>(r) * p.w + k] =
-            static_cast<int8_t>(*at(t, r, k) - p.offset);
     const int64_t vart = n * s2 - s * s;
     if (!allow_constant &&
         (vart == 0 || static_cast<double>(vart) <= kFlatRel * kFlatRel * double(s) * double(s)))
       throw std::invalid_argument(what +
                                   " is constant (up to float32 rounding): it can match nothing");
+    p.lo = lo;
+    p.hi = hi;
+    p.path = path;
     p.st = s;
     p.sqrt_vart = std::sqrt(static_cast<double>(vart));
-#if FGAM_NEON_DOT
-    if (path == kNeonDot) {
-      // UDOT multiplies unsigned bytes: the template as is, offset 0.
-      p.offset = 0;
-      std::vector<uint8_t> raw(static_cast<std::size_t>(n));
-      for (int r = 0; r < p.h; ++r)
-        for (int k = 0; k < p.w; ++k) raw[static_cast<std::size_t>(r) * p.w + k] = *at(t, r, k);
-      p.words = quad_words(reinterpret_cast<const int8_t*>(raw.data()), p.h, p.w);
-    }
-#endif
-#if !FGAM_X86
-    (void)path;
-#else
-    if (path == kAmx) p.amx = amx_template(p.t8.data(), p.h, p.w);
-    if (path == kAvx2) p.avx2 = avx2_template(p.t8.data(), p.h, p.w);
-    if (path == kAvx512Bw) p.words = pair_words(p.t8.data(), p.h, p.w);
-    if (path == kAvx512Vnni) p.words = quad_words(p.t8.data(), p.h, p.w);
-#endif
-    if (masked) {
-      p.raw.resize(static_cast<std::size_t>(n));
-      for (int r = 0; r < p.h; ++r)
-        for (int k = 0; k < p.w; ++k) p.raw[static_cast<std::size_t>(r) * p.w + k] = *at(t, r, k);
-      p.path = path;
-    }
     return p;
   }
   if (masked)
@@ -249,6 +259,7 @@ void load_u8(Workspace& ws) {
 void xcorr(U8Data& d, const Prepared& t, int path, int32_t* C, std::ptrdiff_t cstride) {
   const U8Region& g = d.region;
   const int h = t.h, w = t.w;
+  const KernelWords& k = kernel_words(t);
 #if FGAM_X86
   if (!d.have_planes && path != kScalar) {
     if (path == kAmx)
@@ -260,13 +271,13 @@ void xcorr(U8Data& d, const Prepared& t, int path, int32_t* C, std::ptrdiff_t cs
     d.have_planes = true;
   }
   switch (path) {
-    case kAmx: xcorr_u8_amx(d.amx, g.Hr, g.Wr, t.amx, h, w, C, cstride); break;
-    case kAvx512Vnni: xcorr_u8_vnni(d.planes, g.Hr, g.Wr, t.words.data(), h, w, C, cstride); break;
+    case kAmx: xcorr_u8_amx(d.amx, g.Hr, g.Wr, k.amx, h, w, C, cstride); break;
+    case kAvx512Vnni: xcorr_u8_vnni(d.planes, g.Hr, g.Wr, k.words.data(), h, w, C, cstride); break;
     case kAvx512Bw:
-      xcorr_u8_avx512bw(d.planes, g.Hr, g.Wr, t.words.data(), h, w, C, cstride);
+      xcorr_u8_avx512bw(d.planes, g.Hr, g.Wr, k.words.data(), h, w, C, cstride);
       break;
-    case kAvx2: xcorr_u8_avx2(d.planes, g.Hr, g.Wr, t.avx2, h, w, C, cstride); break;
-    default: xcorr_u8_scalar(g, t.t8.data(), h, w, C, cstride); break;
+    case kAvx2: xcorr_u8_avx2(d.planes, g.Hr, g.Wr, k.avx2, h, w, C, cstride); break;
+    default: xcorr_u8_scalar(g, k.t8.data(), h, w, C, cstride); break;
   }
 #elif FGAM_NEON_DOT
   if (path == kNeonDot) {
@@ -274,13 +285,13 @@ void xcorr(U8Data& d, const Prepared& t, int path, int32_t* C, std::ptrdiff_t cs
       d.planes = neon_planes(g, d.plane_buf);
       d.have_planes = true;
     }
-    xcorr_u8_neon_dot(d.planes, g.Hr, g.Wr, t.words.data(), h, w, C, cstride);
+    xcorr_u8_neon_dot(d.planes, g.Hr, g.Wr, k.words.data(), h, w, C, cstride);
   } else {
-    xcorr_u8_scalar(g, t.t8.data(), h, w, C, cstride);
+    xcorr_u8_scalar(g, k.t8.data(), h, w, C, cstride);
   }
 #else
   (void)path;  // only the portable path exists
-  xcorr_u8_scalar(g, t.t8.data(), h, w, C, cstride);
+  xcorr_u8_scalar(g, k.t8.data(), h, w, C, cstride);
 #endif
 }
 
@@ -345,7 +356,8 @@ long long apply_mask(Workspace& ws, const Prepared& t, int path, const int32_t* 
   xcorr(ws.mask, t.square[1], path, XB, cstride);
   const double n = static_cast<double>(h) * w;
   const double flat2 = kFlatRel * kFlatRel;
-  const double off = t.offset, off_a = t.square[0].offset, off_b = t.square[1].offset;
+  const double off = kernel_words(t).offset, off_a = kernel_words(t.square[0]).offset,
+               off_b = kernel_words(t.square[1]).offset;
   for (int v = 0; v < Ho; ++v)
     for (int u = 0; u < Wo; ++u) {
       const std::ptrdiff_t si = v * sstride + u, ci = v * cstride + u;
@@ -379,6 +391,7 @@ long long ncc_region(Workspace& ws, const Prepared& t, int path, float* out,
     const std::ptrdiff_t cstride = round_up(Wo, 32) + 32;
     int32_t* Cm = ws.corr.get(static_cast<std::size_t>(round_up(Ho, 32)) * cstride);
     xcorr(ws.pix, t, path, Cm, cstride);
+    const int offset = kernel_words(t).offset;
     const int32_t* S = window_sums(ws, ws.pix, t, path);
     const std::ptrdiff_t sstride = round_up(Wo, 16);
     const int32_t* Q = S + static_cast<std::size_t>(Ho) * sstride;
@@ -391,14 +404,14 @@ long long ncc_region(Workspace& ws, const Prepared& t, int path, float* out,
         inv_root_var_avx512(Ho, Wo, h, w, S, Q, sstride, Y);
         ws.pix.have_roots[shape] = 1;
       }
-      nonflat = normalize_u8_avx512(Ho, Wo, h, w, Cm, cstride, S, Q, sstride, t.offset, t.st,
+      nonflat = normalize_u8_avx512(Ho, Wo, h, w, Cm, cstride, S, Q, sstride, offset, t.st,
                                     t.sqrt_vart, out, ostride, Y);
     } else if (path == kAvx2)
-      nonflat = normalize_u8_avx2(Ho, Wo, h, w, Cm, cstride, S, Q, sstride, t.offset, t.st,
+      nonflat = normalize_u8_avx2(Ho, Wo, h, w, Cm, cstride, S, Q, sstride, offset, t.st,
                                   t.sqrt_vart, out, ostride);
     else
 #endif
-      nonflat = normalize_u8_scalar(Ho, Wo, h, w, Cm, cstride, S, Q, sstride, t.offset, t.st,
+      nonflat = normalize_u8_scalar(Ho, Wo, h, w, Cm, cstride, S, Q, sstride, offset, t.st,
                                     t.sqrt_vart, out, ostride);
     if (ws.clipped) nonflat = apply_mask(ws, t, path, Cm, cstride, S, nonflat, out, ostride);
     return nonflat;
