@@ -74,7 +74,10 @@ def test_check_onnx_catches_a_different_model():
 
 
 def _checkpoint(tmp_path, model):
-    templates = [np.full((40, 30), 128, np.uint8), np.arange(1200, dtype=np.uint8).reshape(40, 30)]
+    templates = [
+        np.tile(np.arange(30, dtype=np.uint8), (40, 1)),
+        np.arange(1200, dtype=np.uint8).reshape(40, 30),
+    ]
     state = {
         "arch": model.config.to_dict(),
         "model": model.state_dict(),
