@@ -1,32 +1,41 @@
-"""Load on ``fgam serve`` over loopback: concurrent clients over HTTP and TCP, and what the
-server adds over ``Localizer.localize`` on the same images.
+"""Load on ``fgam serve`` over loopback: what the server adds over ``Localizer.localize`` on
+the same images, one request at a time, and concurrent clients over HTTP and TCP.
 
 Usage::
 
-    python benchmarks/load_serve.py [--seconds 30] [--clients 8] [--model DIR] [--threads N]
-                                    [--screenshot docs/operators-page.png] [--json]
+    python benchmarks/load_serve.py [--seconds 30] [--clients 8] [--rounds 60] [--model DIR]
+                                    [--threads N] [--screenshot docs/operators-page.png] [--json]
 
-1. One request at a time (HTTP, then TCP; BMP, PNG, JPEG), each paired with the same body
-   decoded (the server's own decoder) and localized with ``Localizer.localize`` in this
-   process: the median of ``round trip - (decode + localize)`` is what the server adds
-   (the target: at most 2 ms). The server's own timings give the part spent inside it.
-2. ``--clients`` clients at once for ``--seconds`` in all, half of it over HTTP and half
-   over TCP, cycling BMP, PNG and JPEG: throughput, p50 / p99 latency, errors.
+1. One request at a time, ``--rounds`` rounds; each round sends every image format (BMP,
+   PNG, JPEG) over HTTP (the body) and over TCP (a file in the server's image folder), in
+   turn, so that a machine whose load drifts weighs on each the same. Just before each
+   request the same body is decoded with the server's decoder
+   (:func:`fgam.serve.decode.decode_image`) and localized with ``Localizer.localize`` here,
+   with the server's onnxruntime threads. What the server adds is the median over requests
+   of ``round trip - (decode + localize)``, the target being at most 2 ms. The same
+   difference with the server's own decode and localize timings of that very request
+   (``timings_ms.image_decode`` and ``timings_ms.localize.total``) is printed beside it:
+   it does not depend on two runs of the localizer taking the same time. Then where the
+   added time goes, step by step, from the server's timings.
+2. ``--clients`` clients at once for ``--seconds`` in all, half over HTTP and half over
+   TCP, cycling the formats: throughput, p50 and p99 latency, errors.
 
-The server runs in a subprocess on free loopback ports with a fresh database, a station
-calibration (so the points are converted to mm) and kept alarm images; clients run in this
-process. One of the four images gives an alarm (a tip painted over). On a machine shared
-with other work the figures are noisy: compare them within one run.
+The server runs in a subprocess on free loopback ports (``tests/_serve.py``) with a fresh
+database, a station calibration (so the points are converted to mm) and kept alarm images;
+the clients run in this process. The HTTP client is a plain HTTP/1.1 keep-alive client on a
+socket, as a camera's software would be, so that the round trip holds no client-side header
+parsing. One image in four gives an alarm (a tip painted over). The load average is printed
+at the start and the end: on a machine shared with other work, compare figures within one
+run only.
 """
 
 from __future__ import annotations
 
 import argparse
-import http.client
 import json
+import os
 import socket
 import statistics
-import subprocess
 import sys
 import tempfile
 import threading
@@ -36,132 +45,159 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from fgam.calibration import fit_calibration
-from fgam.localizer import Localizer
-from fgam.serve.decode import decode_image
-from fgam.serve.service import ServeConfig, localizer_threads
-from fgam.synth import render_scene, scene_rng
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))  # the servers and browser of the test suite
+
+from _serve import Server, headless_chromium  # noqa: E402
+from bench_matcher import cpu_model  # noqa: E402
+
+from fgam.calibration import fit_calibration  # noqa: E402
+from fgam.localizer import Localizer  # noqa: E402
+from fgam.serve.decode import decode_image  # noqa: E402
+from fgam.serve.service import ServeConfig, localizer_threads  # noqa: E402
+from fgam.synth import render_scene, scene_rng  # noqa: E402
 
 FORMATS = (".bmp", ".png", ".jpg")
-SEQUENTIAL_RUNS = 60
-PARTS = ("body", "queue", "log", "return")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def pct(values: list[float], q: float) -> float:
-    return float(np.percentile(np.asarray(values), q)) if values else float("nan")
+PROTOCOLS = ("http", "tcp")
+TARGET_MS = 2.0
+# The server's steps besides decoding and localizing (timings_ms keys).
+STEPS = ("body", "queue", "calibration", "hash_wait", "keep", "log")
 
 
 class HttpClient:
-    def __init__(self, port: int):
-        self.conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+    """HTTP/1.1 on one keep-alive connection: POST a body, GET a path."""
 
-    def send(self, data: bytes) -> tuple[bool, dict | None]:
-        self.conn.request("POST", "/v1/localize", body=data)
-        resp = self.conn.getresponse()
-        body = resp.read()
-        return resp.status == 200, json.loads(body) if resp.status == 200 else None
+    def __init__(self, port: int):
+        self.sock = socket.create_connection(("127.0.0.1", port), timeout=30)
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.buf = b""
+
+    def _exchange(self, head: bytes, body: bytes = b"") -> tuple[int, bytes]:
+        self.sock.sendall(head)
+        if body:
+            self.sock.sendall(body)
+        while b"\r\n\r\n" not in self.buf:
+            self._recv()
+        header, self.buf = self.buf.split(b"\r\n\r\n", 1)
+        lines = header.split(b"\r\n")
+        status = int(lines[0].split()[1])
+        length = 0
+        for line in lines[1:]:
+            name, _, value = line.partition(b":")
+            if name.strip().lower() == b"content-length":
+                length = int(value)
+        while len(self.buf) < length:
+            self._recv()
+        out, self.buf = self.buf[:length], self.buf[length:]
+        return status, out
+
+    def _recv(self) -> None:
+        chunk = self.sock.recv(1 << 16)
+        if not chunk:
+            raise ConnectionError("the server closed the connection")
+        self.buf += chunk
+
+    def post(self, body: bytes) -> tuple[int, bytes]:
+        head = (
+            "POST /v1/localize HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+            f"Content-Type: application/octet-stream\r\nContent-Length: {len(body)}\r\n\r\n"
+        )
+        return self._exchange(head.encode("ascii"), body)
+
+    def get(self, path: str) -> tuple[int, bytes]:
+        return self._exchange(f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n".encode("ascii"))
 
     def close(self) -> None:
-        self.conn.close()
+        self.sock.close()
 
 
 class TcpClient:
+    """The line protocol: ``LOCALIZE - <file>`` -> the reply line."""
+
     def __init__(self, port: int):
         self.sock = socket.create_connection(("127.0.0.1", port), timeout=30)
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self.file = self.sock.makefile("rwb")
 
-    def send(self, name: str) -> tuple[bool, None]:
-        self.file.write(f"LOCALIZE - {name}\n".encode())
+    def send(self, name: str) -> bytes:
+        self.file.write(f"LOCALIZE - {name}\n".encode("ascii"))
         self.file.flush()
-        reply = self.file.readline()
-        return reply.startswith((b"OK ", b"NG alarm:")), None  # an alarm is an answer
+        return self.file.readline()
 
     def close(self) -> None:
         self.file.close()
         self.sock.close()
 
 
-def start_server(
-    work: Path, model: str | None, threads: int | None
-) -> tuple[subprocess.Popen, int, int]:
-    port, tcp_port = free_port(), free_port()
-    cmd = [sys.executable, "-m", "fgam.cli", "serve", "--port", str(port)]
-    cmd += ["--tcp-port", str(tcp_port), "--db", str(work / "results.sqlite")]
-    cmd += ["--image-dir", str(work / "images"), "--keep", str(work / "kept")]
-    cmd += ["--calibration", f"cell={work / 'cell.json'}"]
-    if model:
-        cmd += ["--model", model]
-    if threads:
-        cmd += ["--threads", str(threads)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=open(work / "serve.log", "wb"))
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        try:
-            conn = http.client.HTTPConnection("127.0.0.1", port, timeout=2)
-            conn.request("GET", "/v1/health")
-            if conn.getresponse().status == 200:
-                return proc, port, tcp_port
-        except OSError:
-            time.sleep(0.1)
-    proc.kill()
-    raise SystemExit(f"the server did not start: {(work / 'serve.log').read_text()}")
+def _answered(reply: bytes) -> int | None:
+    """The record id of a TCP reply that answers (OK, or an alarm), else None."""
+    if reply.startswith((b"OK ", b"NG alarm:")) and b" id=" in reply:
+        return int(reply.rsplit(b" id=", 1)[1])
+    return None
 
 
-def sequential(loc, port, tcp_port, bodies, names):
-    """One request at a time, each paired with the same image decoded and localized here.
-
-    The pairs alternate, so both sides see the same load on a shared machine; the added
-    latency is the median over pairs of ``round trip - (decode + localize)``.
-    """
-    out = {}
-    for proto in ("http", "tcp"):
-        client = HttpClient(port) if proto == "http" else TcpClient(tcp_port)
-        for ext in FORMATS:
-            rt, dec, lo, added, inside, parts = [], [], [], [], [], []
-            for i in range(SEQUENTIAL_RUNS):
-                k = i % len(bodies[ext])
-                t0 = time.perf_counter()
-                gray = decode_image(bodies[ext][k]).gray
-                t1 = time.perf_counter()
-                loc.localize(gray)
-                t2 = time.perf_counter()
-                ok, body = client.send(bodies[ext][k] if proto == "http" else names[ext][k])
-                t3 = time.perf_counter()
-                if not ok:
-                    raise SystemExit(f"{proto} {ext}: request failed")
-                rt.append((t3 - t2) * 1e3)
-                dec.append((t1 - t0) * 1e3)
-                lo.append((t2 - t1) * 1e3)
-                added.append(((t3 - t2) - (t2 - t0)) * 1e3)
-                if body is not None:
-                    t = body["timings_ms"]
-                    inside.append(t["server"] - t["image_decode"] - t["localize"]["total"])
-                    named = [t[k] for k in ("body", "queue", "log")]
-                    rest = inside[-1] - sum(named) - t["calibration"] - t["keep"] - t["hash_wait"]
-                    parts.append([*named, rest])
-            out[f"{proto} {ext}"] = {
-                "decode_p50": statistics.median(dec),
-                "localize_p50": statistics.median(lo),
-                "round_trip_p50": statistics.median(rt),
-                "added_p50": statistics.median(added),
-                "inside_server_p50": statistics.median(inside) if inside else None,
-                "inside_parts_p50": (
-                    dict(zip(PARTS, np.median(parts, axis=0).tolist(), strict=True))
-                    if parts
-                    else None
-                ),
-            }
-        client.close()
-    return out
+def median(values: list[float]) -> float:
+    return float(statistics.median(values)) if values else float("nan")
 
 
-def load(port, tcp_port, bodies, names, clients, seconds, proto):
+def pct(values: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(values), q)) if values else float("nan")
+
+
+def sequential(loc, server, bodies, names, rounds):
+    """One request at a time, each just after its image decoded and localized here."""
+    http, tcp = HttpClient(server.port), TcpClient(server.tcp_port)
+    rows: dict[str, list[dict[str, float]]] = {f"{p} {e}": [] for p in PROTOCOLS for e in FORMATS}
+    try:
+        for r in range(rounds):
+            for ext in FORMATS:
+                k = r % len(bodies[ext])
+                for proto in PROTOCOLS:
+                    t0 = time.perf_counter()
+                    gray = decode_image(bodies[ext][k]).gray
+                    t1 = time.perf_counter()
+                    loc.localize(gray)
+                    t2 = time.perf_counter()
+                    if proto == "http":
+                        status, reply = http.post(bodies[ext][k])
+                        t3 = time.perf_counter()
+                        if status != 200:
+                            raise SystemExit(f"HTTP {ext}: status {status}: {reply[:200]!r}")
+                        answer = json.loads(reply)
+                        timings, inside = answer["timings_ms"], answer["timings_ms"]["server"]
+                    else:
+                        line = tcp.send(names[ext][k])
+                        t3 = time.perf_counter()
+                        record_id = _answered(line)
+                        if record_id is None:
+                            raise SystemExit(f"TCP {ext}: {line[:200]!r}")
+                        # The row's timings, fetched after the timed request; they were
+                        # written in the row before its commit, which they cannot hold.
+                        row = json.loads(http.get(f"/v1/results/{record_id}")[1])
+                        timings, inside = row["timings"], row["latency_ms"]
+                    ms = 1000.0
+                    rt = (t3 - t2) * ms
+                    own = timings["image_decode"] + timings["localize"]["total"]
+                    entry = {
+                        "decode": (t1 - t0) * ms,
+                        "localize": (t2 - t1) * ms,
+                        "round_trip": rt,
+                        "added": rt - (t2 - t0) * ms,
+                        "server_decode": timings["image_decode"],
+                        "server_localize": timings["localize"]["total"],
+                        "added_own": rt - own,
+                        **{s: timings.get(s, float("nan")) for s in STEPS},
+                        "front_end": rt - inside,
+                    }
+                    entry["rest"] = inside - own - sum(timings.get(s, 0.0) for s in STEPS)
+                    rows[f"{proto} {ext}"].append(entry)
+    finally:
+        http.close()
+        tcp.close()
+    return {key: {k: median([e[k] for e in es]) for k in es[0]} for key, es in rows.items()}
+
+
+def load(server, bodies, names, clients, seconds, proto):
     lat: list[float] = []
     errors: list[str] = []
     lock = threading.Lock()
@@ -169,7 +205,7 @@ def load(port, tcp_port, bodies, names, clients, seconds, proto):
 
     def run(c: int) -> None:
         try:
-            client = HttpClient(port) if proto == "http" else TcpClient(tcp_port)
+            client = HttpClient(server.port) if proto == "http" else TcpClient(server.tcp_port)
         except OSError as exc:
             with lock:
                 errors.append(repr(exc))
@@ -180,9 +216,11 @@ def load(port, tcp_port, bodies, names, clients, seconds, proto):
             k = (i // len(FORMATS)) % len(bodies[ext])
             t0 = time.perf_counter()
             try:
-                ok, _ = client.send(bodies[ext][k] if proto == "http" else names[ext][k])
-            except (OSError, http.client.HTTPException) as exc:
-                ok = False
+                if proto == "http":
+                    ok = client.post(bodies[ext][k])[0] == 200
+                else:
+                    ok = _answered(client.send(names[ext][k])) is not None
+            except OSError as exc:
                 with lock:
                     errors.append(repr(exc))
                 break
@@ -191,7 +229,7 @@ def load(port, tcp_port, bodies, names, clients, seconds, proto):
                 if ok:
                     lat.append(dt)
                 else:
-                    errors.append("not ok")
+                    errors.append("not answered")
             i += 1
         client.close()
 
@@ -213,51 +251,97 @@ def load(port, tcp_port, bodies, names, clients, seconds, proto):
 
 def screenshot(port: int, path: Path, last: bytes) -> None:
     """A PNG of the operators' page, after one more request (`last`) to show."""
-    HttpClient(port).send(last)
-    from selenium import webdriver
-    from selenium.webdriver.chrome.options import Options
-    from selenium.webdriver.chrome.service import Service
     from selenium.webdriver.support.ui import WebDriverWait
 
-    options = Options()
-    options.binary_location = "/usr/bin/chromium"
-    with tempfile.TemporaryDirectory() as profile:
-        for flag in (
-            "--headless",
-            "--no-sandbox",
-            "--disable-gpu",
-            "--disable-quic",
-            "--no-first-run",
-            "--disable-background-networking",
-            "--disable-component-update",
-            "--disable-sync",
-            "--window-size=1100,1000",
-            "--hide-scrollbars",
-            f"--user-data-dir={profile}",
-        ):
-            options.add_argument(flag)
-        driver = webdriver.Chrome(service=Service("/usr/bin/chromedriver"), options=options)
-        try:
-            driver.get(f"http://127.0.0.1:{port}/")
-            WebDriverWait(driver, 30).until(
-                lambda d: d.execute_script(
-                    "const i = document.getElementById('last-image');"
-                    "return i.complete && i.naturalWidth > 0 && i.style.display === 'block';"
-                )
+    client = HttpClient(port)
+    client.post(last)
+    client.close()
+    with headless_chromium(1100, 1000) as driver:
+        driver.get(f"http://127.0.0.1:{port}/")
+        WebDriverWait(driver, 30).until(
+            lambda d: d.execute_script(
+                "const i = document.getElementById('last-image');"
+                "return i.complete && i.naturalWidth > 0 && i.style.display === 'block';"
             )
-            png = driver.get_screenshot_as_png()
-        finally:
-            driver.quit()
+        )
+        png = driver.get_screenshot_as_png()
     img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
     img = cv2.resize(img, None, fx=0.8, fy=0.8, interpolation=cv2.INTER_AREA)
     path.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(path), img, [cv2.IMWRITE_PNG_COMPRESSION, 9])
 
 
+def _images() -> list[np.ndarray]:
+    scenes = [render_scene(scene_rng(4242, i)).image for i in range(3)]
+    # One alarm among the images (a tip painted over), as a line has now and then.
+    scene = render_scene(scene_rng(4242, 3))
+    x, y = (int(round(v)) for v in scene.labels[1].point)
+    alarm = scene.image.copy()
+    alarm[max(y - 60, 0) : y + 60, max(x - 60, 0) : x + 60] = int(np.median(alarm))
+    return [*scenes, alarm]
+
+
+def _report(figures: dict) -> None:
+    seq, n = figures["sequential"], figures["rounds"]
+    la = figures["load_average"]
+    print(
+        f"CPU: {figures['cpu']}, {figures['cpus']} logical CPUs; load average (1 min) "
+        f"{la['start']:.2f} at the start, {la['after_sequential']:.2f} after part 1, "
+        f"{la['end']:.2f} at the end"
+    )
+    print(
+        f"server and clients on loopback, on the same cores; onnxruntime threads "
+        f"{figures['threads']} (server and here); images 1280x1024, one in four an alarm"
+    )
+    print(
+        f"\n1. one request at a time: {n} per row, in turns; each just after the same image"
+        " decoded + localized here (medians, ms)"
+    )
+    print(
+        "  request    decode  localize  round trip   added  <= 2 ms?"
+        "  | the server's decode  localize  added"
+    )
+    for key, r in seq.items():
+        verdict = "yes" if r["added"] <= TARGET_MS else "NO"
+        print(
+            f"  {key:9s} {r['decode']:7.2f}  {r['localize']:8.2f}  {r['round_trip']:10.2f}"
+            f"  {r['added']:6.2f}  {verdict:>8s}  | {r['server_decode']:19.2f}"
+            f"  {r['server_localize']:8.2f}  {r['added_own']:5.2f}"
+        )
+    print(
+        "  added = round trip - (decode + localize here); the server's: round trip - its own"
+        " decode + localize timings"
+    )
+    print("\n   where the added time goes (medians, ms; they need not sum to the median added):")
+    print(
+        "   body = the body's arrival (HTTP) or the file read (TCP), queue = the wait for a"
+        " worker,\n   hash = waiting for the SHA-256 (computed beside decode + localize),"
+        " log = the row built\n   and committed, rest = the rest inside the server, front end"
+        " = round trip minus the\n   server's own time (HTTP parsing and routing, event-loop"
+        " hops, the reply, the client;\n   for TCP also the log's commit: the row holds the"
+        " timings, so not its own commit)"
+    )
+    names = {"hash_wait": "hash", "front_end": "front end"}
+    cols = (*STEPS, "rest", "front_end")
+    print("  request   " + "".join(f"{names.get(c, c):>12s}" for c in cols))
+    for key, r in seq.items():
+        print(f"  {key:9s} " + "".join(f"{r[c]:12.2f}" for c in cols))
+    print(
+        f"\n2. {figures['clients']} clients at once, {figures['seconds'] / 2:.0f} s per"
+        " protocol, BMP/PNG/JPEG:"
+    )
+    for proto, r in figures["load"].items():
+        print(
+            f"  {proto:4s} {r['requests']:5d} requests  {r['throughput_per_s']:6.1f}/s  "
+            f"p50 {r['p50']:6.1f} ms  p99 {r['p99']:6.1f} ms  errors {r['errors']}"
+        )
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=30.0, help="load phase, HTTP + TCP")
     ap.add_argument("--clients", type=int, default=8)
+    ap.add_argument("--rounds", type=int, default=60, help="one-at-a-time requests per row")
     ap.add_argument("--model", help="model directory (default: the bundled model)")
     ap.add_argument(
         "--threads",
@@ -270,14 +354,8 @@ def main() -> int:
     args = ap.parse_args()
     if args.threads is None:
         args.threads = localizer_threads(ServeConfig())
-
-    scenes = [render_scene(scene_rng(4242, i)).image for i in range(3)]
-    # One alarm among the images (a tip painted over), as a line has now and then.
-    scene = render_scene(scene_rng(4242, 3))
-    x, y = (int(round(v)) for v in scene.labels[1].point)
-    alarm = scene.image.copy()
-    alarm[max(y - 60, 0) : y + 60, max(x - 60, 0) : x + 60] = int(np.median(alarm))
-    scenes.append(alarm)
+    load_start = os.getloadavg()[0]
+    images = _images()
     bodies: dict[str, list[bytes]] = {}
     names: dict[str, list[str]] = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -285,7 +363,7 @@ def main() -> int:
         (work / "images").mkdir()
         for ext in FORMATS:
             bodies[ext], names[ext] = [], []
-            for i, gray in enumerate(scenes):
+            for i, gray in enumerate(images):
                 data = cv2.imencode(ext, gray)[1].tobytes()
                 bodies[ext].append(data)
                 names[ext].append(f"scene{i}{ext}")
@@ -293,60 +371,47 @@ def main() -> int:
         corners = np.array([[0, 0], [1280, 0], [1280, 1024], [0, 1024.0]])
         fit_calibration(corners, corners * 0.2 + [400.0, -100.0]).save(work / "cell.json")
         loc = Localizer.load(args.model, threads=args.threads)
-        for g in scenes:
+        for g in images:
             loc.localize(g)  # warm up
-        proc, port, tcp_port = start_server(work, args.model, args.threads)
+        serve_args = ["--image-dir", str(work / "images"), "--keep", str(work / "kept")]
+        serve_args += ["--calibration", f"cell={work / 'cell.json'}"]
+        serve_args += ["--model", args.model] if args.model else []
+        serve_args += ["--threads", str(args.threads)]
+        server = Server(work, *serve_args).start()
         try:
-            HttpClient(port).send(bodies[".bmp"][0])  # warm up the server's session
-            seq = sequential(loc, port, tcp_port, bodies, names)
+            warm = HttpClient(server.port)
+            for ext in FORMATS:  # warm up the server's session and decoders
+                warm.post(bodies[ext][0])
+            warm.close()
+            seq = sequential(loc, server, bodies, names, args.rounds)
+            load_mid = os.getloadavg()[0]
             half = args.seconds / 2
             loaded = {
-                proto: load(port, tcp_port, bodies, names, args.clients, half, proto)
-                for proto in ("http", "tcp")
+                proto: load(server, bodies, names, args.clients, half, proto) for proto in PROTOCOLS
             }
             if args.screenshot:
-                screenshot(port, args.screenshot, bodies[".bmp"][0])
+                screenshot(server.port, args.screenshot, bodies[".bmp"][0])
         finally:
-            proc.terminate()
-            proc.wait(30)
-    cpu = "unknown CPU"
-    try:
-        for line in open("/proc/cpuinfo", encoding="ascii", errors="replace"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    figures = {"cpu": cpu, "threads": args.threads, "sequential": seq, "load": loaded}
+            server.stop()
+    figures = {
+        "cpu": cpu_model(),
+        "cpus": os.cpu_count(),
+        "load_average": {
+            "start": load_start,
+            "after_sequential": load_mid,
+            "end": os.getloadavg()[0],
+        },
+        "threads": args.threads,
+        "rounds": args.rounds,
+        "clients": args.clients,
+        "seconds": args.seconds,
+        "sequential": seq,
+        "load": loaded,
+    }
     if args.json:
         print(json.dumps(figures, indent=2))
-        return 0
-    print(
-        f"CPU: {cpu}; server and clients on loopback, on the same cores; "
-        f"onnxruntime threads {args.threads}"
-    )
-    print("\none request at a time, each paired with decode + Localizer.localize here (median ms)")
-    print("  request    decode  localize  round trip  added  (inside the server)")
-    for key, r in seq.items():
-        inside = r["inside_server_p50"]
-        print(
-            f"  {key:9s} {r['decode_p50']:6.2f}  {r['localize_p50']:8.2f}  "
-            f"{r['round_trip_p50']:10.2f}  {r['added_p50']:5.2f}"
-            + (f"  ({inside:.2f})" if inside is not None else "")
-        )
-    print("  inside the server, HTTP (median ms): body = its arrival, queue = wait")
-    print("  for a worker, log = the row committed, return = back to the event loop")
-    for key, r in seq.items():
-        if r["inside_parts_p50"]:
-            print(
-                f"  {key:9s} " + "  ".join(f"{k} {v:.2f}" for k, v in r["inside_parts_p50"].items())
-            )
-    print(f"\n{args.clients} clients at once, {args.seconds / 2:.0f} s per protocol, BMP/PNG/JPEG:")
-    for proto, r in loaded.items():
-        print(
-            f"  {proto:4s} {r['requests']:5d} requests  {r['throughput_per_s']:6.1f}/s  "
-            f"p50 {r['p50']:6.1f} ms  p99 {r['p99']:6.1f} ms  errors {r['errors']}"
-        )
+    else:
+        _report(figures)
     return 0
 
 

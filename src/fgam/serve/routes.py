@@ -109,7 +109,9 @@ _IMAGE_BODY = {
 
 
 def _localize_router() -> APIRouter:
-    router = APIRouter(tags=["localize"], dependencies=[Depends(require_token)])
+    # The token is checked in the route itself: FastAPI's dependency injection costs
+    # 0.1 ms a request on this path, whose overhead the server keeps to a minimum.
+    router = APIRouter(tags=["localize"])
 
     @router.post(
         "/v1/localize",
@@ -120,10 +122,11 @@ def _localize_router() -> APIRouter:
     )
     async def localize(
         request: Request,
-        service: Service,
         station: str | None = Query(None, description="station (calibration) name"),
     ) -> Response:
         arrived, t0 = time.time(), time.perf_counter()
+        service: CellService = request.app.state.service
+        await require_token(request, service)
         limit = service.config.max_body_bytes
         try:
             name, calib = service.station(station)

@@ -334,9 +334,15 @@ class CellService:
             fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
         except OSError as exc:
             raise Refused(404, "path", f"cannot open {path.name!r}: {exc.strerror}") from None
-        with os.fdopen(fd, "rb") as f:
-            data = f.read(self.config.max_body_bytes + 1)
-        if len(data) > self.config.max_body_bytes:
+        limit = self.config.max_body_bytes
+        with os.fdopen(fd, "rb", buffering=0) as f:
+            # Read the size the file has, plus a byte to see one that grew (read(limit)
+            # would allocate the whole limit first: 0.4 ms more for a 1.3 MB BMP).
+            size = min(os.fstat(fd).st_size, limit)
+            data = f.read(size + 1)
+            if len(data) > size:
+                data += f.read(limit + 1 - len(data))
+        if len(data) > limit:
             raise Refused(
                 413, "too_large", f"the image file is over {self.config.max_body_bytes} bytes"
             )
@@ -383,8 +389,15 @@ class CellService:
         arrived: float,
         t0: float,
         t_body: float | None = None,
+        t_worker: float | None = None,
     ) -> Answer:
         """Decode, localize, map to mm, keep, log; runs on a worker thread.
+
+        The timings (ms) name each step: ``body`` (the body's arrival over HTTP, the image
+        file read over TCP), ``queue`` (the wait for a worker), ``image_decode``,
+        ``localize`` (the localizer's own stages), ``calibration``, ``hash_wait`` (the
+        SHA-256, computed beside decoding and localizing, waited for), ``keep`` and
+        ``log`` (the row built and committed).
 
         Parameters
         ----------
@@ -393,8 +406,11 @@ class CellService:
         arrived, t0 : float
             Unix time and ``perf_counter`` when the request arrived.
         t_body : float, optional
-            ``perf_counter`` when the body had arrived (HTTP): the timings then give the
-            body's arrival (``body``) apart from the wait for a worker (``queue``).
+            ``perf_counter`` when the image's bytes were in hand.
+        t_worker : float, optional
+            ``perf_counter`` when a worker took the request, where that came before the
+            bytes (TCP reads the file on the worker): ``queue`` then ends there, and
+            ``body`` starts there.
 
         Raises
         ------
@@ -436,9 +452,14 @@ class CellService:
                 kept = None  # a full or failing disk costs the kept image, not the answer
         t5 = time.perf_counter()
         ms = 1000.0
+        t_bytes = t_body if t_body is not None else t0
+        if t_worker is None:  # HTTP: the body arrives, then waits for a worker
+            body, queue = t_bytes - t0, t_start - t_bytes
+        else:  # TCP: the request waits for a worker, which reads the file
+            body, queue = t_bytes - t_worker, t_worker - t0
         timings = {
-            "body": ((t_body if t_body is not None else t0) - t0) * ms,
-            "queue": (t_start - (t_body if t_body is not None else t0)) * ms,
+            "body": body * ms,
+            "queue": queue * ms,
             "hash_wait": (t_hash - t4) * ms,
             "image_decode": (t2 - t1) * ms,
             "localize": dict(result.timings_ms),

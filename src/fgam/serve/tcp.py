@@ -203,12 +203,15 @@ class TcpServer:
         t0: float,
     ) -> Answer:
         # On a worker thread: the file is read there, off the event loop.
+        t_worker = time.perf_counter()
         svc = self.service
         try:
             data = svc.read_image_file(svc.image_path(name))
         except Refused as exc:
             raise svc.refuse(exc, "tcp", client, station, arrived) from None
-        return svc.localize(data, station, calib, "tcp", client, arrived, t0)
+        return svc.localize(
+            data, station, calib, "tcp", client, arrived, t0, time.perf_counter(), t_worker
+        )
 
     @staticmethod
     async def _close(writer: asyncio.StreamWriter) -> None:
