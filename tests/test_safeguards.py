@@ -91,6 +91,14 @@ def test_saturated_fraction_counts_the_patch():
     assert saturated_fraction(img, (20.0, 50.0), (40, 30), 250) == 0.0
 
 
+def test_saturated_fraction_counts_only_the_patchs_pixels_in_the_image():
+    img = np.zeros((100, 100), np.uint8)
+    img[:, :5] = 255
+    # the patch spans x = -10 .. 19: its 20 columns in the image hold 5 clipped ones
+    assert saturated_fraction(img, (5.0, 50.0), (40, 30), 250) == pytest.approx(0.25)
+    assert saturated_fraction(img, (-40.0, 50.0), (40, 30), 250) == 1.0  # wholly outside
+
+
 def test_refinement_checks(gray):
     from dataclasses import replace
 

@@ -26,6 +26,11 @@ A model directory holds
 
 Format 3 added ``keypoints``, ``verifier`` and ``context``; format 2 added ``refiner``;
 directories of formats 1 and 2 are still read.
+
+:func:`load_model_dir` checks all of it before anything runs (every ``fgam.json`` field's
+type and range, each template, the refiner and context files) and raises
+:class:`~fgam.errors.InvalidModel` naming the field or file; :func:`save_model_dir` runs
+the same checks before it writes. The configuration's types are in :mod:`fgam.types`.
 """
 
 from __future__ import annotations
@@ -169,11 +174,12 @@ def parse_config(data: Any) -> ModelConfig:
 
     Examples
     --------
-    >>> cfg = parse_config({"format_version": 3, "arch": "fgam", "input_size": [64, 80],
-    ...                     "strides": [8], "anchors": [[[20, 24]]], "templates": ["t.png"]})
+    >>> data = {"format_version": 3, "arch": "fgam", "input_size": [64, 80],
+    ...         "strides": [8], "anchors": [[[20, 24]]], "templates": ["t.png"]}
+    >>> cfg = parse_config(data)
     >>> cfg.input_size, cfg.anchors, cfg.k
     ((64, 80), [[(20.0, 24.0)]], 2)
-    >>> parse_config({**cfg.__dict__, "format_version": 3, "k": "2"})
+    >>> parse_config({**data, "k": "2"})
     Traceback (most recent call last):
     ...
     fgam.errors.InvalidModel: fgam.json: k must be an integer >= 1, got '2'
