@@ -83,6 +83,7 @@ def test_patch_box_is_the_patch_nearest_to_its_centre():
 def test_clip_window_keeps_the_image():
     assert clip_window((-5, -1, 300, 40), (100, 200)) == (0, 0, 200, 40)
     assert clip_window((3, 4, 5, 6), (100, 200)) == (3, 4, 5, 6)
+    assert clip_window((250, -9, 260, -2), (100, 200)) == (200, 0, 200, 0)  # empty
 
 
 def test_box_iou():

@@ -120,13 +120,24 @@ def largest_shape(templates: Sequence[np.ndarray]) -> tuple[int, int]:
 def clip_window(window: Window, image_shape: tuple[int, ...]) -> Window:
     """`window` cut to an image of ``(height, width, ...)`` `image_shape`.
 
+    Every corner is moved into the image, so a window wholly outside it becomes empty
+    (``x0 == x1`` or ``y0 == y1``), never a slice that wraps around.
+
     Examples
     --------
     >>> clip_window((-3, 5, 40, 90), (64, 32))
     (0, 5, 32, 64)
+    >>> clip_window((-30, 5, -10, 9), (64, 32))
+    (0, 5, 0, 9)
     """
+    h, w = int(image_shape[0]), int(image_shape[1])
     x0, y0, x1, y1 = window
-    return (max(x0, 0), max(y0, 0), min(x1, int(image_shape[1])), min(y1, int(image_shape[0])))
+    return (
+        min(max(x0, 0), w),
+        min(max(y0, 0), h),
+        min(max(x1, 0), w),
+        min(max(y1, 0), h),
+    )
 
 
 def centre_range(
