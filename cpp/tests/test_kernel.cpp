@@ -3,6 +3,7 @@
 // 250), on a few shapes, uint8 and float32; on uint8 every path must give the same bits as
 // the portable one. Prints one line per case
 // and exits 1 on any failure. Built and run under qemu-aarch64 by cpp/tests/run_aarch64.sh.
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <cstdio>
@@ -139,8 +140,39 @@ int main() {
     const std::vector<double> mref = masked_reference(glared, s.H, s.W, tpld, s.h, s.w, 250);
     std::vector<float> mportable(ref.size());
     match_template(gv, tv, kScalar, mportable.data(), 250);
+    // locate with the preselection (half-resolution pass) over the template and its mirror
+    // image, masked, on the glared image: the portable path's output, to compare with.
+    std::vector<uint8_t> mirror(tpl.rbegin(), tpl.rend());
+    const View mv{mirror.data(), s.w, 1, s.h, s.w, false};
+    const int64_t halves[8] = {0, 0, s.W, s.H, s.W / 3, -2, s.W, s.H - 1};
+    const auto preselected = [&](int path, int preselect) {
+      LocateParams lp;
+      lp.path = path;
+      lp.candidates = 3;
+      lp.mask_level = 250;
+      lp.preselect = preselect;
+      lp.pool = std::min(2, std::min(s.h, s.w));
+      LocateOutput lo;
+      locate(gv, {tv, mv}, halves, 2, lp, lo);
+      return lo;
+    };
+    const LocateOutput pre_portable = preselected(kScalar, 1);
+    const auto same_output = [](const LocateOutput& a, const LocateOutput& b) {
+      const auto eq = [](const auto& x, const auto& y) {
+        return x.size() == y.size() &&
+               std::memcmp(x.data(), y.data(), x.size() * sizeof(x[0])) == 0;
+      };
+      return eq(a.points, b.points) && eq(a.scores, b.scores) && eq(a.second, b.second) &&
+             eq(a.tindex, b.tindex) && eq(a.status, b.status) &&
+             eq(a.cand_points, b.cand_points) && eq(a.cand_scores, b.cand_scores) &&
+             eq(a.cand_tindex, b.cand_tindex);
+    };
     for (int p = 0; p < kNumPaths; ++p) {
       if (!path_supported(p)) continue;
+      check(same_output(preselected(p, 1), pre_portable), "preselect=1 equals portable", s,
+            path_name(p), 0.0);
+      check(same_output(preselected(p, 2), preselected(p, 0)), "preselect=2 equals all", s,
+            path_name(p), 0.0);
       std::vector<float> got(ref.size()), gotf(ref.size());
       match_template(iv, tv, p, got.data());
       match_template(ivf, tvf, p, gotf.data());
