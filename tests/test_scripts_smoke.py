@@ -43,6 +43,7 @@ CASES = [
         "localize total / baseline forward",
     ),
     Case("benchmarks/bench_matcher.py", ("--calls", "2", "--repeat", "1"), "(b)/(a)"),
+    Case("benchmarks/bench_optimization.py", ("--runs", "2", "--threads", "1"), "total / all"),
     Case(
         "benchmarks/bench_onnx_forward.py",
         ("--runs", "2", "--threads", "1"),
