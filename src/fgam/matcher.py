@@ -67,7 +67,8 @@ MAX_CANDIDATES = 16
 MAX_POOL: int = _matcher.MAX_POOL
 
 #: Most pixels :func:`locate` matches in one ROI clipped to the image (2048 x 2048): its time
-#: and memory grow with the ROI's area (about 40 bytes a pixel while the ROI is matched).
+#: and memory grow with the ROI's area. At the limit, the 8 bundled templates take about
+#: 300 MiB and 2 s on the avx2 path (0.8 s amx; Xeon Sapphire Rapids, shared).
 MAX_ROI_PIXELS: int = _matcher.MAX_ROI_PIXELS
 
 #: What each ``LocateResult.status`` code means.
