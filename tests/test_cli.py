@@ -158,7 +158,7 @@ def test_overlay_without_a_known_extension_is_refused_before_the_work(tmp_path, 
         code = main(argv)
         err = capsys.readouterr().err.strip().splitlines()
         assert code == 2 and len(err) == 1, err
-        assert "cannot write an overlay" in err[0] and "OpenCV writes" in err[0]
+        assert "cannot write an overlay" in err[0] and "name it .png" in err[0]
     assert list(tmp_path.iterdir()) == [image]
 
 
@@ -166,7 +166,7 @@ def test_overlay_api_raises_a_typed_error(tmp_path):
     from fgam.draw import write_overlay
     from fgam.errors import InvalidOutput
 
-    with pytest.raises(InvalidOutput, match="has no extension"):
+    with pytest.raises(InvalidOutput, match="the name has no extension"):
         write_overlay(tmp_path / "out", None, None)  # checked before anything is drawn
     blocker = tmp_path / "a-file"
     blocker.write_bytes(b"")

@@ -265,7 +265,9 @@ def build_parser(training: bool = True) -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="localize a sample image with the bundled model")
     p.add_argument("--model", type=Path, help="model directory (default: the bundled model)")
     p.add_argument("--image", type=Path, help="an image of your own instead of a synthetic one")
-    p.add_argument("--seed", type=int, default=2024, help="seed of the synthetic sample scene")
+    p.add_argument(
+        "--seed", type=_non_negative_int, default=2024, help="seed of the synthetic sample scene"
+    )
     p.add_argument("--out", type=Path, default=Path("fgam-demo.png"), help="overlay PNG to write")
     p.set_defaults(func=_cmd_demo)
 

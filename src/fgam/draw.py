@@ -88,10 +88,13 @@ def check_overlay_path(path: str | os.PathLike) -> Path:
     """
     p = Path(path)
     if not cv2.haveImageWriter(str(p)):
-        what = f"its extension {p.suffix!r} is none" if p.suffix else "it has no extension"
+        what = (
+            f"{p.suffix!r} is not an image format OpenCV writes"
+            if p.suffix
+            else "the name has no extension"
+        )
         raise InvalidOutput(
-            f"cannot write an overlay to {str(p)!r}: {what} of the image formats OpenCV "
-            "writes (use .png, .jpg, .bmp or .tif)"
+            f"cannot write an overlay to {str(p)!r}: {what}; name it .png, .jpg, .bmp or .tif"
         )
     return check_writable(p)
 

@@ -161,7 +161,9 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     """Read an image file (BMP, PNG, TIFF, JPEG; 8 or 16 bit; gray or colour) as uint8 gray.
 
     The header's size is checked against :data:`MAX_PIXELS` before decoding. What the
-    decoders say of a slightly corrupt file is kept off stderr (and logged at debug level).
+    decoders say of a slightly corrupt file is kept off stderr (and logged at debug level):
+    file descriptor 2 is redirected while OpenCV decodes, under a process-wide lock, so
+    threads decode files one at a time.
 
     Raises
     ------
