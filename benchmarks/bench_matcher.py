@@ -195,7 +195,7 @@ def main() -> None:
             glare, templates, rois, mask_level=250, path=p
         )
     for fn in cases.values():  # warm up
-        for _ in range(20):
+        for _ in range(min(20, args.calls)):
             fn()
     modes = [("warm", args.calls, 0.0, args.burst)]
     if args.paced_calls:
