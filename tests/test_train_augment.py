@@ -32,6 +32,34 @@ def test_box_and_point_follow_the_object(seed):
     np.testing.assert_allclose((b[0, :2] + b[0, 2:]) / 2, centroid, atol=1.0)
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_a_crop_keeps_the_object_with_its_box_and_point(seed):
+    c = np.array([60.0, 50.0])
+    img = _disc_image(c)
+    boxes = np.array([[c[0] - 12, c[1] - 12, c[0] + 12, c[1] + 12]])
+    params = AugmentParams(noise=(0.0, 0.0), gain=(1, 1), offset=0.0, gamma=(1, 1), glare_rate=0)
+    rng = np.random.default_rng(seed)
+    out, b, p = augment(img, boxes, c[None], rng, params, crop=(64, 96))
+    assert out.shape == (64, 96) and out.dtype == np.float32
+    if len(b) == 0:  # the crop missed the disc (1 time in 5 it is placed anywhere)
+        assert not np.any(out > 130)
+        return
+    ys, xs = np.nonzero(out > 130)
+    centroid = np.array([xs.mean(), ys.mean()])
+    assert np.all(b[0, :2] >= 0) and b[0, 2] <= 96 and b[0, 3] <= 64
+    if 12 < centroid[0] < 84 and 12 < centroid[1] < 52:  # the whole disc is in the crop
+        np.testing.assert_allclose(p[0], centroid, atol=1.0)
+
+
+def test_photometry_on_a_crop_spares_nothing_of_it():
+    img = np.full((128, 160), 100, np.uint8)
+    params = AugmentParams(gain=(1.3, 1.3), offset=0.0, gamma=(1, 1), noise=(0, 0), glare_rate=0)
+    out, _, _ = augment(img, np.zeros((0, 4)), np.zeros((0, 2)), np.random.default_rng(0), params,
+                        crop=(32, 48))  # fmt: skip
+    assert out.shape == (32, 48)
+    np.testing.assert_allclose(out, 130.0, atol=1e-3)
+
+
 def test_flips_alone_are_exact():
     img = np.arange(12, dtype=np.uint8).reshape(3, 4) * 10
     params = AugmentParams(

@@ -76,7 +76,9 @@ def test_run_writes_checkpoints_and_curves(tmp_path):
         assert (tmp_path / name).is_file()
     with open(tmp_path / "loss.csv") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 3 and float(rows[0]["val_loss"]) > 0
+    # stage 1 is validated only at its end (and every VAL_EVERY epochs), stage 2 every epoch
+    assert len(rows) == 3 and rows[0]["val_loss"] == ""
+    assert float(rows[1]["val_loss"]) > 0 and float(rows[2]["val_loss"]) > 0
     best = load_checkpoint(tmp_path / "best.pt")
     assert best["meta"] == {"note": 1}
     # the best is chosen among the epochs of the last stage
@@ -97,8 +99,14 @@ def test_same_seed_same_run_and_resume_continues_it(tmp_path):
     state = load_checkpoint(tmp_path / "c" / "last.pt")
     resumed, res = _run(tmp_path / "c", train, val, state, epochs_frozen=3, epochs=1)
     assert len(res.history) == 4
+    # the interrupted run validated every epoch (its stage 1 was its last); the full run
+    # only at the end of stage 1 and in stage 2: they agree wherever both validated
+    assert [r["val_loss"] is None for r in res.history] == [False] * 4
+    assert [r["val_loss"] is None for r in res_full.history] == [True, True, False, False]
     np.testing.assert_allclose(
-        [r["val_loss"] for r in res.history], [r["val_loss"] for r in res_full.history], rtol=1e-5
+        [r["val_loss"] for r in res.history[2:]],
+        [r["val_loss"] for r in res_full.history[2:]],
+        rtol=1e-5,
     )
     for (k, a), b in zip(full.state_dict().items(), resumed.state_dict().values(), strict=True):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5, msg=k)

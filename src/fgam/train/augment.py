@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["AugmentParams", "add_glare", "augment"]
+__all__ = ["AugmentParams", "add_glare", "augment", "random_crop"]
 
 
 @dataclass(frozen=True)
@@ -82,8 +82,9 @@ def augment(
     points: np.ndarray,
     rng: np.random.Generator,
     params: AugmentParams | None = None,
+    crop: tuple[int, int] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Apply one random augmentation.
+    """Apply one random augmentation, optionally to a random crop of the image.
 
     Parameters
     ----------
@@ -95,13 +96,18 @@ def augment(
         ``(x, y)`` of each box's point.
     rng : numpy Generator
     params : AugmentParams, optional
+    crop : tuple of int, optional
+        ``(height, width)``: after the geometry, cut a random crop (see
+        :func:`random_crop`) and apply the photometry, glare and noise to it alone, at a
+        fraction of the cost of the whole image. Glare keeps the whole image's scale.
 
     Returns
     -------
-    image : ndarray, float32 (H, W), grey levels clipped to [0, 255]
+    image : ndarray, float32 (H, W) or the crop's shape, grey levels clipped to [0, 255]
     boxes : ndarray, float64 (m, 4)
-        Boxes whose centre stays inside the image, clipped to it; a box keeps its size
-        times the zoom (the shear is small, so the labelled extent barely changes).
+        Boxes whose centre stays inside the image (or crop), clipped to it; a box keeps
+        its size times the zoom (the shear is small, so the labelled extent barely
+        changes).
     points : ndarray, float64 (m, 2)
         The points of the kept boxes.
     """
@@ -144,6 +150,9 @@ def augment(
     new_boxes = np.concatenate([centres - half, centres + half], axis=1)[inside]
     new_boxes[:, [0, 2]] = np.clip(new_boxes[:, [0, 2]], 0, w)
     new_boxes[:, [1, 3]] = np.clip(new_boxes[:, [1, 3]], 0, h)
+    kept_points = new_points[inside]
+    if crop is not None:
+        out, new_boxes, kept_points = random_crop(out, new_boxes, kept_points, crop, rng)
 
     gain = rng.uniform(*p.gain)
     offset = rng.uniform(-p.offset, p.offset)
@@ -152,12 +161,42 @@ def augment(
     out = 255.0 * (out / 255.0) ** gamma
     sigma = rng.uniform(*p.noise)
     noise = rng.normal(0.0, sigma, out.shape) if sigma > 0 else None
-    kept_points = new_points[inside]
     if p.glare_rate > 0 and rng.random() < p.glare_rate:
-        out = add_glare(out, kept_points, rng, p)
+        out = add_glare(out, kept_points, rng, p, scale=min(h, w))
     if noise is not None:
         out = out + noise
     return np.clip(out, 0, 255).astype(np.float32), new_boxes, kept_points
+
+
+def random_crop(
+    image: np.ndarray,
+    boxes: np.ndarray,
+    points: np.ndarray,
+    crop: tuple[int, int],
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A random `crop` ``(height, width)`` of the image, centred near a box 4 times in 5.
+
+    Boxes whose centre leaves the crop are dropped with their points; the others are
+    clipped to it (their points are not: a point may lie just outside).
+    """
+    h, w = image.shape
+    ch, cw = crop
+    if boxes.shape[0] and rng.random() < 0.8:
+        j = int(rng.integers(boxes.shape[0]))
+        c = (boxes[j, :2] + boxes[j, 2:]) / 2
+        x0 = int(np.clip(rng.integers(int(c[0]) - cw + 1, int(c[0]) + 1), 0, w - cw))
+        y0 = int(np.clip(rng.integers(int(c[1]) - ch + 1, int(c[1]) + 1), 0, h - ch))
+    else:
+        x0, y0 = int(rng.integers(0, w - cw + 1)), int(rng.integers(0, h - ch + 1))
+    out = image[y0 : y0 + ch, x0 : x0 + cw]
+    b = boxes - np.array([x0, y0, x0, y0], np.float64)
+    centre = (b[:, :2] + b[:, 2:]) / 2
+    keep = (centre[:, 0] >= 0) & (centre[:, 0] < cw) & (centre[:, 1] >= 0) & (centre[:, 1] < ch)
+    b = b[keep]
+    b[:, [0, 2]] = np.clip(b[:, [0, 2]], 0, cw)
+    b[:, [1, 3]] = np.clip(b[:, [1, 3]], 0, ch)
+    return out, b, points[keep] - np.array([x0, y0], np.float64)
 
 
 #: A glare component is computed out to this many sigmas (exp(-0.5 * 3.7**2) < 0.0011).
@@ -206,6 +245,7 @@ def add_glare(
     points: np.ndarray,
     rng: np.random.Generator,
     params: AugmentParams | None = None,
+    scale: float | None = None,
 ) -> np.ndarray:
     """Add one random glare (1 to 3 blobs or streaks) to a grey image.
 
@@ -219,6 +259,9 @@ def add_glare(
     rng : numpy Generator
     params : AugmentParams, optional
         Supplies ``glare_size``, ``glare_gain`` and ``glare_veil``.
+    scale : float, optional
+        The side that ``glare_size`` is a fraction of; default the image's shorter side
+        (pass the whole image's when `image` is a crop of it).
 
     Returns
     -------
@@ -231,7 +274,7 @@ def add_glare(
     points = np.asarray(points, np.float64).reshape(-1, 2)
     out = np.array(image, np.float32)
     for _ in range(int(rng.integers(1, 4))):
-        size = rng.uniform(*p.glare_size) * min(h, w)
+        size = rng.uniform(*p.glare_size) * (min(h, w) if scale is None else scale)
         if len(points) and rng.random() < 0.5:
             centre = points[int(rng.integers(len(points)))] + rng.normal(0.0, 0.5 * size, 2)
         else:

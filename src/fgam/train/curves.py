@@ -15,7 +15,8 @@ CSV_FIELDS = ("epoch", "stage", "lr", "train_loss", "val_loss", "seconds")
 
 
 def write_loss_csv(path: str | os.PathLike, history: list[dict]) -> Path:
-    """One row per epoch with the columns of :data:`CSV_FIELDS`."""
+    """One row per epoch with the columns of :data:`CSV_FIELDS` (``val_loss`` empty where
+    the epoch had no validation pass)."""
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=CSV_FIELDS, extrasaction="ignore", lineterminator="\n")
     writer.writeheader()
@@ -34,7 +35,8 @@ def write_loss_png(path: str | os.PathLike, history: list[dict]) -> Path:
     epochs = [r["epoch"] for r in history]
     fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
     ax.plot(epochs, [r["train_loss"] for r in history], label="training loss")
-    ax.plot(epochs, [r["val_loss"] for r in history], label="validation loss")
+    val = [(r["epoch"], r["val_loss"]) for r in history if r["val_loss"] is not None]
+    ax.plot([e for e, _ in val], [v for _, v in val], label="validation loss")
     change = [
         r["epoch"] for a, r in zip(history, history[1:], strict=False) if r["stage"] != a["stage"]
     ]
@@ -42,7 +44,7 @@ def write_loss_png(path: str | os.PathLike, history: list[dict]) -> Path:
         ax.axvline(e - 0.5, color="grey", linestyle=":", linewidth=1)
     ax.set_xlabel("epoch")
     ax.set_ylabel("YOLO loss per image")
-    if history and min(min(r["train_loss"], r["val_loss"]) for r in history) > 0:
+    if history and min([r["train_loss"] for r in history] + [v for _, v in val]) > 0:
         ax.set_yscale("log")
     ax.legend()
     ax.grid(True, alpha=0.3)

@@ -71,37 +71,6 @@ def samples_from_dataset(dataset, input_size: tuple[int, int], records=None) -> 
     return out
 
 
-def _crop(
-    image: np.ndarray,
-    boxes: np.ndarray,
-    points: np.ndarray,
-    crop: tuple[int, int],
-    rng: np.random.Generator,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A random `crop` of the image, preferring one that holds a box centre.
-
-    Boxes whose centre leaves the crop are dropped with their points; the others are
-    clipped to it (their points are not: a point may lie just outside).
-    """
-    h, w = image.shape
-    ch, cw = crop
-    if boxes.shape[0] and rng.random() < 0.8:
-        j = int(rng.integers(boxes.shape[0]))
-        c = (boxes[j, :2] + boxes[j, 2:]) / 2
-        x0 = int(np.clip(rng.integers(int(c[0]) - cw + 1, int(c[0]) + 1), 0, w - cw))
-        y0 = int(np.clip(rng.integers(int(c[1]) - ch + 1, int(c[1]) + 1), 0, h - ch))
-    else:
-        x0, y0 = int(rng.integers(0, w - cw + 1)), int(rng.integers(0, h - ch + 1))
-    out = image[y0 : y0 + ch, x0 : x0 + cw]
-    b = boxes - np.array([x0, y0, x0, y0], np.float64)
-    centre = (b[:, :2] + b[:, 2:]) / 2
-    keep = (centre[:, 0] >= 0) & (centre[:, 0] < cw) & (centre[:, 1] >= 0) & (centre[:, 1] < ch)
-    b = b[keep]
-    b[:, [0, 2]] = np.clip(b[:, [0, 2]], 0, cw)
-    b[:, [1, 3]] = np.clip(b[:, [1, 3]], 0, ch)
-    return out, b, points[keep] - np.array([x0, y0], np.float64)
-
-
 def make_batch(
     samples: Sequence[Sample],
     rng: np.random.Generator | None = None,
@@ -117,9 +86,7 @@ def make_batch(
     for s in samples:
         img, b, p = s.image.astype(np.float32), s.boxes, s.points
         if rng is not None:
-            img, b, p = augment(img, b, p, rng, params)
-            if crop is not None:
-                img, b, p = _crop(img, b, p, crop, rng)
+            img, b, p = augment(img, b, p, rng, params, crop=crop)
         images.append(img * (1.0 / 255.0))
         boxes.append(b)
         points.append(p)

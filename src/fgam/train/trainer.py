@@ -6,8 +6,11 @@ Stage 1 trains for ``epochs_frozen`` epochs at ``lr`` with the pretrained front 
 starts a fresh Adam (0.9, 0.999, 1e-8). After every epoch ``last.pt`` is written, and
 ``best.pt`` when the validation loss is the lowest so far among the epochs of the last
 stage (stage 2, or stage 1 when there is no stage 2: the weights of the large-lr stage
-jitter too much from epoch to epoch for a small validation set to rank them);
-``loss.csv`` follows along and ``loss.png`` is drawn at the end.
+jitter too much from epoch to epoch for a small validation set to rank them). So the
+validation loss is computed every epoch of that last stage, and in a stage 1 followed by
+a stage 2 only every :data:`VAL_EVERY` epochs and at its end, for the curves.
+``loss.csv`` follows along and ``loss.png`` is drawn at the end. Batches and weights are
+kept channels-last, the layout the CPU convolutions run fastest in.
 """
 
 from __future__ import annotations
@@ -34,6 +37,8 @@ from fgam.train.options import TrainOptions
 __all__ = ["TrainResult", "train_network", "evaluate_loss"]
 
 LAST, BEST, CSV, PNG = "last.pt", "best.pt", "loss.csv", "loss.png"
+#: Epochs between validation passes in a stage 1 that a stage 2 follows.
+VAL_EVERY = 10
 
 
 @dataclass
@@ -58,6 +63,7 @@ def evaluate_loss(
         for i in range(0, len(samples), batch_size):
             chunk = samples[i : i + batch_size]
             x, boxes, points = make_batch(chunk)
+            x = x.contiguous(memory_format=torch.channels_last)
             loss, _ = loss_fn(model(x), boxes, points=points)
             total += float(loss) * len(chunk)
     return total / max(len(samples), 1)
@@ -106,6 +112,7 @@ def train_network(
     """
     out = Path(options.out)
     out.mkdir(parents=True, exist_ok=True)
+    model.to(memory_format=torch.channels_last)
     total_epochs = options.epochs_frozen + options.epochs
     history: list[dict] = []
     start_epoch, best_val, best_epoch, elapsed = 0, math.inf, -1, 0.0
@@ -155,14 +162,19 @@ def train_network(
                 params=augment_params,
                 crop=options.resolved_crop() if options.augment else None,
             )
+            x = x.contiguous(memory_format=torch.channels_last)
             loss, _ = loss_fn(model(x), boxes, points=points)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
             run_loss += float(loss.detach()) * len(idx)
             seen += len(idx)
-        val_loss = evaluate_loss(model, val, loss_fn, options.batch_size)
-        postfix.update(stage=stage, loss=run_loss / max(seen, 1), val=val_loss)
+        candidate = stage == 2 or options.epochs == 0
+        validate = candidate or (epoch + 1) % VAL_EVERY == 0 or epoch + 1 == options.epochs_frozen
+        val_loss = evaluate_loss(model, val, loss_fn, options.batch_size) if validate else None
+        postfix.update(stage=stage, loss=run_loss / max(seen, 1))
+        if val_loss is not None:
+            postfix.update(val=val_loss)
         seconds = time.perf_counter() - t0
         elapsed += seconds
         history.append(
@@ -185,7 +197,6 @@ def train_network(
             "history": history,
             "elapsed": elapsed,
         }
-        candidate = stage == 2 or options.epochs == 0
         if candidate and val_loss < best_val:
             best_val, best_epoch = val_loss, epoch + 1
             save_checkpoint(out / BEST, {**state, "best_val": best_val, "best_epoch": best_epoch})
