@@ -527,8 +527,9 @@ inline bool is_local_max(const float* P, int H, int W, int i, int j) {
 
 // The 2 x 2 box averages of rows y0 .. y0 + 2 rows - 1 and columns x0 .. x0 + 2 cols - 1 of v,
 // as a contiguous rows x cols view (in buf) of v's type. uint8 averages are rounded half up,
-// so that the exact integer kernel applies; with mask_level >= 1 the average is 255 (clipped
-// too) where any of its four pixels is at or above the level, and below it otherwise.
+// so that the exact integer kernel applies. With mask_level >= 1 a uint8 average is taken
+// over the four pixels below the level only (so it stays below it), and is 255 (clipped)
+// where all four are at or above it: a glare's edge keeps the tip pixels beside it.
 View half_resolution(const View& v, std::ptrdiff_t y0, std::ptrdiff_t x0, int rows, int cols,
                      int mask_level, AlignedBuffer<unsigned char>& buf) {
   const std::ptrdiff_t item = v.is_float ? static_cast<std::ptrdiff_t>(sizeof(float)) : 1;
@@ -543,11 +544,15 @@ View half_resolution(const View& v, std::ptrdiff_t y0, std::ptrdiff_t x0, int ro
         const float f = static_cast<float>(0.25 * sum);
         std::memcpy(o, &f, sizeof f);
       } else {
-        const int a = *at(v, y, x), b = *at(v, y, x + 1), c = *at(v, y + 1, x),
-                  d = *at(v, y + 1, x + 1);
-        const bool clipped =
-            mask_level >= 0 && std::max(std::max(a, b), std::max(c, d)) >= mask_level;
-        *o = clipped ? 255 : static_cast<unsigned char>((a + b + c + d + 2) >> 2);
+        const int four[4] = {*at(v, y, x), *at(v, y, x + 1), *at(v, y + 1, x),
+                             *at(v, y + 1, x + 1)};
+        int sum = 0, valid = 0;
+        for (int e : four)
+          if (mask_level < 0 || e < mask_level) {
+            sum += e;
+            ++valid;
+          }
+        *o = valid == 0 ? 255 : static_cast<unsigned char>((2 * sum + valid) / (2 * valid));
       }
     }
   return View{out, cols * item, item, rows, cols, v.is_float};

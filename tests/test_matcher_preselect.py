@@ -59,17 +59,19 @@ def tip_scene(seed: int, angle: float, at: tuple[int, int]) -> np.ndarray:
 
 
 def half(a: np.ndarray, mask_level: int | None = None) -> np.ndarray:
-    """The 2 x 2 box average the coarse pass uses (uint8 rounded half up; clipped where any
-    of the four pixels is at or above `mask_level`)."""
+    """The 2 x 2 box average the coarse pass uses (uint8 rounded half up; with `mask_level`,
+    of the four pixels below it only, and 255 where all four are at or above it)."""
     h, w = a.shape[0] // 2, a.shape[1] // 2
     q = [a[i : 2 * h : 2, j : 2 * w : 2] for i in (0, 1) for j in (0, 1)]
     if a.dtype == np.float32:
         s = q[0].astype(np.float64) + q[1] + q[2] + q[3]
         return (0.25 * s).astype(np.float32)
-    s = sum(p.astype(np.int32) for p in q)
-    out = ((s + 2) >> 2).astype(np.uint8)
-    if mask_level is not None:
-        out[np.maximum.reduce(q) >= mask_level] = 255
+    level = 256 if mask_level is None else mask_level
+    valid = sum((p < level).astype(np.int32) for p in q)
+    s = sum(np.where(p < level, p.astype(np.int32), 0) for p in q)
+    out = np.full(s.shape, 255, dtype=np.uint8)
+    ok = valid > 0
+    out[ok] = (2 * s[ok] + valid[ok]) // (2 * valid[ok])
     return out
 
 

@@ -330,7 +330,8 @@ def locate(
     With ``preselect = n >= 1``, a coarse pass chooses the templates first: the ROI and every
     template are taken at half resolution (2 x 2 box averages, ``floor(side / 2)`` px, uint8
     rounded half up so that the exact integer kernel applies; with `mask_level`, a coarse
-    pixel is clipped where any of its four is), each template that fits the ROI is scored by
+    pixel averages its unclipped pixels and is clipped only where all four are), each
+    template that fits the ROI is scored by
     the maximum of its unpooled NCC map there, and only the ``n`` best (ties: lower index)
     get the full-resolution search above: pooling, sub-pixel fit, masked NCC, the rival
     score and the candidates all come from those templates alone. A template that cannot be
