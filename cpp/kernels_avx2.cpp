@@ -45,23 +45,25 @@ Planes pair_planes(const U8Region& g, int np, int lanes, AlignedBuffer<int32_t>&
   return P;
 }
 
-// Quad words of 8 columns: lane l of plane p holds the bytes I[y][x + 4p .. x + 4p + 3].
+// Quad words of 8 columns: lane l of plane p holds the bytes I[y][x + 4p .. x + 4p + 3]. The
+// 16 bytes from x + 4p, in both 128-bit halves, give all 8 words in one byte shuffle (the row
+// is readable that far: its stride exceeds the planes' columns by more than 16).
 FGAM_TARGET("avx2,fma")
 Planes avx2_planes(const U8Region& g, AlignedBuffer<int32_t>& buf) {
   constexpr int NP = 2, L = 8;
   Planes P;
   int32_t* out = plane_layout(g, NP, L, buf, P);
   const std::ptrdiff_t words = planes_cols(g.Wr) * NP;  // one row of all planes
+  const __m256i quads = _mm256_setr_epi8(0, 1, 2, 3, 1, 2, 3, 4, 2, 3, 4, 5, 3, 4, 5, 6,  //
+                                         4, 5, 6, 7, 5, 6, 7, 8, 6, 7, 8, 9, 7, 8, 9, 10);
   for (std::ptrdiff_t y = 0; y < g.Hr + kPadRows; ++y)
     for (std::ptrdiff_t i = 0; i < words; i += L) {
       // Block j = i / (NP L), plane p = (i / L) % NP: source column j L + 4 p.
       const uint8_t* s = g.I + y * g.istride + (i / (NP * L)) * L + 4 * ((i / L) % NP);
-      __m256i w = _mm256_cvtepu8_epi32(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(s)));
-      for (int b = 1; b < 4; ++b)
-        w = _mm256_or_si256(w, _mm256_slli_epi32(_mm256_cvtepu8_epi32(_mm_loadl_epi64(
-                                                      reinterpret_cast<const __m128i*>(s + b))),
-                                                  8 * b));
-      _mm256_store_si256(reinterpret_cast<__m256i*>(out + y * P.stride + i), w);
+      const __m256i b =
+          _mm256_broadcastsi128_si256(_mm_loadu_si128(reinterpret_cast<const __m128i*>(s)));
+      _mm256_store_si256(reinterpret_cast<__m256i*>(out + y * P.stride + i),
+                         _mm256_shuffle_epi8(b, quads));
     }
   return P;
 }
