@@ -6,8 +6,8 @@
 // vpmaddwd on 16-bit pairs (two uops per 16 products). vpmaddubsw saturates its 16-bit sums,
 // which stay exact only while each byte pair of the template holds at most 128 in either sign
 // (255 * 128 < 2^15); avx2_template moves the excess of the few pairs that hold more into
-// sparse residual words, matched in the same way. Each broadcast template word feeds 8 blocks
-// (4 output rows x 2 or 3 vectors of 8 columns), whose pixel operands are aligned loads at fixed
+// sparse residual words, matched in the same way. Each broadcast template word feeds 4 to 12 blocks
+// (4 output rows x 1 to 3 vectors of 8 columns), whose pixel operands are aligned loads at fixed
 // offsets.
 #include "platform.hpp"
 
@@ -118,14 +118,18 @@ void xcorr_avx2_nc(const Planes& P, int Hr, int Wr, const Avx2Template& t, int h
   }
 }
 
-// Blocks of 2 or 3 vectors across, whichever covers the output row with fewer.
+// Blocks of 1, 2 or 3 vectors across, whichever covers the output row with the fewest
+// (ties: the wider block, whose broadcast template words feed more products).
 void xcorr_u8_avx2(const Planes& P, int Hr, int Wr, const Avx2Template& t, int h, int w,
                    int32_t* C, std::ptrdiff_t cstride) {
   const int Wo = Wr - w + 1;
-  if ((Wo + 23) / 24 * 3 < (Wo + 15) / 16 * 2)
+  const int v1 = (Wo + 7) / 8, v2 = (Wo + 15) / 16 * 2, v3 = (Wo + 23) / 24 * 3;
+  if (v3 <= v2 && v3 <= v1)
     xcorr_avx2_nc<3>(P, Hr, Wr, t, h, w, C, cstride);
-  else
+  else if (v2 <= v1)
     xcorr_avx2_nc<2>(P, Hr, Wr, t, h, w, C, cstride);
+  else
+    xcorr_avx2_nc<1>(P, Hr, Wr, t, h, w, C, cstride);
 }
 
 FGAM_TARGET("avx2,fma") void window_sums_avx2(FGAM_WINDOW_SUMS_ARGS) {

@@ -534,27 +534,37 @@ View half_resolution(const View& v, std::ptrdiff_t y0, std::ptrdiff_t x0, int ro
                      int mask_level, AlignedBuffer<unsigned char>& buf) {
   const std::ptrdiff_t item = v.is_float ? static_cast<std::ptrdiff_t>(sizeof(float)) : 1;
   unsigned char* out = buf.get(static_cast<std::size_t>(rows) * cols * item);
-  for (int i = 0; i < rows; ++i)
-    for (int j = 0; j < cols; ++j) {
-      const std::ptrdiff_t y = y0 + 2 * i, x = x0 + 2 * j;
-      unsigned char* o = out + (static_cast<std::ptrdiff_t>(i) * cols + j) * item;
-      if (v.is_float) {
-        const double sum = read_value(v, y, x) + read_value(v, y, x + 1) +
-                           read_value(v, y + 1, x) + read_value(v, y + 1, x + 1);
+  const std::ptrdiff_t sc = v.stride_col;
+  for (int i = 0; i < rows; ++i) {
+    const unsigned char* r0 = at(v, y0 + 2 * i, x0);
+    const unsigned char* r1 = r0 + v.stride_row;
+    unsigned char* o = out + static_cast<std::ptrdiff_t>(i) * cols * item;
+    if (v.is_float) {
+      for (int j = 0; j < cols; ++j) {
+        const std::ptrdiff_t x = 2 * j;
+        const double sum = read_value(v, y0 + 2 * i, x0 + x) + read_value(v, y0 + 2 * i, x0 + x + 1) +
+                           read_value(v, y0 + 2 * i + 1, x0 + x) +
+                           read_value(v, y0 + 2 * i + 1, x0 + x + 1);
         const float f = static_cast<float>(0.25 * sum);
-        std::memcpy(o, &f, sizeof f);
-      } else {
-        const int four[4] = {*at(v, y, x), *at(v, y, x + 1), *at(v, y + 1, x),
-                             *at(v, y + 1, x + 1)};
+        std::memcpy(o + j * item, &f, sizeof f);
+      }
+    } else if (mask_level < 0 && sc == 1) {
+      for (int j = 0; j < cols; ++j)
+        o[j] = static_cast<unsigned char>((r0[2 * j] + r0[2 * j + 1] + r1[2 * j] + r1[2 * j + 1] + 2) >> 2);
+    } else {
+      for (int j = 0; j < cols; ++j) {
+        const int four[4] = {r0[2 * j * sc], r0[(2 * j + 1) * sc], r1[2 * j * sc],
+                             r1[(2 * j + 1) * sc]};
         int sum = 0, valid = 0;
         for (int e : four)
           if (mask_level < 0 || e < mask_level) {
             sum += e;
             ++valid;
           }
-        *o = valid == 0 ? 255 : static_cast<unsigned char>((2 * sum + valid) / (2 * valid));
+        o[j] = valid == 0 ? 255 : static_cast<unsigned char>((2 * sum + valid) / (2 * valid));
       }
     }
+  }
   return View{out, cols * item, item, rows, cols, v.is_float};
 }
 
