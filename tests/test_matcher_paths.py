@@ -14,10 +14,12 @@ from fgam.matcher import KERNEL_PATH_ENV, available_paths, kernel_path, locate, 
 PATHS = available_paths()
 
 # (image, template) shapes: the bundled model's two template shapes, one-row and one-column
-# templates, and templates wider than one AMX chunk (49 columns).
+# templates, templates wider than one AMX chunk (49 columns), and a map 37 wide (AVX2 blocks
+# of one vector across).
 SHAPES = [
     ((100, 100), (40, 30)),
     ((100, 100), (30, 40)),
+    ((50, 66), (12, 30)),
     ((23, 31), (1, 7)),
     ((23, 31), (9, 1)),
     ((37, 45), (6, 33)),
