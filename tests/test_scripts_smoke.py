@@ -32,7 +32,6 @@ class Case:
     expect: str
     needs_torch: bool = False
     needs_chromium: bool = False
-    slow: bool = False
 
 
 CASES = [
@@ -68,19 +67,18 @@ CASES = [
         ("--family", "shelf", "--train", "2", "--test", "2"),
         "shelf",
     ),
-    # End to end: a server in a subprocess, over HTTP and TCP (about 30 s on 2 cores).
+    # A server in a subprocess, over HTTP and TCP, for one or two rounds (a few seconds).
     Case(
         "benchmarks/load_serve.py",
-        ("--seconds", "1", "--clients", "2", "--threads", "1"),
+        ("--seconds", "1", "--clients", "2", "--threads", "1", "--rounds", "2"),
         "clients at once",
-        slow=True,
     ),
     Case(
         "benchmarks/load_serve.py",
-        ("--seconds", "1", "--clients", "1", "--threads", "1", "--screenshot", "{tmp}/page.png"),
+        ("--seconds", "1", "--clients", "1", "--threads", "1", "--rounds", "1")
+        + ("--screenshot", "{tmp}/page.png"),
         "clients at once",
         needs_chromium=True,
-        slow=True,
     ),
     # A checkpoint of a tiny network trained for one epoch on the tiny dataset.
     Case(
@@ -99,8 +97,6 @@ def _params():
             marks.append(pytest.mark.skip(reason="needs torch (the train extra)"))
         if case.needs_chromium and not HAS_CHROMIUM:
             marks.append(pytest.mark.skip(reason="needs /usr/bin/chromium and chromedriver"))
-        if case.slow:
-            marks.append(pytest.mark.slow)
         name = Path(case.script).stem + ("-screenshot" if case.needs_chromium else "")
         yield pytest.param(case, marks=marks, id=name)
 
