@@ -104,7 +104,11 @@ def _decoder_messages() -> Iterator[list[str]]:
     """
     lines: list[str] = []
     with _STDERR_LOCK, tempfile.TemporaryFile() as sink:
-        saved = os.dup(2)
+        try:
+            saved = os.dup(2)
+        except OSError:  # no stderr at all (a closed descriptor): nothing to keep clean
+            yield lines
+            return
         os.dup2(sink.fileno(), 2)
         try:
             yield lines
