@@ -148,8 +148,21 @@ def sequential(loc, server, bodies, names, rounds):
     """One request at a time, each just after its image decoded and localized here."""
     http, tcp = HttpClient(server.port), TcpClient(server.tcp_port)
     rows: dict[str, list[dict[str, float]]] = {f"{p} {e}": [] for p in PROTOCOLS for e in FORMATS}
+    idle: dict[str, list[float]] = {"GET /v1/health": [], "TCP PING": []}
     try:
         for r in range(rounds):
+            # A request that does nothing, after the same pause as the others (this
+            # process localizing): the floor of a round trip on this machine.
+            for key in idle:
+                loc.localize(decode_image(bodies[".bmp"][r % len(bodies[".bmp"])]).gray)
+                t0 = time.perf_counter()
+                if key == "TCP PING":
+                    tcp.file.write(b"PING\n")
+                    tcp.file.flush()
+                    tcp.file.readline()
+                else:
+                    http.get("/v1/health")
+                idle[key].append((time.perf_counter() - t0) * 1000.0)
             for ext in FORMATS:
                 k = r % len(bodies[ext])
                 for proto in PROTOCOLS:
@@ -194,7 +207,8 @@ def sequential(loc, server, bodies, names, rounds):
     finally:
         http.close()
         tcp.close()
-    return {key: {k: median([e[k] for e in es]) for k in es[0]} for key, es in rows.items()}
+    out = {key: {k: median([e[k] for e in es]) for k in es[0]} for key, es in rows.items()}
+    return out, {key: median(v) for key, v in idle.items()}
 
 
 def load(server, bodies, names, clients, seconds, proto):
@@ -312,10 +326,15 @@ def _report(figures: dict) -> None:
         "  added = round trip - (decode + localize here); the server's: round trip - its own"
         " decode + localize timings"
     )
+    print(
+        "  a request that does nothing, after the same pause: "
+        + ", ".join(f"{k} {v:.2f} ms" for k, v in figures["idle_round_trip"].items())
+        + " (round trip)"
+    )
     print("\n   where the added time goes (medians, ms; they need not sum to the median added):")
     print(
         "   body = the body's arrival (HTTP) or the file read (TCP), queue = the wait for a"
-        " worker,\n   hash = waiting for the SHA-256 (computed beside decode + localize),"
+        " worker,\n   hash = waiting for the SHA-256 (computed beside localize),"
         " log = the row built\n   and committed, rest = the rest inside the server, front end"
         " = round trip minus the\n   server's own time (HTTP parsing and routing, event-loop"
         " hops, the reply, the client;\n   for TCP also the log's commit: the row holds the"
@@ -383,7 +402,7 @@ def main() -> int:
             for ext in FORMATS:  # warm up the server's session and decoders
                 warm.post(bodies[ext][0])
             warm.close()
-            seq = sequential(loc, server, bodies, names, args.rounds)
+            seq, idle = sequential(loc, server, bodies, names, args.rounds)
             load_mid = os.getloadavg()[0]
             half = args.seconds / 2
             loaded = {
@@ -406,6 +425,7 @@ def main() -> int:
         "clients": args.clients,
         "seconds": args.seconds,
         "sequential": seq,
+        "idle_round_trip": idle,
         "load": loaded,
     }
     if args.json:

@@ -417,14 +417,15 @@ class CellService:
         Refused
             A body that is not an accepted image (logged).
         """
-        t_start = time.perf_counter()
-        # The SHA-256 is computed beside decoding and localizing (hashlib lets go of the
-        # GIL), on a core the localizer leaves free, and waited for when the row is written.
-        hashing = self._hasher.submit(_sha256, data)
-        t1 = time.perf_counter()
+        t_start = t1 = time.perf_counter()
         try:
             image = decode_image(data, self.config.max_pixels)
             t2 = time.perf_counter()
+            # The SHA-256 is computed beside localizing (hashlib lets go of the GIL), on a
+            # core the localizer leaves free, and waited for when the row is written. Not
+            # beside decoding: both stream through the body, and on this project's 2-core
+            # machine a BMP then decoded in 1.8 ms instead of 0.9.
+            hashing = self._hasher.submit(_sha256, data)
             result = self.localizer.localize(image.gray)
         except InvalidImage as exc:
             raise self.refuse(
@@ -434,7 +435,6 @@ class CellService:
                 station,
                 arrived,
                 data,
-                hashing.result(),
             ) from None
         t3 = time.perf_counter()
         px = [[p.x, p.y] for p in result.points]
