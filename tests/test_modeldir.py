@@ -183,6 +183,8 @@ def _edit_safeguards(d, **fields):
         ({"confidence": 1.5}, "confidence must be"),
         ({"nms_iou": None}, "nms_iou must be"),
         ({"keypoints": 2}, "keypoints must be an integer from 0 to 1"),
+        ({"preselect": -1}, "preselect must be an integer >= 0"),
+        ({"preselect": True}, "preselect must be an integer"),
         ({"search_margin": -1}, "search_margin must be"),
         ({"search_margin": 1e9}, "search_margin must be a finite number in \\[0, 1000\\]"),
         ({"format_version": True}, "unknown model format version True"),

@@ -105,6 +105,10 @@ def test_cli_options_and_errors(tmp_path):
         TrainOptions(data="d", out="m", crop=(512, 160)).validate()
     with pytest.raises(ValueError, match="template sides"):
         TrainOptions(data="d", out="m", template_size=(40, 4)).validate()
+    with pytest.raises(ValueError, match="preselect"):
+        TrainOptions(data="d", out="m", preselect=-1).validate()
+    args = _parse(add_train_arguments, ["--data", "d.json", "--out", "m", "--preselect", "0"])
+    assert options_from_args(args).preselect == 0
     bad = tmp_path / "bad.json"
     bad.write_text("{}")
     with pytest.raises(DatasetError):
@@ -186,6 +190,7 @@ def test_template_size_option_sets_the_templates(tmp_path, scenes):
     config, templates, refiner = m.config, m.templates, m.refiner
     assert config.template_size == (24, 18)
     assert config.training["template_size"] == [24, 18]
+    assert config.preselect == 1 and config.training["preselect"] == 1  # the default
     assert all(t.shape in ((24, 18), (18, 24)) for t in templates)
     if refiner is not None:
         assert refiner.shapes == tuple(t.shape for t in templates)

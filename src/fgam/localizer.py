@@ -13,10 +13,11 @@ import numpy as np
 from fgam.attention import AttentionModel, preprocess
 from fgam.errors import FgamError, InvalidModel
 from fgam.imageio import ImageLike, as_gray
-from fgam.matcher import LocateResult, locate
+from fgam.matcher import LocateResult
 from fgam.modeldir import default_model_dir, load_model_dir
 from fgam.refine import Refiner
 from fgam.safeguards import REASONS, PointEvidence, assess
+from fgam.search import CANDIDATES, search_rois
 from fgam.types import (
     MAX_SEARCH_MARGIN,
     ROI,
@@ -31,9 +32,6 @@ from fgam.types import (
 from fgam.verify import Candidate, Verifier, describe_candidates
 
 __all__ = ["Point", "Rejection", "Result", "Localizer", "LocalizationAlarm", "localize"]
-
-#: Candidate peaks per ROI that the verifier judges.
-CANDIDATES = 4
 
 
 class LocalizationAlarm(FgamError):
@@ -227,22 +225,15 @@ class Localizer:
         self, gray: np.ndarray, rois: list[ROI]
     ) -> tuple[list[Window], LocateResult | None]:
         """The NCC search: each ROI's window and the matcher's peaks in it."""
-        if not rois:
-            return [], None
-        cfg = self.config
-        radius = None if self.verifier is None else self.verifier.point_radius
-        windows = [roi.search_window(self.search_margin, self._big, radius) for roi in rois]
-        res = locate(
+        return search_rois(
             gray,
+            rois,
             self.templates,
-            np.asarray(windows, dtype=np.float64),
-            pool=cfg.pool,
-            subpixel=True,
-            exclusion=cfg.safeguards.exclusion_px,
+            self.config,
+            margin=self.search_margin,
+            point_radius=None if self.verifier is None else self.verifier.point_radius,
             candidates=1 if self.verifier is None else CANDIDATES,
-            mask_level=cfg.safeguards.mask_level,
         )
-        return windows, res
 
     def _judge(
         self,

@@ -25,7 +25,9 @@ A model directory holds
     ``verifier`` entry of ``fgam.json``.
 
 Format 3 added ``keypoints``, ``verifier`` and ``context``; format 2 added ``refiner``;
-directories of formats 1 and 2 are still read.
+directories of formats 1 and 2 are still read. ``preselect`` (0 when absent: every
+template is matched in full) is how many templates per ROI a half-resolution pass keeps
+for the full match (:func:`fgam.matcher.locate`).
 
 :func:`load_model_dir` checks all of it before anything runs (every ``fgam.json`` field's
 type and range, each template, the refiner and context files) and raises
@@ -217,7 +219,13 @@ def parse_config(data: Any) -> ModelConfig:
         heads.append(anchors)
     d["anchors"] = heads
     d["templates"] = [_text(t, "templates") for t in _sequence(d["templates"], "templates")]
-    ints = {"num_classes": (1, None), "k": (1, None), "keypoints": (0, 1), "pool": (1, None)}
+    ints = {
+        "num_classes": (1, None),
+        "k": (1, None),
+        "keypoints": (0, 1),
+        "pool": (1, None),
+        "preselect": (0, None),
+    }
     for key, (lo, hi) in ints.items():
         if key in d:
             d[key] = _integer(d[key], key, lo, hi)

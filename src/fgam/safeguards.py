@@ -311,6 +311,7 @@ def calibrate(
             subpixel=True,
             exclusion=exclusion,
             mask_level=base.mask_level,
+            preselect=config.preselect,
         )
         for i, (label, _) in enumerate(pairs):
             if res.status[i] != 0:

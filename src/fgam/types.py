@@ -321,6 +321,7 @@ class ModelConfig:
     template_size: tuple[int, int] = (40, 30)
     pool: int = 2
     search_margin: int = 20
+    preselect: int = 0
     safeguards: Safeguards = field(default_factory=Safeguards)
     training: dict[str, Any] = field(default_factory=dict)
     scores: dict[str, Any] = field(default_factory=dict)

@@ -21,10 +21,9 @@ from typing import Any
 import numpy as np
 
 from fgam.attention import AttentionModel
-from fgam.localizer import CANDIDATES
-from fgam.matcher import locate
 from fgam.refine import Refiner
-from fgam.types import ModelConfig, largest_shape
+from fgam.search import CANDIDATES, search_rois
+from fgam.types import ModelConfig
 from fgam.verify import Verifier, describe_candidates, fit_verifier, unit_context
 
 __all__ = ["AcceptanceFit", "fit_acceptance", "point_radius_from_errors"]
@@ -94,7 +93,6 @@ def fit_acceptance(
     tolerance : float
         A candidate within this many px of a label is right.
     """
-    big = largest_shape(templates)
     images = [dataset.read(rec) for rec in dataset.images]
     labels = [dataset.points(rec) for rec in dataset.images]
     # 1. the network's points at the runtime's confidence
@@ -127,16 +125,8 @@ def fit_acceptance(
         ]
         if not rois:
             continue
-        windows = [r.search_window(config.search_margin, big, radius) for r in rois]
-        res = locate(
-            gray,
-            templates,
-            np.asarray(windows, np.float64),
-            pool=config.pool,
-            subpixel=True,
-            exclusion=config.safeguards.exclusion_px,
-            candidates=CANDIDATES,
-            mask_level=config.safeguards.mask_level,
+        _, res = search_rois(
+            gray, rois, templates, config, point_radius=radius, candidates=CANDIDATES
         )
         for i, roi in enumerate(rois):
             if res.status[i] != 0:

@@ -80,6 +80,14 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
         help="tip template for rods from the left or right; quarter-turned tips get WxH "
         "(default 40x30, the paper's, for tips about 32 px across)",
     )
+    parser.add_argument(
+        "--preselect",
+        type=int,
+        default=d.preselect,
+        metavar="N",
+        help=f"templates per ROI kept by a half-resolution pass for the full match "
+        f"(default {d.preselect}; 0: all)",
+    )
     parser.add_argument("--no-augment", action="store_true", help="train without augmentation")
     parser.add_argument(
         "--glare-rate",
@@ -111,6 +119,7 @@ def options_from_args(args: argparse.Namespace) -> TrainOptions:
         threads=args.threads,
         crop=args.crop,
         template_size=args.template_size,
+        preselect=args.preselect,
         augment=not args.no_augment,
         glare_rate=args.glare_rate,
         progress=not args.quiet,

@@ -145,6 +145,7 @@ def config_from_checkpoint(state: dict[str, Any]) -> ModelConfig:
             k=int(meta.get("k", 2)),
             keypoints=arch.keypoints,
             template_size=tuple(int(v) for v in meta.get("template_size", (40, 30))),
+            preselect=int(meta.get("preselect", 0)),
             safeguards=Safeguards(**meta.get("safeguards", {})),
             training=dict(meta.get("training", {})),
             scores=dict(meta.get("scores", {})),

@@ -85,6 +85,10 @@ class TrainOptions:
         ``(height, width)`` of the tip templates for rods arriving from the left or right
         (quarter-turned orientations get ``(width, height)``); the paper's 40 x 30 suits
         tips about 32 px across in ROIs of about 100 px.
+    preselect : int
+        Templates per ROI that the model's matcher keeps, after a half-resolution pass
+        over all of them, for the full match (0: match every template in full); stored in
+        ``fgam.json``, and the accept rule is fitted with it.
     progress : bool
         Draw a progress bar on stderr.
     """
@@ -112,6 +116,7 @@ class TrainOptions:
     glare_rate: float = 0.3
     crop: tuple[int, int] | None = None
     template_size: tuple[int, int] = (40, 30)
+    preselect: int = 1
     progress: bool = True
 
     def resolved_width(self) -> float:
@@ -163,6 +168,8 @@ class TrainOptions:
             raise ValueError(f"glare rate must lie in [0, 1], got {self.glare_rate}")
         if self.threads is not None and self.threads < 1:
             raise ValueError(f"threads must be >= 1, got {self.threads}")
+        if self.preselect < 0:
+            raise ValueError(f"preselect must be >= 0, got {self.preselect}")
         th, tw = self.template_size
         if not (8 <= th <= 256 and 8 <= tw <= 256):
             raise ValueError(f"template sides must lie in [8, 256] px, got {th}x{tw}")
