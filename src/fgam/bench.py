@@ -196,9 +196,8 @@ def _memory_in_child(
         "print(json.dumps(memory_profile(loc, sample_images(), calls)))\n"
     )
     spec = json.dumps([None if model is None else str(model), threads, optimization, calls])
-    done = subprocess.run(
-        [sys.executable, "-c", code, spec], capture_output=True, text=True, timeout=3600
-    )
+    # No time limit: the child makes as many calls as it was asked to.
+    done = subprocess.run([sys.executable, "-c", code, spec], capture_output=True, text=True)
     if done.returncode != 0:
         last = (done.stderr.strip().splitlines() or ["no message"])[-1]
         raise FgamError(f"the memory profile's process failed: {last}")
@@ -223,12 +222,15 @@ def _check_baseline_file(path: Path) -> Path:
 
 def _build_baseline(out: Path) -> Path:
     """Write the randomly initialised Tiny-YOLOv3 to `out`, from a child interpreter."""
-    done = subprocess.run(
-        [sys.executable, "-c", _BUILD_BASELINE, str(out)],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    try:
+        done = subprocess.run(
+            [sys.executable, "-c", _BUILD_BASELINE, str(out)],
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+    except subprocess.TimeoutExpired:
+        raise FgamError("building the Tiny-YOLOv3 baseline took over 10 minutes") from None
     if done.returncode == 3:
         raise ModuleNotFoundError(name=done.stdout.strip() or "torch")
     if done.returncode != 0 or not out.is_file():
