@@ -14,12 +14,15 @@
 namespace fgam {
 
 // x rounded up to a multiple of m (x >= 0, m > 0).
-constexpr std::ptrdiff_t round_up(std::ptrdiff_t x, std::ptrdiff_t m) { return (x + m - 1) / m * m; }
+constexpr std::ptrdiff_t round_up(std::ptrdiff_t x, std::ptrdiff_t m) {
+  return (x + m - 1) / m * m;
+}
 
 // 64-byte aligned allocation (std::aligned_alloc does not exist on MSVC); bytes is rounded up
 // to a multiple of 64 (at least 64). Throws std::bad_alloc.
 inline void* aligned_alloc64(std::size_t bytes) {
-  bytes = bytes == 0 ? 64 : static_cast<std::size_t>(round_up(static_cast<std::ptrdiff_t>(bytes), 64));
+  bytes = bytes == 0 ? 64
+                     : static_cast<std::size_t>(round_up(static_cast<std::ptrdiff_t>(bytes), 64));
 #if defined(_MSC_VER)
   void* p = _aligned_malloc(bytes, 64);
 #else

@@ -15,6 +15,15 @@
 
 namespace fgam {
 
+namespace {
+
+// The 16 bytes at p, widened to 16 x int32.
+FGAM_TARGET("avx512f,avx512bw") FGAM_ALWAYS_INLINE __m512i widen16(const uint8_t* p) {
+  return _mm512_cvtepu8_epi32(_mm_loadu_si128(reinterpret_cast<const __m128i*>(p)));
+}
+
+}  // namespace
+
 // Quad words of 16 columns: lane l of plane s holds the bytes I[y][x + 4s .. x + 4s + 3].
 FGAM_TARGET("avx512f,avx512bw")
 Planes quad_planes(const U8Region& g, AlignedBuffer<int32_t>& buf) {
@@ -26,12 +35,9 @@ Planes quad_planes(const U8Region& g, AlignedBuffer<int32_t>& buf) {
     for (std::ptrdiff_t i = 0; i < words; i += L) {
       // Block j = i / (NP L), plane s = (i / L) % NP: source column j L + 4 s.
       const uint8_t* p = g.I + y * g.istride + (i / (NP * L)) * L + 4 * ((i / L) % NP);
-      __m512i word = _mm512_cvtepu8_epi32(_mm_loadu_si128(reinterpret_cast<const __m128i*>(p)));
+      __m512i word = widen16(p);
       for (int b = 1; b < 4; ++b)
-        word = _mm512_or_si512(
-            word, _mm512_slli_epi32(
-                      _mm512_cvtepu8_epi32(_mm_loadu_si128(reinterpret_cast<const __m128i*>(p + b))),
-                      8 * b));
+        word = _mm512_or_si512(word, _mm512_slli_epi32(widen16(p + b), 8 * b));
       _mm512_store_si512(out + y * P.stride + i, word);
     }
   return P;

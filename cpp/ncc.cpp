@@ -77,10 +77,12 @@ const KernelWords& kernel_words(const Prepared& t) {
   const int mean = static_cast<int>((2 * t.st + n) / (2 * n));
   k.offset = std::min(std::max(mean, t.hi - 127), t.lo + 128);
 #if FGAM_X86
-  if (t.path == kAvx2) k.offset = avx2_offset(t.raw.data(), t.h, t.w, t.hi - 127, t.lo + 128, k.offset);
+  if (t.path == kAvx2)
+    k.offset = avx2_offset(t.raw.data(), t.h, t.w, t.hi - 127, t.lo + 128, k.offset);
 #endif
   k.t8.resize(t.raw.size());
-  for (std::size_t i = 0; i < t.raw.size(); ++i) k.t8[i] = static_cast<int8_t>(t.raw[i] - k.offset);
+  for (std::size_t i = 0; i < t.raw.size(); ++i)
+    k.t8[i] = static_cast<int8_t>(t.raw[i] - k.offset);
 #if FGAM_NEON_DOT
   if (t.path == kNeonDot) {
     // UDOT multiplies unsigned bytes: the template as is, offset 0.
@@ -541,16 +543,16 @@ View half_resolution(const View& v, std::ptrdiff_t y0, std::ptrdiff_t x0, int ro
     unsigned char* o = out + static_cast<std::ptrdiff_t>(i) * cols * item;
     if (v.is_float) {
       for (int j = 0; j < cols; ++j) {
-        const std::ptrdiff_t x = 2 * j;
-        const double sum = read_value(v, y0 + 2 * i, x0 + x) + read_value(v, y0 + 2 * i, x0 + x + 1) +
-                           read_value(v, y0 + 2 * i + 1, x0 + x) +
-                           read_value(v, y0 + 2 * i + 1, x0 + x + 1);
+        const std::ptrdiff_t y = y0 + 2 * i, x = x0 + 2 * j;
+        const double sum = read_value(v, y, x) + read_value(v, y, x + 1) +
+                           read_value(v, y + 1, x) + read_value(v, y + 1, x + 1);
         const float f = static_cast<float>(0.25 * sum);
         std::memcpy(o + j * item, &f, sizeof f);
       }
     } else if (mask_level < 0 && sc == 1) {
       for (int j = 0; j < cols; ++j)
-        o[j] = static_cast<unsigned char>((r0[2 * j] + r0[2 * j + 1] + r1[2 * j] + r1[2 * j + 1] + 2) >> 2);
+        o[j] = static_cast<unsigned char>(
+            (r0[2 * j] + r0[2 * j + 1] + r1[2 * j] + r1[2 * j + 1] + 2) >> 2);
     } else {
       for (int j = 0; j < cols; ++j) {
         const int four[4] = {r0[2 * j * sc], r0[(2 * j + 1) * sc], r1[2 * j * sc],
