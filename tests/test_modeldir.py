@@ -10,6 +10,7 @@ from fgam.modeldir import (
     FORMAT_VERSION,
     ModelConfig,
     Safeguards,
+    check_template,
     load_model_dir,
     save_model_dir,
 )
@@ -177,8 +178,9 @@ def _edit_safeguards(d, **fields):
         ({"k": True}, "k must be an integer"),
         ({"k": 0}, "k must be an integer >= 1"),
         ({"pool": "2"}, "pool must be an integer"),
-        ({"pool": 0}, "pool must be an integer >= 1"),
-        ({"pool": 31}, "smaller than the pooling"),
+        ({"pool": 0}, "pool must be an integer from 1 to 16"),
+        ({"pool": 17}, "pool must be an integer from 1 to 16"),
+        ({"pool": 31}, "pool must be an integer from 1 to 16"),
         ({"confidence": "0.85"}, "confidence must be a finite number in \\[0, 1\\]"),
         ({"confidence": 1.5}, "confidence must be"),
         ({"nms_iou": None}, "nms_iou must be"),
@@ -231,6 +233,13 @@ def test_safeguards_of_the_wrong_type_are_named_at_load_time(tmp_path, fields, m
     _edit_safeguards(out, **fields)
     with pytest.raises(InvalidModel, match=match):
         load_model_dir(out)
+
+
+def test_a_template_smaller_than_the_pooling_is_refused():
+    small = np.arange(100, dtype=np.uint8).reshape(10, 10)
+    check_template("t", small, 10)
+    with pytest.raises(InvalidModel, match="smaller than the pooling"):
+        check_template("t", small, 16)
 
 
 def test_a_constant_template_is_refused_on_load_and_save(tmp_path):

@@ -50,6 +50,7 @@ import numpy as np
 
 from fgam._atomic import atomic_write_text, atomic_write_with
 from fgam.errors import InvalidModel
+from fgam.matcher import MAX_POOL
 from fgam.refine import Refiner, load_refiner, save_refiner
 from fgam.types import FORMAT_VERSION, MAX_SEARCH_MARGIN, ONNX_NAME, ModelConfig, Safeguards
 from fgam.verify import Verifier, load_context, save_context
@@ -223,7 +224,7 @@ def parse_config(data: Any) -> ModelConfig:
         "num_classes": (1, None),
         "k": (1, None),
         "keypoints": (0, 1),
-        "pool": (1, None),
+        "pool": (1, MAX_POOL),
         "preselect": (0, None),
     }
     for key, (lo, hi) in ints.items():
