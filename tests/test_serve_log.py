@@ -1,5 +1,6 @@
 """The results log, the kept-image store under its cap, statistics and the review loop."""
 
+import hashlib
 import json
 import sqlite3
 import subprocess
@@ -10,6 +11,7 @@ import numpy as np
 import pytest
 from _serve import alarm_image, encode, scene_images
 
+from fgam.attention import physical_cores
 from fgam.cli import main
 from fgam.dataset import load_coco
 from fgam.errors import FgamError
@@ -178,6 +180,24 @@ def test_parse_since():
     assert parse_since("2024-01-01T00:00:00") == 1704067200.0
     with pytest.raises(FgamError, match="give a duration"):
         parse_since("last tuesday")
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_the_sha256_beside_localizing_or_in_turn(tmp_path, workers):
+    # One onnxruntime thread per worker: with 1 worker a 2-core machine has a core to spare
+    # and hashes beside localizing; with 2 workers it hashes in turn. The same digest.
+    config = ServeConfig(db=tmp_path / "r.sqlite", workers=workers, threads=1)
+    service = CellService(config)
+    try:
+        assert (service._hasher is not None) == (physical_cores() > workers)
+        data = encode(scene_images(1)[0], ".jpg")
+        answer = service.localize(data, None, None, "http", "t", time.time(), time.perf_counter())
+        digest = hashlib.sha256(data).hexdigest()
+        assert answer.payload["image"]["sha256"] == digest
+        assert service.log.get(answer.id)["sha256"] == digest
+        assert answer.payload["timings_ms"]["hash_wait"] >= 0
+    finally:
+        service.close()
 
 
 @pytest.fixture(scope="module")

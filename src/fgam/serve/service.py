@@ -249,7 +249,12 @@ class CellService:
         )
         self.capacity = config.workers + config.queue
         self.pool = ThreadPoolExecutor(config.workers, thread_name_prefix="fgam-localize")
-        self._hasher = ThreadPoolExecutor(config.workers, thread_name_prefix="fgam-sha256")
+        # The SHA-256 of a body runs beside its localizing only where a core is left over
+        # when every worker localizes; else it runs in turn (see :meth:`localize`).
+        spare = physical_cores() > config.workers * localizer_threads(config)
+        self._hasher = (
+            ThreadPoolExecutor(config.workers, thread_name_prefix="fgam-sha256") if spare else None
+        )
         self.started = time.time()
         self._lock = threading.Lock()
         self._in_flight = 0
@@ -396,7 +401,8 @@ class CellService:
         The timings (ms) name each step: ``body`` (the body's arrival over HTTP, the image
         file read over TCP), ``queue`` (the wait for a worker), ``image_decode``,
         ``localize`` (the localizer's own stages), ``calibration``, ``hash_wait`` (the
-        SHA-256, computed beside decoding and localizing, waited for), ``keep`` and
+        SHA-256: waited for where it ran beside localizing, computed there where no core
+        is spare), ``keep`` and
         ``log`` (the row built and committed).
 
         Parameters
@@ -421,11 +427,12 @@ class CellService:
         try:
             image = decode_image(data, self.config.max_pixels)
             t2 = time.perf_counter()
-            # The SHA-256 is computed beside localizing (hashlib lets go of the GIL), on a
-            # core the localizer leaves free, and waited for when the row is written. Not
-            # beside decoding: both stream through the body, and on this project's 2-core
-            # machine a BMP then decoded in 1.8 ms instead of 0.9.
-            hashing = self._hasher.submit(_sha256, data)
+            # With a core to spare, the SHA-256 is computed beside localizing (hashlib
+            # lets go of the GIL) and waited for when the row is written. Not beside
+            # decoding: both stream through the body (on this project's 2-core machine a
+            # BMP then decoded in 1.7 ms instead of 0.9). Without a spare core it only
+            # slowed the localizer by more than its own time, so it then runs in turn.
+            hashing = self._hasher.submit(_sha256, data) if self._hasher is not None else None
             result = self.localizer.localize(image.gray)
         except InvalidImage as exc:
             raise self.refuse(
@@ -442,7 +449,7 @@ class CellService:
         if calibration is not None:
             mm = calibration.to_robot(np.asarray(px).reshape(-1, 2)).tolist() if px else []
         t4 = time.perf_counter()
-        digest = hashing.result()
+        digest = hashing.result() if hashing is not None else _sha256(data)
         t_hash = time.perf_counter()
         kept = None
         if self.store is not None and (self.config.keep_all or not result.ok):
@@ -574,5 +581,6 @@ class CellService:
     def close(self) -> None:
         """Stop the workers and close the log."""
         self.pool.shutdown(wait=True)
-        self._hasher.shutdown(wait=True)
+        if self._hasher is not None:
+            self._hasher.shutdown(wait=True)
         self.log.close()
