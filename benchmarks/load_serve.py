@@ -334,7 +334,7 @@ def _report(figures: dict) -> None:
     print("\n   where the added time goes (medians, ms; they need not sum to the median added):")
     print(
         "   body = the body's arrival (HTTP) or the file read (TCP), queue = the wait for a"
-        " worker,\n   hash = the SHA-256 (its wait, or its time where no core is spare),"
+        " worker,\n   hash = the SHA-256 over TCP (over HTTP it is hashed in body, as it arrives),"
         " log = the row built\n   and committed, rest = the rest inside the server, front end"
         " = round trip minus the\n   server's own time (HTTP parsing and routing, event-loop"
         " hops, the reply, the client;\n   for TCP also the log's commit: the row holds the"

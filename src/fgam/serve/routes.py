@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import hmac
 import sys
 import time
@@ -69,10 +70,12 @@ async def require_token(request: Request, service: Service) -> None:
     raise await _logged(service, exc, request, station=request.query_params.get("station"))
 
 
-async def _read_body(request: Request, limit: int) -> bytes:
-    """The body, from the ASGI messages themselves (Starlette's ``request.stream()``, an
-    async generator over the same messages, costs 0.4 ms more on a 1.3 MB body)."""
+async def _read_body(request: Request, limit: int) -> tuple[bytes, str]:
+    """The body and its SHA-256, from the ASGI messages themselves (Starlette's
+    ``request.stream()``, an async generator over the same messages, is slower). Each chunk
+    is hashed as it arrives, while the client sends the next one."""
     chunks, total = [], 0
+    sha = hashlib.sha256()
     while True:
         message = await request.receive()
         if message["type"] == "http.disconnect":
@@ -83,11 +86,12 @@ async def _read_body(request: Request, limit: int) -> bytes:
             raise Refused(413, "too_large", f"the body is over the limit of {limit} bytes")
         if chunk:
             chunks.append(chunk)
+            sha.update(chunk)
         if not message.get("more_body", False):
-            return b"".join(chunks)
+            return b"".join(chunks), sha.hexdigest()
 
 
-async def _read_body_within(request: Request, limit: int, timeout: float) -> bytes:
+async def _read_body_within(request: Request, limit: int, timeout: float) -> tuple[bytes, str]:
     """:func:`_read_body` under a time limit (``asyncio.timeout`` where there is one: unlike
     ``wait_for`` it runs the read in this task, not in a new one)."""
     if sys.version_info >= (3, 11):
@@ -144,7 +148,7 @@ def _localize_router() -> APIRouter:
             raise await _logged(service, exc, request, station=station, arrived=arrived) from None
         try:
             try:
-                data = await _read_body_within(request, limit, BODY_TIMEOUT_S)
+                data, digest = await _read_body_within(request, limit, BODY_TIMEOUT_S)
             except (TimeoutError, asyncio.TimeoutError):
                 raise Refused(
                     408, "timeout", f"the body did not arrive within {BODY_TIMEOUT_S:.0f} s"
@@ -162,6 +166,8 @@ def _localize_router() -> APIRouter:
                 arrived,
                 t0,
                 t_body,
+                None,
+                digest,
             )
         except Refused as exc:
             raise await _logged(service, exc, request, station=name, arrived=arrived) from None

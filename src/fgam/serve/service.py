@@ -395,14 +395,15 @@ class CellService:
         t0: float,
         t_body: float | None = None,
         t_worker: float | None = None,
+        digest: str | None = None,
     ) -> Answer:
         """Decode, localize, map to mm, keep, log; runs on a worker thread.
 
         The timings (ms) name each step: ``body`` (the body's arrival over HTTP, the image
         file read over TCP), ``queue`` (the wait for a worker), ``image_decode``,
         ``localize`` (the localizer's own stages), ``calibration``, ``hash_wait`` (the
-        SHA-256: waited for where it ran beside localizing, computed there where no core
-        is spare), ``keep`` and
+        SHA-256 where it was not given: waited for where it ran beside localizing,
+        computed there where no core is spare), ``keep`` and
         ``log`` (the row built and committed).
 
         Parameters
@@ -417,6 +418,9 @@ class CellService:
             ``perf_counter`` when a worker took the request, where that came before the
             bytes (TCP reads the file on the worker): ``queue`` then ends there, and
             ``body`` starts there.
+        digest : str, optional
+            The body's SHA-256 (hex), where the front end computed it already (HTTP hashes
+            each chunk as it arrives, while the client sends the next).
 
         Raises
         ------
@@ -432,7 +436,11 @@ class CellService:
             # decoding: both stream through the body (on this project's 2-core machine a
             # BMP then decoded in 1.7 ms instead of 0.9). Without a spare core it only
             # slowed the localizer by more than its own time, so it then runs in turn.
-            hashing = self._hasher.submit(_sha256, data) if self._hasher is not None else None
+            hashing = (
+                self._hasher.submit(_sha256, data)
+                if self._hasher is not None and digest is None
+                else None
+            )
             result = self.localizer.localize(image.gray)
         except InvalidImage as exc:
             raise self.refuse(
@@ -442,6 +450,7 @@ class CellService:
                 station,
                 arrived,
                 data,
+                digest,
             ) from None
         t3 = time.perf_counter()
         px = [[p.x, p.y] for p in result.points]
@@ -449,7 +458,8 @@ class CellService:
         if calibration is not None:
             mm = calibration.to_robot(np.asarray(px).reshape(-1, 2)).tolist() if px else []
         t4 = time.perf_counter()
-        digest = hashing.result() if hashing is not None else _sha256(data)
+        if digest is None:
+            digest = hashing.result() if hashing is not None else _sha256(data)
         t_hash = time.perf_counter()
         kept = None
         if self.store is not None and (self.config.keep_all or not result.ok):
