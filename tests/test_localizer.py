@@ -42,7 +42,10 @@ def test_result_fields_and_json(localizer, scenes):
         assert 0.85 <= p.confidence <= 1.0
         assert x0 - 40 <= p.x <= x1 + 40 and y0 - 40 <= p.y <= y1 + 40
         assert -1.0 <= p.score <= 1.0
-    assert set(result.timings_ms) == {"read", "attention", "decode", "match", "verify", "total"}
+    stages = {"read", "attention", "decode", "match", "refine", "verify", "total"}
+    assert set(result.timings_ms) == stages
+    parts = sum(v for k, v in result.timings_ms.items() if k != "total")
+    assert parts == pytest.approx(result.timings_ms["total"], rel=1e-6)
     data = json.loads(result.to_json())
     assert data["ok"] is True and len(data["points"]) == 2
     assert data["points"][0]["x"] == pytest.approx(result.points[0].x)

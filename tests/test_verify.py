@@ -189,12 +189,12 @@ def test_two_acceptable_candidates_that_disagree_are_an_alarm(localizer, rng):
     roi = ROI(box=(55.0, 45.0, 120.0, 95.0), confidence=0.9, point=(86.5, 69.5))
     window = roi.search_window(20, tip.shape, 20.0)
     res = locate(gray, [tip], [window], pool=1, candidates=4, exclusion=10)
-    point, rej = loc._judge_candidates(gray, roi, res, 0, window)
+    point, rej = loc._judge_candidates(gray, roi, loc._refine(gray, [roi], res)[0], window)
     assert point is None and rej.reasons == ("candidates_disagree",)
     # The same ROI with one copy of the tip gives the point.
     gray1, _ = _two_tips(rng, count=1)
     res = locate(gray1, [tip], [window], pool=1, candidates=4, exclusion=10)
-    point, rej = loc._judge_candidates(gray1, roi, res, 0, window)
+    point, rej = loc._judge_candidates(gray1, roi, loc._refine(gray1, [roi], res)[0], window)
     assert point is not None and rej.reasons == ()
     assert (point.x, point.y) == pytest.approx((74.5, 69.5), abs=0.05)
 

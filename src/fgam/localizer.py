@@ -29,7 +29,7 @@ from fgam.types import (
     clip_window,
     largest_shape,
 )
-from fgam.verify import Candidate, Verifier, describe_candidates
+from fgam.verify import Candidate, Verifier, describe_refined, refine_candidates
 
 __all__ = ["Point", "Rejection", "Result", "Localizer", "LocalizationAlarm", "localize"]
 
@@ -185,8 +185,10 @@ class Localizer:
         t3 = time.perf_counter()
         windows, res = self._search(gray, rois)
         t4 = time.perf_counter()
-        points, rejected = self._judge(gray, rois, windows, res)
+        refined = self._refine(gray, rois, res)
         t5 = time.perf_counter()
+        points, rejected = self._judge(gray, rois, windows, res, refined)
+        t6 = time.perf_counter()
         points = _order(points)
         alarm = None
         if len(points) != cfg.k:
@@ -207,8 +209,9 @@ class Localizer:
             "attention": (t2 - t1) * ms,
             "decode": (t3 - t2) * ms,
             "match": (t4 - t3) * ms,
-            "verify": (t5 - t4) * ms,
-            "total": (t5 - t0) * ms,
+            "refine": (t5 - t4) * ms,
+            "verify": (t6 - t5) * ms,
+            "total": (t6 - t0) * ms,
         }
         return Result(
             points=points,
@@ -235,14 +238,56 @@ class Localizer:
             candidates=1 if self.verifier is None else CANDIDATES,
         )
 
+    def _refine(
+        self, gray: np.ndarray, rois: list[ROI], res: LocateResult | None
+    ) -> list[list[Candidate]]:
+        """The refiner on each ROI's peaks: its candidates (accept rule) or its one peak."""
+        if res is None:
+            return []
+        sg = self.config.safeguards
+        out = []
+        for i, roi in enumerate(rois):
+            if res.status[i] != 0:
+                out.append([])
+            elif self.verifier is not None and roi.point is not None:
+                # No refiner step brings a candidate farther than this within the radius.
+                longest = 0.0 if self.refiner is None else sg.refine_max_step
+                reach = None if longest is None else self.verifier.point_radius + longest
+                out.append(
+                    refine_candidates(
+                        gray,
+                        res.candidate_points[i],
+                        res.candidate_scores[i],
+                        res.candidate_templates[i],
+                        roi.point,
+                        self.refiner,
+                        sg.mask_level,
+                        reach,
+                    )
+                )
+            else:
+                out.append(
+                    refine_candidates(
+                        gray,
+                        res.points[i : i + 1],
+                        res.scores[i : i + 1],
+                        res.template_index[i : i + 1],
+                        None,
+                        self.refiner,
+                        sg.mask_level,
+                    )
+                )
+        return out
+
     def _judge(
         self,
         gray: np.ndarray,
         rois: list[ROI],
         windows: list[Window],
         res: LocateResult | None,
+        refined: list[list[Candidate]],
     ) -> tuple[list[Point], list[Rejection]]:
-        """Refine, verify and check the peaks of every ROI; one point per ROI at most."""
+        """Verify and check the refined peaks of every ROI; one point per ROI at most."""
         if res is None:
             return [], []
         sg = self.config.safeguards
@@ -264,26 +309,23 @@ class Localizer:
                 continue
             window = clip_window(windows[i], gray.shape)
             if self.verifier is not None and roi.point is not None:
-                point, rej = self._judge_candidates(gray, roi, res, i, window)
+                point, rej = self._judge_candidates(gray, roi, refined[i], window)
                 if point is None:
                     rejected.append(rej)
                 else:
                     accepted.append((point, rej))
                 continue
-            x, y = (float(v) for v in res.points[i])
-            tidx = int(res.template_index[i])
-            refined, step = None, 0.0
-            if self.refiner is not None and (out := self.refiner.refine(gray, (x, y), tidx)):
-                refined, step = out
+            (c,) = refined[i]
+            tidx = c.template
             ev = PointEvidence(
-                point=(x, y),
-                score=float(res.scores[i]),
+                point=c.ncc_point,
+                score=c.score,
                 second_score=float(res.second_scores[i]),
                 template=self.templates[tidx],
                 window=window,
-                refined=refined,
-                step=step,
-                refine_failed=self.refiner is not None and refined is None,
+                refined=None if self.refiner is None or c.refine_failed else c.point,
+                step=c.step,
+                refine_failed=c.refine_failed,
             )
             reasons = assess(ev, roi, gray, sg, self.config.pool)
             x, y = ev.final
@@ -306,25 +348,12 @@ class Localizer:
         return points, rejected
 
     def _judge_candidates(
-        self, gray: np.ndarray, roi: ROI, res: LocateResult, i: int, window: Window
+        self, gray: np.ndarray, roi: ROI, refined: list[Candidate], window: Window
     ) -> tuple[Point | None, Rejection]:
-        """Judge the candidates of ROI `i`: exactly one must pass every check and the rule."""
+        """Judge an ROI's refined candidates: exactly one must pass every check and the rule."""
         v = self.verifier
         sg = self.config.safeguards
-        # No refiner step brings a candidate farther than this within the radius.
-        longest = 0.0 if self.refiner is None else sg.refine_max_step
-        cands = describe_candidates(
-            gray,
-            res.candidate_points[i],
-            res.candidate_scores[i],
-            res.candidate_templates[i],
-            roi.point,
-            self.refiner,
-            v.unit_contexts,
-            v.point_radius,
-            sg.mask_level,
-            reach=None if longest is None else v.point_radius + longest,
-        )
+        cands = describe_refined(gray, refined, roi.point, v.unit_contexts, v.point_radius)
         described = [c.features for c in cands if c.features is not None]
         accepts = iter(v.accepts(np.stack(described)) if described else ())
         judged: list[tuple[Candidate, list[str]]] = []

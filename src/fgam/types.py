@@ -452,8 +452,9 @@ class Result:
         The detector's ROIs (after NMS, confidence and k).
     timings_ms : dict
         Milliseconds per stage: ``read``, ``attention`` (resize, normalise, network),
-        ``decode`` (heads, NMS), ``match`` (the NCC search), ``verify`` (the sub-pixel
-        refiner, the accept rule and the safeguards) and ``total``.
+        ``decode`` (heads, NMS), ``match`` (the NCC search), ``refine`` (the sub-pixel
+        refiner on the candidates within reach), ``verify`` (the accept rule and the
+        safeguards) and ``total``.
     image_size : (int, int)
         ``(height, width)`` of the image.
     k : int

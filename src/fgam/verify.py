@@ -27,6 +27,7 @@ kept with the rule in the model's ``fgam.json``.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -45,6 +46,8 @@ __all__ = [
     "FEATURES",
     "Candidate",
     "describe_candidates",
+    "describe_refined",
+    "refine_candidates",
     "Verifier",
     "context_score",
     "unit_context",
@@ -81,7 +84,9 @@ class Candidate:
         The model has a refiner and it could not run here (a flat patch).
     features : numpy.ndarray or None
         ``(len(FEATURES),)`` float64 in the order of :data:`FEATURES`; None for a candidate
-        beyond the `reach` of :func:`describe_candidates`.
+        not described (yet, or beyond the `reach` of :func:`describe_candidates`).
+    in_reach : bool
+        False for a candidate beyond that reach: it is never refined nor described.
     """
 
     ncc_point: tuple[float, float]
@@ -91,6 +96,7 @@ class Candidate:
     step: float
     refine_failed: bool
     features: np.ndarray | None
+    in_reach: bool = True
 
 
 def _clipped(
@@ -117,6 +123,8 @@ def describe_candidates(
     reach: float | None = None,
 ) -> list[Candidate]:
     """Refine and describe the matcher's candidates of one ROI.
+
+    :func:`refine_candidates`, then :func:`describe_refined`.
 
     Parameters
     ----------
@@ -146,18 +154,37 @@ def describe_candidates(
     list of Candidate
         In the matcher's order (decreasing NCC score).
     """
-    valid = [j for j in range(len(scores)) if np.isfinite(scores[j])]
+    refined = refine_candidates(
+        gray, points, scores, templates, net_point, refiner, mask_level, reach
+    )
+    return describe_refined(gray, refined, net_point, contexts, point_radius)
+
+
+def refine_candidates(
+    gray: np.ndarray,
+    points: np.ndarray,
+    scores: np.ndarray,
+    templates: np.ndarray,
+    net_point: tuple[float, float] | None,
+    refiner: Refiner | None,
+    mask_level: int | None = None,
+    reach: float | None = None,
+) -> list[Candidate]:
+    """The matcher's candidates of one ROI with the refiner applied, not yet described.
+
+    Parameters are those of :func:`describe_candidates`. Every returned candidate has
+    ``features`` None; those beyond `reach` are left unrefined with ``in_reach`` False.
+    """
     out = []
-    for j in valid:
-        rival = max((float(scores[q]) for q in valid if q != j), default=float("-inf"))
+    for j in range(len(scores)):
+        if not np.isfinite(scores[j]):
+            continue
         ncc_point = (float(points[j, 0]), float(points[j, 1]))
-        tidx = int(templates[j])
+        tidx, score = int(templates[j]), float(scores[j])
         if reach is not None and net_point is not None:
             dist = float(np.hypot(ncc_point[0] - net_point[0], ncc_point[1] - net_point[1]))
             if dist > reach:
-                out.append(
-                    Candidate(ncc_point, ncc_point, tidx, float(scores[j]), 0.0, False, None)
-                )
+                out.append(Candidate(ncc_point, ncc_point, tidx, score, 0.0, False, None, False))
                 continue
         point, step, failed = ncc_point, 0.0, False
         if refiner is not None and not _clipped(gray, ncc_point, refiner.shapes[tidx], mask_level):
@@ -166,10 +193,31 @@ def describe_candidates(
                 failed = True
             else:
                 point, step = refined
+        out.append(Candidate(ncc_point, point, tidx, score, step, failed, None))
+    return out
+
+
+def describe_refined(
+    gray: np.ndarray,
+    candidates: Sequence[Candidate],
+    net_point: tuple[float, float] | None,
+    contexts: Sequence[np.ndarray],
+    point_radius: float,
+) -> list[Candidate]:
+    """:func:`refine_candidates`' candidates with the verifier's features (in reach only).
+
+    A candidate's rival is the best score among the ROI's other candidates.
+    """
+    out = []
+    for j, c in enumerate(candidates):
+        if not c.in_reach:
+            out.append(c)
+            continue
+        rival = max((q.score for i, q in enumerate(candidates) if i != j), default=float("-inf"))
         features = candidate_features(
-            gray, point, float(scores[j]), rival, net_point, step, contexts[tidx], point_radius
+            gray, c.point, c.score, rival, net_point, c.step, contexts[c.template], point_radius
         )
-        out.append(Candidate(ncc_point, point, tidx, float(scores[j]), step, failed, features))
+        out.append(dataclasses.replace(c, features=features))
     return out
 
 
