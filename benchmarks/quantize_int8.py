@@ -15,7 +15,6 @@ extra (onnx).
 from __future__ import annotations
 
 import argparse
-import platform
 import shutil
 import sys
 import tempfile
@@ -38,6 +37,9 @@ from fgam.dataset import load_coco
 from fgam.evaluate import evaluate, format_table
 from fgam.localizer import Localizer
 from fgam.modeldir import load_model_dir
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_matcher import cpu_model  # noqa: E402
 
 
 class _Images(CalibrationDataReader):
@@ -75,17 +77,6 @@ def _forward_ms(paths: list[Path], threads: int, runs: int) -> list[float]:
             sess.run(None, feed)
             t.append((time.perf_counter() - t0) * 1000)
     return [float(np.median(t)) for t in times]
-
-
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def _positive(text: str) -> int:
@@ -134,7 +125,7 @@ def main() -> int:
         )
     fp32, int8 = _forward_ms([onnx_path, args.out / "model.onnx"], args.threads, args.runs)
     print(
-        f"CPU: {_cpu_model()}; onnxruntime {ort.__version__}, {args.threads} thread(s), "
+        f"CPU: {cpu_model()}; onnxruntime {ort.__version__}, {args.threads} thread(s), "
         f"{args.calibration_images} calibration images, {args.runs} runs each"
     )
     print(f"forward median: fp32 {fp32:.2f} ms, int8 QDQ {int8:.2f} ms ({fp32 / int8:.2f}x)")
