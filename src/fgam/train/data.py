@@ -66,7 +66,7 @@ def samples_from_dataset(dataset, input_size: tuple[int, int], records=None) -> 
     for rec in dataset.images if records is None else records:
         gray = dataset.read(rec)
         boxes = np.array([a.bbox for a in rec.annotations], np.float64).reshape(-1, 4)
-        points = np.array([a.point for a in rec.annotations], np.float64).reshape(-1, 2)
+        points = dataset.points(rec)
         out.append(make_sample(gray, boxes, points, input_size, rec.id))
     return out
 

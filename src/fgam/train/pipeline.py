@@ -172,7 +172,7 @@ def _fit_on_detections(
         held = sum(
             b is not None
             for rec in dataset.images
-            for b in assign_boxes([a.point for a in rec.annotations], boxes[rec.id])
+            for b in assign_boxes(dataset.points(rec), boxes[rec.id])
         )
         n_points = sum(len(r.annotations) for r in dataset.images)
         meta["scores"]["safeguards_fit"] = "labelled boxes (the detector found too few)"
