@@ -11,14 +11,15 @@ farther than 1.5 times its longest step on held-out training tips.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from fgam.matcher import locate
+from fgam.search import search_rois
 from fgam.templates import cut_patch, ncc
-from fgam.types import ROI, ModelConfig, Safeguards, centre_range, largest_shape, patch_box
+from fgam.types import ROI, ModelConfig, Safeguards, centre_range, patch_box
 
 __all__ = [
     "REASONS",
@@ -281,9 +282,12 @@ def calibrate(
         If the dataset holds no point, or no point's match lands within `tolerance`.
     """
     templates = [np.asarray(t) for t in templates]
-    big = largest_shape(templates)
     exclusion = 0.5 * min(min(t.shape) for t in templates)
     base = config.safeguards
+    # The runtime's search, with the exclusion radius fitted here.
+    search = dataclasses.replace(
+        config, safeguards=dataclasses.replace(base, exclusion_px=exclusion)
+    )
     scores, ratios, offsets = [], [], []
     n_points = 0
     for rec in dataset.images:
@@ -298,21 +302,12 @@ def calibrate(
         pairs = [(lab, box) for lab, box in zip(labels, rois, strict=True) if box is not None]
         if not pairs:
             continue
-        windows = []
-        for label, box in pairs:
-            roi = ROI(box=tuple(float(v) for v in box), confidence=1.0)
-            windows.append(roi.search_window(config.search_margin, big))
-            offsets.append(_normalized_offset(label, roi.box))
-        res = locate(
-            dataset.read(rec),
-            templates,
-            np.asarray(windows, dtype=np.float64),
-            pool=config.pool,
-            subpixel=True,
-            exclusion=exclusion,
-            mask_level=base.mask_level,
-            preselect=config.preselect,
+        searched = [ROI(box=tuple(float(v) for v in box), confidence=1.0) for _, box in pairs]
+        offsets.extend(
+            _normalized_offset(label, roi.box)
+            for (label, _), roi in zip(pairs, searched, strict=True)
         )
+        _, res = search_rois(dataset.read(rec), searched, templates, search)
         for i, (label, _) in enumerate(pairs):
             if res.status[i] != 0:
                 continue
