@@ -14,6 +14,7 @@ find_package(pybind11 CONFIG REQUIRED)
 # cpp/tests/run_aarch64.sh builds the same sources, less bindings.cpp, for aarch64.
 pybind11_add_module(_matcher
   cpp/bindings.cpp
+  cpp/area.cpp
   cpp/cpu.cpp
   cpp/ncc.cpp
   cpp/kernels_scalar.cpp

@@ -8,6 +8,7 @@
 #include <string>
 #include <vector>
 
+#include "area.hpp"
 #include "ncc.hpp"
 
 namespace py = pybind11;
@@ -112,6 +113,26 @@ py::tuple locate(const py::array& image, const std::vector<py::array>& templates
   return py::make_tuple(points, scores, tindex, second, status, cpoints, cscores, ctindex);
 }
 
+py::array_t<float> area_downscale(const py::array_t<uint8_t, py::array::c_style>& image, int fy,
+                                  int fx, const std::string& path) {
+  if (image.ndim() != 2) throw std::invalid_argument("image must be 2-D");
+  const int p = path_from_name(path);
+  if (fy < 1 || fx < 1 || fy * fx > fgam::kMaxAreaFactor)
+    throw std::invalid_argument("factors must be >= 1 with fy * fx <= " +
+                                std::to_string(fgam::kMaxAreaFactor));
+  const py::ssize_t H = image.shape(0), W = image.shape(1);
+  if (H < fy || W < fx || H > (1 << 30) || W > (1 << 30))
+    throw std::invalid_argument("the image does not hold one box of the factors");
+  py::array_t<float> out({H / fy, W / fx});
+  float* o = out.mutable_data();
+  const uint8_t* src = image.data();
+  {
+    py::gil_scoped_release release;
+    fgam::area_downscale_u8(src, W, static_cast<int>(H), static_cast<int>(W), fy, fx, o, p);
+  }
+  return out;
+}
+
 }  // namespace
 
 PYBIND11_MODULE(_matcher, m) {
@@ -136,6 +157,10 @@ PYBIND11_MODULE(_matcher, m) {
         py::arg("preselect") = 0,
         "Per-ROI peak search; returns (points, scores, template_index, second_scores, status, "
         "candidate_points, candidate_scores, candidate_templates).");
+  m.def("area_downscale", &area_downscale, py::arg("image"), py::arg("fy"), py::arg("fx"),
+        py::arg("path") = std::string(),
+        "Box averages of fy x fx pixels, rounded as cv2.INTER_AREA, divided by 255 (float32).");
+  m.attr("MAX_AREA_FACTOR") = fgam::kMaxAreaFactor;
   m.attr("MAX_ROI_PIXELS") = fgam::kMaxRoiPixels;
   m.attr("MAX_POOL") = fgam::kMaxPool;
 }

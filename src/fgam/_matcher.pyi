@@ -9,6 +9,14 @@ MAX_ROI_PIXELS: int
 MAX_POOL: int
 """Largest ``pool`` of ``locate``."""
 
+MAX_AREA_FACTOR: int
+"""Largest ``fy * fx`` of ``area_downscale`` (its column sums are uint16)."""
+
+def area_downscale(
+    image: npt.NDArray[np.uint8], fy: int, fx: int, path: str = ""
+) -> npt.NDArray[np.float32]:
+    """Box averages of fy x fx pixels rounded as ``cv2.INTER_AREA``, times 1 / 255 (float32)."""
+
 def kernel_path() -> str:
     """Name of the fastest kernel path this CPU supports."""
 

@@ -10,6 +10,7 @@ import numpy as np
 import onnxruntime as ort
 
 from fgam.errors import InvalidModel
+from fgam.matcher import MAX_AREA_FACTOR, area_downscale
 from fgam.types import ROI, ModelConfig, box_iou
 
 __all__ = ["ROI", "AttentionModel", "decode_heads", "nms", "physical_cores", "preprocess"]
@@ -50,9 +51,21 @@ def preprocess(gray: np.ndarray, input_size: tuple[int, int]) -> np.ndarray:
     """Resize a uint8 gray image to the network input and min-max normalise it.
 
     Returns a float32 ``(1, 1, H, W)`` tensor with the paper's eq. (14), ``I / 255``
-    (fixed bounds 0 and 255), after an area-averaging resize.
+    (fixed bounds 0 and 255), after an area-averaging resize (``cv2.INTER_AREA``). Where the
+    image sides are integer multiples of the input's (not both twice), the kernel
+    :func:`fgam.matcher.area_downscale` gives the same bits in one pass.
     """
     h, w = input_size
+    fy, fx = divmod(gray.shape[0], h), divmod(gray.shape[1], w)
+    if (
+        gray.dtype == np.uint8
+        and fy[1] == 0
+        and fx[1] == 0
+        and fy[0] * fx[0] > 1
+        and (fy[0], fx[0]) != (2, 2)
+        and fy[0] * fx[0] <= MAX_AREA_FACTOR
+    ):
+        return area_downscale(gray, fy[0], fx[0])[None, None]
     if gray.shape != (h, w):
         gray = cv2.resize(gray, (w, h), interpolation=cv2.INTER_AREA)
     x = gray.astype(np.float32)

@@ -43,9 +43,11 @@ __all__ = [
     "STATUS_REASONS",
     "KERNEL_PATH_ENV",
     "LocateResult",
+    "MAX_AREA_FACTOR",
     "MAX_CANDIDATES",
     "MAX_POOL",
     "MAX_ROI_PIXELS",
+    "area_downscale",
     "available_paths",
     "kernel_path",
     "locate",
@@ -62,6 +64,9 @@ KERNEL_PATH_ENV = "FGAM_KERNEL_PATH"
 
 #: Most candidates :func:`locate` returns per ROI.
 MAX_CANDIDATES = 16
+
+#: Largest ``fy * fx`` of :func:`area_downscale` (its column sums are uint16).
+MAX_AREA_FACTOR: int = _matcher.MAX_AREA_FACTOR
 
 #: Largest `pool` of :func:`locate` (the pooling costs pool^2 additions per NCC value).
 MAX_POOL: int = _matcher.MAX_POOL
@@ -219,6 +224,57 @@ def _mask_level(level: object, image: np.ndarray, templates: list[np.ndarray]) -
     if image.dtype != np.uint8 or any(t.dtype != np.uint8 for t in templates):
         raise ValueError("mask_level needs a uint8 image and uint8 templates")
     return int(level)
+
+
+def area_downscale(image: np.ndarray, fy: int, fx: int, path: str | None = None) -> np.ndarray:
+    """Shrink a uint8 image by integer factors with box averages, as float32 ``value / 255``.
+
+    Bit for bit ``cv2.resize(image, (W // fx, H // fy), interpolation=cv2.INTER_AREA)``
+    (the box averages rounded to nearest, ties to even, from the float32 product of the sum
+    and ``1 / (fy * fx)``), converted to float32 and multiplied by ``1 / 255``, in one pass.
+    OpenCV rounds its 2 x 2 case otherwise (ties up), so ``(2, 2)`` is refused.
+
+    Parameters
+    ----------
+    image : numpy.ndarray
+        2-D uint8 image whose sides are multiples of the factors.
+    fy, fx : int
+        Rows and columns per box, at least 1, ``fy * fx`` at most 257, not both 2.
+    path : str, optional
+        Kernel path (one of :func:`available_paths`); every path gives the same bits.
+
+    Returns
+    -------
+    numpy.ndarray
+        float32 ``(H // fy, W // fx)``.
+
+    Raises
+    ------
+    ValueError
+        Bad factors, or sides that are not multiples of them.
+    InvalidImage
+        `image` is not a non-empty 2-D uint8 array.
+
+    Examples
+    --------
+    >>> img = np.arange(16, dtype=np.uint8).reshape(4, 4)
+    >>> (area_downscale(img, 4, 4) * 255).round().tolist()
+    [[8.0]]
+    """
+    a = np.asarray(image)
+    if a.ndim != 2 or a.dtype != np.uint8 or a.size == 0:
+        raise InvalidImage(f"image must be a non-empty 2-D uint8 array, got {a.dtype} {a.shape}")
+    for name, f in (("fy", fy), ("fx", fx)):
+        if isinstance(f, bool) or not isinstance(f, (int, np.integer)) or f < 1:
+            raise ValueError(f"{name} must be an integer >= 1, got {f!r}")
+    if (fy, fx) == (2, 2) or fy * fx > MAX_AREA_FACTOR:
+        raise ValueError(
+            f"factors ({fy}, {fx}) are not supported: not (2, 2), and fy * fx at most "
+            f"{MAX_AREA_FACTOR}"
+        )
+    if a.shape[0] % fy or a.shape[1] % fx:
+        raise ValueError(f"image sides {a.shape} are not multiples of the factors ({fy}, {fx})")
+    return _matcher.area_downscale(a, int(fy), int(fx), _check_path(path))
 
 
 def match_template(
