@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
@@ -106,7 +107,8 @@ def decode_heads(
     # sigmoid(t_obj) >= conf is necessary for sigmoid(t_obj) * sigmoid(t_cls) >= conf.
     c = min(max(min_confidence, 1e-6), 1 - 1e-6)
     obj_logit_min = np.log(c / (1 - c))
-    all_boxes, all_scores, all_points = [], [], []
+    # The cells past the objectness test of every head, then one pass of arithmetic over all.
+    values, cells, scale = [], [], []
     for out, stride, head_anchors in zip(outputs, strides, anchors, strict=True):
         n_anchor = len(head_anchors)
         if out.ndim != 4 or out.shape[1] != n_anchor * nv:
@@ -117,41 +119,46 @@ def decode_heads(
         a_idx, rows, cols = np.nonzero(t[:, 4] >= obj_logit_min)
         if a_idx.size == 0:
             continue
-        v = t[a_idx, :, rows, cols].astype(np.float64)  # (n, nv)
-        sig = 1.0 / (1.0 + np.exp(-v))
-        score = sig[:, 4] * sig[:, 5 : 5 + num_classes].max(axis=1)
-        keep = score >= min_confidence
-        if not keep.any():
-            continue
-        v, sig, score = v[keep], sig[keep], score[keep]
-        rows, cols, a_idx = rows[keep], cols[keep], a_idx[keep]
+        values.append(t[a_idx, :, rows, cols])
         anc = np.asarray(head_anchors, dtype=np.float64)[a_idx]
-        cx = (sig[:, 0] + cols) * stride
-        cy = (sig[:, 1] + rows) * stride
-        bw = anc[:, 0] * np.exp(np.minimum(v[:, 2], 10.0))
-        bh = anc[:, 1] * np.exp(np.minimum(v[:, 3], 10.0))
-        all_boxes.append(np.stack([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2], axis=1))
-        all_scores.append(score)
-        if keypoints:
-            k0 = 5 + num_classes
-            pts = np.stack([(cols + v[:, k0]) * stride, (rows + v[:, k0 + 1]) * stride], axis=1)
-        else:
-            pts = np.full((len(score), 2), np.nan)
-        all_points.append(pts)
-    if not all_boxes:
+        cells.append(np.stack([cols, rows], axis=1))
+        scale.append(np.column_stack([np.full(a_idx.size, float(stride)), anc]))
+    if not values:
         return np.zeros((0, 4)), np.zeros(0), np.zeros((0, 2))
-    return np.concatenate(all_boxes), np.concatenate(all_scores), np.concatenate(all_points)
+    v = np.concatenate(values).astype(np.float64)  # (n, nv)
+    sig = 1.0 / (1.0 + np.exp(-v))
+    score = sig[:, 4] * sig[:, 5 : 5 + num_classes].max(axis=1)
+    keep = score >= min_confidence
+    if not keep.all():
+        v, sig, score = v[keep], sig[keep], score[keep]
+    cr = np.concatenate(cells)[keep]  # (col, row)
+    sa = np.concatenate(scale)[keep]  # (stride, anchor w, anchor h)
+    cols, rows, stride = cr[:, 0], cr[:, 1], sa[:, 0]
+    cx = (sig[:, 0] + cols) * stride
+    cy = (sig[:, 1] + rows) * stride
+    bw = sa[:, 1] * np.exp(np.minimum(v[:, 2], 10.0))
+    bh = sa[:, 2] * np.exp(np.minimum(v[:, 3], 10.0))
+    boxes = np.stack([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2], axis=1)
+    if keypoints:
+        k0 = 5 + num_classes
+        points = np.stack([(cols + v[:, k0]) * stride, (rows + v[:, k0 + 1]) * stride], axis=1)
+    else:
+        points = np.full((len(score), 2), np.nan)
+    return boxes, score, points
 
 
-def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.ndarray:
+def nms(
+    boxes: np.ndarray, scores: np.ndarray, iou_threshold: float, limit: int | None = None
+) -> np.ndarray:
     """Greedy non-maximum suppression (section IV-A of the paper).
 
     Returns the indices of the kept boxes, highest score first. A box is discarded when
-    its IoU with an already kept box is above `iou_threshold`.
+    its IoU with an already kept box is above `iou_threshold`. With `limit`, the search
+    stops after that many: the first `limit` of the full result.
     """
     order = np.argsort(-scores, kind="stable")
     keep = []
-    while order.size:
+    while order.size and (limit is None or len(keep) < limit):
         i = order[0]
         keep.append(i)
         rest = order[1:]
@@ -263,19 +270,19 @@ class AttentionModel:
         )
         if boxes.shape[0] == 0:
             return []
-        keep = nms(boxes, scores, nms_iou)
-        if k is not None:
-            keep = keep[:k]
+        keep = nms(boxes, scores, nms_iou, limit=k)
         sy = image_shape[0] / cfg.input_size[0]
         sx = image_shape[1] / cfg.input_size[1]
         scale = np.array([sx, sy, sx, sy])
         # pixel centres: network-input x maps to (x + 0.5) / s_in - 0.5 at full resolution
-        full = (points + 0.5) * np.array([sx, sy]) - 0.5
+        full = ((points[keep] + 0.5) * np.array([sx, sy]) - 0.5).tolist()
         return [
             ROI(
-                box=tuple(float(v) for v in boxes[i] * scale),
-                confidence=float(scores[i]),
-                point=None if np.isnan(full[i, 0]) else (float(full[i, 0]), float(full[i, 1])),
+                box=tuple(box),
+                confidence=conf,
+                point=None if math.isnan(pt[0]) else (pt[0], pt[1]),
             )
-            for i in keep
+            for box, conf, pt in zip(
+                (boxes[keep] * scale).tolist(), scores[keep].tolist(), full, strict=True
+            )
         ]
