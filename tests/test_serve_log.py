@@ -182,14 +182,15 @@ def test_parse_since():
         parse_since("last tuesday")
 
 
-@pytest.mark.parametrize("workers", [1, 2])
-def test_the_sha256_beside_localizing_or_in_turn(tmp_path, workers):
-    # One onnxruntime thread per worker: with 1 worker a 2-core machine has a core to spare
-    # and hashes beside localizing; with 2 workers it hashes in turn. The same digest.
-    config = ServeConfig(db=tmp_path / "r.sqlite", workers=workers, threads=1)
+@pytest.mark.parametrize("threads", [1, physical_cores()])
+def test_the_sha256_beside_localizing_or_in_turn(tmp_path, threads):
+    # One request in flight: with 1 onnxruntime thread a machine of 2 cores or more has a
+    # core to spare and hashes beside localizing; with a thread per core it hashes in
+    # turn. The same digest.
+    config = ServeConfig(db=tmp_path / "r.sqlite", workers=2, threads=threads)
     service = CellService(config)
     try:
-        assert (service._hasher is not None) == (physical_cores() > workers)
+        assert service._spare_core() == (threads < physical_cores())
         data = encode(scene_images(1)[0], ".jpg")
         answer = service.localize(data, None, None, "http", "t", time.time(), time.perf_counter())
         digest = hashlib.sha256(data).hexdigest()

@@ -14,7 +14,13 @@ from fastapi.staticfiles import StaticFiles
 
 from fgam import __version__
 from fgam.errors import FgamError
-from fgam.serve.routes import STATIC, build_routers, require_token
+from fgam.serve.routes import (
+    STATIC,
+    LocalizeFastPath,
+    build_routers,
+    refusal_response,
+    require_token,
+)
 from fgam.serve.service import CellService, Refused
 from fgam.serve.tcp import TcpServer
 
@@ -70,6 +76,7 @@ def create_app(
     for router in build_routers():
         app.include_router(router)
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
+    app.add_middleware(LocalizeFastPath)
 
     @app.get("/openapi.json", include_in_schema=False, dependencies=[Depends(require_token)])
     async def openapi() -> dict[str, Any]:
@@ -77,13 +84,7 @@ def create_app(
 
     @app.exception_handler(Refused)
     async def refused(request: Request, exc: Refused) -> JSONResponse:
-        headers = {}
-        if exc.status == 503:
-            headers["Retry-After"] = "1"
-        if exc.status == 401:
-            headers["WWW-Authenticate"] = "Bearer"
-        body = {"detail": exc.message, "code": exc.code, "id": exc.record_id}
-        return JSONResponse(body, status_code=exc.status, headers=headers)
+        return refusal_response(exc)
 
     @app.exception_handler(RequestValidationError)
     async def invalid(request: Request, exc: RequestValidationError) -> JSONResponse:

@@ -52,10 +52,10 @@ class LocalizeResponse(BaseModel):
     points_mm: list[list[float]] | None
     scores: list[float]
     timings_ms: dict[str, Any] = Field(
-        description="body (its arrival, the SHA-256 computed as it comes), queue (waiting "
-        "for a worker), image_decode, localize (the localizer's stages), calibration, "
-        "hash_wait (0 over HTTP), keep, log (the row built and committed) and server "
-        "(arrival to reply)"
+        description="body (its arrival), queue (waiting for a worker), image_decode, "
+        "localize (the localizer's stages), calibration, hash_wait (the SHA-256: waited "
+        "for where it ran beside localizing, else computed then), keep, log (the row "
+        "built and committed) and server (arrival to reply)"
     )
     image: ImageInfo
     result: dict[str, Any] = Field(description="the localizer's full Result.to_dict()")

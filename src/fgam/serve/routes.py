@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import hashlib
 import hmac
 import sys
 import time
@@ -27,7 +26,15 @@ from fgam.serve.models import (
 from fgam.serve.service import CellService, Refused
 from fgam.serve.stats import compute_stats, parse_since
 
-__all__ = ["get_service", "require_token", "build_routers", "STATIC"]
+__all__ = [
+    "get_service",
+    "require_token",
+    "build_routers",
+    "localize_response",
+    "refusal_response",
+    "LocalizeFastPath",
+    "STATIC",
+]
 
 STATIC = Path(__file__).with_name("static")
 BODY_TIMEOUT_S = 30.0
@@ -70,12 +77,10 @@ async def require_token(request: Request, service: Service) -> None:
     raise await _logged(service, exc, request, station=request.query_params.get("station"))
 
 
-async def _read_body(request: Request, limit: int) -> tuple[bytes, str]:
-    """The body and its SHA-256, from the ASGI messages themselves (Starlette's
-    ``request.stream()``, an async generator over the same messages, is slower). Each chunk
-    is hashed as it arrives, while the client sends the next one."""
+async def _read_body(request: Request, limit: int) -> bytes:
+    """The body, from the ASGI messages themselves (Starlette's ``request.stream()``, an
+    async generator over the same messages, is slower), refused once it passes `limit`."""
     chunks, total = [], 0
-    sha = hashlib.sha256()
     while True:
         message = await request.receive()
         if message["type"] == "http.disconnect":
@@ -86,12 +91,11 @@ async def _read_body(request: Request, limit: int) -> tuple[bytes, str]:
             raise Refused(413, "too_large", f"the body is over the limit of {limit} bytes")
         if chunk:
             chunks.append(chunk)
-            sha.update(chunk)
         if not message.get("more_body", False):
-            return b"".join(chunks), sha.hexdigest()
+            return chunks[0] if len(chunks) == 1 else b"".join(chunks)
 
 
-async def _read_body_within(request: Request, limit: int, timeout: float) -> tuple[bytes, str]:
+async def _read_body_within(request: Request, limit: int, timeout: float) -> bytes:
     """:func:`_read_body` under a time limit (``asyncio.timeout`` where there is one: unlike
     ``wait_for`` it runs the read in this task, not in a new one)."""
     if sys.version_info >= (3, 11):
@@ -112,9 +116,106 @@ _IMAGE_BODY = {
 }
 
 
+def refusal_response(exc: Refused) -> JSONResponse:
+    """The JSON reply to a refused request (``Retry-After`` on a 503, ``WWW-Authenticate``
+    on a 401)."""
+    headers = {}
+    if exc.status == 503:
+        headers["Retry-After"] = "1"
+    if exc.status == 401:
+        headers["WWW-Authenticate"] = "Bearer"
+    body = {"detail": exc.message, "code": exc.code, "id": exc.record_id}
+    return JSONResponse(body, status_code=exc.status, headers=headers)
+
+
+async def localize_response(request: Request, station: str | None) -> Response:
+    """Answer ``POST /v1/localize``: token, station, body limit, admission, the body, the
+    worker; the reply once the row is committed.
+
+    Raises
+    ------
+    Refused
+        Logged already (its ``record_id`` set).
+    """
+    arrived, t0 = time.time(), time.perf_counter()
+    service: CellService = request.app.state.service
+    await require_token(request, service)
+    limit = service.config.max_body_bytes
+    try:
+        name, calib = service.station(station)
+        length = request.headers.get("content-length")
+        if length is not None:
+            if not length.isdigit():
+                raise Refused(400, "request", f"malformed Content-Length {length[:20]!r}")
+            if int(length) > limit:
+                raise Refused(
+                    413, "too_large", f"the body of {length} bytes is over the limit of {limit}"
+                )
+        if not service.try_admit():
+            raise Refused(503, "overload", "the server is busy; retry in a second")
+    except Refused as exc:
+        raise await _logged(service, exc, request, station=station, arrived=arrived) from None
+    try:
+        try:
+            data = await _read_body_within(request, limit, BODY_TIMEOUT_S)
+        except (TimeoutError, asyncio.TimeoutError):
+            raise Refused(
+                408, "timeout", f"the body did not arrive within {BODY_TIMEOUT_S:.0f} s"
+            ) from None
+        t_body = time.perf_counter()
+        loop = asyncio.get_running_loop()
+        answer = await loop.run_in_executor(
+            service.pool,
+            service.localize,
+            data,
+            name,
+            calib,
+            "http",
+            _client(request),
+            arrived,
+            t0,
+            t_body,
+        )
+    except Refused as exc:
+        raise await _logged(service, exc, request, station=name, arrived=arrived) from None
+    finally:
+        service.release()
+    answer.payload["timings_ms"]["server"] = (time.perf_counter() - t0) * 1000.0
+    return JSONResponse(answer.payload)
+
+
+class LocalizeFastPath:
+    """ASGI middleware that answers ``POST /v1/localize`` itself, with
+    :func:`localize_response`, before FastAPI's routing and dependency solving (0.3 ms a
+    request on the project's 2-core machine, against 0.1 ms when idle); every other
+    request goes on to `app`. Inside FastAPI's error middleware, so an unexpected error
+    still becomes a 500.
+
+    Parameters
+    ----------
+    app : ASGI app
+        The rest of the middleware stack.
+    """
+
+    def __init__(self, app: Any):
+        self.app = app
+
+    async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
+        if scope["type"] != "http" or scope["path"] != "/v1/localize" or scope["method"] != "POST":
+            await self.app(scope, receive, send)
+            return
+        request = Request(scope, receive)
+        try:
+            response = await localize_response(request, request.query_params.get("station"))
+        except Refused as exc:
+            response = refusal_response(exc)
+        await response(scope, receive, send)
+
+
 def _localize_router() -> APIRouter:
-    # The token is checked in the route itself: FastAPI's dependency injection costs
-    # 0.1 ms a request on this path, whose overhead the server keeps to a minimum.
+    # POST /v1/localize is answered by LocalizeFastPath before it reaches this router; the
+    # route describes it in the OpenAPI schema and answers it the same way where the app
+    # runs without that middleware.
     router = APIRouter(tags=["localize"])
 
     @router.post(
@@ -128,53 +229,7 @@ def _localize_router() -> APIRouter:
         request: Request,
         station: str | None = Query(None, description="station (calibration) name"),
     ) -> Response:
-        arrived, t0 = time.time(), time.perf_counter()
-        service: CellService = request.app.state.service
-        await require_token(request, service)
-        limit = service.config.max_body_bytes
-        try:
-            name, calib = service.station(station)
-            length = request.headers.get("content-length")
-            if length is not None:
-                if not length.isdigit():
-                    raise Refused(400, "request", f"malformed Content-Length {length[:20]!r}")
-                if int(length) > limit:
-                    raise Refused(
-                        413, "too_large", f"the body of {length} bytes is over the limit of {limit}"
-                    )
-            if not service.try_admit():
-                raise Refused(503, "overload", "the server is busy; retry in a second")
-        except Refused as exc:
-            raise await _logged(service, exc, request, station=station, arrived=arrived) from None
-        try:
-            try:
-                data, digest = await _read_body_within(request, limit, BODY_TIMEOUT_S)
-            except (TimeoutError, asyncio.TimeoutError):
-                raise Refused(
-                    408, "timeout", f"the body did not arrive within {BODY_TIMEOUT_S:.0f} s"
-                ) from None
-            t_body = time.perf_counter()
-            loop = asyncio.get_running_loop()
-            answer = await loop.run_in_executor(
-                service.pool,
-                service.localize,
-                data,
-                name,
-                calib,
-                "http",
-                _client(request),
-                arrived,
-                t0,
-                t_body,
-                None,
-                digest,
-            )
-        except Refused as exc:
-            raise await _logged(service, exc, request, station=name, arrived=arrived) from None
-        finally:
-            service.release()
-        answer.payload["timings_ms"]["server"] = (time.perf_counter() - t0) * 1000.0
-        return JSONResponse(answer.payload)
+        return await localize_response(request, station)
 
     return router
 

@@ -249,12 +249,12 @@ class CellService:
         )
         self.capacity = config.workers + config.queue
         self.pool = ThreadPoolExecutor(config.workers, thread_name_prefix="fgam-localize")
-        # The SHA-256 of a body runs beside its localizing only where a core is left over
-        # when every worker localizes; else it runs in turn (see :meth:`localize`).
-        spare = physical_cores() > config.workers * localizer_threads(config)
-        self._hasher = (
-            ThreadPoolExecutor(config.workers, thread_name_prefix="fgam-sha256") if spare else None
-        )
+        # The SHA-256 of a body runs beside its localizing while a core is left over by
+        # the workers localizing at that moment; else in turn (see :meth:`localize`).
+        self._cores = physical_cores()
+        self._threads = localizer_threads(config)
+        self._hasher = ThreadPoolExecutor(config.workers, thread_name_prefix="fgam-sha256")
+        self._localizing = 0
         self.started = time.time()
         self._lock = threading.Lock()
         self._in_flight = 0
@@ -363,7 +363,6 @@ class CellService:
         station: str | None = None,
         arrived: float | None = None,
         data: bytes | None = None,
-        digest: str | None = None,
     ) -> Refused:
         """Log a refusal (one row) and return `exc` with its ``record_id`` set."""
         rec = Record(
@@ -375,7 +374,7 @@ class CellService:
             client=client,
             reason=exc.code,
             message=exc.message[:500],
-            sha256=digest or (_sha256(data) if data else None),
+            sha256=_sha256(data) if data else None,
             image_bytes=len(data) if data is not None else None,
         )
         try:
@@ -395,16 +394,14 @@ class CellService:
         t0: float,
         t_body: float | None = None,
         t_worker: float | None = None,
-        digest: str | None = None,
     ) -> Answer:
         """Decode, localize, map to mm, keep, log; runs on a worker thread.
 
         The timings (ms) name each step: ``body`` (the body's arrival over HTTP, the image
         file read over TCP), ``queue`` (the wait for a worker), ``image_decode``,
         ``localize`` (the localizer's own stages), ``calibration``, ``hash_wait`` (the
-        SHA-256 where it was not given: waited for where it ran beside localizing,
-        computed there where no core is spare), ``keep`` and
-        ``log`` (the row built and committed).
+        SHA-256: waited for where it ran beside localizing, computed then where no core
+        was spare), ``keep`` and ``log`` (the row built and committed).
 
         Parameters
         ----------
@@ -418,9 +415,6 @@ class CellService:
             ``perf_counter`` when a worker took the request, where that came before the
             bytes (TCP reads the file on the worker): ``queue`` then ends there, and
             ``body`` starts there.
-        digest : str, optional
-            The body's SHA-256 (hex), where the front end computed it already (HTTP hashes
-            each chunk as it arrives, while the client sends the next).
 
         Raises
         ------
@@ -431,17 +425,14 @@ class CellService:
         try:
             image = decode_image(data, self.config.max_pixels)
             t2 = time.perf_counter()
-            # With a core to spare, the SHA-256 is computed beside localizing (hashlib
-            # lets go of the GIL) and waited for when the row is written. Not beside
-            # decoding: both stream through the body (on this project's 2-core machine a
-            # BMP then decoded in 1.7 ms instead of 0.9). Without a spare core it only
-            # slowed the localizer by more than its own time, so it then runs in turn.
-            hashing = (
-                self._hasher.submit(_sha256, data)
-                if self._hasher is not None and digest is None
-                else None
-            )
-            result = self.localizer.localize(image.gray)
+            # While the workers localizing leave a core free, the SHA-256 is computed
+            # beside localizing (hashlib lets go of the GIL) and waited for when the row
+            # is written; else in turn, after localizing (beside, it slowed each of the
+            # busy workers by more than its own time). Not beside decoding: both stream
+            # through the body (on this project's 2-core machine a BMP then decoded in
+            # 1.7 ms instead of 0.9).
+            hashing = self._hasher.submit(_sha256, data) if self._spare_core() else None
+            result = self._localize(image.gray)
         except InvalidImage as exc:
             raise self.refuse(
                 Refused(415 if isinstance(exc, UnsupportedFormat) else 400, "image", str(exc)),
@@ -450,7 +441,6 @@ class CellService:
                 station,
                 arrived,
                 data,
-                digest,
             ) from None
         t3 = time.perf_counter()
         px = [[p.x, p.y] for p in result.points]
@@ -458,8 +448,7 @@ class CellService:
         if calibration is not None:
             mm = calibration.to_robot(np.asarray(px).reshape(-1, 2)).tolist() if px else []
         t4 = time.perf_counter()
-        if digest is None:
-            digest = hashing.result() if hashing is not None else _sha256(data)
+        digest = hashing.result() if hashing is not None else _sha256(data)
         t_hash = time.perf_counter()
         kept = None
         if self.store is not None and (self.config.keep_all or not result.ok):
@@ -553,6 +542,20 @@ class CellService:
             "mm" if mm is not None else "px",
         )
 
+    def _spare_core(self) -> bool:
+        """True while the workers localizing leave a physical core free (this one counted)."""
+        return (self._localizing + 1) * self._threads < self._cores
+
+    def _localize(self, gray: np.ndarray) -> Result:
+        """``Localizer.localize``, counted in the workers localizing."""
+        with self._lock:
+            self._localizing += 1
+        try:
+            return self.localizer.localize(gray)
+        finally:
+            with self._lock:
+                self._localizing -= 1
+
     # -- overlays --------------------------------------------------------------------------
 
     def last_id(self) -> int | None:
@@ -591,6 +594,5 @@ class CellService:
     def close(self) -> None:
         """Stop the workers and close the log."""
         self.pool.shutdown(wait=True)
-        if self._hasher is not None:
-            self._hasher.shutdown(wait=True)
+        self._hasher.shutdown(wait=True)
         self.log.close()
