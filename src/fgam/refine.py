@@ -80,6 +80,20 @@ class Refiner:
         arrays = [a for ws in self.weights for a in ws] + list(self.biases)
         if not all(np.all(np.isfinite(a)) for a in arrays):
             raise ValueError("refiner weights and biases must be finite")
+        # What refine computes with, made once: the shapes, and every stage's weights as the
+        # float64 (2, h w) matrices and biases the float32 ones are promoted to.
+        object.__setattr__(self, "_shapes", shapes)
+        object.__setattr__(
+            self,
+            "_stages",
+            tuple(
+                (
+                    tuple(w.reshape(2, -1).astype(np.float64) for w in ws),
+                    tuple(np.asarray(b[t], np.float64) for t in range(len(shapes))),
+                )
+                for ws, b in zip(self.weights, self.biases, strict=True)
+            ),
+        )
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The refiner as named arrays (the ``.npz`` layout; also kept in checkpoints)."""
@@ -138,6 +152,9 @@ class Refiner:
     @property
     def shapes(self) -> tuple[tuple[int, int], ...]:
         """``(h, w)`` of each template the refiner serves."""
+        cached = self.__dict__.get("_shapes")
+        if cached is not None:
+            return cached
         return tuple((int(w.shape[1]), int(w.shape[2])) for w in self.weights[0])
 
     def refine(
@@ -160,15 +177,15 @@ class Refiner:
             The refined point and the length in px of the total correction; None when a
             patch is flat (nothing to learn from).
         """
-        h, w = self.shapes[template]
+        size = self._shapes[template]
         x, y = float(point[0]), float(point[1])
-        for ws, b in zip(self.weights, self.biases, strict=True):
-            f = _features(cut_patch(image, (x, y), (h, w)))
+        for ws, bs in self._stages:
+            f = _features(cut_patch(image, (x, y), size))
             if f is None:
                 return None
-            dx, dy = ws[template].reshape(2, -1) @ f.ravel() + b[template]
-            x += float(dx)
-            y += float(dy)
+            dx, dy = (ws[template] @ f.ravel() + bs[template]).tolist()
+            x += dx
+            y += dy
         return (x, y), math.hypot(x - float(point[0]), y - float(point[1]))
 
 
