@@ -8,7 +8,8 @@ Usage::
 
 1. One request at a time, ``--rounds`` rounds; each round sends every image format (BMP,
    PNG, JPEG) over HTTP (the body) and over TCP (a file in the server's image folder), in
-   turn, so that a machine whose load drifts weighs on each the same. Just before each
+   turn, so that a machine whose load drifts weighs on each the same, and in an order of
+   its own (seeded), so that no row always comes first or after the same. Just before each
    request the same body is decoded with the server's decoder
    (:func:`fgam.serve.decode.decode_image`) and localized with ``Localizer.localize`` here,
    with the server's onnxruntime threads. What the server adds is the median over requests
@@ -34,6 +35,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import random
 import socket
 import statistics
 import sys
@@ -149,61 +151,66 @@ def sequential(loc, server, bodies, names, rounds):
     http, tcp = HttpClient(server.port), TcpClient(server.tcp_port)
     rows: dict[str, list[dict[str, float]]] = {f"{p} {e}": [] for p in PROTOCOLS for e in FORMATS}
     idle: dict[str, list[float]] = {"GET /v1/health": [], "TCP PING": []}
+    # Every request of a round, each one just after this process decoded and localized:
+    # the six rows and two requests that do nothing (after the same pause), the floor of a
+    # round trip on this machine. Each round in its own order (seeded), so that no row
+    # always comes first, or after the same one.
+    order = [("idle", key) for key in idle] + [(e, p) for e in FORMATS for p in PROTOCOLS]
+    rng = random.Random(0)
     try:
         for r in range(rounds):
-            # A request that does nothing, after the same pause as the others (this
-            # process localizing): the floor of a round trip on this machine.
-            for key in idle:
-                loc.localize(decode_image(bodies[".bmp"][r % len(bodies[".bmp"])]).gray)
-                t0 = time.perf_counter()
-                if key == "TCP PING":
-                    tcp.file.write(b"PING\n")
-                    tcp.file.flush()
-                    tcp.file.readline()
-                else:
-                    http.get("/v1/health")
-                idle[key].append((time.perf_counter() - t0) * 1000.0)
-            for ext in FORMATS:
-                k = r % len(bodies[ext])
-                for proto in PROTOCOLS:
+            rng.shuffle(order)
+            for ext, proto in order:
+                if ext == "idle":
+                    loc.localize(decode_image(bodies[".bmp"][r % len(bodies[".bmp"])]).gray)
                     t0 = time.perf_counter()
-                    gray = decode_image(bodies[ext][k]).gray
-                    t1 = time.perf_counter()
-                    loc.localize(gray)
-                    t2 = time.perf_counter()
-                    if proto == "http":
-                        status, reply = http.post(bodies[ext][k])
-                        t3 = time.perf_counter()
-                        if status != 200:
-                            raise SystemExit(f"HTTP {ext}: status {status}: {reply[:200]!r}")
-                        answer = json.loads(reply)
-                        timings, inside = answer["timings_ms"], answer["timings_ms"]["server"]
+                    if proto == "TCP PING":
+                        tcp.file.write(b"PING\n")
+                        tcp.file.flush()
+                        tcp.file.readline()
                     else:
-                        line = tcp.send(names[ext][k])
-                        t3 = time.perf_counter()
-                        record_id = _answered(line)
-                        if record_id is None:
-                            raise SystemExit(f"TCP {ext}: {line[:200]!r}")
-                        # The row's timings, fetched after the timed request; they were
-                        # written in the row before its commit, which they cannot hold.
-                        row = json.loads(http.get(f"/v1/results/{record_id}")[1])
-                        timings, inside = row["timings"], row["latency_ms"]
-                    ms = 1000.0
-                    rt = (t3 - t2) * ms
-                    own = timings["image_decode"] + timings["localize"]["total"]
-                    entry = {
-                        "decode": (t1 - t0) * ms,
-                        "localize": (t2 - t1) * ms,
-                        "round_trip": rt,
-                        "added": rt - (t2 - t0) * ms,
-                        "server_decode": timings["image_decode"],
-                        "server_localize": timings["localize"]["total"],
-                        "added_own": rt - own,
-                        **{s: timings.get(s, float("nan")) for s in STEPS},
-                        "front_end": rt - inside,
-                    }
-                    entry["rest"] = inside - own - sum(timings.get(s, 0.0) for s in STEPS)
-                    rows[f"{proto} {ext}"].append(entry)
+                        http.get("/v1/health")
+                    idle[proto].append((time.perf_counter() - t0) * 1000.0)
+                    continue
+                k = r % len(bodies[ext])
+                t0 = time.perf_counter()
+                gray = decode_image(bodies[ext][k]).gray
+                t1 = time.perf_counter()
+                loc.localize(gray)
+                t2 = time.perf_counter()
+                if proto == "http":
+                    status, reply = http.post(bodies[ext][k])
+                    t3 = time.perf_counter()
+                    if status != 200:
+                        raise SystemExit(f"HTTP {ext}: status {status}: {reply[:200]!r}")
+                    answer = json.loads(reply)
+                    timings, inside = answer["timings_ms"], answer["timings_ms"]["server"]
+                else:
+                    line = tcp.send(names[ext][k])
+                    t3 = time.perf_counter()
+                    record_id = _answered(line)
+                    if record_id is None:
+                        raise SystemExit(f"TCP {ext}: {line[:200]!r}")
+                    # The row's timings, fetched after the timed request; they were
+                    # written in the row before its commit, which they cannot hold.
+                    row = json.loads(http.get(f"/v1/results/{record_id}")[1])
+                    timings, inside = row["timings"], row["latency_ms"]
+                ms = 1000.0
+                rt = (t3 - t2) * ms
+                own = timings["image_decode"] + timings["localize"]["total"]
+                entry = {
+                    "decode": (t1 - t0) * ms,
+                    "localize": (t2 - t1) * ms,
+                    "round_trip": rt,
+                    "added": rt - (t2 - t0) * ms,
+                    "server_decode": timings["image_decode"],
+                    "server_localize": timings["localize"]["total"],
+                    "added_own": rt - own,
+                    **{s: timings.get(s, float("nan")) for s in STEPS},
+                    "front_end": rt - inside,
+                }
+                entry["rest"] = inside - own - sum(timings.get(s, 0.0) for s in STEPS)
+                rows[f"{proto} {ext}"].append(entry)
     finally:
         http.close()
         tcp.close()
@@ -308,8 +315,8 @@ def _report(figures: dict) -> None:
         f"{figures['threads']} (server and here); images 1280x1024, one in four an alarm"
     )
     print(
-        f"\n1. one request at a time: {n} per row, in turns; each just after the same image"
-        " decoded + localized here (medians, ms)"
+        f"\n1. one request at a time: {n} per row, in turns (each round in its own order); each"
+        " just after the same image decoded + localized here (medians, ms)"
     )
     print(
         "  request    decode  localize  round trip   added  <= 2 ms?"
@@ -334,11 +341,11 @@ def _report(figures: dict) -> None:
     print("\n   where the added time goes (medians, ms; they need not sum to the median added):")
     print(
         "   body = the body's arrival (HTTP) or the file read (TCP), queue = the wait for a"
-        " worker,\n   hash = the SHA-256 over TCP (over HTTP it is hashed in body, as it arrives),"
-        " log = the row built\n   and committed, rest = the rest inside the server, front end"
-        " = round trip minus the\n   server's own time (HTTP parsing and routing, event-loop"
-        " hops, the reply, the client;\n   for TCP also the log's commit: the row holds the"
-        " timings, so not its own commit)"
+        " worker,\n   hash = the wait for the SHA-256 (beside localizing where a core is free,"
+        " else its time),\n   log = the row built and committed, rest = the rest inside the"
+        " server, front end = round trip\n   minus the server's own time (HTTP parsing and"
+        " routing, event-loop hops, the reply, the\n   client; for TCP also the log's commit:"
+        " the row holds the timings, so not its own commit)"
     )
     names = {"hash_wait": "hash", "front_end": "front end"}
     cols = (*STEPS, "rest", "front_end")

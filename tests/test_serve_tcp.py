@@ -1,8 +1,10 @@
 """The TCP line protocol of ``fgam serve``: real sockets to a real server on loopback."""
 
+import asyncio
 import re
 import socket
 import sqlite3
+import time
 
 import cv2
 import numpy as np
@@ -16,12 +18,15 @@ from _serve import (  # noqa: E402
     Server,
     alarm_image,
     encode,
+    free_port,
     get_json,
     post_image,
     scene_images,
 )
 
 from fgam.calibration import Calibration, fit_calibration  # noqa: E402
+from fgam.serve.service import CellService, ServeConfig  # noqa: E402
+from fgam.serve.tcp import TcpServer  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -147,3 +152,32 @@ def test_tcp_requests_are_logged(cell):
             for i in ids
         ]
     assert rows == [("ok", None, "line1", "tcp"), ("refused", "path", "line1", "tcp")]
+
+
+def test_a_silent_connection_is_closed_after_the_idle_timeout(tmp_path):
+    # In process, with a short idle timeout: a line is answered, then silence ends the
+    # connection (and a new connection is served again).
+    service = CellService(ServeConfig(db=tmp_path / "r.sqlite", workers=1, threads=1))
+
+    def client(port: int) -> tuple[bytes, bytes, float]:
+        with socket.create_connection(("127.0.0.1", port), timeout=10) as s:
+            s.sendall(b"PING\n")
+            reply = s.recv(64)
+            t0 = time.monotonic()
+            closed = s.recv(64)  # b"" once the server closes the connection
+            return reply, closed, time.monotonic() - t0
+
+    async def run() -> list[tuple[bytes, bytes, float]]:
+        port = free_port()
+        server = TcpServer(service, "127.0.0.1", port, idle_timeout=0.3)
+        await server.start()
+        try:
+            return [await asyncio.to_thread(client, port) for _ in range(2)]
+        finally:
+            await server.stop()
+
+    try:
+        for reply, closed, waited in asyncio.run(run()):
+            assert reply == b"OK\r\n" and closed == b"" and 0.2 < waited < 5
+    finally:
+        service.close()

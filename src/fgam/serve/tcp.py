@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import asyncio
 import hmac
+import sys
 import time
 
 from fgam.calibration import Calibration
@@ -48,6 +49,15 @@ def _with_id(fields: str, record_id: int | None) -> bytes:
 
 def _ng(code: str, message: str, record_id: int | None = None) -> bytes:
     return _with_id(f"NG {code}: {_clean(message)}", record_id)
+
+
+async def _read_line(reader: asyncio.StreamReader, timeout: float) -> bytes:
+    """The next line, under a time limit (``asyncio.timeout`` where there is one: unlike
+    ``wait_for`` it reads in this task rather than in a new one per line)."""
+    if sys.version_info >= (3, 11):
+        async with asyncio.timeout(timeout):
+            return await reader.readuntil(b"\n")
+    return await asyncio.wait_for(reader.readuntil(b"\n"), timeout)
 
 
 class TcpServer:
@@ -109,7 +119,7 @@ class TcpServer:
         try:
             while True:
                 try:
-                    raw = await asyncio.wait_for(reader.readuntil(b"\n"), self.idle_timeout)
+                    raw = await _read_line(reader, self.idle_timeout)
                 except asyncio.IncompleteReadError as exc:
                     if exc.partial.strip():
                         reply = await self._refuse(
