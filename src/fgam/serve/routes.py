@@ -186,10 +186,10 @@ async def localize_response(request: Request, station: str | None) -> Response:
 
 class LocalizeFastPath:
     """ASGI middleware that answers ``POST /v1/localize`` itself, with
-    :func:`localize_response`, before FastAPI's routing and dependency solving (0.3 ms a
-    request on the project's 2-core machine, against 0.1 ms when idle); every other
-    request goes on to `app`. Inside FastAPI's error middleware, so an unexpected error
-    still becomes a 500.
+    :func:`localize_response`, before FastAPI's routing and dependency solving (a few
+    tenths of a millisecond per request on a busy 2-core machine); every other request
+    goes on to `app`. Inside FastAPI's error middleware, so an unexpected error still
+    becomes a 500.
 
     Parameters
     ----------

@@ -197,21 +197,6 @@ def result_from_dict(d: dict[str, Any]) -> Result:
     )
 
 
-def _finite(v: float) -> float | None:
-    return float(v) if np.isfinite(v) else None
-
-
-def _json_safe(obj: Any) -> Any:
-    """Replace NaN and infinities (not JSON) by None, recursively."""
-    if isinstance(obj, float):
-        return _finite(obj)
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    return obj
-
-
 class CellService:
     """The shared state of a server: model, calibrations, log, kept images, workers.
 
@@ -472,7 +457,7 @@ class CellService:
             "calibration": (t4 - t3) * ms,
             "keep": (t5 - t_hash) * ms,
         }
-        result_dict = _json_safe(result.to_dict())
+        result_dict = result.to_dict()  # JSON-safe: NaN and infinities are None
         rec = Record(
             time=arrived,
             protocol=protocol,
