@@ -7,8 +7,10 @@
 // which stay exact only while each byte pair of the template holds at most 128 in either sign
 // (255 * 128 < 2^15); avx2_template moves the excess of the few pairs that hold more into
 // sparse residual words, matched in the same way. Each broadcast template word feeds 4 to 12 blocks
-// (4 output rows x 1 to 3 vectors of 8 columns), whose pixel operands are aligned loads at fixed
-// offsets.
+// (4 output rows x 1 to 3 vectors of 8 columns; the last Ho % 4 rows one at a time), whose pixel
+// operands are aligned loads at fixed offsets. Those 12 accumulators, the word and the ones fill
+// 14 of the 16 ymm registers: FGAM_OPAQUE keeps GCC from carrying loads across the taps, which
+// spilled them (about 18% of the kernel's time on a 100x100 ROI).
 #include "platform.hpp"
 
 #if FGAM_X86
@@ -84,37 +86,48 @@ FGAM_TARGET("avx2,fma") FGAM_ALWAYS_INLINE void dot_block(__m256i (&acc)[RB][NC]
 
 }  // namespace
 
-template <int NC>
+// One block of RB output rows x NC vectors of 8 columns from (v0, u0): every template word
+// broadcast once and used on the RB x NC pixel vectors beside it.
+template <int RB, int NC>
 FGAM_TARGET("avx2,fma")
-void xcorr_avx2_nc(const Planes& P, int Hr, int Wr, const Avx2Template& t, int h, int w,
-                   int32_t* C, std::ptrdiff_t cstride) {
-  constexpr int RB = 4, L = 8, NP = 2;
-  const int Ho = Hr - h + 1, Wo = Wr - w + 1;
+FGAM_NOINLINE void xcorr_avx2_block(const Planes& P, const Avx2Template& t, int h, int w, int v0,
+                                    int u0, int32_t* C, std::ptrdiff_t cstride) {
+  constexpr int NP = 2, L = 8;
   const int w4 = (w + 3) / 4, w4p = quad_stride(w);
   const std::ptrdiff_t rs = P.stride / L;  // vectors per row
   const __m256i ones = _mm256_set1_epi16(1);
-  const std::size_t nres = t.resid.size() / 3;
-  for (int v0 = 0; v0 < Ho; v0 += RB) {
-    for (int u0 = 0; u0 < Wo; u0 += L * NC) {
-      __m256i acc[RB][NC];
-      for (int b = 0; b < RB; ++b)
-        for (int c = 0; c < NC; ++c) acc[b][c] = _mm256_setzero_si256();
-      const __m256i* block = reinterpret_cast<const __m256i*>(P.data + v0 * P.stride + u0 * NP);
-      for (int r = 0; r < h; ++r) {
-        const int32_t* trow = t.words.data() + r * w4p;
-        const __m256i* q = block + r * rs;
-        for (int k4 = 0; k4 < w4; ++k4)
-          dot_block<RB, NC>(acc, q + k4, rs, _mm256_set1_epi32(trow[k4]), ones);
-      }
-      for (std::size_t e = 0; e < nres; ++e) {
-        const int32_t* rk = t.resid.data() + 3 * e;
-        dot_block<RB, NC>(acc, block + rk[0] * rs + rk[1], rs, _mm256_set1_epi32(rk[2]), ones);
-      }
-      for (int b = 0; b < RB; ++b)
-        for (int c = 0; c < NC; ++c)
-          _mm256_storeu_si256(reinterpret_cast<__m256i*>(C + (v0 + b) * cstride + u0 + L * c),
-                              acc[b][c]);
+  __m256i acc[RB][NC];
+  for (int b = 0; b < RB; ++b)
+    for (int c = 0; c < NC; ++c) acc[b][c] = _mm256_setzero_si256();
+  const __m256i* block = reinterpret_cast<const __m256i*>(P.data + v0 * P.stride + u0 * NP);
+  for (int r = 0; r < h; ++r) {
+    const int32_t* trow = t.words.data() + r * w4p;
+    const __m256i* q = block + r * rs;
+    for (int k4 = 0; k4 < w4; ++k4, ++q) {
+      FGAM_OPAQUE(q);
+      dot_block<RB, NC>(acc, q, rs, _mm256_set1_epi32(trow[k4]), ones);
     }
+  }
+  const std::size_t nres = t.resid.size() / 3;
+  for (std::size_t e = 0; e < nres; ++e) {
+    const int32_t* rk = t.resid.data() + 3 * e;
+    dot_block<RB, NC>(acc, block + rk[0] * rs + rk[1], rs, _mm256_set1_epi32(rk[2]), ones);
+  }
+  for (int b = 0; b < RB; ++b)
+    for (int c = 0; c < NC; ++c)
+      _mm256_storeu_si256(reinterpret_cast<__m256i*>(C + (v0 + b) * cstride + u0 + L * c),
+                          acc[b][c]);
+}
+
+// Blocks of RB rows (the last rows one at a time) across the output in blocks of NC vectors.
+template <int RB, int NC>
+void xcorr_avx2_nc(const Planes& P, int Hr, int Wr, const Avx2Template& t, int h, int w,
+                   int32_t* C, std::ptrdiff_t cstride) {
+  const int Ho = Hr - h + 1, Wo = Wr - w + 1;
+  const int full = Ho / RB * RB;
+  for (int u0 = 0; u0 < Wo; u0 += 8 * NC) {
+    for (int v0 = 0; v0 < full; v0 += RB) xcorr_avx2_block<RB, NC>(P, t, h, w, v0, u0, C, cstride);
+    for (int v0 = full; v0 < Ho; ++v0) xcorr_avx2_block<1, NC>(P, t, h, w, v0, u0, C, cstride);
   }
 }
 
@@ -125,11 +138,11 @@ void xcorr_u8_avx2(const Planes& P, int Hr, int Wr, const Avx2Template& t, int h
   const int Wo = Wr - w + 1;
   const int v1 = (Wo + 7) / 8, v2 = (Wo + 15) / 16 * 2, v3 = (Wo + 23) / 24 * 3;
   if (v3 <= v2 && v3 <= v1)
-    xcorr_avx2_nc<3>(P, Hr, Wr, t, h, w, C, cstride);
+    xcorr_avx2_nc<4, 3>(P, Hr, Wr, t, h, w, C, cstride);
   else if (v2 <= v1)
-    xcorr_avx2_nc<2>(P, Hr, Wr, t, h, w, C, cstride);
+    xcorr_avx2_nc<4, 2>(P, Hr, Wr, t, h, w, C, cstride);
   else
-    xcorr_avx2_nc<1>(P, Hr, Wr, t, h, w, C, cstride);
+    xcorr_avx2_nc<4, 1>(P, Hr, Wr, t, h, w, C, cstride);
 }
 
 FGAM_TARGET("avx2,fma") void window_sums_avx2(FGAM_WINDOW_SUMS_ARGS) {

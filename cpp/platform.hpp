@@ -32,6 +32,15 @@
 #define FGAM_NOINLINE
 #endif
 
+// Makes the optimiser forget where pointer p points (GCC, Clang; nothing elsewhere). In a kernel
+// loop it keeps GCC's predictive commoning (-O3) from carrying loaded vectors over to the next
+// iterations, which spills the accumulators to the stack.
+#if defined(__GNUC__) || defined(__clang__)
+#define FGAM_OPAQUE(p) __asm__("" : "+r"(p))
+#else
+#define FGAM_OPAQUE(p) ((void)0)
+#endif
+
 namespace fgam {
 
 // Number of set bits (portable; the compilers turn it into popcnt where they may).
