@@ -103,12 +103,15 @@ def test_physical_cores_is_positive():
     assert physical_cores() >= 1
 
 
-def test_nms_limit_gives_the_first_of_the_full_result():
-    rng = np.random.default_rng(3)
-    xy = rng.uniform(0, 100, (60, 2))
-    boxes = np.concatenate([xy, xy + rng.uniform(5, 30, (60, 2))], axis=1)
-    scores = rng.uniform(0.5, 1.0, 60)
-    full = nms(boxes, scores, 0.3)
-    assert len(full) > 3
-    for limit in (0, 1, 3, len(full), len(full) + 5):
-        assert nms(boxes, scores, 0.3, limit=limit).tolist() == full[:limit].tolist()
+@pytest.mark.parametrize("n", [60, 100])  # box by box, and whole arrays at a time
+def test_nms_limit_gives_the_first_of_the_full_result(n):
+    rng = np.random.default_rng(n)
+    xy = rng.uniform(0, 100, (n, 2))
+    boxes = np.concatenate([xy, xy + rng.uniform(5, 30, (n, 2))], axis=1)
+    boxes[:4] = boxes[4]  # ties of IoU 1
+    scores = rng.uniform(0.5, 1.0, n)
+    for threshold in (0.0, 0.3, 0.9):
+        full = nms(boxes, scores, threshold)
+        assert len(full) > 3
+        for limit in (0, 1, 3, len(full), len(full) + 5):
+            assert nms(boxes, scores, threshold, limit=limit).tolist() == full[:limit].tolist()

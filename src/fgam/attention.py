@@ -116,7 +116,9 @@ def decode_heads(
                 f"head output of shape {out.shape} does not match {n_anchor} anchors x {nv} values"
             )
         t = out[0].reshape(n_anchor, nv, out.shape[2], out.shape[3])
-        a_idx, rows, cols = np.nonzero(t[:, 4] >= obj_logit_min)
+        passed = t[:, 4] >= obj_logit_min
+        # (np.nonzero on the 3-D mask takes ten times as long.)
+        a_idx, rows, cols = np.unravel_index(np.flatnonzero(passed), passed.shape)
         if a_idx.size == 0:
             continue
         values.append(t[a_idx, :, rows, cols])
@@ -157,6 +159,8 @@ def nms(
     stops after that many: the first `limit` of the full result.
     """
     order = np.argsort(-scores, kind="stable")
+    if limit is not None and len(order) <= _SCAN_NMS_BOXES:
+        return _nms_scan(np.asarray(boxes, dtype=np.float64), order, iou_threshold, limit)
     keep = []
     while order.size and (limit is None or len(keep) < limit):
         i = order[0]
@@ -164,6 +168,32 @@ def nms(
         rest = order[1:]
         iou = box_iou(boxes[i : i + 1], boxes[rest])[0]
         order = rest[iou <= iou_threshold]
+    return np.asarray(keep, dtype=np.int64)
+
+
+#: Most boxes :func:`nms` with a limit scans one by one (beyond, whole arrays at a time).
+_SCAN_NMS_BOXES = 64
+
+
+def _nms_scan(boxes: np.ndarray, order: np.ndarray, iou_threshold: float, limit: int) -> np.ndarray:
+    """:func:`nms` with a limit, box by box in score order in Python floats: a box is kept if
+    its IoU with every box kept before is at most the threshold, until `limit` are kept. The
+    IoU is :func:`fgam.types.box_iou`'s arithmetic, so the same boxes are kept."""
+    rows = boxes.tolist()
+    kept: list[tuple[float, float, float, float, float]] = []
+    keep = []
+    for i in order.tolist():
+        if len(keep) >= limit:
+            break
+        x0, y0, x1, y1 = rows[i]
+        area = max(x1 - x0, 0.0) * max(y1 - y0, 0.0)
+        for kx0, ky0, kx1, ky1, karea in kept:
+            inter = max(min(kx1, x1) - max(kx0, x0), 0.0) * max(min(ky1, y1) - max(ky0, y0), 0.0)
+            if inter / max(karea + area - inter, 1e-12) > iou_threshold:
+                break
+        else:
+            keep.append(i)
+            kept.append((x0, y0, x1, y1, area))
     return np.asarray(keep, dtype=np.int64)
 
 
