@@ -190,7 +190,7 @@ def test_template_size_option_sets_the_templates(tmp_path, scenes):
     config, templates, refiner = m.config, m.templates, m.refiner
     assert config.template_size == (24, 18)
     assert config.training["template_size"] == [24, 18]
-    assert config.preselect == 0 and config.training["preselect"] == 0  # the default
+    assert config.preselect == 2 and config.training["preselect"] == 2  # the default
     assert all(t.shape in ((24, 18), (18, 24)) for t in templates)
     if refiner is not None:
         assert refiner.shapes == tuple(t.shape for t in templates)

@@ -6,7 +6,9 @@ Runs after the network is trained, on the training images, as the runtime will s
    labelled tips; their distances to the labels fix ``point_radius``, the distance within
    which NCC's point must agree with the network's (and the search window's radius).
 2. The detector's ROIs down to a low confidence (it fires there on distractors and empty
-   corners) are searched as the runtime searches: each yields the matcher's candidates.
+   corners) are searched as the runtime searches (with a preselection of templates, also
+   with every template: on new images it may keep any): each yields the matcher's
+   candidates.
    A candidate within the tolerance of a label is a positive; every other one (rival
    peaks, matches in boxes that hold no label, peaks on distractors) a negative.
 3. :func:`fgam.verify.fit_verifier` fits the accept rule on them, cross-validated over
@@ -15,7 +17,7 @@ Runs after the network is trained, on the training images, as the runtime will s
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -116,6 +118,9 @@ def fit_acceptance(
     summary["point_radius_px"] = round(radius, 3)
     # 2. candidates in every ROI down to a low confidence
     units = [unit_context(c) for c in contexts]
+    # With a preselection the runtime matches the orientations it picks; on new images it
+    # may pick any, so the candidates of the full search over every template are judged too.
+    searches = [config] if config.preselect == 0 else [config, replace(config, preselect=0)]
     feats, ys, groups = [], [], []
     for idx, (gray, lab) in enumerate(zip(images, labels, strict=True)):
         rois = [
@@ -125,26 +130,27 @@ def fit_acceptance(
         ]
         if not rois:
             continue
-        _, res = search_rois(
-            gray, rois, templates, config, point_radius=radius, candidates=CANDIDATES
-        )
-        for i, roi in enumerate(rois):
-            if res.status[i] != 0:
-                continue
-            for c in describe_candidates(
-                gray,
-                res.candidate_points[i],
-                res.candidate_scores[i],
-                res.candidate_templates[i],
-                roi.point,
-                refiner,
-                units,
-                radius,
-                config.safeguards.mask_level,
-            ):
-                feats.append(c.features)
-                ys.append(1.0 if _nearest_label(c.point, lab) <= tolerance else 0.0)
-                groups.append(idx)
+        for search_config in searches:
+            _, res = search_rois(
+                gray, rois, templates, search_config, point_radius=radius, candidates=CANDIDATES
+            )
+            for i, roi in enumerate(rois):
+                if res.status[i] != 0:
+                    continue
+                for c in describe_candidates(
+                    gray,
+                    res.candidate_points[i],
+                    res.candidate_scores[i],
+                    res.candidate_templates[i],
+                    roi.point,
+                    refiner,
+                    units,
+                    radius,
+                    config.safeguards.mask_level,
+                ):
+                    feats.append(c.features)
+                    ys.append(1.0 if _nearest_label(c.point, lab) <= tolerance else 0.0)
+                    groups.append(idx)
     if not feats:
         summary["verifier"] = "not fitted: the detector found no ROI"
         return AcceptanceFit(None, summary)

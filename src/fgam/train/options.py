@@ -87,10 +87,9 @@ class TrainOptions:
         tips about 32 px across in ROIs of about 100 px.
     preselect : int
         Templates per ROI that the model's matcher keeps, after a half-resolution pass
-        over all of them, for the full match (0, the default: every template in full);
-        stored in ``fgam.json``, and the accept rule is fitted with it. Faster, but fitted
-        on fewer rival candidates the rule let more wrong points through on harsh scenes
-        (see the README), so it is not the default.
+        over all of them, for the full match (default 2; 0: every template in full);
+        stored in ``fgam.json``. The accept rule is fitted on the candidates of this
+        search and of the full one, since on new images the pass may keep any template.
     progress : bool
         Draw a progress bar on stderr.
     """
@@ -118,7 +117,7 @@ class TrainOptions:
     glare_rate: float = 0.3
     crop: tuple[int, int] | None = None
     template_size: tuple[int, int] = (40, 30)
-    preselect: int = 0
+    preselect: int = 2
     progress: bool = True
 
     def resolved_width(self) -> float:
