@@ -146,6 +146,22 @@ def pct(values: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(values), q)) if values else float("nan")
 
 
+def server_cpu_ms(pid: int) -> tuple[float, float]:
+    """CPU time (ms) the server process has used so far: its main thread's (the event loop:
+    HTTP and TCP parsing, the body's arrival, the replies) and all its threads' (Linux's
+    per-thread schedstat; NaN where there is none)."""
+    main = total = 0
+    try:
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            with open(f"/proc/{pid}/task/{tid}/schedstat") as f:
+                ns = int(f.read().split()[0])
+            total += ns
+            main += ns if int(tid) == pid else 0
+    except (OSError, ValueError):
+        return float("nan"), float("nan")
+    return main / 1e6, total / 1e6
+
+
 def sequential(loc, server, bodies, names, rounds):
     """One request at a time, each just after its image decoded and localized here."""
     http, tcp = HttpClient(server.port), TcpClient(server.tcp_port)
@@ -173,6 +189,9 @@ def sequential(loc, server, bodies, names, rounds):
                     idle[proto].append((time.perf_counter() - t0) * 1000.0)
                     continue
                 k = r % len(bodies[ext])
+                # The server is idle from here to the request (the CPU it uses meanwhile
+                # is then this request's).
+                cpu0 = server_cpu_ms(server.proc.pid)
                 t0 = time.perf_counter()
                 gray = decode_image(bodies[ext][k]).gray
                 t1 = time.perf_counter()
@@ -181,6 +200,7 @@ def sequential(loc, server, bodies, names, rounds):
                 if proto == "http":
                     status, reply = http.post(bodies[ext][k])
                     t3 = time.perf_counter()
+                    cpu1 = server_cpu_ms(server.proc.pid)
                     if status != 200:
                         raise SystemExit(f"HTTP {ext}: status {status}: {reply[:200]!r}")
                     answer = json.loads(reply)
@@ -188,6 +208,7 @@ def sequential(loc, server, bodies, names, rounds):
                 else:
                     line = tcp.send(names[ext][k])
                     t3 = time.perf_counter()
+                    cpu1 = server_cpu_ms(server.proc.pid)
                     record_id = _answered(line)
                     if record_id is None:
                         raise SystemExit(f"TCP {ext}: {line[:200]!r}")
@@ -208,6 +229,8 @@ def sequential(loc, server, bodies, names, rounds):
                     "added_own": rt - own,
                     **{s: timings.get(s, float("nan")) for s in STEPS},
                     "front_end": rt - inside,
+                    "cpu_loop": cpu1[0] - cpu0[0],
+                    "cpu_all": cpu1[1] - cpu0[1],
                 }
                 entry["rest"] = inside - own - sum(timings.get(s, 0.0) for s in STEPS)
                 rows[f"{proto} {ext}"].append(entry)
@@ -352,6 +375,16 @@ def _report(figures: dict) -> None:
     print("  request   " + "".join(f"{names.get(c, c):>12s}" for c in cols))
     for key, r in seq.items():
         print(f"  {key:9s} " + "".join(f"{r[c]:12.2f}" for c in cols))
+    print(
+        "\n   the server's CPU time per request (medians, ms): all its threads; its event"
+        " loop's thread\n   (parsing, the body's arrival, the reply); and all less its own"
+        " decode + localize timings\n   (wall times: where those ran slowed by other work, a"
+        " lower bound on the rest)"
+    )
+    print("  request     all threads  event loop  all - decode - localize")
+    for key, r in seq.items():
+        beyond = r["cpu_all"] - r["server_decode"] - r["server_localize"]
+        print(f"  {key:9s} {r['cpu_all']:12.2f} {r['cpu_loop']:11.2f} {beyond:10.2f}")
     print(
         f"\n2. {figures['clients']} clients at once, {figures['seconds'] / 2:.0f} s per"
         " protocol, BMP/PNG/JPEG:"

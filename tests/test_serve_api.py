@@ -1,6 +1,7 @@
 """The HTTP API of ``fgam serve``: a real server (uvicorn) on loopback, real SQLite, real images."""
 
 import hashlib
+import http.client
 import json
 import socket
 import sqlite3
@@ -332,3 +333,19 @@ def test_refuses_to_listen_off_loopback_without_a_token(tmp_path):
     err = out.stderr.strip().splitlines()
     assert out.returncode == 2 and len(err) == 1 and "without a token" in err[0]
     assert not (tmp_path / "x.sqlite").exists()
+
+
+def test_a_chunked_body_without_a_length_is_answered_like_one_with_it(cell, images):
+    data = encode(images[0], ".bmp")
+    status, _, sized = post_image(cell.port, data, station="a")
+    assert status == 200
+    conn = http.client.HTTPConnection("127.0.0.1", cell.port, timeout=60)
+    try:
+        pieces = (data[i : i + 100_000] for i in range(0, len(data), 100_000))
+        conn.request("POST", "/v1/localize?station=a", body=pieces)
+        resp = conn.getresponse()
+        chunked = json.loads(resp.read())
+    finally:
+        conn.close()
+    assert resp.status == 200 and chunked["id"] != sized["id"]
+    assert chunked["image"] == sized["image"] and chunked["points_mm"] == sized["points_mm"]

@@ -77,31 +77,50 @@ async def require_token(request: Request, service: Service) -> None:
     raise await _logged(service, exc, request, station=request.query_params.get("station"))
 
 
-async def _read_body(request: Request, limit: int) -> bytes:
+async def _read_body(request: Request, limit: int, length: int | None) -> bytes | bytearray:
     """The body, from the ASGI messages themselves (Starlette's ``request.stream()``, an
-    async generator over the same messages, is slower), refused once it passes `limit`."""
-    chunks, total = [], 0
+    async generator over the same messages, is slower), refused once it passes `limit`.
+
+    With a Content-Length (`length`), each chunk is copied as it arrives into one buffer
+    of that size, made up front: joining the chunks at the end was the largest copy of
+    the body on the event loop (a fresh 1.3 MB for a BMP, after the last chunk).
+    """
+    chunks: list[bytes] = []
+    total = 0
+    buffer = bytearray(length) if length else None
+    view = memoryview(buffer) if buffer is not None else None
     while True:
         message = await request.receive()
         if message["type"] == "http.disconnect":
             raise Refused(400, "request", "the client went away before the body ended")
         chunk = message.get("body", b"")
-        total += len(chunk)
-        if total > limit:
+        end = total + len(chunk)
+        if end > limit:
             raise Refused(413, "too_large", f"the body is over the limit of {limit} bytes")
-        if chunk:
+        if view is not None:
+            if end > len(view):
+                raise Refused(400, "request", "the body is longer than its Content-Length")
+            view[total:end] = chunk
+        elif chunk:
             chunks.append(chunk)
+        total = end
         if not message.get("more_body", False):
+            if buffer is not None:
+                if total != len(buffer):
+                    raise Refused(400, "request", "the body is shorter than its Content-Length")
+                return buffer
             return chunks[0] if len(chunks) == 1 else b"".join(chunks)
 
 
-async def _read_body_within(request: Request, limit: int, timeout: float) -> bytes:
+async def _read_body_within(
+    request: Request, limit: int, length: int | None, timeout: float
+) -> bytes | bytearray:
     """:func:`_read_body` under a time limit (``asyncio.timeout`` where there is one: unlike
     ``wait_for`` it runs the read in this task, not in a new one)."""
     if sys.version_info >= (3, 11):
         async with asyncio.timeout(timeout):
-            return await _read_body(request, limit)
-    return await asyncio.wait_for(_read_body(request, limit), timeout)
+            return await _read_body(request, limit, length)
+    return await asyncio.wait_for(_read_body(request, limit, length), timeout)
 
 
 _IMAGE_BODY = {
@@ -143,11 +162,13 @@ async def localize_response(request: Request, station: str | None) -> Response:
     limit = service.config.max_body_bytes
     try:
         name, calib = service.station(station)
-        length = request.headers.get("content-length")
-        if length is not None:
-            if not length.isdigit():
-                raise Refused(400, "request", f"malformed Content-Length {length[:20]!r}")
-            if int(length) > limit:
+        header = request.headers.get("content-length")
+        length = None
+        if header is not None:
+            if not header.isdigit():
+                raise Refused(400, "request", f"malformed Content-Length {header[:20]!r}")
+            length = int(header)
+            if length > limit:
                 raise Refused(
                     413, "too_large", f"the body of {length} bytes is over the limit of {limit}"
                 )
@@ -157,7 +178,7 @@ async def localize_response(request: Request, station: str | None) -> Response:
         raise await _logged(service, exc, request, station=station, arrived=arrived) from None
     try:
         try:
-            data = await _read_body_within(request, limit, BODY_TIMEOUT_S)
+            data = await _read_body_within(request, limit, length, BODY_TIMEOUT_S)
         except (TimeoutError, asyncio.TimeoutError):
             raise Refused(
                 408, "timeout", f"the body did not arrive within {BODY_TIMEOUT_S:.0f} s"
