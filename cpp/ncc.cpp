@@ -110,8 +110,6 @@ Prepared prepare(const View& t, bool image_is_u8, int path, const std::string& w
   p.integer = image_is_u8 && !t.is_float && n < kMaxIntTerms;
   if (p.integer) {
     p.raw.resize(static_cast<std::size_t>(n));
-    int64_t s = 0, s2 = 0;
-    int lo = 255, hi = 0;
     for (int r = 0; r < p.h; ++r) {
       uint8_t* dst = p.raw.data() + static_cast<std::size_t>(r) * p.w;
       if (t.stride_col == 1) {
@@ -119,14 +117,18 @@ Prepared prepare(const View& t, bool image_is_u8, int path, const std::string& w
       } else {
         for (int k = 0; k < p.w; ++k) dst[k] = *at(t, r, k);
       }
-      for (int k = 0; k < p.w; ++k) {
-        const int v = dst[k];
-        s += v;
-        s2 += v * v;
-        lo = std::min(lo, v);
-        hi = std::max(hi, v);
-      }
     }
+    // n < kMaxIntTerms: both sums fit in int32, which lets the loop vectorise.
+    int32_t s32 = 0, s2_32 = 0;
+    uint8_t lo8 = 255, hi8 = 0;
+    for (const uint8_t v : p.raw) {
+      s32 += v;
+      s2_32 += static_cast<int32_t>(v) * v;
+      lo8 = v < lo8 ? v : lo8;
+      hi8 = v > hi8 ? v : hi8;
+    }
+    const int64_t s = s32, s2 = s2_32;
+    const int lo = lo8, hi = hi8;
     const int64_t vart = n * s2 - s * s;
     if (!allow_constant &&
         (vart == 0 || static_cast<double>(vart) <= kFlatRel * kFlatRel * double(s) * double(s)))
@@ -558,12 +560,15 @@ View half_resolution(const View& v, std::ptrdiff_t y0, std::ptrdiff_t x0, int ro
         const int four[4] = {r0[2 * j * sc], r0[(2 * j + 1) * sc], r1[2 * j * sc],
                              r1[(2 * j + 1) * sc]};
         int sum = 0, valid = 0;
-        for (int e : four)
-          if (mask_level < 0 || e < mask_level) {
-            sum += e;
-            ++valid;
-          }
-        o[j] = valid == 0 ? 255 : static_cast<unsigned char>((2 * sum + valid) / (2 * valid));
+        for (int e : four) {
+          const bool in = mask_level < 0 || e < mask_level;
+          sum += in ? e : 0;
+          valid += in;
+        }
+        // (2 sum + 4) / 8 is (sum + 2) >> 2: no division where no pixel is clipped.
+        o[j] = valid == 4   ? static_cast<unsigned char>((sum + 2) >> 2)
+               : valid == 0 ? 255
+                            : static_cast<unsigned char>((2 * sum + valid) / (2 * valid));
       }
     }
   }
