@@ -412,10 +412,10 @@ class CellService:
             t2 = time.perf_counter()
             # While the workers localizing leave a core free, the SHA-256 is computed
             # beside localizing (hashlib lets go of the GIL) and waited for when the row
-            # is written; else in turn, after localizing (beside, it slowed each of the
-            # busy workers by more than its own time). Not beside decoding: both stream
-            # through the body (on this project's 2-core machine a BMP then decoded in
-            # 1.7 ms instead of 0.9).
+            # is written; else in turn, after localizing (beside a localizer with no core
+            # to spare, it slows it by its own time or more). Not beside decoding: both
+            # stream through the body (on this project's 2-core machine a BMP then
+            # decoded in 1.7 ms instead of 0.9).
             hashing = self._hasher.submit(_sha256, data) if self._spare_core() else None
             result = self._localize(image.gray)
         except InvalidImage as exc:
