@@ -41,6 +41,9 @@ def test_bench_json_has_every_stage_the_baseline_and_a_torch_free_memory_figure(
         assert out[f"ratio_{mode}"] > 0
     assert out["optimization"] == "basic"
     assert out["baseline_warm_ms"]["median"] > 0
+    turn = out["in_turn"]
+    assert 0 < turn["localize_ms"]["median"] and 0 < turn["forward_ms"]["median"]
+    assert 0 < turn["ratio"]["median"] <= turn["ratio"]["p99"]
     memory = out["memory"]
     assert [n for n, _ in memory["samples"]] == [0, 20]
     assert memory["torch_loaded"] is False
@@ -136,3 +139,18 @@ def test_without_the_train_extra_the_bench_says_so(tmp_path):
     assert out.returncode == 0, out.stderr
     assert "the baseline needs the train extra (torch missing)" in out.stdout
     assert "original Tiny-YOLOv3" not in out.stdout
+
+
+def test_time_in_turn_pairs_each_localize_with_a_forward(localizer, tmp_path):
+    import onnxruntime as ort
+
+    from fgam.bench import time_in_turn
+
+    session = ort.InferenceSession(str(default_model_dir() / "model.onnx"))
+    out = time_in_turn(localizer, sample_images(2), session, 3)
+    for key in ("localize_ms", "forward_ms", "ratio"):
+        assert 0 < out[key]["median"] <= out[key]["p99"]
+    with pytest.raises(ValueError, match="runs"):
+        time_in_turn(localizer, sample_images(1), session, 0)
+    with pytest.raises(ValueError, match="image"):
+        time_in_turn(localizer, [], session, 1)

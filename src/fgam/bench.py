@@ -27,6 +27,7 @@ __all__ = [
     "percentiles",
     "time_localize",
     "time_forward",
+    "time_in_turn",
     "resident_mb",
     "memory_profile",
     "load_baseline",
@@ -136,6 +137,45 @@ def time_forward(
         session.run(None, feed)
         times.append((time.perf_counter() - t0) * 1000.0)
     return percentiles(times)
+
+
+def time_in_turn(
+    localizer: Localizer, images: Sequence[np.ndarray], session: ort.InferenceSession, runs: int
+) -> dict[str, object]:
+    """`runs` pairs of one ``localize`` call and then one forward pass of `session`.
+
+    On a shared machine the load changes from second to second; the two halves of a pair
+    see about the same, so the ratio of each pair is steadier than the ratio of two medians
+    taken one after the other.
+
+    Returns
+    -------
+    dict
+        ``localize_ms`` and ``forward_ms``: percentiles (ms) of the localize totals and of the
+        forward passes; ``ratio``: percentiles of each pair's localize total / forward.
+
+    Raises
+    ------
+    ValueError
+        `runs` below 1 or no images.
+    """
+    _check_count("runs", runs, 1)
+    if len(images) == 0:
+        raise ValueError("time_in_turn needs at least one image")
+    inp = session.get_inputs()[0]
+    feed = {inp.name: np.random.default_rng(0).random(inp.shape, dtype=np.float32)}
+    session.run(None, feed)
+    totals, forwards = [], []
+    for i in range(runs):
+        totals.append(localizer.localize(images[i % len(images)]).timings_ms["total"])
+        t0 = time.perf_counter()
+        session.run(None, feed)
+        forwards.append((time.perf_counter() - t0) * 1000.0)
+    return {
+        "localize_ms": percentiles(totals),
+        "forward_ms": percentiles(forwards),
+        "ratio": percentiles(np.divide(totals, forwards)),
+    }
 
 
 def resident_mb() -> float:
@@ -357,6 +397,7 @@ def bench_command(args: argparse.Namespace) -> int:
         for mode in ("warm", "paced"):
             total = out[mode]["stages_ms"]["total"]["median"]  # type: ignore[index]
             out[f"ratio_{mode}"] = total / out[f"baseline_{mode}_ms"]["median"]  # type: ignore[index]
+        out["in_turn"] = time_in_turn(localizer, images, base, args.runs)
     if args.memory_calls:
         out["memory"] = _memory_in_child(args.model, threads, optimization, args.memory_calls)
     if args.json:
@@ -383,6 +424,14 @@ def bench_command(args: argparse.Namespace) -> int:
         print(
             f"localize total / baseline forward: {out['ratio_warm']:.2f} back-to-back, "
             f"{out['ratio_paced']:.2f} paced"
+        )
+        turn = out["in_turn"]
+        print(
+            f"in turn ({args.runs} pairs of one localize, then one baseline forward): "
+            f"localize median {turn['localize_ms']['median']:.2f} ms, "  # type: ignore[index]
+            f"forward median {turn['forward_ms']['median']:.2f} ms, "  # type: ignore[index]
+            f"ratio per pair median {turn['ratio']['median']:.2f}, "  # type: ignore[index]
+            f"p90 {turn['ratio']['p90']:.2f}"  # type: ignore[index]
         )
     else:
         print(out.get("baseline_error", ""))
