@@ -144,8 +144,10 @@ bool path_supported(int path) {
 }
 
 int best_path() {
+  // avx512bw is left to `path`: without VNNI its 3 instructions per 64 products ran slower
+  // than avx2's per 32 on Sapphire Rapids (bench_matcher.py), so avx2 serves such CPUs.
   for (int p = kNumPaths - 1; p > kScalar; --p)
-    if (path_supported(p)) return p;
+    if (p != kAvx512Bw && path_supported(p)) return p;
   return kScalar;
 }
 

@@ -47,7 +47,7 @@ def structured(shape: tuple[int, int]) -> np.ndarray:
 def test_paths_are_reported():
     assert "scalar" in PATHS
     assert kernel_path() in PATHS
-    assert kernel_path() == PATHS[-1]
+    assert kernel_path() == [p for p in PATHS if p != "avx512bw"][-1]
     with pytest.raises(ValueError, match="not available"):
         match_template(np.eye(5, dtype=np.uint8), np.eye(2, dtype=np.uint8), path="sse9")
 

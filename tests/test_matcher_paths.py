@@ -67,7 +67,7 @@ def test_the_environment_forces_the_path(monkeypatch):
     with pytest.raises(ValueError, match=KERNEL_PATH_ENV):
         locate(img, img[3:9, 4:12], [[0, 0, 20, 20]])
     monkeypatch.delenv(KERNEL_PATH_ENV)
-    assert kernel_path() == PATHS[-1]
+    assert kernel_path() == [p for p in PATHS if p != "avx512bw"][-1]
 
 
 def test_bench_rejects_an_unknown_path(capsys, monkeypatch):

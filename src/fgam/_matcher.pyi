@@ -18,7 +18,7 @@ def area_downscale(
     """Box averages of fy x fx pixels rounded as ``cv2.INTER_AREA``, times 1 / 255 (float32)."""
 
 def kernel_path() -> str:
-    """Name of the fastest kernel path this CPU supports."""
+    """Name of the fastest kernel path this CPU supports (never ``avx512bw``)."""
 
 def available_paths() -> list[str]:
     """Names of the kernel paths this CPU supports, slowest first."""
