@@ -15,13 +15,13 @@ template is rejected.
 
 Coordinates follow OpenCV: ``x`` = column, ``y`` = row, pixel centres at integers. The
 kernel path is chosen at run time from the CPU (one build runs on any x86-64): ``amx``
-(Intel AMX tiles, any template width), ``avx512_vnni``, ``avx2`` or ``scalar`` (portable, vectorised by the compiler); on aarch64 Linux ``neon_dot``
-(ARMv8.2 dot product) where the CPU has it, else ``scalar``. ``avx512bw`` (AVX-512 without
-VNNI) is only taken when named: it is slower than ``avx2``. The environment variable
-``FGAM_KERNEL_PATH`` names the path used wherever none is passed (``fgam bench --path`` sets
-it). On uint8 inputs the paths differ only in
-speed: all give the same bits. Constant templates (std at most 1e-6 times the mean level) are
-rejected with a ValueError.
+(Intel AMX tiles, any template width), ``avx512_vnni``, ``avx2`` or ``scalar`` (portable,
+vectorised by the compiler); on aarch64 Linux ``neon_dot`` (ARMv8.2 dot product) where the
+CPU has it, else ``scalar``. ``avx512bw`` (AVX-512 without VNNI) is only taken when named: it
+is slower than ``avx2``. The environment variable ``FGAM_KERNEL_PATH`` names the path used
+wherever none is passed (``fgam bench --path`` sets it). On uint8 inputs the paths differ
+only in speed: all give the same bits. Constant templates (std at most 1e-6 times the mean
+level) are rejected with a ValueError.
 """
 
 from __future__ import annotations
