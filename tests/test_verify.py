@@ -12,7 +12,9 @@ from fgam.matcher import locate
 from fgam.verify import (
     FEATURES,
     Verifier,
+    best_context_score,
     candidate_features,
+    context_score,
     context_shape,
     describe_candidates,
     fit_verifier,
@@ -97,6 +99,7 @@ def test_rule_round_trips_and_rejects_malformed_fields(rng, tmp_path):
         ("bias", "1"),
         ("weights", [1.0]),
         ("scale", [0] * 5),
+        ("any_context", 1),
     ):
         bad = v.to_dict()
         bad[field] = value
@@ -104,6 +107,13 @@ def test_rule_round_trips_and_rejects_malformed_fields(rng, tmp_path):
             Verifier.from_dict(bad, v.contexts)
     with pytest.raises(InvalidModel):
         Verifier.from_dict([1, 2], v.contexts)
+    # how the context feature is computed travels with the rule; rules without it (fitted
+    # before it existed) score the matched template's context alone
+    fitted = fit_verifier(x, y, g, 6.0, _contexts(), any_context=True).verifier
+    assert Verifier.from_dict(fitted.to_dict(), v.contexts).any_context
+    old = v.to_dict()
+    del old["any_context"]
+    assert not Verifier.from_dict(old, v.contexts).any_context
 
 
 def test_context_templates_round_trip_and_bad_files_are_invalid_models(tmp_path):
@@ -124,13 +134,13 @@ def test_features_follow_their_definitions(rng):
     from fgam.templates import cut_patch
 
     context = unit_context(cut_patch(gray, point, context_shape((40, 30))))
-    f = candidate_features(gray, point, 0.8, 0.4, (103.0, 94.0), 0.7, context, 10.0)
+    f = candidate_features(gray, point, 0.8, 0.4, (103.0, 94.0), 0.7, [context], 10.0)
     assert f.shape == (len(FEATURES),)
     ncc, rival, dist, ctx, step = f
     assert ncc == 0.8 and rival == pytest.approx(0.5) and dist == pytest.approx(0.5)
     assert ctx == pytest.approx(1.0, abs=1e-5) and step == 0.7
     # No rival, no network point
-    f = candidate_features(gray, point, 0.8, float("-inf"), None, 0.0, context, 10.0)
+    f = candidate_features(gray, point, 0.8, float("-inf"), None, 0.0, [context], 10.0)
     assert f[1] == 0.0 and f[2] == 1.0
 
 
@@ -143,6 +153,30 @@ def _two_tips(rng, gap=24, count=2):
     for x0 in (60, 60 + gap)[:count]:
         gray[50:90, x0 : x0 + 30] = tip
     return gray, tip
+
+
+def test_the_context_feature_is_the_best_context_and_any_context_takes_all(rng):
+    from fgam.templates import cut_patch
+
+    gray = rng.integers(0, 256, (200, 200), dtype=np.uint8)
+    point = (100.0, 90.0)
+    units = [
+        unit_context(rng.random(context_shape((40, 30)))),
+        unit_context(cut_patch(gray, point, context_shape((30, 40)))),  # this very patch
+        unit_context(rng.random(context_shape((30, 40)))),
+    ]
+    scores = [context_score(gray, point, u) for u in units]
+    assert best_context_score(gray, point, units) == pytest.approx(max(scores))
+    assert best_context_score(gray, point, units) == pytest.approx(1.0, abs=1e-5)
+    assert best_context_score(gray, point, units[:1]) == scores[0]
+    res = locate(gray, [gray[70:110, 85:115].copy()], [(60, 50, 140, 130)], candidates=2)
+    args = (gray, res.candidate_points[0], res.candidate_scores[0], res.candidate_templates[0])
+    own = describe_candidates(*args, (100.0, 90.0), None, units, 10.0)
+    every = describe_candidates(*args, (100.0, 90.0), None, units, 10.0, any_context=True)
+    for a, b in zip(own, every, strict=True):
+        assert a.features[3] == pytest.approx(context_score(gray, a.point, units[0]))
+        assert b.features[3] == pytest.approx(best_context_score(gray, b.point, units))
+        assert b.features[3] >= a.features[3]
 
 
 def test_describe_candidates_skips_padding_and_refers_rivals(rng):

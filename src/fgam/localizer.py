@@ -353,7 +353,9 @@ class Localizer:
         """Judge an ROI's refined candidates: exactly one must pass every check and the rule."""
         v = self.verifier
         sg = self.config.safeguards
-        cands = describe_refined(gray, refined, roi.point, v.unit_contexts, v.point_radius)
+        cands = describe_refined(
+            gray, refined, roi.point, v.unit_contexts, v.point_radius, v.any_context
+        )
         described = [c.features for c in cands if c.features is not None]
         accepts = iter(v.accepts(np.stack(described)) if described else ())
         judged: list[tuple[Candidate, list[str]]] = []

@@ -13,7 +13,9 @@ the training images, says how likely it is to be the labelled point:
     within which the two must agree;
 ``context``
     NCC of a patch twice the template's size around it with the mean of such patches
-    around the training tips of its orientation (what the surroundings of a tip look like);
+    around the training tips (what the surroundings of a tip look like): of any
+    orientation, the best of them, in rules fitted now (``any_context``); of the matched
+    template's orientation in rules fitted before;
 ``step``
     how far the sub-pixel refiner moves it (px; 0 without a refiner).
 
@@ -50,6 +52,7 @@ __all__ = [
     "refine_candidates",
     "Verifier",
     "context_score",
+    "best_context_score",
     "unit_context",
     "fit_verifier",
     "build_context_templates",
@@ -121,6 +124,7 @@ def describe_candidates(
     point_radius: float,
     mask_level: int | None = None,
     reach: float | None = None,
+    any_context: bool = False,
 ) -> list[Candidate]:
     """Refine and describe the matcher's candidates of one ROI.
 
@@ -148,6 +152,9 @@ def describe_candidates(
         A candidate whose NCC point lies farther than this from `net_point` is returned
         unrefined and with ``features`` None (it cannot be accepted: give the agreement
         radius plus the longest trusted refiner step). Default: describe every one.
+    any_context : bool
+        The ``context`` feature is the best over every orientation's context template,
+        not the matched template's alone (:attr:`Verifier.any_context`).
 
     Returns
     -------
@@ -157,7 +164,7 @@ def describe_candidates(
     refined = refine_candidates(
         gray, points, scores, templates, net_point, refiner, mask_level, reach
     )
-    return describe_refined(gray, refined, net_point, contexts, point_radius)
+    return describe_refined(gray, refined, net_point, contexts, point_radius, any_context)
 
 
 def refine_candidates(
@@ -203,10 +210,12 @@ def describe_refined(
     net_point: tuple[float, float] | None,
     contexts: Sequence[np.ndarray],
     point_radius: float,
+    any_context: bool = False,
 ) -> list[Candidate]:
     """:func:`refine_candidates`' candidates with the verifier's features (in reach only).
 
-    A candidate's rival is the best score among the ROI's other candidates.
+    A candidate's rival is the best score among the ROI's other candidates; its context is
+    scored against every one of `contexts` with `any_context`, else against its template's.
     """
     out = []
     for j, c in enumerate(candidates):
@@ -214,8 +223,9 @@ def describe_refined(
             out.append(c)
             continue
         rival = max((q.score for i, q in enumerate(candidates) if i != j), default=float("-inf"))
+        units = contexts if any_context else [contexts[c.template]]
         features = candidate_features(
-            gray, c.point, c.score, rival, net_point, c.step, contexts[c.template], point_radius
+            gray, c.point, c.score, rival, net_point, c.step, units, point_radius
         )
         out.append(dataclasses.replace(c, features=features))
     return out
@@ -234,6 +244,19 @@ def unit_context(context: np.ndarray) -> np.ndarray:
 def context_score(gray: np.ndarray, point: tuple[float, float], unit: np.ndarray) -> float:
     """NCC of the patch of ``unit.shape`` centred on `point` with a :func:`unit_context`."""
     return ncc_with_unit(cut_patch(gray, point, unit.shape), unit)
+
+
+def best_context_score(
+    gray: np.ndarray, point: tuple[float, float], units: Sequence[np.ndarray]
+) -> float:
+    """The highest :func:`context_score` over `units`, each patch shape cut once."""
+    best = float("-inf")
+    for shape in dict.fromkeys(u.shape for u in units):
+        patch = unit_vector(cut_patch(gray, point, shape))
+        for u in units:
+            if u.shape == shape:
+                best = max(best, float(patch @ u.ravel()))
+    return best
 
 
 def build_context_templates(
@@ -287,6 +310,9 @@ class Verifier:
     cv : dict
         Cross-validated figures of the fit (positives, negatives, false accepts and
         rejects at the threshold, ...).
+    any_context : bool
+        The ``context`` feature is the best over every orientation's context template
+        (False in rules fitted before it was: the matched template's alone).
     """
 
     mean: tuple[float, ...]
@@ -297,6 +323,7 @@ class Verifier:
     point_radius: float
     contexts: list[np.ndarray] = field(default_factory=list, repr=False)
     cv: dict[str, Any] = field(default_factory=dict)
+    any_context: bool = False
     unit_contexts: list[np.ndarray] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -333,6 +360,7 @@ class Verifier:
             "bias": float(self.bias),
             "threshold": float(self.threshold),
             "point_radius": float(self.point_radius),
+            "any_context": bool(self.any_context),
             "cv": self.cv,
         }
 
@@ -355,9 +383,16 @@ class Verifier:
                 point_radius=_number(data["point_radius"]),
                 contexts=contexts,
                 cv=dict(data.get("cv", {})),
+                any_context=_flag(data.get("any_context", False)),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise InvalidModel(f"verifier is malformed: {exc}") from exc
+
+
+def _flag(v: Any) -> bool:
+    if not isinstance(v, bool):
+        raise TypeError(f"any_context must be true or false, got {v!r}")
+    return v
 
 
 def _number(v: Any) -> float:
@@ -373,13 +408,14 @@ def candidate_features(
     rival: float,
     net_point: tuple[float, float] | None,
     step: float,
-    context: np.ndarray,
+    contexts: Sequence[np.ndarray],
     point_radius: float,
 ) -> np.ndarray:
-    """Features of :data:`FEATURES` for one candidate (`context`: a :func:`unit_context`).
+    """Features of :data:`FEATURES` for one candidate.
 
-    `rival` is the best other candidate's score in the window (-inf: none); without a
-    network point the distance counts as the full radius.
+    `contexts` are the :func:`unit_context` templates it is scored against (the best
+    counts); `rival` is the best other candidate's score in the window (-inf: none);
+    without a network point the distance counts as the full radius.
     """
     ratio = rival / score if np.isfinite(rival) and score > 0 else 0.0
     if net_point is None:
@@ -387,7 +423,8 @@ def candidate_features(
     else:
         dist = float(np.hypot(point[0] - net_point[0], point[1] - net_point[1])) / point_radius
     return np.array(
-        [score, max(ratio, 0.0), dist, context_score(gray, point, context), step], np.float64
+        [score, max(ratio, 0.0), dist, best_context_score(gray, point, contexts), step],
+        np.float64,
     )
 
 
@@ -438,6 +475,7 @@ def fit_verifier(
     penalties: Sequence[float] = (0.1, 1.0, 10.0),
     margin: float = LOGIT_MARGIN,
     seed: int = 0,
+    any_context: bool = False,
 ) -> VerifierFit:
     """Fit the accept rule on labelled candidates, cross-validated over whole images.
 
@@ -460,6 +498,8 @@ def fit_verifier(
         L2 penalties tried; the one with the best held-out log-loss is kept.
     margin : float
         Logit units between the highest held-out negative and the threshold.
+    any_context : bool
+        How the ``context`` feature was computed (:attr:`Verifier.any_context`).
 
     Returns
     -------
@@ -527,6 +567,7 @@ def fit_verifier(
         point_radius=float(point_radius),
         contexts=[np.asarray(c, np.float32) for c in contexts],
         cv=cv,
+        any_context=any_context,
     )
     return VerifierFit(verifier, "fitted")
 

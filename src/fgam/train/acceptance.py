@@ -147,6 +147,7 @@ def fit_acceptance(
                     units,
                     radius,
                     config.safeguards.mask_level,
+                    any_context=True,
                 ):
                     feats.append(c.features)
                     ys.append(1.0 if _nearest_label(c.point, lab) <= tolerance else 0.0)
@@ -155,7 +156,13 @@ def fit_acceptance(
         summary["verifier"] = "not fitted: the detector found no ROI"
         return AcceptanceFit(None, summary)
     fit = fit_verifier(
-        np.asarray(feats), np.asarray(ys), np.asarray(groups), radius, contexts, seed=seed
+        np.asarray(feats),
+        np.asarray(ys),
+        np.asarray(groups),
+        radius,
+        contexts,
+        seed=seed,
+        any_context=True,
     )
     if fit.verifier is None:
         summary["verifier"] = f"not fitted: {fit.reason}"
