@@ -104,3 +104,41 @@ def test_the_types_import_nothing_heavy():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_result_to_dict_is_asdict_with_json_safe_numbers():
+    import dataclasses
+    import json
+
+    from fgam.types import Point, Rejection, Result
+
+    box = (10.0, 20.0, 110.0, 120.0)
+    result = Result(
+        points=(Point(60.5, 70.25, 0.91, box, 0.97, 3),),
+        ok=False,
+        alarm="1 of 2 points found",
+        rejected=(
+            Rejection(box, 0.9, float("nan"), float("nan"), float("-inf"), ("no_fit",)),
+            Rejection(box, 0.88, 61.0, 72.0, 0.7, ("verifier", "far_from_network")),
+        ),
+        rois=(ROI(box, 0.97, (60.0, 70.0)), ROI(box, 0.9)),
+        timings_ms={"attention": 4.0, "total": float("inf")},
+        image_size=(1024, 1280),
+        k=2,
+    )
+    d = result.to_dict()
+    expected = dataclasses.asdict(result)
+    expected["rejected"][0].update(x=None, y=None, score=None)
+    expected["timings_ms"]["total"] = None
+
+    def lists(v):  # JSON has no tuples
+        if isinstance(v, dict):
+            return {k: lists(x) for k, x in v.items()}
+        return [lists(x) for x in v] if isinstance(v, (list, tuple)) else v
+
+    assert d == lists(expected)
+    assert list(d) == list(expected) and list(d["points"][0]) == list(expected["points"][0])
+    assert json.loads(json.dumps(d, allow_nan=False)) == d
+    # a copy: changing it leaves the result as it was
+    d["timings_ms"]["attention"] = 0.0
+    assert result.timings_ms["attention"] == 4.0

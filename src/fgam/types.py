@@ -17,7 +17,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -471,16 +471,31 @@ class Result:
     k: int
 
     def to_dict(self) -> dict[str, Any]:
-        """The result as plain JSON-compatible types (NaN and infinities become None)."""
-        d = asdict(self)
-        d["rois"] = [
-            {"box": list(r.box), "confidence": r.confidence, "point": r.point} for r in self.rois
-        ]
+        """The result as plain JSON-compatible types (NaN and infinities become None).
+
+        The keys are the fields', in their order, as :func:`dataclasses.asdict` gives them;
+        built field by field (``asdict`` deep-copies every value: 0.16 ms a result).
+        """
+        d = {
+            "points": [_fields(p) for p in self.points],
+            "ok": self.ok,
+            "alarm": self.alarm,
+            "rejected": [_fields(r) for r in self.rejected],
+            "rois": [_fields(r) for r in self.rois],
+            "timings_ms": dict(self.timings_ms),
+            "image_size": self.image_size,
+            "k": self.k,
+        }
         return _strict(d)
 
     def to_json(self, **kwargs: Any) -> str:
         """The result as a JSON string (keyword arguments go to :func:`json.dumps`)."""
         return json.dumps(self.to_dict(), allow_nan=False, **kwargs)
+
+
+def _fields(obj: Any) -> dict[str, Any]:
+    """A flat frozen dataclass's fields as a dict, in their order (values not copied)."""
+    return {f.name: getattr(obj, f.name) for f in fields(obj)}
 
 
 def _strict(value: Any) -> Any:
