@@ -115,3 +115,18 @@ def test_four_orientations_are_found_and_localized():
 def test_bad_inputs_raise(images, points, size, match):
     with pytest.raises(ValueError, match=match):
         build_templates(images, points, size)
+
+
+def test_unit_vector_is_a_normalized_row_bit_for_bit():
+    from fgam.templates import _normalized, unit_vector
+
+    rng = np.random.default_rng(3)
+    for shape in [(40, 30), (30, 40), (80, 60), (7,)]:
+        for dtype in (np.uint8, np.float32, np.float64):
+            a = (rng.random(shape) * 255).astype(dtype)
+            u = unit_vector(a)
+            assert u.dtype == np.float64 and u.shape == (a.size,)
+            np.testing.assert_array_equal(u, _normalized(a[None])[0])
+            assert abs(u.sum()) < 1e-9 and u @ u == pytest.approx(1.0)
+    assert not unit_vector(np.full((40, 30), 9, np.uint8)).any()  # constant: zeros
+    assert unit_vector(np.zeros((0, 3))).shape == (0,)
