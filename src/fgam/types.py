@@ -17,7 +17,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from typing import Any
 
 import numpy as np
@@ -473,37 +473,25 @@ class Result:
     def to_dict(self) -> dict[str, Any]:
         """The result as plain JSON-compatible types (NaN and infinities become None).
 
-        The keys are the fields', in their order, as :func:`dataclasses.asdict` gives them;
-        built field by field (``asdict`` deep-copies every value: 0.16 ms a result).
+        The keys are the fields', in their order, as :func:`dataclasses.asdict` gives them
+        (read field by field: ``asdict`` deep-copies every value first).
         """
-        d = {
-            "points": [_fields(p) for p in self.points],
-            "ok": self.ok,
-            "alarm": self.alarm,
-            "rejected": [_fields(r) for r in self.rejected],
-            "rois": [_fields(r) for r in self.rois],
-            "timings_ms": dict(self.timings_ms),
-            "image_size": self.image_size,
-            "k": self.k,
-        }
-        return _strict(d)
+        return _strict(self)
 
     def to_json(self, **kwargs: Any) -> str:
         """The result as a JSON string (keyword arguments go to :func:`json.dumps`)."""
         return json.dumps(self.to_dict(), allow_nan=False, **kwargs)
 
 
-def _fields(obj: Any) -> dict[str, Any]:
-    """A flat frozen dataclass's fields as a dict, in their order (values not copied)."""
-    return {f.name: getattr(obj, f.name) for f in fields(obj)}
-
-
 def _strict(value: Any) -> Any:
-    """`value` with every non-finite float replaced by None, for strict JSON."""
+    """`value` as plain JSON types (dataclasses as dicts of their fields, tuples as lists),
+    with every non-finite float replaced by None, for strict JSON."""
     if isinstance(value, float):
         return value if math.isfinite(value) else None
     if isinstance(value, dict):
         return {k: _strict(v) for k, v in value.items()}
+    if is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _strict(getattr(value, f.name)) for f in fields(value)}
     if isinstance(value, (list, tuple)):
         return [_strict(v) for v in value]
     return value
