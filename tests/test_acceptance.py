@@ -45,3 +45,47 @@ def test_a_preselecting_model_is_judged_on_the_full_search_too(localizer, scenes
     assert pre["positives"] > full["positives"]
     assert pre["negatives"] >= full["negatives"]
     assert pre["false_accepts"] == 0 and full["false_accepts"] == 0
+
+
+def test_the_fit_names_the_wrong_candidates_that_set_its_threshold(localizer, scenes):
+    fit = _fit(localizer, scenes, 2)
+    cv, limiting = fit.summary["verifier"], fit.summary["limiting_negatives"]
+    assert 1 <= len(limiting) <= 5
+    assert limiting[0]["logit"] == pytest.approx(cv["highest_negative_logit"], abs=1e-3)
+    logits = [n["logit"] for n in limiting]
+    assert logits == sorted(logits, reverse=True)
+    for n in limiting:
+        assert n["label_distance_px"] is None or n["label_distance_px"] > 7.0
+        assert 0.0 < n["detector_confidence"] <= 1.0
+        assert n["logit"] + cv["margin"] <= cv["threshold"] + 1e-3
+
+
+def test_limiting_negatives_skip_positives_and_name_each_place_once():
+    from fgam.train.acceptance import CandidateOrigin, limiting_negatives
+
+    origins = [
+        CandidateOrigin(0, (100.0, 100.0), 0.9, 3.0),  # a right candidate
+        CandidateOrigin(0, (300.0, 100.0), 0.5, 200.0),
+        CandidateOrigin(0, (302.0, 101.0), 0.6, 201.0),  # the same peak, another search
+        CandidateOrigin(1, (302.0, 101.0), 0.7, float("inf")),  # an image without labels
+        CandidateOrigin(1, (50.0, 60.0), 0.2, float("inf")),
+    ]
+    held = np.array([9.0, 5.0, 4.0, 3.0, 2.0])
+    labels = np.array([1.0, 0.0, 0.0, 0.0, 0.0])
+    out = limiting_negatives(held, labels, origins, ["a.png", "b.png"], tolerance=7.0, n=2)
+    assert out == [
+        {
+            "image": "a.png",
+            "point": [300.0, 100.0],
+            "logit": 5.0,
+            "detector_confidence": 0.5,
+            "label_distance_px": 200.0,
+        },
+        {
+            "image": "b.png",
+            "point": [302.0, 101.0],
+            "logit": 3.0,
+            "detector_confidence": 0.7,
+            "label_distance_px": None,
+        },
+    ]

@@ -65,6 +65,10 @@ def test_fit_puts_the_threshold_above_every_held_out_negative(rng):
     farther = base.copy()
     farther[0, 2] = 1.5
     assert v.logit(better)[0] > v.logit(base)[0] > v.logit(farther)[0]
+    # The held-out logits are returned in the input's order: the threshold is set from them.
+    assert fit.held_out.shape == y.shape
+    assert fit.held_out[y == 0].max() + cv["margin"] == pytest.approx(v.threshold)
+    assert cv["false_rejects"] == int(np.sum(fit.held_out[y == 1] <= v.threshold))
 
 
 def test_held_out_folds_cost_recall_when_one_image_holds_a_hard_negative(rng):

@@ -459,10 +459,21 @@ def _fit_logistic(x: np.ndarray, y: np.ndarray, penalty: float, iters: int = 50)
 
 @dataclass(frozen=True)
 class VerifierFit:
-    """Outcome of :func:`fit_verifier`: the rule, or None with the reason."""
+    """Outcome of :func:`fit_verifier`: the rule, or None with the reason.
+
+    Attributes
+    ----------
+    verifier : Verifier or None
+    reason : str
+    held_out : numpy.ndarray or None
+        ``(n,)`` each candidate's cross-validated logit (from the rule fitted without its
+        image's fold), in the order of the fit's input; the threshold lies `margin` above
+        the highest negative's. None when no rule was fitted.
+    """
 
     verifier: Verifier | None
     reason: str
+    held_out: np.ndarray | None = None
 
 
 def fit_verifier(
@@ -569,7 +580,7 @@ def fit_verifier(
         cv=cv,
         any_context=any_context,
     )
-    return VerifierFit(verifier, "fitted")
+    return VerifierFit(verifier, "fitted", held)
 
 
 def save_context(path: str | os.PathLike, contexts: Sequence[np.ndarray]) -> Path:

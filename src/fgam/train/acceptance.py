@@ -12,7 +12,9 @@ Runs after the network is trained, on the training images, as the runtime will s
    A candidate within the tolerance of a label is a positive; every other one (rival
    peaks, matches in boxes that hold no label, peaks on distractors) a negative.
 3. :func:`fgam.verify.fit_verifier` fits the accept rule on them, cross-validated over
-   whole images, with the threshold above every held-out negative.
+   whole images, with the threshold above every held-out negative. The negatives that set
+   it are named in the summary (``limiting_negatives``), so that a line engineer whose
+   rule keeps few right points can look at what it must not accept.
 """
 
 from __future__ import annotations
@@ -28,12 +30,20 @@ from fgam.search import CANDIDATES, search_rois
 from fgam.types import ModelConfig
 from fgam.verify import Verifier, describe_candidates, fit_verifier, unit_context
 
-__all__ = ["AcceptanceFit", "fit_acceptance", "point_radius_from_errors"]
+__all__ = [
+    "AcceptanceFit",
+    "CandidateOrigin",
+    "fit_acceptance",
+    "limiting_negatives",
+    "point_radius_from_errors",
+]
 
 #: Detections down to this confidence give the verifier its negatives.
 NEGATIVE_CONFIDENCE = 0.05
 #: At most this many ROIs per image (after NMS) are searched for candidates.
 ROIS_PER_IMAGE = 12
+#: The summary names this many of the highest held-out negatives.
+LIMITING_NEGATIVES = 5
 
 
 @dataclass
@@ -68,6 +78,59 @@ def _nearest_label(point: tuple[float, float], labels: np.ndarray) -> float:
     if labels.size == 0:
         return float("inf")
     return float(np.hypot(labels[:, 0] - point[0], labels[:, 1] - point[1]).min())
+
+
+@dataclass(frozen=True)
+class CandidateOrigin:
+    """Where a candidate of the fit comes from."""
+
+    image: int
+    point: tuple[float, float]
+    confidence: float
+    label_distance: float
+
+
+def limiting_negatives(
+    held_out: np.ndarray,
+    labels: np.ndarray,
+    origins: list[CandidateOrigin],
+    names: list[str],
+    tolerance: float,
+    n: int = LIMITING_NEGATIVES,
+) -> list[dict[str, Any]]:
+    """The `n` wrong candidates with the highest held-out logits, each place once.
+
+    A negative within `tolerance` of one already named in the same image (the same peak
+    from another search) is skipped. Each is a dict of the image's name, the point, its
+    held-out logit, its ROI's detector confidence and its distance to the nearest label
+    (None in an image without labels).
+    """
+    out: list[dict[str, Any]] = []
+    named: list[CandidateOrigin] = []
+    for i in np.argsort(-held_out, kind="stable"):
+        if labels[i] > 0:
+            continue
+        o = origins[i]
+        if any(
+            q.image == o.image
+            and np.hypot(q.point[0] - o.point[0], q.point[1] - o.point[1]) <= tolerance
+            for q in named
+        ):
+            continue
+        named.append(o)
+        dist = o.label_distance
+        out.append(
+            {
+                "image": names[o.image],
+                "point": [round(o.point[0], 2), round(o.point[1], 2)],
+                "logit": round(float(held_out[i]), 4),
+                "detector_confidence": round(o.confidence, 4),
+                "label_distance_px": round(dist, 1) if np.isfinite(dist) else None,
+            }
+        )
+        if len(out) == n:
+            break
+    return out
 
 
 def fit_acceptance(
@@ -122,6 +185,7 @@ def fit_acceptance(
     # may pick any, so the candidates of the full search over every template are judged too.
     searches = [config] if config.preselect == 0 else [config, replace(config, preselect=0)]
     feats, ys, groups = [], [], []
+    origins: list[CandidateOrigin] = []
     for idx, (gray, lab) in enumerate(zip(images, labels, strict=True)):
         rois = [
             r
@@ -149,9 +213,11 @@ def fit_acceptance(
                     config.safeguards.mask_level,
                     any_context=True,
                 ):
+                    dist = _nearest_label(c.point, lab)
                     feats.append(c.features)
-                    ys.append(1.0 if _nearest_label(c.point, lab) <= tolerance else 0.0)
+                    ys.append(1.0 if dist <= tolerance else 0.0)
                     groups.append(idx)
+                    origins.append(CandidateOrigin(idx, c.point, float(roi.confidence), dist))
     if not feats:
         summary["verifier"] = "not fitted: the detector found no ROI"
         return AcceptanceFit(None, summary)
@@ -168,4 +234,8 @@ def fit_acceptance(
         summary["verifier"] = f"not fitted: {fit.reason}"
         return AcceptanceFit(None, summary)
     summary["verifier"] = fit.verifier.cv
+    names = [str(getattr(rec, "file_name", rec)) for rec in dataset.images]
+    summary["limiting_negatives"] = limiting_negatives(
+        fit.held_out, np.asarray(ys), origins, names, tolerance
+    )
     return AcceptanceFit(fit.verifier, summary)

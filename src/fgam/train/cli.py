@@ -151,14 +151,33 @@ def acceptance_warning(model_dir) -> str | None:
         why = config.scores.get("acceptance", {}).get("verifier", "no accept rule was fitted")
         return f"the model has no accept rule ({why}); it runs with the older checks"
     cv = config.verifier["cv"]
-    if cv["recall"] < RECALL_WARNING:
-        return (
-            f"at zero false accepts on the training images the accept rule keeps only "
-            f"{cv['recall']:.0%} of the right candidates (cross-validated, against "
-            f"{cv['negatives']} wrong ones): expect many alarms; more labelled images, or "
-            "fewer distractors that look like the joint, raise it"
+    if cv["recall"] >= RECALL_WARNING:
+        return None
+    line = (
+        f"at zero false accepts on the training images the accept rule keeps only "
+        f"{cv['recall']:.0%} of the right candidates (cross-validated, against "
+        f"{cv['negatives']} wrong ones): expect many alarms; more labelled images, or "
+        "fewer distractors that look like the joint, raise it"
+    )
+    limiting = config.scores.get("acceptance", {}).get("limiting_negatives") or []
+    if limiting:
+        places = "; ".join(_negative_place(n) for n in limiting[:3])
+        line += (
+            f". The wrong candidates that set the threshold: {places} "
+            "(all in fgam.json, scores.acceptance.limiting_negatives)"
         )
-    return None
+    return line
+
+
+def _negative_place(negative: dict) -> str:
+    """``file (x, y), detector confidence c, d px from a label`` for the warning."""
+    x, y = negative["point"]
+    dist = negative["label_distance_px"]
+    where = "in an image without labels" if dist is None else f"{dist:.0f} px from a label"
+    return (
+        f"{negative['image']} ({x:.0f}, {y:.0f}), detector confidence "
+        f"{negative['detector_confidence']:.2f}, {where}"
+    )
 
 
 def add_export_arguments(parser: argparse.ArgumentParser) -> None:
