@@ -11,6 +11,7 @@ from fgam.errors import InvalidModel
 from fgam.matcher import locate
 from fgam.verify import (
     FEATURES,
+    WEIGHT_SIGNS,
     Verifier,
     best_context_score,
     candidate_features,
@@ -81,6 +82,43 @@ def test_held_out_folds_cost_recall_when_one_image_holds_a_hard_negative(rng):
     harder = fit_verifier(x2, y2, g2, 6.0, _contexts()).verifier.cv
     assert harder["false_accepts"] == 0
     assert harder["recall"] < easy["recall"]
+
+
+def test_weights_keep_their_signs_where_the_data_would_flip_them(rng):
+    from fgam.verify import _design, _fit_logistic
+
+    # Right candidates have a high context score; among them NCC runs *against* being
+    # right (a quirk of this sample): a free fit gives NCC a negative weight.
+    n = 600
+    y = (rng.random(n) < 0.3).astype(float)
+    context = np.where(y > 0, rng.uniform(0.6, 0.9, n), rng.uniform(0.1, 0.7, n))
+    ncc = np.clip(0.5 + 0.6 * context - 0.25 * y + rng.normal(0, 0.02, n), 0, 1)
+    x = np.column_stack(
+        [ncc, rng.uniform(0, 1, n), rng.uniform(0, 1, n), context, rng.uniform(0, 1, n)]
+    )
+    design = _design(x, x.mean(axis=0), x.std(axis=0))
+    free = _fit_logistic(design, y, 0.1)
+    assert free[0] < 0  # the free fit prefers lower NCC
+    held = _fit_logistic(design, y, 0.1, signs=WEIGHT_SIGNS)
+    assert all(s * w >= 0 for s, w in zip(WEIGHT_SIGNS, held[:-1], strict=True))
+    assert held[0] == 0.0 and held[3] > 0
+    # The fitted rule never scores a candidate lower for a higher NCC or context.
+    v = fit_verifier(x, y, np.arange(n) // 6, 6.0, _contexts()).verifier
+    base = np.array([[0.7, 0.5, 0.3, 0.6, 0.5]])
+    for col, step in ((0, 0.2), (3, 0.2), (1, -0.3), (2, -0.2), (4, -0.3)):
+        moved = base.copy()
+        moved[0, col] += step
+        assert v.logit(moved)[0] >= v.logit(base)[0]
+
+
+def test_sign_constraints_change_nothing_where_the_free_fit_keeps_them(rng):
+    from fgam.verify import _design, _fit_logistic
+
+    x, y, _ = _candidates(rng)
+    design = _design(x, x.mean(axis=0), x.std(axis=0))
+    free = _fit_logistic(design, y, 1.0)
+    signs = np.sign(free[:-1]).astype(int)
+    np.testing.assert_array_equal(_fit_logistic(design, y, 1.0, signs=signs), free)
 
 
 def test_fit_without_positives_gives_no_rule():

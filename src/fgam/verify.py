@@ -19,6 +19,12 @@ the training images, says how likely it is to be the labelled point:
 ``step``
     how far the sub-pixel refiner moves it (px; 0 without a refiner).
 
+The logit is held to the direction each feature must pull in (:data:`WEIGHT_SIGNS`): a higher
+NCC or context score never lowers it; a stronger rival, a longer distance from the network's
+point or a longer refiner step never raises it. A weight the data would give the other sign
+(features that move together can do that) is held at zero instead, so that the rule cannot
+learn to prefer worse matches from the quirks of a hundred training images.
+
 The fit (:func:`fit_verifier`) takes positives (candidates within the tolerance of a label)
 and negatives (every other candidate: rival peaks in the windows, matches in detector
 boxes that hold no label, peaks on distractors the detector fires on at low confidence),
@@ -46,6 +52,7 @@ from fgam.types import patch_box
 
 __all__ = [
     "FEATURES",
+    "WEIGHT_SIGNS",
     "Candidate",
     "describe_candidates",
     "describe_refined",
@@ -65,6 +72,10 @@ FEATURES = ("ncc", "rival", "net_dist", "context", "step")
 
 #: Margin, in logit units, between the highest held-out negative and the threshold.
 LOGIT_MARGIN = 1.0
+
+#: Sign each weight of the logistic rule must have: those of :data:`FEATURES`, then of
+#: ``net_dist`` squared (+1: not negative, -1: not positive).
+WEIGHT_SIGNS = (1, -1, -1, 1, -1, -1)
 
 
 @dataclass(frozen=True)
@@ -434,17 +445,10 @@ def _design(x: np.ndarray, mean: Sequence[float], scale: Sequence[float]) -> np.
     return np.concatenate([z, dist[:, None] ** 2], axis=1)
 
 
-def _fit_logistic(x: np.ndarray, y: np.ndarray, penalty: float, iters: int = 50) -> np.ndarray:
-    """Weights (last one the bias) of an L2-penalised logistic regression, by Newton steps.
-
-    Positives and negatives are weighted to equal total weight, so the rarer class counts.
-    """
-    a = np.concatenate([x, np.ones((len(x), 1))], axis=1)
-    pos = max(int(y.sum()), 1)
-    neg = max(int(len(y) - y.sum()), 1)
-    sw = np.where(y > 0, 0.5 / pos, 0.5 / neg) * len(y)
-    reg = np.full(a.shape[1], penalty)
-    reg[-1] = 1e-6
+def _newton_logistic(
+    a: np.ndarray, y: np.ndarray, sw: np.ndarray, reg: np.ndarray, iters: int
+) -> np.ndarray:
+    """Penalised, weighted logistic regression on the columns of `a`, by Newton steps."""
     w = np.zeros(a.shape[1])
     for _ in range(iters):
         p = 1.0 / (1.0 + np.exp(-np.clip(a @ w, -30, 30)))
@@ -454,6 +458,47 @@ def _fit_logistic(x: np.ndarray, y: np.ndarray, penalty: float, iters: int = 50)
         w -= step
         if float(np.abs(step).max()) < 1e-8:
             break
+    return w
+
+
+def _fit_logistic(
+    x: np.ndarray,
+    y: np.ndarray,
+    penalty: float,
+    iters: int = 50,
+    signs: Sequence[int] | None = None,
+) -> np.ndarray:
+    """Weights (last one the bias) of an L2-penalised logistic regression, by Newton steps.
+
+    Positives and negatives are weighted to equal total weight, so the rarer class counts.
+    With `signs` (one per column of `x`: +1, -1, or 0 for free) the weights keep them: a
+    weight that would take the other sign is held at zero, the worst first, and one held
+    is let go again where the loss would fall by moving it the allowed way (the optimum
+    under the constraints).
+    """
+    a = np.concatenate([x, np.ones((len(x), 1))], axis=1)
+    pos = max(int(y.sum()), 1)
+    neg = max(int(len(y) - y.sum()), 1)
+    sw = np.where(y > 0, 0.5 / pos, 0.5 / neg) * len(y)
+    reg = np.full(a.shape[1], penalty)
+    reg[-1] = 1e-6
+    sign = np.zeros(a.shape[1]) if signs is None else np.append(np.asarray(signs, float), 0.0)
+    held = np.zeros(a.shape[1], bool)
+    w = np.zeros(a.shape[1])
+    for _ in range(4 * a.shape[1]):
+        free = ~held
+        w = np.zeros(a.shape[1])
+        w[free] = _newton_logistic(a[:, free], y, sw, reg[free], iters)
+        wrong = free & (sign * w < 0)
+        if wrong.any():
+            held[int(np.argmin(np.where(wrong, sign * w, np.inf)))] = True
+            continue
+        p = 1.0 / (1.0 + np.exp(-np.clip(a @ w, -30, 30)))
+        grad = a.T @ (sw * (p - y))
+        release = held & (sign * grad < 0)  # the loss falls by moving these the allowed way
+        if not release.any():
+            break
+        held[int(np.argmin(np.where(release, sign * grad, np.inf)))] = False
     return w
 
 
@@ -539,9 +584,9 @@ def fit_verifier(
             test = fold == f
             train = ~test
             if folds > 1 and y[train].sum() > 0:
-                w = _fit_logistic(design[train], y[train], penalty)
+                w = _fit_logistic(design[train], y[train], penalty, signs=WEIGHT_SIGNS)
             else:
-                w = _fit_logistic(design, y, penalty)
+                w = _fit_logistic(design, y, penalty, signs=WEIGHT_SIGNS)
             held[test] = design[test] @ w[:-1] + w[-1]
         p = 1.0 / (1.0 + np.exp(-np.clip(held, -30, 30)))
         loss = -float(
@@ -552,7 +597,7 @@ def fit_verifier(
     loss, penalty, held = best
     top_negative = float(held[y == 0].max()) if n_neg else float(held[y > 0].min()) - margin
     threshold = top_negative + margin
-    w = _fit_logistic(design, y, penalty)
+    w = _fit_logistic(design, y, penalty, signs=WEIGHT_SIGNS)
     false_accepts = int(np.sum((held > threshold) & (y == 0)))
     false_rejects = int(np.sum((held <= threshold) & (y > 0)))
     cv = {
