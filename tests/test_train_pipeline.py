@@ -52,6 +52,9 @@ def test_train_writes_a_complete_model_dir_and_export_rebuilds_it(tmp_path, scen
     assert config.training["data_file"] == scenes.name
     assert len(config.training["data_sha256"]) == 64
     assert "recall" in config.scores["val_detection"]
+    # plain matching by default, turning down points more than 80 % clipped
+    assert config.training["match"] == "plain" and not config.safeguards.mask_clipped
+    assert config.safeguards.saturation_fraction == 0.8
     assert templates and all(t.shape == (40, 30) for t in templates)
     fit = config.scores["refine"]
     assert fit["used"] == (refiner is not None) == (config.refiner is not None)
@@ -109,6 +112,11 @@ def test_cli_options_and_errors(tmp_path):
         TrainOptions(data="d", out="m", preselect=-1).validate()
     args = _parse(add_train_arguments, ["--data", "d.json", "--out", "m", "--preselect", "0"])
     assert options_from_args(args).preselect == 0
+    assert options_from_args(args).match == "plain"
+    with pytest.raises(ValueError, match="match must be one of plain, masked"):
+        TrainOptions(data="d", out="m", match="fuzzy").validate()
+    with pytest.raises(SystemExit):
+        _parse(add_train_arguments, ["--data", "d", "--out", "m", "--match", "fuzzy"])
     bad = tmp_path / "bad.json"
     bad.write_text("{}")
     with pytest.raises(DatasetError):
@@ -180,17 +188,19 @@ def test_k_is_the_number_of_points_the_images_show(tmp_path, scenes):
     assert config.scores["val_detection"]["k"] == 1
 
 
-def test_template_size_option_sets_the_templates(tmp_path, scenes):
+def test_template_size_and_match_options_set_the_templates_and_matching(tmp_path, scenes):
     out = tmp_path / "model"
     argv = ["--data", str(scenes), "--out", str(out), "--width", "0.25", "--input-size",
             "64x80", "--epochs-frozen", "1", "--epochs", "0", "--quiet",
-            "--template-size", "24x18"]  # fmt: skip
+            "--template-size", "24x18", "--match", "masked"]  # fmt: skip
     assert run_train(_parse(add_train_arguments, argv)) == 0
     m = load_model_dir(out)
     config, templates, refiner = m.config, m.templates, m.refiner
     assert config.template_size == (24, 18)
     assert config.training["template_size"] == [24, 18]
     assert config.preselect == 2 and config.training["preselect"] == 2  # the default
+    assert config.training["match"] == "masked" and config.safeguards.mask_clipped
+    assert config.safeguards.saturation_fraction == 0.5  # not the plain rule's
     assert all(t.shape in ((24, 18), (18, 24)) for t in templates)
     if refiner is not None:
         assert refiner.shapes == tuple(t.shape for t in templates)

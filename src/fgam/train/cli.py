@@ -11,7 +11,14 @@ import argparse
 import sys
 from pathlib import Path
 
-from fgam.train.options import ARCHS, DEFAULT_INPUT, DEFAULT_WIDTH, ExportOptions, TrainOptions
+from fgam.train.options import (
+    ARCHS,
+    DEFAULT_INPUT,
+    DEFAULT_WIDTH,
+    MATCH_MODES,
+    ExportOptions,
+    TrainOptions,
+)
 
 __all__ = ["add_train_arguments", "run_train", "add_export_arguments", "run_export"]
 
@@ -88,6 +95,13 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"templates per ROI kept by a half-resolution pass for the full match "
         f"(default {d.preselect}; 0: all)",
     )
+    parser.add_argument(
+        "--match",
+        choices=MATCH_MODES,
+        default=d.match,
+        help="how NCC treats clipped pixels: plain correlates them too, so a washed-out tip "
+        "is matched by its outline; masked leaves them out (default plain)",
+    )
     parser.add_argument("--no-augment", action="store_true", help="train without augmentation")
     parser.add_argument(
         "--glare-rate",
@@ -120,6 +134,7 @@ def options_from_args(args: argparse.Namespace) -> TrainOptions:
         crop=args.crop,
         template_size=args.template_size,
         preselect=args.preselect,
+        match=args.match,
         augment=not args.no_augment,
         glare_rate=args.glare_rate,
         progress=not args.quiet,

@@ -20,6 +20,11 @@ ARCHS = ("fgam", "yolov3-tiny")
 #: Default network input ``(height, width)`` per architecture: the FGAM model keeps the
 #: camera's 4:5 aspect ratio, the original Tiny-YOLOv3 uses darknet's 416 x 416.
 DEFAULT_INPUT = {"fgam": (256, 320), "yolov3-tiny": (416, 416)}
+#: How ``fgam train --match`` lets NCC treat clipped pixels (see :class:`TrainOptions`).
+MATCH_MODES = ("plain", "masked")
+#: With plain matching, a point whose template patch is more than this share clipped is
+#: turned down as overexposed (stated, the upper bound of the 50-80 % exposure class).
+PLAIN_CLIPPED_LIMIT = 0.8
 #: Default width multiplier per architecture.
 DEFAULT_WIDTH = {"fgam": 0.5, "yolov3-tiny": 1.0}
 #: Default training crop per architecture (the whole input for yolov3-tiny).
@@ -90,6 +95,13 @@ class TrainOptions:
         over all of them, for the full match (default 2; 0: every template in full);
         stored in ``fgam.json``. The accept rule is fitted on the candidates of this
         search and of the full one, since on new images the pass may keep any template.
+    match : str
+        How NCC treats clipped pixels: ``"plain"`` (default) correlates every pixel, so a
+        tip that is itself washed out is still matched by its outline against what
+        surrounds it, and a point is turned down as overexposed when more than
+        :data:`PLAIN_CLIPPED_LIMIT` of its patch is clipped; ``"masked"`` leaves clipped
+        pixels out of the sums (masked NCC) and judges a point by the share of the
+        template's pixels and variance left unclipped.
     progress : bool
         Draw a progress bar on stderr.
     """
@@ -118,6 +130,7 @@ class TrainOptions:
     crop: tuple[int, int] | None = None
     template_size: tuple[int, int] = (40, 30)
     preselect: int = 2
+    match: str = "plain"
     progress: bool = True
 
     def resolved_width(self) -> float:
@@ -171,6 +184,8 @@ class TrainOptions:
             raise ValueError(f"threads must be >= 1, got {self.threads}")
         if self.preselect < 0:
             raise ValueError(f"preselect must be >= 0, got {self.preselect}")
+        if self.match not in MATCH_MODES:
+            raise ValueError(f"match must be one of {', '.join(MATCH_MODES)}, got {self.match!r}")
         th, tw = self.template_size
         if not (8 <= th <= 256 and 8 <= tw <= 256):
             raise ValueError(f"template sides must lie in [8, 256] px, got {th}x{tw}")

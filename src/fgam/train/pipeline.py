@@ -31,7 +31,7 @@ from fgam.train.export import export_checkpoint
 from fgam.train.loss import YoloLoss
 from fgam.train.metrics import detection_scores
 from fgam.train.model import ArchConfig, build_model
-from fgam.train.options import TrainOptions
+from fgam.train.options import PLAIN_CLIPPED_LIMIT, TrainOptions
 from fgam.train.trainer import BEST, LAST, train_network
 
 __all__ = ["train_model"]
@@ -93,7 +93,9 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
         template_size=size,
         preselect=options.preselect,
     )
-    config.safeguards.mask_clipped = True  # match on what the camera measured
+    config.safeguards.mask_clipped = options.match == "masked"
+    if not config.safeguards.mask_clipped:
+        config.safeguards.saturation_fraction = PLAIN_CLIPPED_LIMIT
     refine = fit_refiner(
         images,
         points,
@@ -136,6 +138,7 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
             "crop": list(c) if (c := options.resolved_crop()) else None,
             "template_size": list(size),
             "preselect": int(options.preselect),
+            "match": options.match,
             "glare_rate": options.glare_rate if options.augment else 0.0,
         },
         "scores": {},
