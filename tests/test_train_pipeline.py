@@ -219,21 +219,13 @@ def test_train_warns_when_the_accept_rule_keeps_few_right_points(tmp_path):
     data["verifier"]["cv"]["recall"] = 0.4
     (model / "fgam.json").write_text(json.dumps(data))
     assert "keeps only 40% of the right candidates" in acceptance_warning(model)
+    keys = ("image", "point", "logit", "detector_confidence", "label_distance_px")
     data["scores"]["acceptance"]["limiting_negatives"] = [
-        {
-            "image": "images/0055.png",
-            "point": [1111.84, 352.3],
-            "logit": 4.59,
-            "detector_confidence": 0.48,
-            "label_distance_px": 600.1,
-        },
-        {
-            "image": "images/0003.png",
-            "point": [20.0, 30.0],
-            "logit": 4.0,
-            "detector_confidence": 0.3,
-            "label_distance_px": None,
-        },
+        dict(zip(keys, row, strict=True))
+        for row in (
+            ("images/0055.png", [1111.84, 352.3], 4.59, 0.48, 600.1),
+            ("images/0003.png", [20.0, 30.0], 4.0, 0.3, None),
+        )
     ]
     (model / "fgam.json").write_text(json.dumps(data))
     warning = acceptance_warning(model)
