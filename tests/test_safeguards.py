@@ -144,3 +144,29 @@ def test_with_the_network_point_the_verifier_replaces_the_positive_only_rules(gr
     # the refined point is the one judged
     moved = replace(weak, refined=(159.0, 151.0), step=9.0)
     assert "far_from_network" in assess(moved, ROI_, gray, SG, pool=2)
+
+
+def test_calibrate_fits_its_thresholds_and_keeps_every_stated_field(tmp_path):
+    from dataclasses import replace
+
+    from fgam.dataset import load_coco
+    from fgam.modeldir import default_model_dir, load_model_dir
+    from fgam.safeguards import calibrate
+    from fgam.synth import write_synthetic_dataset
+
+    files = load_model_dir(default_model_dir())
+    stated = replace(
+        files.config.safeguards,
+        saturation_fraction=0.7,
+        refine_max_step=1.9,
+        mask_clipped=False,
+        min_valid_share=0.3,
+    )
+    config = replace(files.config, safeguards=stated)
+    dataset = load_coco(write_synthetic_dataset(tmp_path, 3, seed=11))
+    fitted = calibrate(dataset, files.templates, config)
+    for name in ("saturation_level", "saturation_fraction", "refine_max_step", "mask_clipped",
+                 "min_valid_share", "min_structure_share"):  # fmt: skip
+        assert getattr(fitted, name) == getattr(stated, name), name
+    assert fitted.exclusion_px == min(t.shape[0] for t in files.templates) / 2
+    assert 0.3 <= fitted.ncc_floor < 1.0 and 0.8 <= fitted.ambiguity_ratio <= 0.99

@@ -298,3 +298,27 @@ def test_candidates_out_of_reach_are_not_described(rng):
         else:  # described as before: the rival still counts every candidate
             np.testing.assert_array_equal(a.features, b.features)
     assert any(c.features is None for c in near) and near[0].features is not None
+
+
+def test_the_refiner_leaves_a_patch_with_a_clipped_pixel_alone_at_the_clip_level(localizer, scenes):
+    from fgam.verify import refine_candidates
+
+    sc = scenes[0]
+    gray = sc.image.copy()
+    x, y = sc.labels[0].point
+    res = locate(gray, localizer.templates, [(x - 30, y - 30, x + 30, y + 30)], candidates=1)
+    px, py = res.candidate_points[0, 0]
+    gray[int(round(py)), int(round(px))] = 255  # one clipped pixel in the refiner's patch
+    args = (
+        gray,
+        res.candidate_points[0, :1],
+        res.candidate_scores[0, :1],
+        res.candidate_templates[0, :1],
+        (x, y),
+        localizer.refiner,
+    )
+    everywhere = refine_candidates(*args, None)[0]
+    unclipped = refine_candidates(*args, 250)[0]
+    assert everywhere.step > 0 and everywhere.point != everywhere.ncc_point
+    assert unclipped.step == 0.0 and unclipped.point == unclipped.ncc_point
+    assert refine_candidates(*args, 255)[0].step == 0.0  # 255 is at the level too

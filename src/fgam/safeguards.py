@@ -259,8 +259,8 @@ def calibrate(
       their boxes, and 1.5 times the largest distance from it plus 0.05 box units;
     - ``exclusion_px``: half the smaller template side.
 
-    The thresholds it does not fit (overexposure, the refiner's step bound, masking) are
-    kept from ``config.safeguards``, and matching masks clipped pixels as they say.
+    Every field it does not fit (overexposure, the refiner's step bound, masking) is kept
+    from ``config.safeguards``, and matching masks clipped pixels as they say.
 
     Parameters
     ----------
@@ -326,16 +326,11 @@ def calibrate(
     offsets_arr = np.asarray(offsets)
     mean = offsets_arr.mean(axis=0)
     radius = float(np.hypot(*(offsets_arr - mean).T).max())
-    return Safeguards(
+    return dataclasses.replace(  # the stated fields stay as `base` has them
+        base,
         ncc_floor=float(max(0.3, np.quantile(scores, 0.01) - 0.1)),
         offset_mean=(float(mean[0]), float(mean[1])),
         offset_radius=1.5 * radius + 0.05,
         ambiguity_ratio=float(np.clip(max(ratios) + 0.03, 0.8, 0.99)),
         exclusion_px=float(exclusion),
-        saturation_level=base.saturation_level,
-        saturation_fraction=base.saturation_fraction,
-        refine_max_step=base.refine_max_step,
-        mask_clipped=base.mask_clipped,
-        min_valid_share=base.min_valid_share,
-        min_structure_share=base.min_structure_share,
     )
