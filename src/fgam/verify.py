@@ -445,13 +445,17 @@ def _design(x: np.ndarray, mean: Sequence[float], scale: Sequence[float]) -> np.
     return np.concatenate([z, dist[:, None] ** 2], axis=1)
 
 
+def _sigmoid(logit: np.ndarray) -> np.ndarray:
+    return 1.0 / (1.0 + np.exp(-np.clip(logit, -30, 30)))
+
+
 def _newton_logistic(
     a: np.ndarray, y: np.ndarray, sw: np.ndarray, reg: np.ndarray, iters: int
 ) -> np.ndarray:
     """Penalised, weighted logistic regression on the columns of `a`, by Newton steps."""
     w = np.zeros(a.shape[1])
     for _ in range(iters):
-        p = 1.0 / (1.0 + np.exp(-np.clip(a @ w, -30, 30)))
+        p = _sigmoid(a @ w)
         grad = a.T @ (sw * (p - y)) + reg * w
         hess = (a * (sw * p * (1 - p))[:, None]).T @ a + np.diag(reg)
         step = np.linalg.solve(hess, grad)
@@ -484,7 +488,6 @@ def _fit_logistic(
     reg[-1] = 1e-6
     sign = np.zeros(a.shape[1]) if signs is None else np.append(np.asarray(signs, float), 0.0)
     held = np.zeros(a.shape[1], bool)
-    w = np.zeros(a.shape[1])
     for _ in range(4 * a.shape[1]):
         free = ~held
         w = np.zeros(a.shape[1])
@@ -493,8 +496,7 @@ def _fit_logistic(
         if wrong.any():
             held[int(np.argmin(np.where(wrong, sign * w, np.inf)))] = True
             continue
-        p = 1.0 / (1.0 + np.exp(-np.clip(a @ w, -30, 30)))
-        grad = a.T @ (sw * (p - y))
+        grad = a.T @ (sw * (_sigmoid(a @ w) - y))
         release = held & (sign * grad < 0)  # the loss falls by moving these the allowed way
         if not release.any():
             break
@@ -588,7 +590,7 @@ def fit_verifier(
             else:
                 w = _fit_logistic(design, y, penalty, signs=WEIGHT_SIGNS)
             held[test] = design[test] @ w[:-1] + w[-1]
-        p = 1.0 / (1.0 + np.exp(-np.clip(held, -30, 30)))
+        p = _sigmoid(held)
         loss = -float(
             np.mean(y * np.log(np.maximum(p, 1e-12)) + (1 - y) * np.log(np.maximum(1 - p, 1e-12)))
         )

@@ -92,7 +92,7 @@ class CandidateOrigin:
 
 def limiting_negatives(
     held_out: np.ndarray,
-    labels: np.ndarray,
+    right: np.ndarray,
     origins: list[CandidateOrigin],
     names: list[str],
     tolerance: float,
@@ -100,15 +100,16 @@ def limiting_negatives(
 ) -> list[dict[str, Any]]:
     """The `n` wrong candidates with the highest held-out logits, each place once.
 
-    A negative within `tolerance` of one already named in the same image (the same peak
-    from another search) is skipped. Each is a dict of the image's name, the point, its
+    `right` marks the positives (1) among the candidates. A negative within `tolerance`
+    of one already named in the same image (the same peak from another search) is
+    skipped. Each is a dict of the image's name, the point, its
     held-out logit, its ROI's detector confidence and its distance to the nearest label
     (None in an image without labels).
     """
     out: list[dict[str, Any]] = []
     named: list[CandidateOrigin] = []
     for i in np.argsort(-held_out, kind="stable"):
-        if labels[i] > 0:
+        if right[i] > 0:
             continue
         o = origins[i]
         if any(
