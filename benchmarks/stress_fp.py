@@ -17,6 +17,10 @@ Printed per family and look: TP, FP, FN, FP per 1,000 labelled points with its o
 upper bound (exact binomial, Clopper-Pearson: with 0 FP about 3,000 / points), recall, the
 mean error of the TPs, the FPs in ok and in alarmed results, the share of ok results, and
 the rendering and localizing time per scene (each worker's own clock, summed over workers).
+Then how close the wrong candidates came: every candidate the accept rule judged
+(:meth:`fgam.Localizer.candidates`) with no label within ``--tol`` px is counted, and the
+highest logit among them is given with its distance below the rule's threshold (a
+candidate above it would be a wrong point if the safeguards' other checks let it pass).
 
 ``--train`` renders ``--train-n`` (100) scenes of ``--train-family`` with seed
 ``--train-seed`` into ``--workdir`` and trains a model there with plain ``fgam train``
@@ -49,7 +53,7 @@ import numpy as np
 from fgam._atomic import atomic_write_bytes, atomic_write_text
 from fgam._progress import progress
 from fgam.draw import draw_result
-from fgam.evaluate import match_points
+from fgam.evaluate import match_points, wrong_candidate_logits
 from fgam.localizer import Localizer
 from fgam.synth import FAMILIES, LOOKS, render_scene, scene_rng, write_synthetic_dataset
 
@@ -118,6 +122,8 @@ class SceneOutcome:
     render_ms: float
     localize_ms: float
     wrong: list[Wrong] = field(default_factory=list)
+    wrong_candidates: int = 0
+    top_wrong_logit: float | None = None
 
 
 @dataclass
@@ -142,6 +148,9 @@ class Summary:
     localize_ms_per_scene: float
     wall_s: float
     wrong: list[Wrong]
+    wrong_candidates: int = 0
+    top_wrong_logit: float | None = None
+    threshold: float | None = None
 
 
 # One localizer per worker process, loaded by the pool's initializer.
@@ -183,6 +192,7 @@ def _run_scene(job: tuple[str, str, float | None, int, int, float, str | None]) 
     result = localizer.localize(scene.image)
     t2 = time.perf_counter()
     labels = np.array([lab.point for lab in scene.labels])
+    wrong_logits = wrong_candidate_logits(localizer.candidates(scene.image), labels, tol)
     points = np.array([(p.x, p.y) for p in result.points]).reshape(-1, 2)
     pairs, fps, fns = match_points(points, labels, tol)
     wrong = []
@@ -209,6 +219,8 @@ def _run_scene(job: tuple[str, str, float | None, int, int, float, str | None]) 
         (t1 - t0) * 1000,
         (t2 - t1) * 1000,
         wrong,
+        len(wrong_logits),
+        max(wrong_logits, default=None),
     )
 
 
@@ -229,7 +241,13 @@ def _outcomes(
         )
 
 
-def summarize(family: str, look: str, outcomes: Sequence[SceneOutcome], wall_s: float) -> Summary:
+def summarize(
+    family: str,
+    look: str,
+    outcomes: Sequence[SceneOutcome],
+    wall_s: float,
+    threshold: float | None = None,
+) -> Summary:
     """Aggregate scene outcomes into the figures of one family and look."""
     tp = sum(o.tp for o in outcomes)
     fp = sum(o.fp for o in outcomes)
@@ -238,6 +256,7 @@ def summarize(family: str, look: str, outcomes: Sequence[SceneOutcome], wall_s: 
     errors = [e for o in outcomes for e in o.errors]
     wrong = [w for o in outcomes for w in o.wrong]
     n = len(outcomes)
+    top = [o.top_wrong_logit for o in outcomes if o.top_wrong_logit is not None]
     return Summary(
         family=family,
         look=look,
@@ -257,6 +276,9 @@ def summarize(family: str, look: str, outcomes: Sequence[SceneOutcome], wall_s: 
         localize_ms_per_scene=float(np.mean([o.localize_ms for o in outcomes])) if n else 0.0,
         wall_s=wall_s,
         wrong=wrong,
+        wrong_candidates=sum(o.wrong_candidates for o in outcomes),
+        top_wrong_logit=max(top, default=None),
+        threshold=threshold,
     )
 
 
@@ -276,6 +298,16 @@ def format_table(rows: Sequence[Summary], tol: float) -> str:
             f"{r.fp_ok:>5} {r.fp_alarmed:>8} {r.ok_share:>6.3f} "
             f"{r.render_ms_per_scene:>5.0f}ms {r.localize_ms_per_scene:>6.0f}ms"
         )
+    for r in rows:
+        if r.top_wrong_logit is not None and r.threshold is not None:
+            gap = r.threshold - r.top_wrong_logit
+            side = f"{gap:.2f} below" if gap >= 0 else f"{-gap:.2f} ABOVE"
+            lines.append(
+                f"  {r.family}/{r.look}: {r.wrong_candidates} wrong candidates judged, the "
+                f"highest at logit {r.top_wrong_logit:.2f}, {side} the threshold {r.threshold:.2f}"
+            )
+        else:
+            lines.append(f"  {r.family}/{r.look}: {r.wrong_candidates} wrong candidates judged")
     for r in rows:
         for w in r.wrong:
             state = "ok" if w.result_ok else f"alarm: {w.alarm}"
@@ -312,6 +344,8 @@ def run(args: argparse.Namespace) -> dict:
     if args.report:
         gallery = str(Path(args.report) / "gallery")
         os.makedirs(gallery, exist_ok=True)
+    verifier = Localizer.load(model).verifier
+    threshold = None if verifier is None else float(verifier.threshold)
     rows = []
     for family in args.family:
         for look in args.look:
@@ -322,7 +356,7 @@ def run(args: argparse.Namespace) -> dict:
             outcomes = list(
                 _outcomes(jobs, model, args.workers, args.threads, desc=f"{family}/{look}")
             )
-            rows.append(summarize(family, look, outcomes, time.perf_counter() - t0))
+            rows.append(summarize(family, look, outcomes, time.perf_counter() - t0, threshold))
     summary = {
         "model": model or "bundled",
         "trained": trained,

@@ -213,3 +213,9 @@ def test_evaluate_splits_real_scenes_by_exposure(tmp_path, scenes, localizer):
     assert "| FGAM | over 80 % | 1 | 0 | 1 | 0.000 | - |" in report
     saved = json.loads((tmp_path / "report" / "table.json").read_text())
     assert [r["model"] for r in saved] == [r.model for r in rows]
+    # How close wrong candidates came: on these scenes the rule accepted none.
+    row = by_model["FGAM"]
+    assert row.threshold == localizer.verifier.threshold and row.wrong_candidates >= 0
+    if row.top_wrong_logit is not None:
+        assert row.top_wrong_logit <= row.threshold
+    assert saved[-1]["threshold"] == row.threshold and "accept rule judged" in report

@@ -80,3 +80,29 @@ def test_misses_under_overexposure_are_counted_and_reported():
     assert "1 of FGAM's 2 misses are among them" in table
     clear = score_rows("FGAM", [score_image(labels, labels, 7, 5.0)], ["a"])
     assert "overexposed" not in format_table([clear])
+
+
+def test_wrong_candidates_are_those_beyond_the_tolerance_and_the_closest_is_reported():
+    from fgam.evaluate import format_table, wrong_candidate_logits
+    from fgam.types import JudgedCandidate
+
+    labels = np.array([[0.0, 0.0], [100.0, 0.0]])
+    cands = [
+        JudgedCandidate(0, 7.0, 0.0, 0.9, 0, 5.0),  # on a label (7 px: inclusive)
+        JudgedCandidate(0, 0.0, 8.0, 0.8, 0, -1.5),  # 8 px off
+        JudgedCandidate(1, 150.0, 0.0, 0.7, 1, 0.25),  # 50 px off
+        JudgedCandidate(1, 300.0, 0.0, 0.9, 1, None),  # out of the network's reach
+    ]
+    assert wrong_candidate_logits(cands, labels, 7.0) == [-1.5, 0.25]
+    assert wrong_candidate_logits(cands[:1], np.zeros((0, 2)), 7.0) == [5.0]  # no label
+    scores = [score_image(labels, labels, 7, 5.0), score_image(labels, labels, 7, 5.0)]
+    scores[0].wrong_logits = [-1.5, 0.25]
+    scores[1].wrong_logits = [-3.0]
+    row = score_rows("FGAM", scores, ["a", "b"], threshold=2.4)
+    assert (row.wrong_candidates, row.top_wrong_logit, row.threshold) == (3, 0.25, 2.4)
+    assert "judged 3 wrong candidates" in format_table([row])
+    assert "0.25, lies 2.15 below its threshold 2.40" in format_table([row])
+    row.top_wrong_logit = 3.0
+    assert "3.00, lies 0.60 above its threshold" in format_table([row])
+    # A model without an accept rule says nothing of it.
+    assert "accept rule" not in format_table([score_rows("FGAM", scores, ["a", "b"])])

@@ -201,3 +201,22 @@ def test_load_refuses_an_empty_path_and_unbounded_threads():
     for margin in (-1, float("nan"), float("inf"), "20", True, 1e6):
         with pytest.raises(ValueError, match="search_margin"):
             Localizer.load(None, search_margin=margin)
+
+
+def test_candidates_hold_every_point_with_its_logit(localizer, scenes, rng):
+    threshold = localizer.verifier.threshold
+    for scene in scenes:
+        result = localizer.localize(scene.image)
+        cands = localizer.candidates(scene.image)
+        assert all(0 <= c.roi < len(result.rois) for c in cands)
+        judged = {(c.x, c.y): c for c in cands if c.logit is not None}
+        for p in result.points:
+            # The point given is a candidate the rule accepts, in the ROI of its box.
+            c = judged[(p.x, p.y)]
+            assert c.logit > threshold and result.rois[c.roi].box == p.box
+            assert c.score == p.score and c.template == p.template
+        for rej in result.rejected:
+            if "verifier" in rej.reasons:
+                assert judged[(rej.x, rej.y)].logit <= threshold
+    # No ROI, no candidate.
+    assert localizer.candidates(np.full((1024, 1280), 90, np.uint8)) == ()

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 
+from fgam.localizer import Localizer
+
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "stress_fp.py"
 
 
@@ -54,11 +56,11 @@ def test_summarize_counts_wrong_points_by_result(stress):
     w_ok = stress.Wrong(3, 10.0, 20.0, 16.0, 0.63, 0.9, True, None, None)
     w_alarm = stress.Wrong(4, 1.0, 2.0, 300.0, 0.7, 0.88, False, "1 of 2 points found", None)
     outcomes = [
-        stress.SceneOutcome(3, 1, 1, 1, [0.5], True, 100.0, 30.0, [w_ok]),
-        stress.SceneOutcome(4, 1, 1, 1, [0.3], False, 120.0, 40.0, [w_alarm]),
+        stress.SceneOutcome(3, 1, 1, 1, [0.5], True, 100.0, 30.0, [w_ok], 2, 3.1),
+        stress.SceneOutcome(4, 1, 1, 1, [0.3], False, 120.0, 40.0, [w_alarm], 1, -0.5),
         stress.SceneOutcome(5, 2, 0, 0, [0.2, 0.6], True, 110.0, 35.0),
     ]
-    s = stress.summarize("plate", "harsh", outcomes, 1.0)
+    s = stress.summarize("plate", "harsh", outcomes, 1.0, threshold=2.4)
     assert (s.tp, s.fp, s.fn, s.points) == (4, 2, 2, 6)
     assert (s.fp_ok, s.fp_alarmed) == (1, 1)
     assert s.recall == pytest.approx(4 / 6) and s.mean_error_px == pytest.approx(0.4)
@@ -68,6 +70,9 @@ def test_summarize_counts_wrong_points_by_result(stress):
     assert s.render_ms_per_scene == pytest.approx(110.0)
     text = stress.format_table([s], 7.0)
     assert "scene 3: (10.0, 20.0) 16.0 px from a label" in text and "alarm: 1 of 2" in text
+    # The closest wrong candidate over the scenes, and how far below the threshold.
+    assert (s.wrong_candidates, s.top_wrong_logit, s.threshold) == (3, 3.1, 2.4)
+    assert "3 wrong candidates judged, the highest at logit 3.10, 0.70 ABOVE the threshold" in text
 
 
 def test_smoke_run_on_the_bundled_model(tmp_path):
@@ -95,6 +100,9 @@ def test_smoke_run_on_the_bundled_model(tmp_path):
         assert r["render_ms_per_scene"] > 0 and r["localize_ms_per_scene"] > 0
         for w in r["wrong"]:
             assert w["distance_px"] > 7.0 and (report / w["gallery"]).is_file()
+        assert r["threshold"] == Localizer.load().verifier.threshold
+        if r["fp"]:  # a wrong point is a wrong candidate the rule accepted
+            assert r["top_wrong_logit"] > r["threshold"]
     # The bundled model was trained on the shelf family: it finds those points.
     assert rows[0]["recall"] >= 0.75 and rows[0]["fp"] == 0
 

@@ -31,6 +31,7 @@ _LAZY = {
     "Result": "fgam.types",
     "Point": "fgam.types",
     "Rejection": "fgam.types",
+    "JudgedCandidate": "fgam.types",
     "LocalizationAlarm": "fgam.localizer",
 }
 
@@ -38,7 +39,7 @@ __all__ = ["__version__", "FgamError", "InvalidImage", "InvalidModel", "DatasetE
 
 if TYPE_CHECKING:
     from fgam.localizer import LocalizationAlarm, Localizer, localize  # noqa: F401
-    from fgam.types import Point, Rejection, Result  # noqa: F401
+    from fgam.types import JudgedCandidate, Point, Rejection, Result  # noqa: F401
 
 
 def __getattr__(name: str) -> Any:

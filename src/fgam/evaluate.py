@@ -26,7 +26,7 @@ from fgam.draw import write_overlay
 from fgam.localizer import Localizer, Result
 from fgam.matcher import locate
 from fgam.safeguards import clipped_shares, overexposed_labels
-from fgam.types import search_window
+from fgam.types import JudgedCandidate, search_window
 
 __all__ = [
     "DETECTOR",
@@ -43,6 +43,7 @@ __all__ = [
     "score_rois",
     "score_rows",
     "template_peaks",
+    "wrong_candidate_logits",
     "evaluate",
     "evaluate_command",
     "format_table",
@@ -104,6 +105,7 @@ class ImageScore:
     found: list[bool] = field(default_factory=list)
     label_errors: list[float] = field(default_factory=list)
     clipped: list[float] = field(default_factory=list)
+    wrong_logits: list[float] = field(default_factory=list)
 
     @property
     def all_correct(self) -> bool:
@@ -130,6 +132,9 @@ class Row:
     overexposed_labels: int = 0
     fn_overexposed: int = 0
     by_exposure: list[ExposureScore] = field(default_factory=list)
+    wrong_candidates: int = 0
+    top_wrong_logit: float | None = None
+    threshold: float | None = None
 
 
 def match_points(
@@ -295,8 +300,27 @@ def _by_exposure(scores: Sequence[ImageScore]) -> list[ExposureScore]:
     return out
 
 
-def score_rows(name: str, scores: Sequence[ImageScore], names: Sequence[str]) -> Row:
-    """Aggregate per-image scores into a table row."""
+def wrong_candidate_logits(
+    candidates: Sequence[JudgedCandidate], labels: np.ndarray, tol: float
+) -> list[float]:
+    """The accept rule's logits of the `candidates` (:meth:`Localizer.candidates`) that lie
+    farther than `tol` px from every label: how close wrong matches come to being accepted."""
+    labels = np.asarray(labels, np.float64).reshape(-1, 2)
+    return [
+        c.logit
+        for c in candidates
+        if c.logit is not None
+        and (not len(labels) or float(np.hypot(*(labels - (c.x, c.y)).T).min()) > tol)
+    ]
+
+
+def score_rows(
+    name: str,
+    scores: Sequence[ImageScore],
+    names: Sequence[str],
+    threshold: float | None = None,
+) -> Row:
+    """Aggregate per-image scores into a table row (`threshold`: the accept rule's)."""
     tp = sum(s.tp for s in scores)
     fp = sum(s.fp for s in scores)
     fn = sum(s.fn for s in scores)
@@ -317,6 +341,9 @@ def score_rows(name: str, scores: Sequence[ImageScore], names: Sequence[str]) ->
         overexposed_labels=sum(s.overexposed for s in scores),
         fn_overexposed=sum(s.fn_overexposed for s in scores),
         by_exposure=_by_exposure(scores),
+        wrong_candidates=sum(len(s.wrong_logits) for s in scores),
+        top_wrong_logit=max((v for s in scores for v in s.wrong_logits), default=None),
+        threshold=threshold,
     )
 
 
@@ -436,9 +463,9 @@ def evaluate(
         result = localizer.localize(gray)
         fgam_results.append(result)
         preds = np.array([(p.x, p.y) for p in result.points]).reshape(-1, 2)
-        models.setdefault("FGAM", []).append(
-            score_image(preds, labels, tol, result.timings_ms["total"], over, clipped)
-        )
+        score = score_image(preds, labels, tol, result.timings_ms["total"], over, clipped)
+        score.wrong_logits = wrong_candidate_logits(localizer.candidates(gray), labels, tol)
+        models.setdefault("FGAM", []).append(score)
         boxes = np.array([r.box for r in result.rois]).reshape(-1, 4)
         detect_ms = sum(result.timings_ms[s] for s in ("read", "attention", "decode"))
         models.setdefault(DETECTOR, []).append(score_rois(boxes, labels, detect_ms, over, clipped))
@@ -464,7 +491,12 @@ def evaluate(
         DETECTOR,
         "FGAM",
     ]
-    rows = [score_rows(m, models[m], names) for m in order if m in models]
+    threshold = None if localizer.verifier is None else float(localizer.verifier.threshold)
+    rows = [
+        score_rows(m, models[m], names, threshold if m == "FGAM" else None)
+        for m in order
+        if m in models
+    ]
     if report is not None:
         _write_report(Path(report), rows, dataset, fgam_results, tol)
     return rows
@@ -508,6 +540,17 @@ def format_table(rows: Sequence[Row], tol: float = 7.0) -> str:
             "overexposed patch, where the safeguards must give an alarm; "
             f"{fgam.fn_overexposed} of FGAM's {fgam.fn} misses are among them.\n"
         )
+    if fgam is not None and fgam.threshold is not None:
+        foot += f"The accept rule judged {fgam.wrong_candidates} wrong candidates (none within "
+        if fgam.top_wrong_logit is None:
+            foot += f"{tol:g} px of a label).\n"
+        else:
+            gap = fgam.threshold - fgam.top_wrong_logit
+            side = f"{gap:.2f} below" if gap >= 0 else f"{-gap:.2f} above"
+            foot += (
+                f"{tol:g} px of a label); the highest logit among them, "
+                f"{fgam.top_wrong_logit:.2f}, lies {side} its threshold {fgam.threshold:.2f}.\n"
+            )
     text = head + body + foot
     detector = next((r for r in rows if r.model == DETECTOR), None)
     if detector is not None:

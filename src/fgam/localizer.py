@@ -21,6 +21,7 @@ from fgam.search import CANDIDATES, search_rois
 from fgam.types import (
     MAX_SEARCH_MARGIN,
     ROI,
+    JudgedCandidate,
     ModelConfig,
     Point,
     Rejection,
@@ -223,6 +224,49 @@ class Localizer:
             image_size=(int(gray.shape[0]), int(gray.shape[1])),
             k=cfg.k,
         )
+
+    def candidates(self, image: ImageLike) -> tuple[JudgedCandidate, ...]:
+        """Every candidate the accept rule judges in an image, with its logit.
+
+        For diagnosis and for measuring how close wrong candidates come to the threshold
+        (``benchmarks/stress_fp.py``): the same ROIs, search and refiner as
+        :meth:`localize`, whose points are among these candidates.
+
+        Parameters
+        ----------
+        image : path or ndarray
+            As for :meth:`localize`.
+
+        Returns
+        -------
+        tuple of JudgedCandidate
+            By ROI (in ``Result.rois`` order), then in the matcher's order.
+
+        Raises
+        ------
+        InvalidImage
+            If `image` is not an accepted image.
+        """
+        gray = as_gray(image, self._big)
+        cfg = self.config
+        outputs = self.attention.forward(preprocess(gray, cfg.input_size))
+        rois = self.attention.rois_from_outputs(
+            outputs, gray.shape, cfg.confidence, cfg.k, cfg.nms_iou
+        )
+        _, res = self._search(gray, rois)
+        if res is None:
+            return ()
+        v = self.verifier
+        out = []
+        for i, (roi, cands) in enumerate(zip(rois, self._refine(gray, rois, res), strict=True)):
+            if v is not None and roi.point is not None:
+                cands = describe_refined(
+                    gray, cands, roi.point, v.unit_contexts, v.point_radius, v.any_context
+                )
+            for c in cands:
+                logit = None if c.features is None else float(v.logit(c.features)[0])
+                out.append(JudgedCandidate(i, c.point[0], c.point[1], c.score, c.template, logit))
+        return tuple(out)
 
     def _search(
         self, gray: np.ndarray, rois: list[ROI]

@@ -32,6 +32,7 @@ __all__ = [
     "ROI",
     "Point",
     "Rejection",
+    "JudgedCandidate",
     "Result",
     "box_iou",
     "centre_range",
@@ -431,6 +432,37 @@ class Rejection:
     y: float
     score: float
     reasons: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class JudgedCandidate:
+    """One of the matcher's candidates in an ROI, with the accept rule's logit (a diagnosis).
+
+    :meth:`fgam.Localizer.candidates` gives every one the rule judges; the safeguards'
+    other checks are not applied to it.
+
+    Attributes
+    ----------
+    roi : int
+        Index of its ROI in ``Result.rois`` of the same image.
+    x, y : float
+        Full-image pixel coordinates, after the sub-pixel refiner.
+    score : float
+        Pooled NCC score at the matcher's peak.
+    template : int
+        Index of the template that matched.
+    logit : float or None
+        The accept rule's logit; the rule accepts above ``Localizer.verifier.threshold``.
+        None where the model has no accept rule or the peak lies beyond the reach of the
+        network's point (never accepted).
+    """
+
+    roi: int
+    x: float
+    y: float
+    score: float
+    template: int
+    logit: float | None
 
 
 @dataclass(frozen=True)
