@@ -92,7 +92,9 @@ class ImageScore:
 
     `found` and `label_errors` hold, per label, whether it was found and the distance of
     its prediction (NaN when missed, or when the model gives no point); `clipped` the
-    clipped share of its patch (see :func:`clipped_shares`), empty when not measured.
+    clipped share of its patch (see :func:`clipped_shares`), empty when not measured;
+    `wrong_logits` the accept rule's logits of the wrong candidates it judged (FGAM only,
+    :func:`wrong_candidate_logits`).
     """
 
     tp: int
@@ -115,7 +117,12 @@ class ImageScore:
 
 @dataclass
 class Row:
-    """One row of table I."""
+    """One row of table I.
+
+    For FGAM, `wrong_candidates` counts the wrong candidates its accept rule judged,
+    `top_wrong_logit` is the highest logit among them (None: none) and `threshold` the
+    rule's (None for the other rows, and for a model without a rule).
+    """
 
     model: str
     tp: int
