@@ -18,9 +18,10 @@ upper bound (exact binomial, Clopper-Pearson: with 0 FP about 3,000 / points), r
 mean error of the TPs, the FPs in ok and in alarmed results, the share of ok results, and
 the rendering and localizing time per scene (each worker's own clock, summed over workers).
 Then how close the wrong candidates came: every candidate the accept rule judged
-(:meth:`fgam.Localizer.candidates`) with no label within ``--tol`` px is counted, and the
-highest logit among them is given with its distance below the rule's threshold (a
-candidate above it would be a wrong point if the safeguards' other checks let it pass).
+(:meth:`fgam.Localizer.inspect`, in the pass that localizes) with no label within
+``--tol`` px is counted, and the highest logit among them is given with its distance
+below the rule's threshold (a candidate above it would be a wrong point if the
+safeguards' other checks let it pass).
 
 ``--train`` renders ``--train-n`` (100) scenes of ``--train-family`` with seed
 ``--train-seed`` into ``--workdir`` and trains a model there with plain ``fgam train``
@@ -189,10 +190,10 @@ def _run_scene(job: tuple[str, str, float | None, int, int, float, str | None]) 
     t0 = time.perf_counter()
     scene = render_scene(scene_rng(seed, index), family=family, look=look, glare=glare)
     t1 = time.perf_counter()
-    result = localizer.localize(scene.image)
+    result, judged = localizer.inspect(scene.image)
     t2 = time.perf_counter()
     labels = np.array([lab.point for lab in scene.labels])
-    wrong_logits = wrong_candidate_logits(localizer.candidates(scene.image), labels, tol)
+    wrong_logits = wrong_candidate_logits(judged, labels, tol)
     points = np.array([(p.x, p.y) for p in result.points]).reshape(-1, 2)
     pairs, fps, fns = match_points(points, labels, tol)
     wrong = []

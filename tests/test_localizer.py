@@ -208,6 +208,8 @@ def test_candidates_hold_every_point_with_its_logit(localizer, scenes, rng):
     for scene in scenes:
         result = localizer.localize(scene.image)
         cands = localizer.candidates(scene.image)
+        inspected, judged = localizer.inspect(scene.image)  # one pass gives both
+        assert inspected.points == result.points and judged == cands
         assert all(0 <= c.roi < len(result.rois) for c in cands)
         judged = {(c.x, c.y): c for c in cands if c.logit is not None}
         for p in result.points:

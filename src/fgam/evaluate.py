@@ -310,7 +310,7 @@ def _by_exposure(scores: Sequence[ImageScore]) -> list[ExposureScore]:
 def wrong_candidate_logits(
     candidates: Sequence[JudgedCandidate], labels: np.ndarray, tol: float
 ) -> list[float]:
-    """The accept rule's logits of the `candidates` (:meth:`Localizer.candidates`) that lie
+    """The accept rule's logits of the `candidates` (:meth:`Localizer.inspect`) that lie
     farther than `tol` px from every label: how close wrong matches come to being accepted."""
     labels = np.asarray(labels, np.float64).reshape(-1, 2)
     return [
@@ -467,11 +467,11 @@ def evaluate(
         guards = localizer.config.safeguards
         over = overexposed_labels(gray, labels, localizer.templates, guards)
         clipped = clipped_shares(gray, labels, localizer.templates, guards.saturation_level)
-        result = localizer.localize(gray)
+        result, judged = localizer.inspect(gray)
         fgam_results.append(result)
         preds = np.array([(p.x, p.y) for p in result.points]).reshape(-1, 2)
         score = score_image(preds, labels, tol, result.timings_ms["total"], over, clipped)
-        score.wrong_logits = wrong_candidate_logits(localizer.candidates(gray), labels, tol)
+        score.wrong_logits = wrong_candidate_logits(judged, labels, tol)
         models.setdefault("FGAM", []).append(score)
         boxes = np.array([r.box for r in result.rois]).reshape(-1, 4)
         detect_ms = sum(result.timings_ms[s] for s in ("read", "attention", "decode"))

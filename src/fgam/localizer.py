@@ -174,6 +174,41 @@ class Localizer:
         InvalidImage
             If `image` is not an accepted image.
         """
+        return self._run(image, None)
+
+    def inspect(self, image: ImageLike) -> tuple[Result, tuple[JudgedCandidate, ...]]:
+        """:meth:`localize`, with every candidate the accept rule judged and its logit.
+
+        For diagnosis and for measuring how close wrong candidates come to the threshold
+        (``fgam evaluate``, ``benchmarks/stress_fp.py``), in the same pass: the points of
+        the result are among the candidates.
+
+        Parameters
+        ----------
+        image : path or ndarray
+            As for :meth:`localize`.
+
+        Returns
+        -------
+        Result
+            What :meth:`localize` gives.
+        tuple of JudgedCandidate
+            By ROI (in ``Result.rois`` order), then in the matcher's order.
+
+        Raises
+        ------
+        InvalidImage
+            If `image` is not an accepted image.
+        """
+        judged: list[JudgedCandidate] = []
+        return self._run(image, judged), tuple(judged)
+
+    def candidates(self, image: ImageLike) -> tuple[JudgedCandidate, ...]:
+        """The candidates of :meth:`inspect` alone."""
+        return self.inspect(image)[1]
+
+    def _run(self, image: ImageLike, judged: list[JudgedCandidate] | None) -> Result:
+        """The pipeline; the candidates the rule judges go into `judged` unless None."""
         t0 = time.perf_counter()
         gray = as_gray(image, self._big)
         t1 = time.perf_counter()
@@ -188,7 +223,7 @@ class Localizer:
         t4 = time.perf_counter()
         refined = self._refine(gray, rois, res)
         t5 = time.perf_counter()
-        points, rejected = self._judge(gray, rois, windows, res, refined)
+        points, rejected = self._judge(gray, rois, windows, res, refined, judged)
         t6 = time.perf_counter()
         points = _order(points)
         alarm = None
@@ -224,49 +259,6 @@ class Localizer:
             image_size=(int(gray.shape[0]), int(gray.shape[1])),
             k=cfg.k,
         )
-
-    def candidates(self, image: ImageLike) -> tuple[JudgedCandidate, ...]:
-        """Every candidate the accept rule judges in an image, with its logit.
-
-        For diagnosis and for measuring how close wrong candidates come to the threshold
-        (``benchmarks/stress_fp.py``): the same ROIs, search and refiner as
-        :meth:`localize`, whose points are among these candidates.
-
-        Parameters
-        ----------
-        image : path or ndarray
-            As for :meth:`localize`.
-
-        Returns
-        -------
-        tuple of JudgedCandidate
-            By ROI (in ``Result.rois`` order), then in the matcher's order.
-
-        Raises
-        ------
-        InvalidImage
-            If `image` is not an accepted image.
-        """
-        gray = as_gray(image, self._big)
-        cfg = self.config
-        outputs = self.attention.forward(preprocess(gray, cfg.input_size))
-        rois = self.attention.rois_from_outputs(
-            outputs, gray.shape, cfg.confidence, cfg.k, cfg.nms_iou
-        )
-        _, res = self._search(gray, rois)
-        if res is None:
-            return ()
-        v = self.verifier
-        out = []
-        for i, (roi, cands) in enumerate(zip(rois, self._refine(gray, rois, res), strict=True)):
-            if v is not None and roi.point is not None:
-                cands = describe_refined(
-                    gray, cands, roi.point, v.unit_contexts, v.point_radius, v.any_context
-                )
-            for c in cands:
-                logit = None if c.features is None else float(v.logit(c.features)[0])
-                out.append(JudgedCandidate(i, c.point[0], c.point[1], c.score, c.template, logit))
-        return tuple(out)
 
     def _search(
         self, gray: np.ndarray, rois: list[ROI]
@@ -330,8 +322,12 @@ class Localizer:
         windows: list[Window],
         res: LocateResult | None,
         refined: list[list[Candidate]],
+        judged: list[JudgedCandidate] | None = None,
     ) -> tuple[list[Point], list[Rejection]]:
-        """Verify and check the refined peaks of every ROI; one point per ROI at most."""
+        """Verify and check the refined peaks of every ROI; one point per ROI at most.
+
+        Each candidate judged goes into `judged` (unless None) with its logit.
+        """
         if res is None:
             return [], []
         sg = self.config.safeguards
@@ -353,7 +349,7 @@ class Localizer:
                 continue
             window = clip_window(windows[i], gray.shape)
             if self.verifier is not None and roi.point is not None:
-                point, rej = self._judge_candidates(gray, roi, refined[i], window)
+                point, rej = self._judge_candidates(gray, roi, refined[i], window, i, judged)
                 if point is None:
                     rejected.append(rej)
                 else:
@@ -361,6 +357,8 @@ class Localizer:
                 continue
             (c,) = refined[i]
             tidx = c.template
+            if judged is not None:
+                judged.append(JudgedCandidate(i, c.point[0], c.point[1], c.score, tidx, None))
             ev = PointEvidence(
                 point=c.ncc_point,
                 score=c.score,
@@ -392,22 +390,36 @@ class Localizer:
         return points, rejected
 
     def _judge_candidates(
-        self, gray: np.ndarray, roi: ROI, refined: list[Candidate], window: Window
+        self,
+        gray: np.ndarray,
+        roi: ROI,
+        refined: list[Candidate],
+        window: Window,
+        index: int = 0,
+        judged: list[JudgedCandidate] | None = None,
     ) -> tuple[Point | None, Rejection]:
-        """Judge an ROI's refined candidates: exactly one must pass every check and the rule."""
+        """Judge an ROI's refined candidates: exactly one must pass every check and the rule.
+
+        Each goes into `judged` (unless None) with its logit, as from ROI `index`.
+        """
         v = self.verifier
         sg = self.config.safeguards
         cands = describe_refined(
             gray, refined, roi.point, v.unit_contexts, v.point_radius, v.any_context
         )
         described = [c.features for c in cands if c.features is not None]
-        accepts = iter(v.accepts(np.stack(described)) if described else ())
-        judged: list[tuple[Candidate, list[str]]] = []
+        logits = iter(v.logit(np.stack(described)) if described else ())
+        verdicts: list[tuple[Candidate, list[str]]] = []
         for c in cands:
-            if c.features is None:
-                judged.append((c, ["far_from_network"]))
+            logit = None if c.features is None else float(next(logits))
+            if judged is not None:
+                judged.append(
+                    JudgedCandidate(index, c.point[0], c.point[1], c.score, c.template, logit)
+                )
+            if logit is None:
+                verdicts.append((c, ["far_from_network"]))
                 continue
-            accepted = bool(next(accepts))
+            accepted = logit > v.threshold
             ev = PointEvidence(
                 point=c.ncc_point,
                 score=c.score,
@@ -423,9 +435,9 @@ class Localizer:
             reasons = assess(ev, roi, gray, sg, self.config.pool)
             if not accepted:
                 reasons.append("verifier")
-            judged.append((c, reasons))
-        passing = [c for c, reasons in judged if not reasons]
-        best, reasons = (passing[0], []) if passing else judged[0]
+            verdicts.append((c, reasons))
+        passing = [c for c, reasons in verdicts if not reasons]
+        best, reasons = (passing[0], []) if passing else verdicts[0]
         if len(passing) > 1:
             reasons = ["candidates_disagree"]
         x, y = best.point

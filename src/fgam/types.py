@@ -438,7 +438,7 @@ class Rejection:
 class JudgedCandidate:
     """One of the matcher's candidates in an ROI, with the accept rule's logit (a diagnosis).
 
-    :meth:`fgam.Localizer.candidates` gives every one the rule judges; the safeguards'
+    :meth:`fgam.Localizer.inspect` gives every one the rule judges; the safeguards'
     other checks are not applied to it.
 
     Attributes
