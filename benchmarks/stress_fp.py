@@ -56,6 +56,7 @@ from fgam._progress import progress
 from fgam.draw import draw_result
 from fgam.evaluate import match_points, wrong_candidate_logits
 from fgam.localizer import Localizer
+from fgam.modeldir import default_model_dir, load_model_dir
 from fgam.synth import FAMILIES, LOOKS, render_scene, scene_rng, write_synthetic_dataset
 
 _CROP = 320
@@ -345,7 +346,7 @@ def run(args: argparse.Namespace) -> dict:
     if args.report:
         gallery = str(Path(args.report) / "gallery")
         os.makedirs(gallery, exist_ok=True)
-    verifier = Localizer.load(model).verifier
+    verifier = load_model_dir(model or default_model_dir()).verifier  # files only, no session
     threshold = None if verifier is None else float(verifier.threshold)
     rows = []
     for family in args.family:
