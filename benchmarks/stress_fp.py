@@ -21,7 +21,9 @@ Then how close the wrong candidates came: every candidate the accept rule judged
 (:meth:`fgam.Localizer.inspect`, in the pass that localizes) with no label within
 ``--tol`` px is counted, and the highest logit among them is given with its distance
 below the rule's threshold (a candidate above it would be a wrong point if the
-safeguards' other checks let it pass).
+safeguards' other checks let it pass); and the same for those whose NCC score reaches the
+model's NCC floor (``safeguards.ncc_floor``), the check that a rule weighing NCC at zero
+leans on.
 
 ``--train`` renders ``--train-n`` (100) scenes of ``--train-family`` with seed
 ``--train-seed`` into ``--workdir`` and trains a model there with plain ``fgam train``
@@ -126,6 +128,7 @@ class SceneOutcome:
     wrong: list[Wrong] = field(default_factory=list)
     wrong_candidates: int = 0
     top_wrong_logit: float | None = None
+    top_wrong_logit_over_floor: float | None = None
 
 
 @dataclass
@@ -152,6 +155,8 @@ class Summary:
     wrong: list[Wrong]
     wrong_candidates: int = 0
     top_wrong_logit: float | None = None
+    top_wrong_logit_over_floor: float | None = None
+    """Among the wrong candidates whose NCC score reaches the NCC floor."""
     threshold: float | None = None
 
 
@@ -195,6 +200,8 @@ def _run_scene(job: tuple[str, str, float | None, int, int, float, str | None]) 
     t2 = time.perf_counter()
     labels = np.array([lab.point for lab in scene.labels])
     wrong_logits = wrong_candidate_logits(judged, labels, tol)
+    floor = localizer.config.safeguards.ncc_floor
+    over_floor = wrong_candidate_logits([c for c in judged if c.score >= floor], labels, tol)
     points = np.array([(p.x, p.y) for p in result.points]).reshape(-1, 2)
     pairs, fps, fns = match_points(points, labels, tol)
     wrong = []
@@ -223,6 +230,7 @@ def _run_scene(job: tuple[str, str, float | None, int, int, float, str | None]) 
         wrong,
         len(wrong_logits),
         max(wrong_logits, default=None),
+        max(over_floor, default=None),
     )
 
 
@@ -259,6 +267,9 @@ def summarize(
     wrong = [w for o in outcomes for w in o.wrong]
     n = len(outcomes)
     top = [o.top_wrong_logit for o in outcomes if o.top_wrong_logit is not None]
+    top_floor = [
+        o.top_wrong_logit_over_floor for o in outcomes if o.top_wrong_logit_over_floor is not None
+    ]
     return Summary(
         family=family,
         look=look,
@@ -280,6 +291,7 @@ def summarize(
         wrong=wrong,
         wrong_candidates=sum(o.wrong_candidates for o in outcomes),
         top_wrong_logit=max(top, default=None),
+        top_wrong_logit_over_floor=max(top_floor, default=None),
         threshold=threshold,
     )
 
@@ -304,10 +316,20 @@ def format_table(rows: Sequence[Summary], tol: float) -> str:
         if r.top_wrong_logit is not None and r.threshold is not None:
             gap = r.threshold - r.top_wrong_logit
             side = f"{gap:.2f} below" if gap >= 0 else f"{-gap:.2f} ABOVE"
-            lines.append(
+            line = (
                 f"  {r.family}/{r.look}: {r.wrong_candidates} wrong candidates judged, the "
                 f"highest at logit {r.top_wrong_logit:.2f}, {side} the threshold {r.threshold:.2f}"
             )
+            if r.top_wrong_logit_over_floor is None:
+                line += "; none reaches the NCC floor"
+            elif r.top_wrong_logit_over_floor < r.top_wrong_logit:
+                gap = r.threshold - r.top_wrong_logit_over_floor
+                side = f"{gap:.2f} below" if gap >= 0 else f"{-gap:.2f} ABOVE"
+                line += (
+                    f"; of those reaching the NCC floor, the highest at "
+                    f"{r.top_wrong_logit_over_floor:.2f}, {side}"
+                )
+            lines.append(line)
         else:
             lines.append(f"  {r.family}/{r.look}: {r.wrong_candidates} wrong candidates judged")
     for r in rows:

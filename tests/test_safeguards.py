@@ -136,14 +136,21 @@ def test_overexposed_labels_judge_the_patch_of_the_best_template():
 def test_with_the_network_point_the_verifier_replaces_the_positive_only_rules(gray):
     from dataclasses import replace
 
-    weak = replace(_evidence(score=0.5, second=0.49), net_point=(152.0, 151.0), point_radius=6.0)
-    # no NCC floor, rival ratio or box prior: the verifier weighs them against wrong candidates
+    # a rival nearly as high and a point far off the box prior: the verifier weighs those
+    weak = replace(
+        _evidence(score=0.7, second=0.69, point=(150.0 + 0.35 * 100, 150.0)),
+        net_point=(187.0, 151.0),
+        point_radius=6.0,
+    )
     assert assess(weak, ROI_, gray, SG, pool=2) == []
-    far = replace(weak, net_point=(160.0, 150.0))
+    far = replace(weak, net_point=(195.0, 150.0))
     assert assess(far, ROI_, gray, SG, pool=2) == ["far_from_network"]
     # the refined point is the one judged
-    moved = replace(weak, refined=(159.0, 151.0), step=9.0)
+    moved = replace(weak, refined=(194.0, 151.0), step=9.0)
     assert "far_from_network" in assess(moved, ROI_, gray, SG, pool=2)
+    # the NCC floor stays: a rule may weigh NCC at zero, and is not trusted below it
+    low = replace(weak, score=0.59)
+    assert assess(low, ROI_, gray, SG, pool=2) == ["low_ncc"]
 
 
 def test_calibrate_fits_its_thresholds_and_keeps_every_stated_field(tmp_path):

@@ -56,8 +56,8 @@ def test_summarize_counts_wrong_points_by_result(stress):
     w_ok = stress.Wrong(3, 10.0, 20.0, 16.0, 0.63, 0.9, True, None, None)
     w_alarm = stress.Wrong(4, 1.0, 2.0, 300.0, 0.7, 0.88, False, "1 of 2 points found", None)
     outcomes = [
-        stress.SceneOutcome(3, 1, 1, 1, [0.5], True, 100.0, 30.0, [w_ok], 2, 3.1),
-        stress.SceneOutcome(4, 1, 1, 1, [0.3], False, 120.0, 40.0, [w_alarm], 1, -0.5),
+        stress.SceneOutcome(3, 1, 1, 1, [0.5], True, 100.0, 30.0, [w_ok], 2, 3.1, 1.0),
+        stress.SceneOutcome(4, 1, 1, 1, [0.3], False, 120.0, 40.0, [w_alarm], 1, -0.5, -0.5),
         stress.SceneOutcome(5, 2, 0, 0, [0.2, 0.6], True, 110.0, 35.0),
     ]
     s = stress.summarize("plate", "harsh", outcomes, 1.0, threshold=2.4)
@@ -73,6 +73,9 @@ def test_summarize_counts_wrong_points_by_result(stress):
     # The closest wrong candidate over the scenes, and how far below the threshold.
     assert (s.wrong_candidates, s.top_wrong_logit, s.threshold) == (3, 3.1, 2.4)
     assert "3 wrong candidates judged, the highest at logit 3.10, 0.70 ABOVE the threshold" in text
+    # ... and among those whose NCC reaches the floor.
+    assert s.top_wrong_logit_over_floor == 1.0
+    assert "of those reaching the NCC floor, the highest at 1.00, 1.40 below" in text
 
 
 def test_smoke_run_on_the_bundled_model(tmp_path):

@@ -59,8 +59,9 @@ class PointEvidence:
     network's point `net_point` and the fitted `point_radius`, the reported point must lie
     within that radius of it; a candidate judged so is checked by the verifier, which
     weighs its score and rival peaks against wrong training candidates as well as right
-    ones, so the NCC floor, the box prior and the rival-ratio rule (fitted on right
-    matches alone) are left out.
+    ones, so the box prior and the rival-ratio rule (fitted on right matches alone) are
+    left out. The NCC floor stays: the verifier may weigh NCC at zero, and a score below
+    every right training match lies where it was never fitted.
     """
 
     point: tuple[float, float]
@@ -197,6 +198,8 @@ def assess(
 ) -> list[str]:
     """Reasons (keys of :data:`REASONS`) to reject one matched point; empty if it passes."""
     reasons = []
+    if evidence.score < safeguards.ncc_floor:
+        reasons.append("low_ncc")
     x, y = evidence.point
     lo_x, lo_y, hi_x, hi_y = centre_range(evidence.window, evidence.template.shape, pool)
     if min(x - lo_x, hi_x - x, y - lo_y, hi_y - y) < 1.0:
@@ -207,8 +210,6 @@ def assess(
         if float(np.hypot(fx - nx, fy - ny)) > evidence.point_radius:
             reasons.append("far_from_network")
     else:
-        if evidence.score < safeguards.ncc_floor:
-            reasons.append("low_ncc")
         if evidence.second_score >= safeguards.ambiguity_ratio * evidence.score:
             reasons.append("ambiguous")
         off = _normalized_offset(evidence.final, roi.box) - np.asarray(safeguards.offset_mean)
