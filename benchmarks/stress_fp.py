@@ -21,9 +21,9 @@ Then how close the wrong candidates came: every candidate the accept rule judged
 (:meth:`fgam.Localizer.inspect`, in the pass that localizes) with no label within
 ``--tol`` px is counted, and the highest logit among them is given with its distance
 below the rule's threshold (a candidate above it would be a wrong point if the
-safeguards' other checks let it pass); and the same for those whose NCC score reaches the
-model's NCC floor (``safeguards.ncc_floor``), the check that a rule weighing NCC at zero
-leans on.
+safeguards' other checks let it pass); and the same for those the NCC floor lets past
+(:func:`fgam.safeguards.under_ncc_floor`: a score at least ``safeguards.ncc_floor``, or a
+patch with clipped pixels), the check that a rule weighing NCC at zero leans on.
 
 ``--train`` renders ``--train-n`` (100) scenes of ``--train-family`` with seed
 ``--train-seed`` into ``--workdir`` and trains a model there with plain ``fgam train``
@@ -59,6 +59,7 @@ from fgam.draw import draw_result
 from fgam.evaluate import match_points, wrong_candidate_logits
 from fgam.localizer import Localizer
 from fgam.modeldir import default_model_dir, load_model_dir
+from fgam.safeguards import under_ncc_floor
 from fgam.synth import FAMILIES, LOOKS, render_scene, scene_rng, write_synthetic_dataset
 
 _CROP = 320
@@ -156,7 +157,7 @@ class Summary:
     wrong_candidates: int = 0
     top_wrong_logit: float | None = None
     top_wrong_logit_over_floor: float | None = None
-    """Among the wrong candidates whose NCC score reaches the NCC floor."""
+    """Among the wrong candidates the NCC floor lets past."""
     threshold: float | None = None
 
 
@@ -200,8 +201,15 @@ def _run_scene(job: tuple[str, str, float | None, int, int, float, str | None]) 
     t2 = time.perf_counter()
     labels = np.array([lab.point for lab in scene.labels])
     wrong_logits = wrong_candidate_logits(judged, labels, tol)
-    floor = localizer.config.safeguards.ncc_floor
-    over_floor = wrong_candidate_logits([c for c in judged if c.score >= floor], labels, tol)
+    sg = localizer.config.safeguards
+    past_floor = [
+        c
+        for c in judged
+        if not under_ncc_floor(
+            scene.image, (c.x, c.y), c.score, localizer.templates[c.template].shape, sg
+        )
+    ]
+    over_floor = wrong_candidate_logits(past_floor, labels, tol)
     points = np.array([(p.x, p.y) for p in result.points]).reshape(-1, 2)
     pairs, fps, fns = match_points(points, labels, tol)
     wrong = []
@@ -321,12 +329,14 @@ def format_table(rows: Sequence[Summary], tol: float) -> str:
                 f"highest at logit {r.top_wrong_logit:.2f}, {side} the threshold {r.threshold:.2f}"
             )
             if r.top_wrong_logit_over_floor is None:
-                line += "; none reaches the NCC floor"
-            elif r.top_wrong_logit_over_floor < r.top_wrong_logit:
+                line += "; the NCC floor turns every one down"
+            elif r.top_wrong_logit_over_floor == r.top_wrong_logit:
+                line += "; the NCC floor lets it past"
+            else:
                 gap = r.threshold - r.top_wrong_logit_over_floor
                 side = f"{gap:.2f} below" if gap >= 0 else f"{-gap:.2f} ABOVE"
                 line += (
-                    f"; of those reaching the NCC floor, the highest at "
+                    f"; of those the NCC floor lets past, the highest at "
                     f"{r.top_wrong_logit_over_floor:.2f}, {side}"
                 )
             lines.append(line)

@@ -3,7 +3,7 @@ import pytest
 
 from fgam.attention import ROI
 from fgam.modeldir import Safeguards
-from fgam.safeguards import REASONS, PointEvidence, assess, saturated_fraction
+from fgam.safeguards import REASONS, PointEvidence, assess, saturated_fraction, under_ncc_floor
 
 SG = Safeguards(
     ncc_floor=0.6,
@@ -148,9 +148,15 @@ def test_with_the_network_point_the_verifier_replaces_the_positive_only_rules(gr
     # the refined point is the one judged
     moved = replace(weak, refined=(194.0, 151.0), step=9.0)
     assert "far_from_network" in assess(moved, ROI_, gray, SG, pool=2)
-    # the NCC floor stays: a rule may weigh NCC at zero, and is not trusted below it
+    # the NCC floor stays where nothing is clipped: a rule may weigh NCC at zero
     low = replace(weak, score=0.59)
     assert assess(low, ROI_, gray, SG, pool=2) == ["low_ncc"]
+    assert under_ncc_floor(gray, low.final, low.score, TEMPLATE.shape, SG)
+    assert not under_ncc_floor(gray, low.final, 0.6, TEMPLATE.shape, SG)
+    # a glare lowers a right tip's plain NCC: a patch with clipped pixels is left to the rule
+    gray[150, 180:190] = 255
+    assert assess(low, ROI_, gray, SG, pool=2) == []
+    assert not under_ncc_floor(gray, low.final, low.score, TEMPLATE.shape, SG)
 
 
 def test_calibrate_fits_its_thresholds_and_keeps_every_stated_field(tmp_path):

@@ -73,9 +73,9 @@ def test_summarize_counts_wrong_points_by_result(stress):
     # The closest wrong candidate over the scenes, and how far below the threshold.
     assert (s.wrong_candidates, s.top_wrong_logit, s.threshold) == (3, 3.1, 2.4)
     assert "3 wrong candidates judged, the highest at logit 3.10, 0.70 ABOVE the threshold" in text
-    # ... and among those whose NCC reaches the floor.
+    # ... and among those the NCC floor lets past.
     assert s.top_wrong_logit_over_floor == 1.0
-    assert "of those reaching the NCC floor, the highest at 1.00, 1.40 below" in text
+    assert "of those the NCC floor lets past, the highest at 1.00, 1.40 below" in text
 
 
 def test_smoke_run_on_the_bundled_model(tmp_path):

@@ -30,6 +30,7 @@ __all__ = [
     "clipped_shares",
     "overexposed_labels",
     "saturated_fraction",
+    "under_ncc_floor",
     "visible_structure",
 ]
 
@@ -60,8 +61,9 @@ class PointEvidence:
     within that radius of it; a candidate judged so is checked by the verifier, which
     weighs its score and rival peaks against wrong training candidates as well as right
     ones, so the box prior and the rival-ratio rule (fitted on right matches alone) are
-    left out. The NCC floor stays: the verifier may weigh NCC at zero, and a score below
-    every right training match lies where it was never fitted.
+    left out. The NCC floor stays where the patch is unclipped (:func:`under_ncc_floor`):
+    the verifier may weigh NCC at zero, and a score below the right training matches' lies
+    where it was never fitted.
     """
 
     point: tuple[float, float]
@@ -189,6 +191,25 @@ def _overexposed(
     return frac > safeguards.saturation_fraction
 
 
+def under_ncc_floor(
+    gray: np.ndarray,
+    point: tuple[float, float],
+    score: float,
+    shape: tuple[int, int],
+    safeguards: Safeguards,
+) -> bool:
+    """Whether the NCC floor turns down a candidate judged with the network's point.
+
+    It does where the candidate's score is under ``safeguards.ncc_floor`` and no pixel of
+    its `shape` patch centred on `point` is clipped: there the score is of the kind the
+    floor was fitted on, while a glare lowers a right tip's plain NCC by itself (the
+    accept rule and the overexposure check judge those).
+    """
+    if score >= safeguards.ncc_floor:
+        return False
+    return saturated_fraction(gray, point, shape, safeguards.saturation_level) == 0.0
+
+
 def assess(
     evidence: PointEvidence,
     roi: ROI,
@@ -198,8 +219,6 @@ def assess(
 ) -> list[str]:
     """Reasons (keys of :data:`REASONS`) to reject one matched point; empty if it passes."""
     reasons = []
-    if evidence.score < safeguards.ncc_floor:
-        reasons.append("low_ncc")
     x, y = evidence.point
     lo_x, lo_y, hi_x, hi_y = centre_range(evidence.window, evidence.template.shape, pool)
     if min(x - lo_x, hi_x - x, y - lo_y, hi_y - y) < 1.0:
@@ -209,7 +228,12 @@ def assess(
         nx, ny = evidence.net_point
         if float(np.hypot(fx - nx, fy - ny)) > evidence.point_radius:
             reasons.append("far_from_network")
+        shape = evidence.template.shape
+        if under_ncc_floor(gray, evidence.final, evidence.score, shape, safeguards):
+            reasons.append("low_ncc")
     else:
+        if evidence.score < safeguards.ncc_floor:
+            reasons.append("low_ncc")
         if evidence.second_score >= safeguards.ambiguity_ratio * evidence.score:
             reasons.append("ambiguous")
         off = _normalized_offset(evidence.final, roi.box) - np.asarray(safeguards.offset_mean)
