@@ -99,7 +99,7 @@ def test_cli_options_and_errors(tmp_path):
     )
     opts = options_from_args(args)
     assert opts.arch == "yolov3-tiny" and opts.crop == (128, 160)
-    assert opts.resolved_input() == (416, 416) and opts.batch_size == 32
+    assert opts.resolved_input() == (416, 416) and opts.batch_size == 8
     with pytest.raises(SystemExit):
         _parse(add_train_arguments, ["--data", "d", "--out", "m", "--input-size", "big"])
     with pytest.raises(ValueError, match="multiples of 32"):

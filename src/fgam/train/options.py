@@ -57,6 +57,9 @@ class TrainOptions:
         Epochs of the second stage (lr `lr_finetune`, everything trainable).
     batch_size, lr, lr_finetune : int, float, float
         Mini-batch size and the learning rates of the two stages (Adam 0.9, 0.999, 1e-8).
+        The paper's 32 suits a front pretrained on COCO; from scratch on about 100 images
+        it gives 3 steps an epoch, and 8 (four times the steps, less time an epoch on a
+        CPU) trains a detector that keeps more tips, glare-washed ones above all.
     val_fraction : float
         Fraction of the images held out for validation (at least one image).
     seed : int
@@ -114,7 +117,7 @@ class TrainOptions:
     init: Path | None = None
     epochs_frozen: int = 150
     epochs: int = 100
-    batch_size: int = 32
+    batch_size: int = 8
     lr: float = 1e-3
     lr_finetune: float = 1e-4
     val_fraction: float = 0.15
