@@ -56,7 +56,7 @@ import numpy as np
 from fgam._atomic import atomic_write_bytes, atomic_write_text
 from fgam._progress import progress
 from fgam.draw import draw_result
-from fgam.evaluate import match_points, wrong_candidate_logits
+from fgam.evaluate import match_points, threshold_gap, wrong_candidate_logits
 from fgam.localizer import Localizer
 from fgam.modeldir import default_model_dir, load_model_dir
 from fgam.safeguards import under_ncc_floor
@@ -322,8 +322,7 @@ def format_table(rows: Sequence[Summary], tol: float) -> str:
         )
     for r in rows:
         if r.top_wrong_logit is not None and r.threshold is not None:
-            gap = r.threshold - r.top_wrong_logit
-            side = f"{gap:.2f} below" if gap >= 0 else f"{-gap:.2f} ABOVE"
+            side = threshold_gap(r.top_wrong_logit, r.threshold, above="ABOVE")
             line = (
                 f"  {r.family}/{r.look}: {r.wrong_candidates} wrong candidates judged, the "
                 f"highest at logit {r.top_wrong_logit:.2f}, {side} the threshold {r.threshold:.2f}"
@@ -333,8 +332,7 @@ def format_table(rows: Sequence[Summary], tol: float) -> str:
             elif r.top_wrong_logit_over_floor == r.top_wrong_logit:
                 line += "; the NCC floor lets it past"
             else:
-                gap = r.threshold - r.top_wrong_logit_over_floor
-                side = f"{gap:.2f} below" if gap >= 0 else f"{-gap:.2f} ABOVE"
+                side = threshold_gap(r.top_wrong_logit_over_floor, r.threshold, above="ABOVE")
                 line += (
                     f"; of those the NCC floor lets past, the highest at "
                     f"{r.top_wrong_logit_over_floor:.2f}, {side}"

@@ -43,6 +43,7 @@ __all__ = [
     "score_rois",
     "score_rows",
     "template_peaks",
+    "threshold_gap",
     "wrong_candidate_logits",
     "evaluate",
     "evaluate_command",
@@ -307,6 +308,16 @@ def _by_exposure(scores: Sequence[ImageScore]) -> list[ExposureScore]:
     return out
 
 
+def threshold_gap(logit: float, threshold: float, above: str = "above") -> str:
+    """How far `logit` lies from `threshold`, in words: ``"1.20 below"`` or ``"0.30 above"``.
+
+    >>> threshold_gap(1.2, 2.4), threshold_gap(2.7, 2.4, above="ABOVE")
+    ('1.20 below', '0.30 ABOVE')
+    """
+    gap = threshold - logit
+    return f"{gap:.2f} below" if gap >= 0 else f"{-gap:.2f} {above}"
+
+
 def wrong_candidate_logits(
     candidates: Sequence[JudgedCandidate], labels: np.ndarray, tol: float
 ) -> list[float]:
@@ -552,8 +563,7 @@ def format_table(rows: Sequence[Row], tol: float = 7.0) -> str:
         if fgam.top_wrong_logit is None:
             foot += f"{tol:g} px of a label).\n"
         else:
-            gap = fgam.threshold - fgam.top_wrong_logit
-            side = f"{gap:.2f} below" if gap >= 0 else f"{-gap:.2f} above"
+            side = threshold_gap(fgam.top_wrong_logit, fgam.threshold)
             foot += (
                 f"{tol:g} px of a label); the highest logit among them, "
                 f"{fgam.top_wrong_logit:.2f}, lies {side} its threshold {fgam.threshold:.2f}.\n"
