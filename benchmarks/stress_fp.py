@@ -56,7 +56,7 @@ import numpy as np
 from fgam._atomic import atomic_write_bytes, atomic_write_text
 from fgam._progress import progress
 from fgam.draw import draw_result
-from fgam.evaluate import match_points, threshold_gap, wrong_candidate_logits
+from fgam.evaluate import match_points, threshold_gap, wrong_candidates
 from fgam.localizer import Localizer
 from fgam.modeldir import default_model_dir, load_model_dir
 from fgam.safeguards import under_ncc_floor
@@ -200,16 +200,17 @@ def _run_scene(job: tuple[str, str, float | None, int, int, float, str | None]) 
     result, judged = localizer.inspect(scene.image)
     t2 = time.perf_counter()
     labels = np.array([lab.point for lab in scene.labels])
-    wrong_logits = wrong_candidate_logits(judged, labels, tol)
+    wrong_judged = wrong_candidates(judged, labels, tol)
+    wrong_logits = [c.logit for c in wrong_judged if c.logit is not None]
     sg = localizer.config.safeguards
-    past_floor = [
-        c
-        for c in judged
-        if not under_ncc_floor(
+    over_floor = [
+        c.logit
+        for c in wrong_judged
+        if c.logit is not None
+        and not under_ncc_floor(
             scene.image, (c.x, c.y), c.score, localizer.templates[c.template].shape, sg
         )
     ]
-    over_floor = wrong_candidate_logits(past_floor, labels, tol)
     points = np.array([(p.x, p.y) for p in result.points]).reshape(-1, 2)
     pairs, fps, fns = match_points(points, labels, tol)
     wrong = []

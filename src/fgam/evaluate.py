@@ -44,6 +44,7 @@ __all__ = [
     "score_rows",
     "template_peaks",
     "threshold_gap",
+    "wrong_candidates",
     "wrong_candidate_logits",
     "evaluate",
     "evaluate_command",
@@ -318,18 +319,26 @@ def threshold_gap(logit: float, threshold: float, above: str = "above") -> str:
     return f"{gap:.2f} below" if gap >= 0 else f"{-gap:.2f} {above}"
 
 
-def wrong_candidate_logits(
+def wrong_candidates(
     candidates: Sequence[JudgedCandidate], labels: np.ndarray, tol: float
-) -> list[float]:
-    """The accept rule's logits of the `candidates` (:meth:`Localizer.inspect`) that lie
-    farther than `tol` px from every label: how close wrong matches come to being accepted."""
+) -> list[JudgedCandidate]:
+    """The `candidates` (:meth:`Localizer.inspect`) the accept rule gave a logit that lie
+    farther than `tol` px from every label."""
     labels = np.asarray(labels, np.float64).reshape(-1, 2)
     return [
-        c.logit
+        c
         for c in candidates
         if c.logit is not None
         and (not len(labels) or float(np.hypot(*(labels - (c.x, c.y)).T).min()) > tol)
     ]
+
+
+def wrong_candidate_logits(
+    candidates: Sequence[JudgedCandidate], labels: np.ndarray, tol: float
+) -> list[float]:
+    """The accept rule's logits of :func:`wrong_candidates`: how close wrong matches come to
+    being accepted."""
+    return [c.logit for c in wrong_candidates(candidates, labels, tol) if c.logit is not None]
 
 
 def score_rows(
