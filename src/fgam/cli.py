@@ -181,31 +181,18 @@ def _non_negative_int(text: str) -> int:
     return value
 
 
-def _int_in(low: int, high: int):
-    """An argparse type: an integer from `low` to `high`."""
+def _number_in(kind: type, low: float, high: float):
+    """An argparse type: a finite `kind` (int or float) from `low` to `high`."""
+    noun = "an integer" if kind is int else "a number"
+    span = f"{low} to {high}" if kind is int else f"{low:g} to {high:g}"
 
-    def parse(text: str) -> int:
+    def parse(text: str) -> int | float:
         try:
-            value = int(text)
+            value = kind(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
-        if not low <= value <= high:
-            raise argparse.ArgumentTypeError(f"must be from {low} to {high}, got {value}")
-        return value
-
-    return parse
-
-
-def _float_in(low: float, high: float):
-    """An argparse type: a finite number from `low` to `high`."""
-
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+            raise argparse.ArgumentTypeError(f"must be {noun}, got {text!r}") from None
         if not (math.isfinite(value) and low <= value <= high):
-            raise argparse.ArgumentTypeError(f"must be from {low:g} to {high:g}, got {text}")
+            raise argparse.ArgumentTypeError(f"must be from {span}, got {text}")
         return value
 
     return parse
@@ -338,14 +325,14 @@ def build_parser(training: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--model", type=Path, help="model directory (default: the bundled model)")
     p.add_argument(
         "--runs",
-        type=_int_in(1, BENCH_MAX_RUNS),
+        type=_number_in(int, 1, BENCH_MAX_RUNS),
         default=300,
         help=f"calls per mode, 1 to {BENCH_MAX_RUNS} (default 300)",
     )
     p.add_argument("--threads", type=_positive_int, help="onnxruntime threads")
     p.add_argument(
         "--pause-ms",
-        type=_float_in(0.0, BENCH_MAX_PAUSE_MS),
+        type=_number_in(float, 0.0, BENCH_MAX_PAUSE_MS),
         default=33.0,
         help=f"pause before each call of the paced mode, 0 to {BENCH_MAX_PAUSE_MS:g} ms "
         "(default 33, a 30 fps frame period)",
@@ -364,7 +351,7 @@ def build_parser(training: bool = True) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--memory-calls",
-        type=_int_in(0, BENCH_MAX_MEMORY_CALLS),
+        type=_number_in(int, 0, BENCH_MAX_MEMORY_CALLS),
         default=0,
         help="also report the resident memory of a fresh process (no torch) that loads the "
         f"model and calls localize this many times, 0 to {BENCH_MAX_MEMORY_CALLS}",
