@@ -16,8 +16,12 @@ Usage::
    of ``round trip - (decode + localize)``, the target being at most 2 ms. The same
    difference with the server's own decode and localize timings of that very request
    (``timings_ms.image_decode`` and ``timings_ms.localize.total``) is printed beside it:
-   it does not depend on two runs of the localizer taking the same time. Then where the
-   added time goes, step by step, from the server's timings.
+   it does not depend on two runs of the localizer taking the same time. Each round also
+   posts every body to a bare socket server in a process of its own
+   (:func:`bare_http_server`: it reads the body and sends a fixed reply, nothing else), the
+   floor that moving the body over loopback sets on this machine; HTTP's added time beyond
+   that floor is printed too. Then where the added time goes, step by step, from the
+   server's timings.
 2. ``--clients`` clients at once for ``--seconds`` in all, half over HTTP and half over
    TCP, cycling the formats: throughput, p50 and p99 latency, errors.
 
@@ -34,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import random
 import socket
@@ -60,6 +65,7 @@ from fgam.serve.service import ServeConfig, localizer_threads  # noqa: E402
 from fgam.synth import render_scene, scene_rng  # noqa: E402
 
 FORMATS = (".bmp", ".png", ".jpg")
+FORMAT_NAMES = {".bmp": "BMP", ".png": "PNG", ".jpg": "JPEG"}
 PROTOCOLS = ("http", "tcp")
 TARGET_MS = 2.0
 # The server's steps besides decoding and localizing (timings_ms keys).
@@ -138,6 +144,66 @@ def _answered(reply: bytes) -> int | None:
     return None
 
 
+def bare_http_server(listener: socket.socket, replies) -> None:
+    """Answer every POST on `listener` (one client at a time) with the bytes first received
+    on the pipe `replies`, doing nothing
+    else: the headers read, the Content-Length body copied into one buffer of that size as
+    the server reads it, then the fixed reply. Its round trip with a body is what moving
+    that body over loopback and back costs on this machine, for any server in Python."""
+    reply = replies.recv()
+    response = (
+        b"HTTP/1.1 200 OK\r\nContent-Type: application/json\r\n"
+        b"Content-Length: %d\r\n\r\n" % len(reply)
+    ) + reply
+    while True:
+        conn, _ = listener.accept()
+        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        pending = b""
+        with conn:
+            while True:
+                while b"\r\n\r\n" not in pending:
+                    chunk = conn.recv(1 << 16)
+                    if not chunk:
+                        break
+                    pending += chunk
+                else:
+                    header, pending = pending.split(b"\r\n\r\n", 1)
+                    length = 0
+                    for line in header.split(b"\r\n")[1:]:
+                        name, _, value = line.partition(b":")
+                        if name.strip().lower() == b"content-length":
+                            length = int(value)
+                    body = bytearray(length)
+                    view = memoryview(body)
+                    got = min(len(pending), length)
+                    view[:got], pending = pending[:got], pending[got:]
+                    while got < length:
+                        n = conn.recv_into(view[got:])
+                        if not n:
+                            break
+                        got += n
+                    conn.sendall(response)
+                    continue
+                break
+
+
+def start_bare_server():
+    """:func:`bare_http_server` in a process of its own (as the server runs in one), on a
+    free loopback port, forked before this process starts any thread; returns the process,
+    the port and the pipe to send it its reply on."""
+    listener = socket.socket()
+    listener.bind(("127.0.0.1", 0))
+    listener.listen()
+    replies, child_end = multiprocessing.Pipe()
+    proc = multiprocessing.get_context("fork").Process(
+        target=bare_http_server, args=(listener, child_end), daemon=True
+    )
+    proc.start()
+    port = listener.getsockname()[1]
+    listener.close()
+    return proc, port, replies
+
+
 def median(values: list[float]) -> float:
     return float(statistics.median(values)) if values else float("nan")
 
@@ -162,16 +228,20 @@ def server_cpu_ms(pid: int) -> tuple[float, float]:
     return main / 1e6, total / 1e6
 
 
-def sequential(loc, server, bodies, names, rounds):
-    """One request at a time, each just after its image decoded and localized here."""
+def sequential(loc, server, bodies, names, rounds, bare_port):
+    """One request at a time, each just after its image decoded and localized here; and
+    the same bodies posted to the bare server on `bare_port` (:func:`bare_http_server`)."""
     http, tcp = HttpClient(server.port), TcpClient(server.tcp_port)
+    bare = HttpClient(bare_port)
+    floor: dict[str, list[float]] = {ext: [] for ext in FORMATS}
     rows: dict[str, list[dict[str, float]]] = {f"{p} {e}": [] for p in PROTOCOLS for e in FORMATS}
     idle: dict[str, list[float]] = {"GET /v1/health": [], "TCP PING": []}
     # Every request of a round, each one just after this process decoded and localized:
     # the six rows and two requests that do nothing (after the same pause), the floor of a
-    # round trip on this machine. Each round in its own order (seeded), so that no row
-    # always comes first, or after the same one.
+    # round trip on this machine, and each body posted to the bare server. Each round in
+    # its own order (seeded), so that no row always comes first, or after the same one.
     order = [("idle", key) for key in idle] + [(e, p) for e in FORMATS for p in PROTOCOLS]
+    order += [(e, "bare") for e in FORMATS]
     rng = random.Random(0)
     try:
         for r in range(rounds):
@@ -189,6 +259,12 @@ def sequential(loc, server, bodies, names, rounds):
                     idle[proto].append((time.perf_counter() - t0) * 1000.0)
                     continue
                 k = r % len(bodies[ext])
+                if proto == "bare":
+                    loc.localize(decode_image(bodies[ext][k]).gray)
+                    t0 = time.perf_counter()
+                    bare.post(bodies[ext][k])
+                    floor[ext].append((time.perf_counter() - t0) * 1000.0)
+                    continue
                 # The server is idle from here to the request (the CPU it uses meanwhile
                 # is then this request's).
                 cpu0 = server_cpu_ms(server.proc.pid)
@@ -237,7 +313,12 @@ def sequential(loc, server, bodies, names, rounds):
     finally:
         http.close()
         tcp.close()
+        bare.close()
     out = {key: {k: median([e[k] for e in es]) for k in es[0]} for key, es in rows.items()}
+    for ext in FORMATS:
+        r = out[f"http {ext}"]
+        r["bare"] = median(floor[ext])
+        r["beyond_bare"] = r["added"] - r["bare"]
     return out, {key: median(v) for key, v in idle.items()}
 
 
@@ -361,6 +442,16 @@ def _report(figures: dict) -> None:
         + ", ".join(f"{k} {v:.2f} ms" for k, v in figures["idle_round_trip"].items())
         + " (round trip)"
     )
+    http_rows = [(ext, seq[f"http {ext}"]) for ext in FORMATS]
+    print(
+        "  the same bodies posted to a bare socket server in Python (it reads the headers and"
+        " the body\n  into one buffer and sends a fixed reply of the server's size, nothing"
+        " else): "
+        + ", ".join(f"{FORMAT_NAMES[ext]} {r['bare']:.2f}" for ext, r in http_rows)
+        + " ms round trip;\n  HTTP added beyond that floor (added - the bare round trip): "
+        + ", ".join(f"{FORMAT_NAMES[ext]} {r['beyond_bare']:.2f}" for ext, r in http_rows)
+        + " ms"
+    )
     print("\n   where the added time goes (medians, ms; they need not sum to the median added):")
     print(
         "   body = the body's arrival (HTTP) or the file read (TCP), queue = the wait for a"
@@ -414,6 +505,15 @@ def main() -> int:
     if args.threads is None:
         args.threads = localizer_threads(ServeConfig())
     load_start = os.getloadavg()[0]
+    bare, bare_port, replies = start_bare_server()
+    try:
+        return _run(args, load_start, bare_port, replies)
+    finally:
+        bare.kill()
+
+
+def _run(args: argparse.Namespace, load_start: float, bare_port: int, replies) -> int:
+    """Part 1 and 2 against a server of their own, and the report."""
     images = _images()
     bodies: dict[str, list[bytes]] = {}
     names: dict[str, list[str]] = {}
@@ -440,9 +540,10 @@ def main() -> int:
         try:
             warm = HttpClient(server.port)
             for ext in FORMATS:  # warm up the server's session and decoders
-                warm.post(bodies[ext][0])
+                reply = warm.post(bodies[ext][0])[1]
             warm.close()
-            seq, idle = sequential(loc, server, bodies, names, args.rounds)
+            replies.send(reply)  # the bare server answers with a reply of the server's
+            seq, idle = sequential(loc, server, bodies, names, args.rounds, bare_port)
             load_mid = os.getloadavg()[0]
             half = args.seconds / 2
             loaded = {
