@@ -237,3 +237,31 @@ def test_train_warns_when_the_accept_rule_keeps_few_right_points(tmp_path):
     data["scores"]["acceptance"] = {"verifier": "not fitted: the detector found no ROI"}
     (model / "fgam.json").write_text(json.dumps(data))
     assert "no accept rule (not fitted: the detector found no ROI)" in acceptance_warning(model)
+
+
+def test_train_warns_when_the_best_epoch_comes_late(tmp_path):
+    import shutil
+
+    from fgam.modeldir import default_model_dir
+    from fgam.train.cli import schedule_warning
+
+    model = tmp_path / "m"
+    shutil.copytree(default_model_dir(), model)
+    data = json.loads((model / "fgam.json").read_text())
+    training = data["training"]
+    assert training["epochs_frozen"] + training["epochs"] - training["best_epoch"] > 20
+    assert schedule_warning(model, "ann.json") is None  # its best came 60 epochs early
+
+    def warning_with(**changes):
+        (model / "fgam.json").write_text(json.dumps({**data, "training": {**training, **changes}}))
+        return schedule_warning(model, "ann.json")
+
+    total = training["epochs_frozen"] + training["epochs"]
+    late = warning_with(best_epoch=total - 5)
+    assert f"(epoch {total - 5} of {total})" in late
+    assert f"--data ann.json --out {model} --resume --epochs {2 * training['epochs']}`" in late
+    # the last fifth of the second stage counts as late; a short second stage never warns
+    assert warning_with(best_epoch=total - training["epochs"] // 5) is None
+    assert warning_with(best_epoch=total - training["epochs"] // 5 + 1) is not None
+    assert warning_with(best_epoch=9, epochs=9, epochs_frozen=0) is None
+    assert warning_with(best_epoch=None) is None

@@ -20,7 +20,14 @@ from fgam.train.options import (
     TrainOptions,
 )
 
-__all__ = ["add_train_arguments", "run_train", "add_export_arguments", "run_export"]
+__all__ = [
+    "add_train_arguments",
+    "run_train",
+    "schedule_warning",
+    "acceptance_warning",
+    "add_export_arguments",
+    "run_export",
+]
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -147,10 +154,46 @@ def run_train(args: argparse.Namespace) -> int:
 
     out = train_model(options_from_args(args))
     print(out)
-    warning = acceptance_warning(out)
-    if warning:
-        print(f"fgam train: warning: {warning}", file=sys.stderr)
+    for warning in (schedule_warning(out, args.data), acceptance_warning(out)):
+        if warning:
+            print(f"fgam train: warning: {warning}", file=sys.stderr)
     return 0
+
+
+#: ``fgam train`` warns when the best validation loss came in this last share of the
+#: second stage's epochs.
+LATE_BEST_SHARE = 0.2
+
+
+def schedule_warning(model_dir, data) -> str | None:
+    """One line for the line engineer when the detector was likely still improving: its
+    best validation loss came in the last :data:`LATE_BEST_SHARE` of the second stage.
+
+    Parameters
+    ----------
+    model_dir : path
+        The model directory ``fgam train`` wrote.
+    data : path
+        The COCO file it was trained on (for the command that continues the run).
+    """
+    from fgam.modeldir import load_model_dir
+
+    training = load_model_dir(model_dir).config.training
+    try:
+        best, stage2 = int(training["best_epoch"]), int(training["epochs"])
+        total = int(training["epochs_frozen"]) + stage2
+    except (KeyError, TypeError, ValueError):
+        return None  # a model directory written by another tool
+    if stage2 < 10 or best <= total - LATE_BEST_SHARE * stage2:
+        return None
+    return (
+        f"the best validation loss came late in the run (epoch {best} of {total}): the "
+        "detector may still be improving. Continue the run "
+        f"(`fgam train --data {data} --out {model_dir} --resume --epochs {2 * stage2}`: "
+        f"{stage2} more epochs of the second stage) or train again with more epochs "
+        "(--epochs-frozen, --epochs), and compare the models with `fgam evaluate` on "
+        "images neither was trained on"
+    )
 
 
 #: Below this cross-validated recall of the accept rule, ``fgam train`` warns.
