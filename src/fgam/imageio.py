@@ -123,9 +123,9 @@ def _decoder_messages() -> Iterator[list[str]]:
                 os.write(2, ("\n".join(other) + "\n").encode())
 
 
-def _decode(data: np.ndarray, name: str) -> np.ndarray:
+def _decode(data: bytes, name: str) -> np.ndarray:
     """``cv2.imdecode`` of a file's bytes, its size checked first; InvalidImage on failure."""
-    size = header_size(data.tobytes())
+    size = header_size(data)
     if size is not None and size[0] * size[1] > MAX_PIXELS:
         raise InvalidImage(
             f"{name} declares {size[0]}x{size[1]} px, more than the {MAX_PIXELS} px "
@@ -134,7 +134,9 @@ def _decode(data: np.ndarray, name: str) -> np.ndarray:
     img = None
     with _decoder_messages() as messages:
         try:
-            img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+            img = (
+                cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+            )
         except cv2.error as exc:
             messages.append(str(exc).strip().splitlines()[-1])
     if img is None or img.size == 0:
@@ -180,7 +182,7 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
         raise InvalidImage(f"{str(p)!r} is a directory, not an image file")
     if not p.is_file():
         raise InvalidImage(f"image file {str(p)!r} does not exist (no such file)")
-    img = _decode(np.fromfile(p, dtype=np.uint8), repr(str(p)))
+    img = _decode(p.read_bytes(), repr(str(p)))
     if img.ndim == 3:
         if img.shape[2] == 4:
             img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY)
