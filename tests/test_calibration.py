@@ -199,6 +199,11 @@ GOOD = ["0,0,0,0", "100,0,10,0", "100,100,10,10", "0,100,0,10", "50,20,5,2"]
         ([*GOOD[:4], "abc,1,2,3"], "line 5: 'abc' is not a finite number"),
         ([*GOOD[:4], "1,2,3"], "line 5: expected 4 fields"),
         ([*GOOD[:4], "1,2,nan,3"], "line 5: 'nan' is not a finite number"),
+        (["x,y,X,Y"], "pairs.csv holds no x, y, X, Y pairs (only a header line)"),
+        (
+            ["# nothing yet", ""],
+            "pairs.csv holds no x, y, X, Y pairs (only blank or comment lines)",
+        ),
     ],
     ids=[
         "too-few",
@@ -209,6 +214,8 @@ GOOD = ["0,0,0,0", "100,0,10,0", "100,100,10,10", "0,100,0,10", "50,20,5,2"]
         "text",
         "short",
         "nan",
+        "header-only",
+        "empty",
     ],
 )
 def test_bad_pairs_one_line_and_no_file(tmp_path, capsys, rows, message):

@@ -323,8 +323,8 @@ def read_pairs(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     Raises
     ------
     CalibrationError
-        A missing file, a line without four fields, or a field that is not a finite number
-        (naming the line).
+        A missing file, a file without pairs, a line without four fields, or a field that
+        is not a finite number (naming the line).
     """
     p = Path(path)
     text = _read_text(p, "pairs file", encoding="utf-8-sig")
@@ -353,6 +353,9 @@ def read_pairs(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
         if bad:
             raise CalibrationError(f"{p.name} line {lineno}: {bad[0]!r} is not a finite number")
         rows.append([float(v) for v in values])
+    if not rows:
+        what = "only a header line" if not first else "only blank or comment lines"
+        raise CalibrationError(f"{p.name} holds no x, y, X, Y pairs ({what})")
     arr = np.asarray(rows, dtype=np.float64).reshape(-1, 4)
     return arr[:, :2].copy(), arr[:, 2:].copy()
 
