@@ -72,6 +72,15 @@ TARGET_MS = 2.0
 STEPS = ("body", "queue", "calibration", "hash_wait", "keep", "log")
 
 
+def content_length(header: bytes) -> int:
+    """The Content-Length of an HTTP message's header block (0 without one)."""
+    for line in header.split(b"\r\n")[1:]:
+        name, _, value = line.partition(b":")
+        if name.strip().lower() == b"content-length":
+            return int(value)
+    return 0
+
+
 class HttpClient:
     """HTTP/1.1 on one keep-alive connection: POST a body, GET a path."""
 
@@ -87,13 +96,8 @@ class HttpClient:
         while b"\r\n\r\n" not in self.buf:
             self._recv()
         header, self.buf = self.buf.split(b"\r\n\r\n", 1)
-        lines = header.split(b"\r\n")
-        status = int(lines[0].split()[1])
-        length = 0
-        for line in lines[1:]:
-            name, _, value = line.partition(b":")
-            if name.strip().lower() == b"content-length":
-                length = int(value)
+        status = int(header.split(maxsplit=2)[1])
+        length = content_length(header)
         while len(self.buf) < length:
             self._recv()
         out, self.buf = self.buf[:length], self.buf[length:]
@@ -146,10 +150,10 @@ def _answered(reply: bytes) -> int | None:
 
 def bare_http_server(listener: socket.socket, replies) -> None:
     """Answer every POST on `listener` (one client at a time) with the bytes first received
-    on the pipe `replies`, doing nothing
-    else: the headers read, the Content-Length body copied into one buffer of that size as
-    the server reads it, then the fixed reply. Its round trip with a body is what moving
-    that body over loopback and back costs on this machine, for any server in Python."""
+    on the pipe `replies`, doing nothing else: the headers read, the Content-Length body
+    copied into one buffer of that size as the server reads it, then the fixed reply. Its
+    round trip with a body is what moving that body over loopback and back costs on this
+    machine, for any server in Python."""
     reply = replies.recv()
     response = (
         b"HTTP/1.1 200 OK\r\nContent-Type: application/json\r\n"
@@ -158,33 +162,30 @@ def bare_http_server(listener: socket.socket, replies) -> None:
     while True:
         conn, _ = listener.accept()
         conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        pending = b""
         with conn:
-            while True:
-                while b"\r\n\r\n" not in pending:
-                    chunk = conn.recv(1 << 16)
-                    if not chunk:
-                        break
-                    pending += chunk
-                else:
-                    header, pending = pending.split(b"\r\n\r\n", 1)
-                    length = 0
-                    for line in header.split(b"\r\n")[1:]:
-                        name, _, value = line.partition(b":")
-                        if name.strip().lower() == b"content-length":
-                            length = int(value)
-                    body = bytearray(length)
-                    view = memoryview(body)
-                    got = min(len(pending), length)
-                    view[:got], pending = pending[:got], pending[got:]
-                    while got < length:
-                        n = conn.recv_into(view[got:])
-                        if not n:
-                            break
-                        got += n
-                    conn.sendall(response)
-                    continue
-                break
+            _answer_bare(conn, response)
+
+
+def _answer_bare(conn: socket.socket, response: bytes) -> None:
+    # Requests on one connection until the client closes it.
+    pending = b""
+    while True:
+        while b"\r\n\r\n" not in pending:
+            chunk = conn.recv(1 << 16)
+            if not chunk:
+                return
+            pending += chunk
+        header, pending = pending.split(b"\r\n\r\n", 1)
+        length = content_length(header)
+        view = memoryview(bytearray(length))
+        got = min(len(pending), length)
+        view[:got], pending = pending[:got], pending[got:]
+        while got < length:
+            n = conn.recv_into(view[got:])
+            if not n:
+                return
+            got += n
+        conn.sendall(response)
 
 
 def start_bare_server():

@@ -201,13 +201,12 @@ def _run_scene(job: tuple[str, str, float | None, int, int, float, str | None]) 
     t2 = time.perf_counter()
     labels = np.array([lab.point for lab in scene.labels])
     wrong_judged = wrong_candidates(judged, labels, tol)
-    wrong_logits = [c.logit for c in wrong_judged if c.logit is not None]
+    wrong_logits = [c.logit for c in wrong_judged]
     sg = localizer.config.safeguards
     over_floor = [
         c.logit
         for c in wrong_judged
-        if c.logit is not None
-        and not under_ncc_floor(
+        if not under_ncc_floor(
             scene.image, (c.x, c.y), c.score, localizer.templates[c.template].shape, sg
         )
     ]

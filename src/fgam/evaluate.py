@@ -338,7 +338,7 @@ def wrong_candidate_logits(
 ) -> list[float]:
     """The accept rule's logits of :func:`wrong_candidates`: how close wrong matches come to
     being accepted."""
-    return [c.logit for c in wrong_candidates(candidates, labels, tol) if c.logit is not None]
+    return [c.logit for c in wrong_candidates(candidates, labels, tol)]
 
 
 def score_rows(
