@@ -40,6 +40,7 @@ def test_synth_split_train_evaluate_localize(tmp_path, capsys):
     assert config["keypoints"] == 1 and (model / "context.npz").is_file()
     cv = config["verifier"]["cv"]
     assert cv["false_accepts"] == 0 and cv["negatives"] > 0 and cv["recall"] > 0.9
+    assert config["confidence"] == 0.85 and config["fill_confidence"] == 0.25
     fit = config["scores"]["acceptance"]
     # the agreement radius: 1.5 times the network's largest point error on its tips, + 2 px
     expected = max(4.0, 1.5 * fit["network_error_max_px"] + 2.0)

@@ -222,3 +222,35 @@ def test_candidates_hold_every_point_with_its_logit(localizer, scenes, rng):
                 assert judged[(rej.x, rej.y)].logit <= threshold
     # No ROI, no candidate.
     assert localizer.candidates(np.full((1024, 1280), 90, np.uint8)) == ()
+
+
+def _with_confidence(tmp_path, name, **fields):
+    import shutil
+
+    from fgam.modeldir import default_model_dir
+
+    out = tmp_path / name
+    shutil.copytree(default_model_dir(), out)
+    path = out / "fgam.json"
+    data = json.loads(path.read_text())
+    data.update(fields)
+    path.write_text(json.dumps(data))
+    return fgam.Localizer.load(out)
+
+
+def test_fewer_than_k_rois_at_the_confidence_are_filled_from_below_it(localizer, scenes, tmp_path):
+    # No tip reaches 0.9999: without a fill the detector gives too few ROIs, and says at
+    # which confidence; with one, the tips come back from below it, judged as any point.
+    strict = _with_confidence(tmp_path, "strict", confidence=0.9999, fill_confidence=None)
+    filled = _with_confidence(tmp_path, "filled", confidence=0.9999, fill_confidence=0.25)
+    assert localizer.config.fill_confidence == 0.25
+    scene = next(s for s in scenes if not s.overexposed)
+    bare, full, usual = (m.localize(scene.image) for m in (strict, filled, localizer))
+    assert len(bare.rois) < 2 and not bare.ok
+    assert "ROI(s) with confidence >= 0.9999" in bare.alarm
+    assert full.ok and len(full.rois) == 2
+    assert all(0.25 <= r.confidence < 0.9999 for r in full.rois)
+    assert [(p.x, p.y) for p in full.points] == [(p.x, p.y) for p in usual.points]
+    assert np.all(_errors(full, scene) <= 2.0)
+    # the attention stage alone keeps to the model's confidence
+    assert strict.detect(scene.image) == filled.detect(scene.image) == list(bare.rois)

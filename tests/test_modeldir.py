@@ -294,6 +294,29 @@ def test_truncated_refiner_and_context_files_are_invalid_models(tmp_path):
         load_model_dir(out)
 
 
+def test_fill_confidence_round_trips_and_needs_a_rule_and_a_lower_level(tmp_path):
+    templates = _templates()
+    shapes = [t.shape for t in templates]
+    config = _config()
+    config.keypoints, config.fill_confidence = 1, 0.25
+    out = save_model_dir(tmp_path / "m", b"x", config, templates, None, _verifier(shapes))
+    loaded = load_model_dir(out).config
+    assert (loaded.fill_confidence, loaded.roi_confidence) == (0.25, 0.25)
+    for fields, match in (
+        ({"fill_confidence": 0.9}, "fill_confidence 0.9 is above confidence 0.85"),
+        ({"fill_confidence": 0}, "fill_confidence must be a finite number in"),
+        ({"fill_confidence": "0.3"}, "fill_confidence must be a finite number in"),
+        ({"verifier": None, "context": None}, "fill_confidence needs an accept rule"),
+    ):
+        bad = save_model_dir(tmp_path / "b", b"x", config, templates, None, _verifier(shapes))
+        _edit(bad, **fields)
+        with pytest.raises(InvalidModel, match=match):
+            load_model_dir(bad)
+    # without it (every model written before it) the localizer searches at `confidence`
+    plain = _config()
+    assert plain.fill_confidence is None and plain.roi_confidence == plain.confidence
+
+
 def test_the_bundled_model_passes_every_check():
     from fgam.modeldir import default_model_dir
 

@@ -13,6 +13,7 @@ torch = pytest.importorskip("torch")
 from fgam.errors import DatasetError  # noqa: E402
 from fgam.modeldir import load_model_dir  # noqa: E402
 from fgam.synth import write_synthetic_dataset  # noqa: E402
+from fgam.train.acceptance import FILL_CONFIDENCE  # noqa: E402
 from fgam.train.cli import (  # noqa: E402
     add_export_arguments,
     add_train_arguments,
@@ -46,6 +47,8 @@ def test_train_writes_a_complete_model_dir_and_export_rebuilds_it(tmp_path, scen
     assert config.arch == "fgam" and config.input_size == (128, 160)
     assert config.image_size == (1024, 1280)
     assert (config.confidence, config.nms_iou, config.k) == (0.85, 0.5, 2)
+    # ROIs below the confidence are searched only where an accept rule judges them
+    assert config.fill_confidence == (FILL_CONFIDENCE if m.verifier is not None else None)
     assert len(config.anchors) == 2 and all(len(a) == 3 for a in config.anchors)
     assert config.training["n_images"] == 5 and config.training["seed"] == 4
     assert config.training["n_train"] + config.training["n_val"] == 5
@@ -233,7 +236,7 @@ def test_train_warns_when_the_accept_rule_keeps_few_right_points(tmp_path):
         "images/0055.png (1112, 352), detector confidence 0.48, 600 px from a label; "
         "images/0003.png (20, 30), detector confidence 0.30, in an image without labels"
     ) in warning
-    data["verifier"], data["context"] = None, None
+    data["verifier"], data["context"], data["fill_confidence"] = None, None, None
     data["scores"]["acceptance"] = {"verifier": "not fitted: the detector found no ROI"}
     (model / "fgam.json").write_text(json.dumps(data))
     assert "no accept rule (not fitted: the detector found no ROI)" in acceptance_warning(model)

@@ -74,7 +74,7 @@ class Localizer:
     (2, 8)
     >>> result = loc.localize(np.full((1024, 1280), 90, np.uint8))   # nothing to find
     >>> result.ok, result.alarm
-    (False, '0 of 2 points found, the detector found 0 ROI(s) with confidence >= 0.85')
+    (False, '0 of 2 points found, the detector found 0 ROI(s) with confidence >= 0.25')
     """
 
     config: ModelConfig
@@ -152,7 +152,8 @@ class Localizer:
         return self.config.k
 
     def detect(self, image: ImageLike) -> list[ROI]:
-        """The attention stage alone: the ROIs of an image, highest confidence first."""
+        """The attention stage alone: the ROIs of an image at the model's `confidence`
+        (without the fill of :meth:`localize`), highest confidence first."""
         return self.attention.detect(as_gray(image, self._big))
 
     def localize(self, image: ImageLike) -> Result:
@@ -216,7 +217,7 @@ class Localizer:
         outputs = self.attention.forward(preprocess(gray, cfg.input_size))
         t2 = time.perf_counter()
         rois = self.attention.rois_from_outputs(
-            outputs, gray.shape, cfg.confidence, cfg.k, cfg.nms_iou
+            outputs, gray.shape, cfg.roi_confidence, cfg.k, cfg.nms_iou
         )
         t3 = time.perf_counter()
         windows, res = self._search(gray, rois)
@@ -231,7 +232,8 @@ class Localizer:
             parts = [f"{len(points)} of {cfg.k} points found"]
             if len(rois) < cfg.k:
                 parts.append(
-                    f"the detector found {len(rois)} ROI(s) with confidence >= {cfg.confidence}"
+                    f"the detector found {len(rois)} ROI(s) with confidence >= "
+                    f"{cfg.roi_confidence:g}"
                 )
             for rej in rejected:
                 parts.append(

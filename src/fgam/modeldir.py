@@ -24,10 +24,13 @@ A model directory holds
     The verifier's context templates (:mod:`fgam.verify`); the rule itself is the
     ``verifier`` entry of ``fgam.json``.
 
-Format 3 added ``keypoints``, ``verifier`` and ``context``; format 2 added ``refiner``;
-directories of formats 1 and 2 are still read. ``preselect`` (0 when absent: every
-template is matched in full) is how many templates per ROI a half-resolution pass keeps
-for the full match (:func:`fgam.matcher.locate`).
+Format 4 added ``fill_confidence``; format 3 ``keypoints``, ``verifier`` and ``context``;
+format 2 ``refiner``; directories of formats 1 to 3 are still read. ``preselect`` (0 when
+absent: every template is matched in full) is how many templates per ROI a
+half-resolution pass keeps for the full match (:func:`fgam.matcher.locate`).
+``fill_confidence`` (null when absent: no fill) is how far below ``confidence`` the
+localizer looks for ROIs when fewer than ``k`` reach it; it needs an accept rule and may
+not exceed ``confidence``.
 
 :func:`load_model_dir` checks all of it before anything runs (every ``fgam.json`` field's
 type and range, each template, the refiner and context files) and raises
@@ -69,7 +72,7 @@ __all__ = [
     "save_model_dir",
 ]
 
-READABLE_VERSIONS = (1, 2, 3)
+READABLE_VERSIONS = (1, 2, 3, 4)
 CONFIG_NAME = "fgam.json"
 REFINER_NAME = "refine.npz"
 CONTEXT_NAME = "context.npz"
@@ -238,6 +241,8 @@ def parse_config(data: Any) -> ModelConfig:
     }.items():
         if key in d:
             d[key] = _number(d[key], key, lo, hi)
+    if d.get("fill_confidence") is not None:
+        d["fill_confidence"] = _number(d["fill_confidence"], "fill_confidence", 1e-6, 1.0)
     d["safeguards"] = _parse_safeguards(d.get("safeguards", {}))
     for key in ("training", "scores"):
         if key in d and not isinstance(d[key], dict):
@@ -263,6 +268,14 @@ def _check_consistency(config: ModelConfig) -> None:
         raise InvalidModel("a model needs at least one template")
     if config.verifier is not None and not config.keypoints:
         raise InvalidModel("a verifier needs the network's keypoints (keypoints = 1)")
+    if config.fill_confidence is not None:
+        if config.verifier is None:
+            raise InvalidModel("fill_confidence needs an accept rule (verifier) to judge its ROIs")
+        if config.fill_confidence > config.confidence:
+            raise InvalidModel(
+                f"fill_confidence {config.fill_confidence:g} is above confidence "
+                f"{config.confidence:g}: it can only look below it"
+            )
 
 
 def check_config(config: ModelConfig) -> None:

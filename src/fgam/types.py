@@ -44,7 +44,7 @@ __all__ = [
 ]
 
 #: The model-directory format that :class:`ModelConfig` describes.
-FORMAT_VERSION = 3
+FORMAT_VERSION = 4
 #: The attention network's file name in a model directory.
 ONNX_NAME = "model.onnx"
 
@@ -305,6 +305,14 @@ class ModelConfig:
     Sizes are ``(height, width)``; anchors are ``(width, height)`` in network-input pixels,
     one list of anchors per head in the order of `strides`. :mod:`fgam.modeldir` reads,
     checks and writes it as ``fgam.json``.
+
+    The detector's ROIs are those at or above `confidence` (the paper's 0.85), after NMS at
+    `nms_iou`, at most `k`. When fewer than `k` reach it and `fill_confidence` is set, the
+    next-best ROIs down to `fill_confidence` are searched too, up to `k` in all: a tip the
+    detector is unsure of (a washed-out one) still gets its chance, and its point must pass
+    the same safeguards and accept rule, which was fitted on the candidates of boxes down to
+    a lower confidence still (:data:`fgam.train.acceptance.NEGATIVE_CONFIDENCE`). None (models
+    written before it, models without an accept rule): no fill.
     """
 
     arch: str
@@ -316,6 +324,7 @@ class ModelConfig:
     num_classes: int = 1
     width: float = 1.0
     confidence: float = 0.85
+    fill_confidence: float | None = None
     nms_iou: float = 0.5
     k: int = 2
     keypoints: int = 0
@@ -331,6 +340,12 @@ class ModelConfig:
     refiner: str | None = None
     verifier: dict[str, Any] | None = None
     context: str | None = None
+
+    @property
+    def roi_confidence(self) -> float:
+        """The lowest confidence of an ROI the localizer searches: `fill_confidence` or
+        `confidence`."""
+        return self.confidence if self.fill_confidence is None else self.fill_confidence
 
     def to_json(self) -> str:
         """The configuration as indented JSON."""
@@ -481,7 +496,8 @@ class Result:
     rejected : tuple of Rejection
         Candidates turned down by a safeguard.
     rois : tuple of ROI
-        The detector's ROIs (after NMS, confidence and k).
+        The detector's ROIs searched: after NMS, at most k, down to
+        ``ModelConfig.roi_confidence``, highest confidence first.
     timings_ms : dict
         Milliseconds per stage: ``read``, ``attention`` (resize, normalise, network),
         ``decode`` (heads, NMS), ``match`` (the NCC search), ``refine`` (the sub-pixel

@@ -33,6 +33,7 @@ from fgam.verify import Verifier, describe_candidates, fit_verifier, unit_contex
 __all__ = [
     "AcceptanceFit",
     "CandidateOrigin",
+    "FILL_CONFIDENCE",
     "fit_acceptance",
     "limiting_negatives",
     "point_radius_from_errors",
@@ -40,6 +41,11 @@ __all__ = [
 
 #: Detections down to this confidence give the verifier its negatives.
 NEGATIVE_CONFIDENCE = 0.05
+#: A model with an accept rule searches ROIs down to this confidence when fewer than k
+#: reach the detector's own (``ModelConfig.fill_confidence``): five times
+#: :data:`NEGATIVE_CONFIDENCE`, so that the rule has seen wrong candidates of boxes well
+#: below any it judges at run time.
+FILL_CONFIDENCE = 0.25
 #: At most this many ROIs per image (after NMS) are searched for candidates.
 ROIS_PER_IMAGE = 12
 #: The summary names this many of the highest held-out negatives.

@@ -143,6 +143,7 @@ def config_from_checkpoint(state: dict[str, Any]) -> ModelConfig:
             num_classes=arch.num_classes,
             width=arch.width,
             k=int(meta.get("k", 2)),
+            fill_confidence=meta.get("fill_confidence"),
             keypoints=arch.keypoints,
             template_size=tuple(int(v) for v in meta.get("template_size", (40, 30))),
             preselect=int(meta.get("preselect", 0)),

@@ -161,7 +161,7 @@ def _fit_on_detections(
     from fgam.attention import AttentionModel
     from fgam.refine import Refiner
     from fgam.safeguards import assign_boxes, calibrate
-    from fgam.train.acceptance import fit_acceptance
+    from fgam.train.acceptance import FILL_CONFIDENCE, fit_acceptance
     from fgam.train.export import config_from_checkpoint, onnx_bytes
 
     config = config_from_checkpoint({"arch": arch.to_dict(), "meta": meta})
@@ -189,6 +189,7 @@ def _fit_on_detections(
                 meta["scores"]["safeguards_fit"] = f"detector boxes ({held} of {n_points} points)"
                 config.safeguards = safeguards
         meta["verifier"] = None
+        meta["fill_confidence"] = None
         if not arch.keypoints:
             return
         templates = [np.ascontiguousarray(t, np.uint8) for t in meta["templates"]]
@@ -202,6 +203,7 @@ def _fit_on_detections(
     meta["scores"]["acceptance"] = fit.summary
     if fit.verifier is not None:
         meta["verifier"] = fit.verifier.to_dict()
+        meta["fill_confidence"] = FILL_CONFIDENCE
 
 
 def train_model(options: TrainOptions) -> Path:
