@@ -239,18 +239,24 @@ def _with_confidence(tmp_path, name, **fields):
 
 
 def test_fewer_than_k_rois_at_the_confidence_are_filled_from_below_it(localizer, scenes, tmp_path):
-    # No tip reaches 0.9999: without a fill the detector gives too few ROIs, and says at
-    # which confidence; with one, the tips come back from below it, judged as any point.
-    strict = _with_confidence(tmp_path, "strict", confidence=0.9999, fill_confidence=None)
-    filled = _with_confidence(tmp_path, "filled", confidence=0.9999, fill_confidence=0.25)
     assert localizer.config.fill_confidence == 0.25
     scene = next(s for s in scenes if not s.overexposed)
-    bare, full, usual = (m.localize(scene.image) for m in (strict, filled, localizer))
-    assert len(bare.rois) < 2 and not bare.ok
-    assert "ROI(s) with confidence >= 0.9999" in bare.alarm
-    assert full.ok and len(full.rois) == 2
-    assert all(0.25 <= r.confidence < 0.9999 for r in full.rois)
+    usual = localizer.localize(scene.image)
+    low, high = sorted(r.confidence for r in usual.rois)
+    # One tip reaches the confidence, the other does not: without a fill the detector gives
+    # one ROI, and says at which confidence; with one, the other tip comes from below it.
+    level = round((low + high) / 2, 6)
+    strict = _with_confidence(tmp_path, "strict", confidence=level, fill_confidence=None)
+    filled = _with_confidence(tmp_path, "filled", confidence=level, fill_confidence=0.25)
+    bare, full = strict.localize(scene.image), filled.localize(scene.image)
+    assert len(bare.rois) == 1 and not bare.ok
+    assert f"1 ROI(s) with confidence >= {level:g}" in bare.alarm
+    assert full.ok and [r.confidence for r in full.rois] == [high, low]
     assert [(p.x, p.y) for p in full.points] == [(p.x, p.y) for p in usual.points]
     assert np.all(_errors(full, scene) <= 2.0)
     # the attention stage alone keeps to the model's confidence
     assert strict.detect(scene.image) == filled.detect(scene.image) == list(bare.rois)
+    # no ROI at the confidence: nothing to complete, no fill
+    none = _with_confidence(tmp_path, "none", confidence=0.9999, fill_confidence=0.25)
+    result = none.localize(scene.image)
+    assert result.rois == () and "0 ROI(s) with confidence >= 0.9999" in result.alarm

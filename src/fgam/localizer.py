@@ -74,7 +74,7 @@ class Localizer:
     (2, 8)
     >>> result = loc.localize(np.full((1024, 1280), 90, np.uint8))   # nothing to find
     >>> result.ok, result.alarm
-    (False, '0 of 2 points found, the detector found 0 ROI(s) with confidence >= 0.25')
+    (False, '0 of 2 points found, the detector found 0 ROI(s) with confidence >= 0.85')
     """
 
     config: ModelConfig
@@ -219,6 +219,8 @@ class Localizer:
         rois = self.attention.rois_from_outputs(
             outputs, gray.shape, cfg.roi_confidence, cfg.k, cfg.nms_iou
         )
+        if rois and rois[0].confidence < cfg.confidence:
+            rois = []  # the fill completes a scene the detector is sure of, or none
         t3 = time.perf_counter()
         windows, res = self._search(gray, rois)
         t4 = time.perf_counter()
@@ -231,10 +233,11 @@ class Localizer:
         if len(points) != cfg.k:
             parts = [f"{len(points)} of {cfg.k} points found"]
             if len(rois) < cfg.k:
-                parts.append(
-                    f"the detector found {len(rois)} ROI(s) with confidence >= "
-                    f"{cfg.roi_confidence:g}"
-                )
+                sure = sum(r.confidence >= cfg.confidence for r in rois)
+                found = f"the detector found {sure} ROI(s) with confidence >= {cfg.confidence:g}"
+                if len(rois) > sure:
+                    found += f" and {len(rois) - sure} down to {cfg.roi_confidence:g}"
+                parts.append(found)
             for rej in rejected:
                 parts.append(
                     f"ROI at ({rej.box[0]:.0f}, {rej.box[1]:.0f}) rejected: "
