@@ -58,6 +58,7 @@ from fgam._progress import progress
 from fgam.draw import draw_result
 from fgam.evaluate import match_points, threshold_gap, wrong_candidates
 from fgam.localizer import Localizer
+from fgam.misses import count_causes, format_causes, miss_cause
 from fgam.modeldir import default_model_dir, load_model_dir
 from fgam.safeguards import under_ncc_floor
 from fgam.synth import FAMILIES, LOOKS, render_scene, scene_rng, write_synthetic_dataset
@@ -130,6 +131,7 @@ class SceneOutcome:
     wrong_candidates: int = 0
     top_wrong_logit: float | None = None
     top_wrong_logit_over_floor: float | None = None
+    miss_causes: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -159,6 +161,8 @@ class Summary:
     top_wrong_logit_over_floor: float | None = None
     """Among the wrong candidates the NCC floor lets past."""
     threshold: float | None = None
+    misses: dict[str, int] = field(default_factory=dict)
+    """The misses by the stage that lost them (:func:`fgam.misses.count_causes`)."""
 
 
 # One localizer per worker process, loaded by the pool's initializer.
@@ -212,6 +216,11 @@ def _run_scene(job: tuple[str, str, float | None, int, int, float, str | None]) 
     ]
     points = np.array([(p.x, p.y) for p in result.points]).reshape(-1, 2)
     pairs, fps, fns = match_points(points, labels, tol)
+    threshold = None if localizer.verifier is None else localizer.verifier.threshold
+    causes = [
+        miss_cause(result, judged, (float(labels[j][0]), float(labels[j][1])), tol, threshold)
+        for j in fns
+    ]
     wrong = []
     for j in fps:
         p = result.points[j]
@@ -239,6 +248,7 @@ def _run_scene(job: tuple[str, str, float | None, int, int, float, str | None]) 
         len(wrong_logits),
         max(wrong_logits, default=None),
         max(over_floor, default=None),
+        causes,
     )
 
 
@@ -301,6 +311,7 @@ def summarize(
         top_wrong_logit=max(top, default=None),
         top_wrong_logit_over_floor=max(top_floor, default=None),
         threshold=threshold,
+        misses=count_causes(c for o in outcomes for c in o.miss_causes),
     )
 
 
@@ -340,6 +351,9 @@ def format_table(rows: Sequence[Summary], tol: float) -> str:
             lines.append(line)
         else:
             lines.append(f"  {r.family}/{r.look}: {r.wrong_candidates} wrong candidates judged")
+    for r in rows:
+        if r.fn:
+            lines.append(f"  {r.family}/{r.look}: {r.fn} misses: {format_causes(r.misses)}")
     for r in rows:
         for w in r.wrong:
             state = "ok" if w.result_ok else f"alarm: {w.alarm}"

@@ -68,6 +68,7 @@ def test_synth_split_train_evaluate_localize(tmp_path, capsys):
     box_row = rows["Modified Tiny-YOLOv3 (box centre)"]
     # Never a wrong point, most points found, and far closer than the box centres.
     assert fgam_row["fp"] == 0
+    assert sum(fgam_row["misses"].values()) == fgam_row["fn"]
     assert fgam_row["recall"] >= 0.8
     assert fgam_row["mean_error_px"] < 1.5
     assert fgam_row["recall"] > box_row["recall"]

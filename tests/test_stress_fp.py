@@ -56,8 +56,10 @@ def test_summarize_counts_wrong_points_by_result(stress):
     w_ok = stress.Wrong(3, 10.0, 20.0, 16.0, 0.63, 0.9, True, None, None)
     w_alarm = stress.Wrong(4, 1.0, 2.0, 300.0, 0.7, 0.88, False, "1 of 2 points found", None)
     outcomes = [
-        stress.SceneOutcome(3, 1, 1, 1, [0.5], True, 100.0, 30.0, [w_ok], 2, 3.1, 1.0),
-        stress.SceneOutcome(4, 1, 1, 1, [0.3], False, 120.0, 40.0, [w_alarm], 1, -0.5, -0.5),
+        stress.SceneOutcome(3, 1, 1, 1, [0.5], True, 100.0, 30.0, [w_ok], 2, 3.1, 1.0, ["rule"]),
+        stress.SceneOutcome(
+            4, 1, 1, 1, [0.3], False, 120.0, 40.0, [w_alarm], 1, -0.5, -0.5, ["no_roi"]
+        ),
         stress.SceneOutcome(5, 2, 0, 0, [0.2, 0.6], True, 110.0, 35.0),
     ]
     s = stress.summarize("plate", "harsh", outcomes, 1.0, threshold=2.4)
@@ -76,6 +78,9 @@ def test_summarize_counts_wrong_points_by_result(stress):
     # ... and among those the NCC floor lets past.
     assert s.top_wrong_logit_over_floor == 1.0
     assert "of those the NCC floor lets past, the highest at 1.00, 1.40 below" in text
+    # The misses by the stage that lost them.
+    assert s.misses["rule"] == 1 and s.misses["no_roi"] == 1 and sum(s.misses.values()) == 2
+    assert "plate/harsh: 2 misses: 1 no ROI holds it, 1 its candidate turned down" in text
 
 
 def test_smoke_run_on_the_bundled_model(tmp_path):
@@ -98,6 +103,7 @@ def test_smoke_run_on_the_bundled_model(tmp_path):
     ]
     for r in rows:
         assert r["tp"] + r["fn"] == 4 and r["fp"] == len(r["wrong"])
+        assert sum(r["misses"].values()) == r["fn"]
         assert r["fp_ok"] + r["fp_alarmed"] == r["fp"]
         assert r["fp_per_1000_upper95"] >= r["fp_per_1000"]
         assert r["render_ms_per_scene"] > 0 and r["localize_ms_per_scene"] > 0

@@ -4,7 +4,8 @@ Beyond the table, every labelled tip is put in an exposure class by the clipped 
 its patch (:data:`EXPOSURE_CLASSES`, :func:`fgam.safeguards.clipped_shares`), and recall
 and mean error are given per class, for FGAM, for template matching alone and for FGAM's
 detector (a label is found by the detector when one of its ROIs holds it,
-:func:`match_rois`).
+:func:`match_rois`). FGAM's misses are counted by the stage that lost them
+(:mod:`fgam.misses`).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from fgam.dataset import load_coco
 from fgam.draw import write_overlay
 from fgam.localizer import Localizer, Result
 from fgam.matcher import locate
+from fgam.misses import count_causes, format_causes, miss_cause
 from fgam.safeguards import clipped_shares, overexposed_labels
 from fgam.types import JudgedCandidate, search_window
 
@@ -96,7 +98,8 @@ class ImageScore:
     its prediction (NaN when missed, or when the model gives no point); `clipped` the
     clipped share of its patch (see :func:`clipped_shares`), empty when not measured;
     `wrong_logits` the accept rule's logits of the wrong candidates it judged (FGAM only,
-    :func:`wrong_candidate_logits`).
+    :func:`wrong_candidate_logits`); `miss_causes` the :data:`fgam.misses.MISS_CAUSES` key
+    of each missed label (FGAM only).
     """
 
     tp: int
@@ -110,6 +113,7 @@ class ImageScore:
     label_errors: list[float] = field(default_factory=list)
     clipped: list[float] = field(default_factory=list)
     wrong_logits: list[float] = field(default_factory=list)
+    miss_causes: list[str] = field(default_factory=list)
 
     @property
     def all_correct(self) -> bool:
@@ -123,7 +127,9 @@ class Row:
 
     For FGAM, `wrong_candidates` counts the wrong candidates its accept rule judged,
     `top_wrong_logit` is the highest logit among them (None: none) and `threshold` the
-    rule's (None for the other rows, and for a model without a rule).
+    rule's (None for the other rows, and for a model without a rule); `misses` counts its
+    misses by the stage that lost them (:func:`fgam.misses.count_causes`; empty for the
+    other rows).
     """
 
     model: str
@@ -144,6 +150,7 @@ class Row:
     wrong_candidates: int = 0
     top_wrong_logit: float | None = None
     threshold: float | None = None
+    misses: dict[str, int] = field(default_factory=dict)
 
 
 def match_points(
@@ -346,8 +353,10 @@ def score_rows(
     scores: Sequence[ImageScore],
     names: Sequence[str],
     threshold: float | None = None,
+    causes: bool = False,
 ) -> Row:
-    """Aggregate per-image scores into a table row (`threshold`: the accept rule's)."""
+    """Aggregate per-image scores into a table row (`threshold`: the accept rule's; with
+    `causes`, the row counts the misses by cause)."""
     tp = sum(s.tp for s in scores)
     fp = sum(s.fp for s in scores)
     fn = sum(s.fn for s in scores)
@@ -371,6 +380,7 @@ def score_rows(
         wrong_candidates=sum(len(s.wrong_logits) for s in scores),
         top_wrong_logit=max((v for s in scores for v in s.wrong_logits), default=None),
         threshold=threshold,
+        misses=count_causes(c for s in scores for c in s.miss_causes) if causes else {},
     )
 
 
@@ -480,6 +490,7 @@ def evaluate(
     names: list[str] = []
     fgam_results: list[Result] = []
     k = localizer.k
+    threshold = None if localizer.verifier is None else float(localizer.verifier.threshold)
     for rec in progress(dataset.images, desc="evaluate", enabled=show_progress):
         gray = dataset.read(rec)
         labels = dataset.points(rec)
@@ -492,6 +503,11 @@ def evaluate(
         preds = np.array([(p.x, p.y) for p in result.points]).reshape(-1, 2)
         score = score_image(preds, labels, tol, result.timings_ms["total"], over, clipped)
         score.wrong_logits = wrong_candidate_logits(judged, labels, tol)
+        score.miss_causes = [
+            miss_cause(result, judged, (float(labels[j][0]), float(labels[j][1])), tol, threshold)
+            for j, found in enumerate(score.found)
+            if not found
+        ]
         models.setdefault("FGAM", []).append(score)
         boxes = np.array([r.box for r in result.rois]).reshape(-1, 4)
         detect_ms = sum(result.timings_ms[s] for s in ("read", "attention", "decode"))
@@ -518,9 +534,8 @@ def evaluate(
         DETECTOR,
         "FGAM",
     ]
-    threshold = None if localizer.verifier is None else float(localizer.verifier.threshold)
     rows = [
-        score_rows(m, models[m], names, threshold if m == "FGAM" else None)
+        score_rows(m, models[m], names, threshold if m == "FGAM" else None, m == "FGAM")
         for m in order
         if m in models
     ]
@@ -577,6 +592,9 @@ def format_table(rows: Sequence[Row], tol: float = 7.0) -> str:
                 f"{tol:g} px of a label); the highest logit among them, "
                 f"{fgam.top_wrong_logit:.2f}, lies {side} its threshold {fgam.threshold:.2f}.\n"
             )
+    if fgam is not None and fgam.fn:
+        foot += f"FGAM's {fgam.fn} misses, by the stage that lost them: "
+        foot += format_causes(fgam.misses) + ".\n"
     text = head + body + foot
     detector = next((r for r in rows if r.model == DETECTOR), None)
     if detector is not None:
