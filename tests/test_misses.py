@@ -37,6 +37,14 @@ def test_each_stage_is_named(rois, candidates, expected):
     assert miss_cause(_result(rois), candidates, LABEL, 7.0, 2.41) == expected
 
 
+def test_a_candidate_is_held_to_its_own_threshold():
+    rois = (ROI(BOX, 0.5),)  # a fill ROI: its candidates clear one more margin
+    fill = JudgedCandidate(0, 101.0, 100.0, 0.7, 0, 3.0, 3.41)
+    assert miss_cause(_result(rois), (fill,), LABEL, 7.0, 2.41) == "rule"
+    sure = JudgedCandidate(0, 101.0, 100.0, 0.7, 0, 3.0, 2.41)
+    assert miss_cause(_result(rois), (sure,), LABEL, 7.0, 2.41) == "safeguard"
+
+
 def test_a_model_without_a_rule_reads_its_rejected_peak():
     rois = (ROI(BOX, 0.9),)
     near = Rejection(BOX, 0.9, 102.0, 101.0, 0.6, ("low_ncc",))

@@ -30,7 +30,7 @@ from fgam.types import (
     clip_window,
     largest_shape,
 )
-from fgam.verify import Candidate, Verifier, describe_refined, refine_candidates
+from fgam.verify import FILL_MARGIN, Candidate, Verifier, describe_refined, refine_candidates
 
 __all__ = ["Point", "Rejection", "Result", "Localizer", "LocalizationAlarm", "localize"]
 
@@ -409,6 +409,7 @@ class Localizer:
         """
         v = self.verifier
         sg = self.config.safeguards
+        threshold = v.threshold + (FILL_MARGIN if roi.confidence < self.config.confidence else 0.0)
         cands = describe_refined(
             gray, refined, roi.point, v.unit_contexts, v.point_radius, v.any_context
         )
@@ -419,12 +420,14 @@ class Localizer:
             logit = None if c.features is None else float(next(logits))
             if judged is not None:
                 judged.append(
-                    JudgedCandidate(index, c.point[0], c.point[1], c.score, c.template, logit)
+                    JudgedCandidate(
+                        index, c.point[0], c.point[1], c.score, c.template, logit, threshold
+                    )
                 )
             if logit is None:
                 verdicts.append((c, ["far_from_network"]))
                 continue
-            accepted = logit > v.threshold
+            accepted = logit > threshold
             ev = PointEvidence(
                 point=c.ncc_point,
                 score=c.score,

@@ -51,7 +51,9 @@ def miss_cause(
         Distance in px within which a candidate is right.
     threshold : float or None
         The accept rule's threshold (None: a model without a rule, whose candidates are
-        not judged; its one peak per ROI is then read from ``result.rejected``).
+        not judged; its one peak per ROI is then read from ``result.rejected``). A
+        candidate's own ``threshold``, where it has one, counts instead (a fill ROI's
+        candidates must clear more).
 
     Returns
     -------
@@ -76,10 +78,11 @@ def miss_cause(
     right = [c for c in candidates if c.roi in held and near(c.x, c.y)]
     if not right:
         return "no_candidate"
-    logits = [c.logit for c in right if c.logit is not None]
-    if not logits:
+    judged = [c for c in right if c.logit is not None]
+    if not judged:
         return "out_of_reach"
-    return "safeguard" if max(logits) > threshold else "rule"
+    passed = any(c.logit > (threshold if c.threshold is None else c.threshold) for c in judged)
+    return "safeguard" if passed else "rule"
 
 
 def count_causes(causes: Iterable[str]) -> dict[str, int]:

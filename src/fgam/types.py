@@ -312,9 +312,10 @@ class ModelConfig:
     up to `k` in all: in a scene the detector is sure of, a tip it is unsure of (a
     washed-out one) still gets its chance, and its point must pass the same safeguards and
     accept rule, which was fitted on the candidates of boxes down to a lower confidence
-    still (:data:`fgam.train.acceptance.NEGATIVE_CONFIDENCE`). A scene with no ROI at
-    `confidence` (another part, an empty fixture) gets no fill. None (models written before
-    it, models without an accept rule): no fill.
+    still (:data:`fgam.train.acceptance.NEGATIVE_CONFIDENCE`), and clear the rule's
+    threshold by :data:`fgam.verify.FILL_MARGIN` more. A scene with no ROI at `confidence`
+    (another part, an empty fixture) gets no fill. None (models written before it, models
+    without an accept rule): no fill.
     """
 
     arch: str
@@ -469,9 +470,13 @@ class JudgedCandidate:
     template : int
         Index of the template that matched.
     logit : float or None
-        The accept rule's logit; the rule accepts above ``Localizer.verifier.threshold``.
-        None where the model has no accept rule or the peak lies beyond the reach of the
-        network's point (never accepted).
+        The accept rule's logit; the rule accepts above `threshold`. None where the model
+        has no accept rule or the peak lies beyond the reach of the network's point (never
+        accepted).
+    threshold : float or None
+        The logit it had to exceed: ``Localizer.verifier.threshold``, and
+        :data:`fgam.verify.FILL_MARGIN` more in an ROI below ``ModelConfig.confidence``
+        (None without an accept rule).
     """
 
     roi: int
@@ -480,6 +485,7 @@ class JudgedCandidate:
     score: float
     template: int
     logit: float | None
+    threshold: float | None = None
 
 
 @dataclass(frozen=True)

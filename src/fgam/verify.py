@@ -52,6 +52,7 @@ from fgam.types import patch_box
 
 __all__ = [
     "FEATURES",
+    "FILL_MARGIN",
     "WEIGHT_SIGNS",
     "Candidate",
     "describe_candidates",
@@ -72,6 +73,11 @@ FEATURES = ("ncc", "rival", "net_dist", "context", "step")
 
 #: Margin, in logit units, between the highest held-out negative and the threshold.
 LOGIT_MARGIN = 1.0
+
+#: Logit units more that a candidate must clear in an ROI the detector is unsure of (a fill
+#: ROI, below ``ModelConfig.confidence``): such boxes lie on what looks like a tip more
+#: often than the rule's fit saw, so their candidates need one more margin.
+FILL_MARGIN = 1.0
 
 #: Sign each weight of the logistic rule must have: those of :data:`FEATURES`, then of
 #: ``net_dist`` squared (+1: not negative, -1: not positive).
