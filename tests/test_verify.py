@@ -142,8 +142,6 @@ def test_rule_round_trips_and_rejects_malformed_fields(rng, tmp_path):
         ("weights", [1.0]),
         ("scale", [0] * 5),
         ("any_context", 1),
-        ("context_level", 250.0),
-        ("context_level", 0),
     ):
         bad = v.to_dict()
         bad[field] = value
@@ -158,10 +156,6 @@ def test_rule_round_trips_and_rejects_malformed_fields(rng, tmp_path):
     old = v.to_dict()
     del old["any_context"]
     assert not Verifier.from_dict(old, v.contexts).any_context
-    level = fit_verifier(x, y, g, 6.0, _contexts(), context_level=250).verifier
-    assert Verifier.from_dict(level.to_dict(), v.contexts).context_level == 250
-    del old["context_level"]
-    assert Verifier.from_dict(old, v.contexts).context_level is None
 
 
 def test_context_templates_round_trip_and_bad_files_are_invalid_models(tmp_path):
@@ -328,34 +322,3 @@ def test_the_refiner_leaves_a_patch_with_a_clipped_pixel_alone_at_the_clip_level
     assert everywhere.step > 0 and everywhere.point != everywhere.ncc_point
     assert unclipped.step == 0.0 and unclipped.point == unclipped.ncc_point
     assert refine_candidates(*args, 255)[0].step == 0.0  # 255 is at the level too
-
-
-def test_a_clipped_context_patch_also_counts_its_unclipped_pixels(rng):
-    from fgam.templates import cut_patch
-    from fgam.verify import CONTEXT_MIN_VALID, masked_context_scores
-
-    shape = context_shape((40, 30))
-    gray = rng.integers(0, 200, (200, 200)).astype(np.uint8)
-    point = (100.5, 90.5)  # the patch falls on whole pixels: no clipped one bleeds
-    unit = unit_context(cut_patch(gray, point, shape))  # the surroundings of this very point
-    glared = gray.copy()
-    glared[60:100, 85:115] = 255  # a glare over part of them
-    plain = best_context_score(glared, point, [unit])
-    both = best_context_score(glared, point, [unit], level=250)
-    assert plain < 0.9 and both == pytest.approx(1.0, abs=1e-5) and both >= plain
-    # against a reference: centred and normalised over the unclipped pixels alone
-    other = unit_context(rng.random(shape))
-    patch = cut_patch(glared, point, shape).ravel().astype(np.float64)
-    keep = patch < 250
-    a, b = patch[keep] - patch[keep].mean(), other.ravel()[keep] - other.ravel()[keep].mean()
-    expected = float(a @ b / np.sqrt((a @ a) * (b @ b)))
-    got = masked_context_scores(cut_patch(glared, point, shape), [unit, other], 250)
-    assert got[0] == pytest.approx(1.0, abs=1e-9) and got[1] == pytest.approx(expected, abs=1e-9)
-    # without a clipped pixel the level changes nothing; with too few unclipped ones, -1
-    assert best_context_score(gray, point, [unit, other], level=250) == best_context_score(
-        gray, point, [unit, other]
-    )
-    washed = np.full_like(gray, 255)
-    washed[:, :5] = 0
-    assert CONTEXT_MIN_VALID > 0
-    assert (masked_context_scores(cut_patch(washed, point, shape), [unit], 250) == -1.0).all()

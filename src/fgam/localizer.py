@@ -411,13 +411,7 @@ class Localizer:
         sg = self.config.safeguards
         threshold = v.threshold + (FILL_MARGIN if roi.confidence < self.config.confidence else 0.0)
         cands = describe_refined(
-            gray,
-            refined,
-            roi.point,
-            v.unit_contexts,
-            v.point_radius,
-            v.any_context,
-            v.context_level,
+            gray, refined, roi.point, v.unit_contexts, v.point_radius, v.any_context
         )
         described = [c.features for c in cands if c.features is not None]
         logits = iter(v.logit(np.stack(described)) if described else ())

@@ -15,10 +15,7 @@ the training images, says how likely it is to be the labelled point:
     NCC of a patch twice the template's size around it with the mean of such patches
     around the training tips (what the surroundings of a tip look like): of any
     orientation, the best of them, in rules fitted now (``any_context``); of the matched
-    template's orientation in rules fitted before. Where the patch holds clipped pixels,
-    in rules fitted now (``context_level``), the better of that and the NCC over its
-    unclipped pixels alone (:func:`masked_context_scores`): a glare says nothing of what
-    lies under it;
+    template's orientation in rules fitted before;
 ``step``
     how far the sub-pixel refiner moves it (px; 0 without a refiner).
 
@@ -62,10 +59,8 @@ __all__ = [
     "describe_refined",
     "refine_candidates",
     "Verifier",
-    "CONTEXT_MIN_VALID",
     "context_score",
     "best_context_score",
-    "masked_context_scores",
     "unit_context",
     "fit_verifier",
     "build_context_templates",
@@ -83,9 +78,6 @@ LOGIT_MARGIN = 1.0
 #: ROI, below ``ModelConfig.confidence``): such boxes lie on what looks like a tip more
 #: often than the rule's fit saw, so their candidates need one more margin.
 FILL_MARGIN = 1.0
-
-#: Smallest unclipped share of a context patch scored over its unclipped pixels alone.
-CONTEXT_MIN_VALID = 0.2
 
 #: Sign each weight of the logistic rule must have: those of :data:`FEATURES`, then of
 #: ``net_dist`` squared (+1: not negative, -1: not positive).
@@ -150,7 +142,6 @@ def describe_candidates(
     mask_level: int | None = None,
     reach: float | None = None,
     any_context: bool = False,
-    context_level: int | None = None,
 ) -> list[Candidate]:
     """Refine and describe the matcher's candidates of one ROI.
 
@@ -181,8 +172,6 @@ def describe_candidates(
     any_context : bool
         The ``context`` feature is the best over every orientation's context template,
         not the matched template's alone (:attr:`Verifier.any_context`).
-    context_level : int, optional
-        The clip level of the ``context`` feature (:attr:`Verifier.context_level`).
 
     Returns
     -------
@@ -192,9 +181,7 @@ def describe_candidates(
     refined = refine_candidates(
         gray, points, scores, templates, net_point, refiner, mask_level, reach
     )
-    return describe_refined(
-        gray, refined, net_point, contexts, point_radius, any_context, context_level
-    )
+    return describe_refined(gray, refined, net_point, contexts, point_radius, any_context)
 
 
 def refine_candidates(
@@ -241,13 +228,11 @@ def describe_refined(
     contexts: Sequence[np.ndarray],
     point_radius: float,
     any_context: bool = False,
-    context_level: int | None = None,
 ) -> list[Candidate]:
     """:func:`refine_candidates`' candidates with the verifier's features (in reach only).
 
     A candidate's rival is the best score among the ROI's other candidates; its context is
-    scored against every one of `contexts` with `any_context`, else against its template's,
-    with the clip level `context_level` (see :func:`best_context_score`).
+    scored against every one of `contexts` with `any_context`, else against its template's.
     """
     out = []
     for j, c in enumerate(candidates):
@@ -257,7 +242,7 @@ def describe_refined(
         rival = max((q.score for i, q in enumerate(candidates) if i != j), default=float("-inf"))
         units = contexts if any_context else [contexts[c.template]]
         features = candidate_features(
-            gray, c.point, c.score, rival, net_point, c.step, units, point_radius, context_level
+            gray, c.point, c.score, rival, net_point, c.step, units, point_radius
         )
         out.append(dataclasses.replace(c, features=features))
     return out
@@ -279,46 +264,16 @@ def context_score(gray: np.ndarray, point: tuple[float, float], unit: np.ndarray
 
 
 def best_context_score(
-    gray: np.ndarray,
-    point: tuple[float, float],
-    units: Sequence[np.ndarray],
-    level: int | None = None,
+    gray: np.ndarray, point: tuple[float, float], units: Sequence[np.ndarray]
 ) -> float:
-    """The highest :func:`context_score` over `units`, each patch shape cut once.
-
-    With `level`, a patch holding pixels at or above it also counts its NCC over the
-    others alone (:func:`masked_context_scores`), the better of the two.
-    """
+    """The highest :func:`context_score` over `units`, each patch shape cut once."""
     best = float("-inf")
     for shape in dict.fromkeys(u.shape for u in units):
-        raw = cut_patch(gray, point, shape)
-        same = [u for u in units if u.shape == shape]
-        patch = unit_vector(raw)
-        for u in same:
-            best = max(best, float(patch @ u.ravel()))
-        if level is not None and float(raw.max()) >= level:
-            best = max(best, float(masked_context_scores(raw, same, level).max()))
+        patch = unit_vector(cut_patch(gray, point, shape))
+        for u in units:
+            if u.shape == shape:
+                best = max(best, float(patch @ u.ravel()))
     return best
-
-
-def masked_context_scores(patch: np.ndarray, units: Sequence[np.ndarray], level: int) -> np.ndarray:
-    """NCC of `patch` with each of `units` over the patch's pixels below `level` alone.
-
-    Both sides are centred and normalised over those pixels; with fewer than
-    :data:`CONTEXT_MIN_VALID` of them, or where either side is flat there, the score is -1.
-    """
-    p = np.asarray(patch, np.float64).ravel()
-    valid = p < level
-    out = np.full(len(units), -1.0)
-    if int(valid.sum()) < CONTEXT_MIN_VALID * p.size:
-        return out
-    pv = p[valid] - p[valid].mean()
-    t = np.stack([np.ravel(u)[valid] for u in units])
-    t = t - t.mean(axis=1, keepdims=True)
-    den = np.sqrt(float(pv @ pv) * np.einsum("ij,ij->i", t, t))
-    ok = den > 1e-9
-    out[ok] = (t[ok] @ pv) / den[ok]
-    return out
 
 
 def build_context_templates(
@@ -375,9 +330,6 @@ class Verifier:
     any_context : bool
         The ``context`` feature is the best over every orientation's context template
         (False in rules fitted before it was: the matched template's alone).
-    context_level : int or None
-        Where a context patch holds pixels at or above this grey level (the clip level),
-        its NCC over the others alone counts too (None in rules fitted before it did).
     """
 
     mean: tuple[float, ...]
@@ -389,7 +341,6 @@ class Verifier:
     contexts: list[np.ndarray] = field(default_factory=list, repr=False)
     cv: dict[str, Any] = field(default_factory=dict)
     any_context: bool = False
-    context_level: int | None = None
     unit_contexts: list[np.ndarray] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -405,11 +356,6 @@ class Verifier:
             raise InvalidModel("the verifier's numbers must be finite, its scales positive")
         if not (np.isfinite(self.point_radius) and self.point_radius > 0):
             raise InvalidModel(f"point_radius must be positive, got {self.point_radius}")
-        level = self.context_level
-        if level is not None and (
-            isinstance(level, bool) or not isinstance(level, int) or not 1 <= level <= 255
-        ):
-            raise InvalidModel(f"context_level must be an integer from 1 to 255, got {level!r}")
 
     def logit(self, features: np.ndarray) -> np.ndarray:
         """Logits of ``(n, len(FEATURES))`` features (higher: more likely right)."""
@@ -432,7 +378,6 @@ class Verifier:
             "threshold": float(self.threshold),
             "point_radius": float(self.point_radius),
             "any_context": bool(self.any_context),
-            "context_level": self.context_level,
             "cv": self.cv,
         }
 
@@ -456,7 +401,6 @@ class Verifier:
                 contexts=contexts,
                 cv=dict(data.get("cv", {})),
                 any_context=_flag(data.get("any_context", False)),
-                context_level=data.get("context_level"),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise InvalidModel(f"verifier is malformed: {exc}") from exc
@@ -483,14 +427,12 @@ def candidate_features(
     step: float,
     contexts: Sequence[np.ndarray],
     point_radius: float,
-    context_level: int | None = None,
 ) -> np.ndarray:
     """Features of :data:`FEATURES` for one candidate.
 
     `contexts` are the :func:`unit_context` templates it is scored against (the best
-    counts, with the clip level `context_level`: :func:`best_context_score`); `rival` is
-    the best other candidate's score in the window (-inf: none); without a network point
-    the distance counts as the full radius.
+    counts); `rival` is the best other candidate's score in the window (-inf: none);
+    without a network point the distance counts as the full radius.
     """
     ratio = rival / score if np.isfinite(rival) and score > 0 else 0.0
     if net_point is None:
@@ -498,13 +440,7 @@ def candidate_features(
     else:
         dist = float(np.hypot(point[0] - net_point[0], point[1] - net_point[1])) / point_radius
     return np.array(
-        [
-            score,
-            max(ratio, 0.0),
-            dist,
-            best_context_score(gray, point, contexts, context_level),
-            step,
-        ],
+        [score, max(ratio, 0.0), dist, best_context_score(gray, point, contexts), step],
         np.float64,
     )
 
@@ -604,7 +540,6 @@ def fit_verifier(
     margin: float = LOGIT_MARGIN,
     seed: int = 0,
     any_context: bool = False,
-    context_level: int | None = None,
 ) -> VerifierFit:
     """Fit the accept rule on labelled candidates, cross-validated over whole images.
 
@@ -627,9 +562,8 @@ def fit_verifier(
         L2 penalties tried; the one with the best held-out log-loss is kept.
     margin : float
         Logit units between the highest held-out negative and the threshold.
-    any_context, context_level
-        How the ``context`` feature was computed (:attr:`Verifier.any_context`,
-        :attr:`Verifier.context_level`).
+    any_context : bool
+        How the ``context`` feature was computed (:attr:`Verifier.any_context`).
 
     Returns
     -------
@@ -698,7 +632,6 @@ def fit_verifier(
         contexts=[np.asarray(c, np.float32) for c in contexts],
         cv=cv,
         any_context=any_context,
-        context_level=context_level,
     )
     return VerifierFit(verifier, "fitted", held)
 

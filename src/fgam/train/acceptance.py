@@ -188,7 +188,6 @@ def fit_acceptance(
     summary["point_radius_px"] = round(radius, 3)
     # 2. candidates in every ROI down to a low confidence
     units = [unit_context(c) for c in contexts]
-    level = int(config.safeguards.saturation_level)  # a glare hides the surroundings
     # With a preselection the runtime matches the orientations it picks; on new images it
     # may pick any, so the candidates of the full search over every template are judged too.
     searches = [config] if config.preselect == 0 else [config, replace(config, preselect=0)]
@@ -220,7 +219,6 @@ def fit_acceptance(
                     radius,
                     config.safeguards.mask_level,
                     any_context=True,
-                    context_level=level,
                 ):
                     dist = _nearest_label(c.point, lab)
                     feats.append(c.features)
@@ -238,7 +236,6 @@ def fit_acceptance(
         contexts,
         seed=seed,
         any_context=True,
-        context_level=level,
     )
     if fit.verifier is None:
         summary["verifier"] = f"not fitted: {fit.reason}"
