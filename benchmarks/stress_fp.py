@@ -58,7 +58,7 @@ from fgam._progress import progress
 from fgam.draw import draw_result
 from fgam.evaluate import match_points, threshold_gap, wrong_candidates
 from fgam.localizer import Localizer
-from fgam.misses import count_causes, format_causes, miss_cause
+from fgam.misses import count_causes, format_causes, miss_causes
 from fgam.modeldir import default_model_dir, load_model_dir
 from fgam.safeguards import under_ncc_floor
 from fgam.synth import FAMILIES, LOOKS, render_scene, scene_rng, write_synthetic_dataset
@@ -217,10 +217,7 @@ def _run_scene(job: tuple[str, str, float | None, int, int, float, str | None]) 
     points = np.array([(p.x, p.y) for p in result.points]).reshape(-1, 2)
     pairs, fps, fns = match_points(points, labels, tol)
     threshold = None if localizer.verifier is None else localizer.verifier.threshold
-    causes = [
-        miss_cause(result, judged, (float(labels[j][0]), float(labels[j][1])), tol, threshold)
-        for j in fns
-    ]
+    causes = miss_causes(result, judged, labels, fns, tol, threshold)
     wrong = []
     for j in fps:
         p = result.points[j]

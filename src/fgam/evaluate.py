@@ -26,7 +26,7 @@ from fgam.dataset import load_coco
 from fgam.draw import write_overlay
 from fgam.localizer import Localizer, Result
 from fgam.matcher import locate
-from fgam.misses import count_causes, format_causes, miss_cause
+from fgam.misses import count_causes, format_causes, miss_causes
 from fgam.safeguards import clipped_shares, overexposed_labels
 from fgam.types import JudgedCandidate, search_window
 
@@ -503,11 +503,8 @@ def evaluate(
         preds = np.array([(p.x, p.y) for p in result.points]).reshape(-1, 2)
         score = score_image(preds, labels, tol, result.timings_ms["total"], over, clipped)
         score.wrong_logits = wrong_candidate_logits(judged, labels, tol)
-        score.miss_causes = [
-            miss_cause(result, judged, (float(labels[j][0]), float(labels[j][1])), tol, threshold)
-            for j, found in enumerate(score.found)
-            if not found
-        ]
+        missed = [j for j, found in enumerate(score.found) if not found]
+        score.miss_causes = miss_causes(result, judged, labels, missed, tol, threshold)
         models.setdefault("FGAM", []).append(score)
         boxes = np.array([r.box for r in result.rois]).reshape(-1, 4)
         detect_ms = sum(result.timings_ms[s] for s in ("read", "attention", "decode"))

@@ -16,7 +16,7 @@ import numpy as np
 
 from fgam.types import JudgedCandidate, Result
 
-__all__ = ["MISS_CAUSES", "miss_cause", "count_causes", "format_causes"]
+__all__ = ["MISS_CAUSES", "miss_cause", "miss_causes", "count_causes", "format_causes"]
 
 #: The causes, in the pipeline's order, with how a report names them.
 MISS_CAUSES: dict[str, str] = {
@@ -83,6 +83,21 @@ def miss_cause(
         return "out_of_reach"
     passed = any(c.logit > (threshold if c.threshold is None else c.threshold) for c in judged)
     return "safeguard" if passed else "rule"
+
+
+def miss_causes(
+    result: Result,
+    candidates: Sequence[JudgedCandidate],
+    labels: np.ndarray,
+    missed: Iterable[int],
+    tol: float,
+    threshold: float | None,
+) -> list[str]:
+    """:func:`miss_cause` of each label of ``(m, 2)`` `labels` whose index is in `missed`."""
+    return [
+        miss_cause(result, candidates, (float(labels[j][0]), float(labels[j][1])), tol, threshold)
+        for j in missed
+    ]
 
 
 def count_causes(causes: Iterable[str]) -> dict[str, int]:
