@@ -63,6 +63,11 @@ CASES = [
         "wall",
     ),
     Case(
+        "benchmarks/rescale_coco.py",
+        ("--data", "{data}/annotations-test.json", "--scale", "0.5", "--out", "{tmp}/half"),
+        "annotations-test.json",
+    ),
+    Case(
         "benchmarks/synth_template_ceiling.py",
         ("--family", "shelf", "--train", "2", "--test", "2"),
         "shelf",

@@ -58,7 +58,11 @@ def test_train_writes_a_complete_model_dir_and_export_rebuilds_it(tmp_path, scen
     # plain matching by default, turning down points more than 80 % clipped
     assert config.training["match"] == "plain" and not config.safeguards.mask_clipped
     assert config.safeguards.saturation_fraction == 0.8
+    # boxes of about the paper's 100 px: the paper's template and search margin
     assert templates and all(t.shape == (40, 30) for t in templates)
+    assert config.template_size == (40, 30) and config.search_margin == 20
+    scale = config.training["template_scale"]
+    assert scale["chosen"] == 1.0 and [t["scale"] for t in scale["trials"]] == [1.0]
     fit = config.scores["refine"]
     assert fit["used"] == (refiner is not None) == (config.refiner is not None)
     assert fit["n_points"] > 0 and fit["ncc_error_px"] > 0
@@ -115,6 +119,12 @@ def test_cli_options_and_errors(tmp_path):
         TrainOptions(data="d", out="m", preselect=-1).validate()
     args = _parse(add_train_arguments, ["--data", "d.json", "--out", "m", "--preselect", "0"])
     assert options_from_args(args).preselect == 0
+    assert options_from_args(args).template_size is None  # auto: from the boxes
+    for text, size in (("auto", None), ("AUTO", None), ("64x48", (64, 48))):
+        argv = ["--data", "d.json", "--out", "m", "--template-size", text]
+        assert options_from_args(_parse(add_train_arguments, argv)).template_size == size
+    with pytest.raises(SystemExit):
+        _parse(add_train_arguments, ["--data", "d", "--out", "m", "--template-size", "big"])
     assert options_from_args(args).match == "plain"
     with pytest.raises(ValueError, match="match must be one of plain, masked"):
         TrainOptions(data="d", out="m", match="fuzzy").validate()
@@ -201,6 +211,9 @@ def test_template_size_and_match_options_set_the_templates_and_matching(tmp_path
     config, templates, refiner = m.config, m.templates, m.refiner
     assert config.template_size == (24, 18)
     assert config.training["template_size"] == [24, 18]
+    # the search margin follows the template's scale, 0.6 of the paper's 40x30
+    assert config.search_margin == 12
+    assert config.training["template_scale"]["chosen"] == pytest.approx(0.6)
     assert config.preselect == 2 and config.training["preselect"] == 2  # the default
     assert config.training["match"] == "masked" and config.safeguards.mask_clipped
     assert config.safeguards.saturation_fraction == 0.5  # not the plain rule's

@@ -40,6 +40,10 @@ def _size(text: str) -> tuple[int, int]:
     return h, w
 
 
+def _template_size(text: str) -> tuple[int, int] | None:
+    return None if text.strip().lower() == "auto" else _size(text)
+
+
 def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the options of ``fgam train`` to `parser`."""
     d = TrainOptions(data=Path(), out=Path())
@@ -88,11 +92,12 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--template-size",
-        type=_size,
+        type=_template_size,
         default=d.template_size,
-        metavar="HxW",
-        help="tip template for rods from the left or right; quarter-turned tips get WxH "
-        "(default 40x30, the paper's, for tips about 32 px across)",
+        metavar="HxW|auto",
+        help="tip template for rods from the left or right; quarter-turned tips get WxH; "
+        "the search margin and refiner steps follow its scale (default auto: from the "
+        "labelled boxes, the paper's 40x30 for boxes of about 100 px; see fgam.train.scale)",
     )
     parser.add_argument(
         "--preselect",

@@ -146,6 +146,7 @@ def config_from_checkpoint(state: dict[str, Any]) -> ModelConfig:
             fill_confidence=meta.get("fill_confidence"),
             keypoints=arch.keypoints,
             template_size=tuple(int(v) for v in meta.get("template_size", (40, 30))),
+            search_margin=int(meta.get("search_margin", 20)),
             preselect=int(meta.get("preselect", 0)),
             safeguards=Safeguards(**meta.get("safeguards", {})),
             training=dict(meta.get("training", {})),

@@ -89,10 +89,12 @@ class TrainOptions:
         same time. None takes :data:`DEFAULT_CROP` (clipped to the input); the input
         size itself trains on whole images. Validation and export always see the
         whole input.
-    template_size : tuple of int
+    template_size : tuple of int or None
         ``(height, width)`` of the tip templates for rods arriving from the left or right
-        (quarter-turned orientations get ``(width, height)``); the paper's 40 x 30 suits
-        tips about 32 px across in ROIs of about 100 px.
+        (quarter-turned orientations get ``(width, height)``), with the search margin and
+        refiner steps scaled by its area over the paper's 40 x 30. None (the default)
+        takes the scale from the labelled boxes (:mod:`fgam.train.scale`): the paper's
+        sizes for ROIs of about 100 px, which suit tips about 32 px across.
     preselect : int
         Templates per ROI that the model's matcher keeps, after a half-resolution pass
         over all of them, for the full match (default 2; 0: every template in full);
@@ -131,7 +133,7 @@ class TrainOptions:
     augment: bool = True
     glare_rate: float = 0.3
     crop: tuple[int, int] | None = None
-    template_size: tuple[int, int] = (40, 30)
+    template_size: tuple[int, int] | None = None
     preselect: int = 2
     match: str = "plain"
     progress: bool = True
@@ -189,9 +191,10 @@ class TrainOptions:
             raise ValueError(f"preselect must be >= 0, got {self.preselect}")
         if self.match not in MATCH_MODES:
             raise ValueError(f"match must be one of {', '.join(MATCH_MODES)}, got {self.match!r}")
-        th, tw = self.template_size
-        if not (8 <= th <= 256 and 8 <= tw <= 256):
-            raise ValueError(f"template sides must lie in [8, 256] px, got {th}x{tw}")
+        if self.template_size is not None:
+            th, tw = self.template_size
+            if not (8 <= th <= 256 and 8 <= tw <= 256):
+                raise ValueError(f"template sides must lie in [8, 256] px, got {th}x{tw}")
 
 
 @dataclass

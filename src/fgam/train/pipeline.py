@@ -47,9 +47,9 @@ def _sha256(path: Path) -> str:
 
 def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str, Any]:
     """Templates, sub-pixel refiner, safeguards, split and anchors of a fresh run."""
-    from fgam.refine import fit_refiner
     from fgam.safeguards import calibrate
-    from fgam.templates import find_orientations
+    from fgam.train.scale import choose_scale
+    from fgam.types import Safeguards
     from fgam.verify import build_context_templates
 
     n = len(dataset.images)
@@ -60,8 +60,16 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
         raise DatasetError(["the training set holds no labelled point"])
     images = [dataset.read(r) for r in dataset.images]
     points = [dataset.points(r) for r in dataset.images]
-    size = tuple(int(v) for v in options.template_size)
-    orientations = find_orientations(images, points, size)
+    choice = choose_scale(
+        images,
+        points,
+        [a.bbox for r in dataset.images for a in r.annotations],
+        template_size=options.template_size,
+        seed=options.seed,
+        mask_level=Safeguards(mask_clipped=options.match == "masked").mask_level,
+    )
+    size = choice.chosen.template_size
+    orientations = choice.orientations
     templates = [np.ascontiguousarray(o.template, np.uint8) for o in orientations]
     contexts = build_context_templates(
         images, points, [o.members for o in orientations], [t.shape for t in templates]
@@ -91,20 +99,13 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
         width=arch.width,
         k=k,
         template_size=size,
+        search_margin=choice.chosen.search_margin,
         preselect=options.preselect,
     )
     config.safeguards.mask_clipped = options.match == "masked"
     if not config.safeguards.mask_clipped:
         config.safeguards.saturation_fraction = PLAIN_CLIPPED_LIMIT
-    refine = fit_refiner(
-        images,
-        points,
-        orientations,
-        search_margin=config.search_margin,
-        pool=config.pool,
-        seed=options.seed,
-        mask_level=config.safeguards.mask_level,
-    )
+    refine = choice.refine
     config.safeguards.refine_max_step = refine.max_step
     safeguards = calibrate(dataset, templates, config)
     data = Path(options.data)
@@ -115,6 +116,7 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
         "templates": templates,
         "contexts": contexts,
         "template_size": size,
+        "search_margin": int(choice.chosen.search_margin),
         "preselect": int(options.preselect),
         "refiner": refine.refiner.to_arrays() if refine.refiner is not None else None,
         "refine_fit": refine.summary(),
@@ -137,6 +139,7 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
             "lr_finetune": options.lr_finetune,
             "crop": list(c) if (c := options.resolved_crop()) else None,
             "template_size": list(size),
+            "template_scale": choice.summary(),
             "preselect": int(options.preselect),
             "match": options.match,
             "glare_rate": options.glare_rate if options.augment else 0.0,

@@ -1,0 +1,95 @@
+"""A labelled set as a camera of another resolution would see it.
+
+Usage::
+
+    python benchmarks/rescale_coco.py --data data/synth/annotations-train.json \\
+        --scale 1.6 --out data/synth-x1.6
+
+Resizes every image of the COCO keypoints file ``--data`` by ``--scale`` (area averaging
+when shrinking, bilinear when enlarging), maps its boxes and points with the same
+transform as the pixels (pixel centres at integers: ``x' = (x + 0.5) * s - 0.5``), and
+writes the images under ``--out/images/`` and the labels to ``--out/<the same file
+name>``. Files already there from an earlier run of the same images are rewritten. Run
+it on a split's two files to get a test set of the same camera: this is how the README's
+"another camera" rows are made, for ``fgam train`` and ``fgam evaluate`` to run on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+import cv2
+
+from fgam._atomic import atomic_write_with
+from fgam.dataset import Annotation, Dataset, ImageRecord, load_coco, save_coco
+from fgam.errors import FgamError
+
+
+def _mapped(v: float, s: float) -> float:
+    return (v + 0.5) * s - 0.5
+
+
+def _annotation(a: Annotation, sx: float, sy: float) -> Annotation:
+    x, y, w, h = a.bbox
+    return dataclasses.replace(
+        a,
+        bbox=(_mapped(x, sx), _mapped(y, sy), w * sx, h * sy),
+        point=(_mapped(a.point[0], sx), _mapped(a.point[1], sy)),
+    )
+
+
+def _write_png(path: Path, image) -> None:
+    def write(tmp: Path) -> None:
+        if not cv2.imwrite(str(tmp), image, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
+            raise OSError(f"could not write {path}")
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_with(path, write)
+
+
+def rescale(dataset: Dataset, scale: float, out: Path) -> Dataset:
+    """Write `dataset`'s images resized by `scale` under ``out/images``; the new dataset."""
+    records = []
+    for i, rec in enumerate(dataset.images):
+        gray = dataset.read(rec)
+        w, h = max(1, round(rec.width * scale)), max(1, round(rec.height * scale))
+        interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
+        name = f"images/{i:04d}.png"
+        _write_png(out / name, cv2.resize(gray, (w, h), interpolation=interp))
+        sx, sy = w / rec.width, h / rec.height
+        anns = tuple(_annotation(a, sx, sy) for a in rec.annotations)
+        records.append(ImageRecord(rec.id, name, h, w, anns))
+    info = {**dataset.info, "rescaled": {"scale": scale}}
+    return Dataset(out, records, dataset.categories, info)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--data", required=True, type=Path, help="COCO keypoints JSON")
+    ap.add_argument("--scale", required=True, type=float, help="factor, 0.1 to 4")
+    ap.add_argument("--out", required=True, type=Path, help="output folder")
+    args = ap.parse_args(argv)
+    if not 0.1 <= args.scale <= 4.0:
+        print(f"rescale_coco: --scale must lie in [0.1, 4], got {args.scale}", file=sys.stderr)
+        return 2
+    try:
+        dataset = load_coco(args.data)
+        out = args.out
+        if out.resolve() == Path(dataset.root).resolve():
+            print("rescale_coco: --out must not be the dataset's own folder", file=sys.stderr)
+            return 2
+        # Another file of the same folder (the other half of a split) gets its own images.
+        new = rescale(dataset, args.scale, out / args.data.stem)
+        path = save_coco(new, out / args.data.name)
+    except (FgamError, OSError) as exc:
+        print(f"rescale_coco: {exc}", file=sys.stderr)
+        return 2
+    print(path)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
