@@ -62,6 +62,23 @@ def test_choose_scale_keeps_the_papers_sizes_for_boxes_of_the_papers_size(scenes
     )
     summary = choice.summary()
     assert summary["chosen"] == 1.0 and summary["trials"][0]["template_size"] == [40, 30]
+    fit = choice.refine  # the held-out errors of each compared tip, as its means
+    assert len(fit.tip_errors) == fit.n_points > 0
+    assert np.mean([b for b, _ in fit.tip_errors.values()]) == pytest.approx(fit.ncc_error_px)
+    assert np.mean([a for _, a in fit.tip_errors.values()]) == pytest.approx(fit.refined_error_px)
+
+
+def test_tips_washed_out_beyond_the_runtimes_limit_leave_the_comparison(scenes):
+    from fgam.train.scale import _visible_tips
+
+    images, points, _ = _parts(scenes)
+    assert len(_visible_tips(images, points, BASE_TEMPLATE)) == sum(len(p) for p in points)
+    glare = images[0].copy()
+    x, y = (int(round(v)) for v in points[0][1])
+    glare[y - 20 : y + 21, x - 20 : x + 21] = 255
+    tips = _visible_tips([glare, *images[1:]], points, BASE_TEMPLATE)
+    assert (0, 1) not in tips and (0, 0) in tips
+    assert len(tips) == sum(len(p) for p in points) - 1
 
 
 def test_choose_scale_tries_the_boxes_scale_on_a_coarser_camera_and_keeps_the_closer(scenes):

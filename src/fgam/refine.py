@@ -31,7 +31,7 @@ import os
 import zipfile
 import zlib
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -211,6 +211,9 @@ class RefinerFit:
     max_step : float or None
         Longest correction in px to trust (``Safeguards.refine_max_step``): 1.5 times the
         longest held-out step, at least 1 px; None without a refiner.
+    tip_errors : dict
+        ``(image index, point index) -> (before, after)``: each compared point's held-out
+        distances to its label, NCC's and refined.
     """
 
     refiner: Refiner | None
@@ -220,6 +223,9 @@ class RefinerFit:
     penalties: tuple[float, ...]
     t_statistic: float = math.nan
     max_step: float | None = None
+    tip_errors: dict[tuple[int, int], tuple[float, float]] = field(
+        default_factory=dict, repr=False, compare=False
+    )
 
     def summary(self) -> dict[str, object]:
         """The figures as plain JSON types."""
@@ -460,7 +466,7 @@ def fit_refiner(
 
     # NCC's own matches on the training images, as the runtime would search them.
     big = largest_shape(templates)
-    found: list[tuple[int, np.ndarray, np.ndarray, int]] = []
+    found: list[tuple[int, int, np.ndarray, np.ndarray, int]] = []
     for i in image_ids:
         if len(pts[i]) == 0:
             continue
@@ -475,14 +481,15 @@ def fit_refiner(
         )
         for j, label in enumerate(pts[i]):
             if res.status[j] == 0 and np.hypot(*(res.points[j] - label)) <= tolerance:
-                found.append((i, label, res.points[j].copy(), int(res.template_index[j])))
+                found.append((i, j, label, res.points[j].copy(), int(res.template_index[j])))
     if not found:
         return RefinerFit(None, math.nan, math.nan, 0, tuple(chosen))
 
     before, after, moves = [], [], []
+    tip_errors: dict[tuple[int, int], tuple[float, float]] = {}
     for f in range(n_folds):
         refiner = predictor(f)
-        for i, label, p, t in found:
+        for i, j, label, p, t in found:
             if fold_of_image[i] != f:
                 continue
             out = refiner.refine(imgs[i], (float(p[0]), float(p[1])), t)
@@ -492,6 +499,7 @@ def fit_refiner(
             before.append(float(np.hypot(*(p - label))))
             after.append(float(np.hypot(rx - label[0], ry - label[1])))
             moves.append(step)
+            tip_errors[(i, j)] = (before[-1], after[-1])
     if not before:
         return RefinerFit(None, math.nan, math.nan, 0, tuple(chosen))
     ncc_err, refined_err = float(np.mean(before)), float(np.mean(after))
@@ -502,11 +510,20 @@ def fit_refiner(
     else:
         t_stat = math.inf if float(np.mean(gain)) > 0 else 0.0
     if t_stat < min_t:
-        return RefinerFit(None, ncc_err, refined_err, len(before), tuple(chosen), t_stat)
+        return RefinerFit(
+            None, ncc_err, refined_err, len(before), tuple(chosen), t_stat, None, tip_errors
+        )
     # Trust corrections up to half again the longest seen on held-out images.
     max_step = max(1.0, 1.5 * max(moves))
     return RefinerFit(
-        predictor(None), ncc_err, refined_err, len(before), tuple(chosen), t_stat, max_step
+        predictor(None),
+        ncc_err,
+        refined_err,
+        len(before),
+        tuple(chosen),
+        t_stat,
+        max_step,
+        tip_errors,
     )
 
 

@@ -13,7 +13,10 @@ scale (the template up to :data:`MAX_TEMPLATE_SCALE`) are fitted beside the pape
 and the pair (templates, refiner) that places the training tips closer to their labels
 in cross-validation over whole images is kept (:func:`choose_scale`); so boxes drawn
 much tighter or looser than the tips' size suggests cannot make the matching worse
-than the paper's sizes would.
+than the paper's sizes would. The comparison leaves out tips washed out beyond what the
+runtime matches (:data:`fgam.train.options.PLAIN_CLIPPED_LIMIT` of the tip's patch at
+the clip level): a larger template may still place them by what surrounds them, but
+their points are turned down anyway.
 """
 
 from __future__ import annotations
@@ -25,7 +28,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from fgam.refine import RefinerFit, fit_refiner
-from fgam.templates import OrientationTemplate, find_orientations
+from fgam.templates import OrientationTemplate, cut_patch, find_orientations
+from fgam.train.options import PLAIN_CLIPPED_LIMIT
+from fgam.types import Safeguards
 
 __all__ = [
     "BASE_MARGIN",
@@ -138,7 +143,7 @@ class ScaleTrial:
     error_px : float
         Mean cross-validated distance of the training tips from their labels, refined
         where the refiner is kept; tips NCC does not find within the tolerance count as
-        the tolerance.
+        the tolerance, and tips clipped beyond what the runtime matches are left out.
     refined : bool
         Whether the refiner passed its test at this scale.
     """
@@ -196,13 +201,26 @@ class ScaleChoice:
         }
 
 
-def _error(fit: RefinerFit, n_labels: int, tolerance: float) -> float:
-    """Mean distance over all labels, a tip not found counting as `tolerance`."""
-    if fit.n_points == 0 or not math.isfinite(fit.ncc_error_px):
+def _visible_tips(
+    images: Sequence[np.ndarray], points: Sequence[np.ndarray], size: tuple[int, int]
+) -> list[tuple[int, int]]:
+    """``(image, point)`` indices of the tips whose `size` patch the runtime would match."""
+    level = Safeguards().saturation_level
+    keep = []
+    for i, (image, pts) in enumerate(zip(images, points, strict=True)):
+        for j, p in enumerate(np.asarray(pts, np.float64).reshape(-1, 2)):
+            clipped = float((cut_patch(image, p, size) >= level).mean())
+            if clipped <= PLAIN_CLIPPED_LIMIT:
+                keep.append((i, j))
+    return keep
+
+
+def _error(fit: RefinerFit, tips: Sequence[tuple[int, int]], tolerance: float) -> float:
+    """Mean distance of `tips` from their labels, a tip not found counting as `tolerance`."""
+    if not tips:
         return float(tolerance)
-    found = fit.refined_error_px if fit.refiner is not None else fit.ncc_error_px
-    missed = max(0, n_labels - fit.n_points)
-    return (found * fit.n_points + tolerance * missed) / max(n_labels, fit.n_points)
+    pick = 1 if fit.refiner is not None else 0
+    return float(np.mean([fit.tip_errors.get(t, (tolerance, tolerance))[pick] for t in tips]))
 
 
 def choose_scale(
@@ -243,7 +261,7 @@ def choose_scale(
         th, tw = (int(v) for v in template_size)
         s = math.sqrt(th * tw / (BASE_TEMPLATE[0] * BASE_TEMPLATE[1]))
         plans = [(s, (th, tw), *scaled_sizes(s)[1:])]
-    n_labels = sum(len(np.asarray(p).reshape(-1, 2)) for p in points)
+    tips = _visible_tips(images, points, scaled_sizes(scale)[0])
     best = None
     trials = []
     for s, size, margin, steps in plans:
@@ -260,7 +278,7 @@ def choose_scale(
             tolerance=tolerance,
         )
         trial = ScaleTrial(
-            float(s), size, margin, _error(fit, n_labels, tolerance), fit.refiner is not None
+            float(s), size, margin, _error(fit, tips, tolerance), fit.refiner is not None
         )
         trials.append(trial)
         if best is None or trial.error_px < best[0].error_px:
