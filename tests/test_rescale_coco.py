@@ -2,29 +2,20 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from _scripts import benchmark_script
 
 from fgam.dataset import Annotation, Dataset, ImageRecord, load_coco, save_coco
-
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "rescale_coco.py"
 
 
 @pytest.fixture(scope="module")
 def script():
-    spec = importlib.util.spec_from_file_location("rescale_coco", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["rescale_coco"] = module
-    try:
-        spec.loader.exec_module(module)
+    with benchmark_script("rescale_coco") as module:
         yield module
-    finally:
-        del sys.modules["rescale_coco"]
 
 
 def _blob_set(tmp_path: Path) -> Path:

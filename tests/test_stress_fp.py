@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import subprocess
@@ -10,6 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from _scripts import benchmark_script
 
 from fgam.localizer import Localizer
 
@@ -18,14 +18,8 @@ SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "stress_fp.py"
 
 @pytest.fixture(scope="module")
 def stress():
-    spec = importlib.util.spec_from_file_location("stress_fp", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["stress_fp"] = module  # its dataclasses look their module up
-    try:
-        spec.loader.exec_module(module)
+    with benchmark_script("stress_fp") as module:
         yield module
-    finally:
-        del sys.modules["stress_fp"]
 
 
 def _binom_cdf(x, n, p):

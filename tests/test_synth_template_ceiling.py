@@ -2,25 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import pytest
-
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "synth_template_ceiling.py"
+from _scripts import benchmark_script
 
 
 @pytest.fixture(scope="module")
 def script():
-    spec = importlib.util.spec_from_file_location("synth_template_ceiling", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["synth_template_ceiling"] = module
-    try:
-        spec.loader.exec_module(module)
+    with benchmark_script("synth_template_ceiling") as module:
         yield module
-    finally:
-        del sys.modules["synth_template_ceiling"]
 
 
 def test_the_shelf_tips_are_found_by_their_own_templates(script):
