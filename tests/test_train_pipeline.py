@@ -99,7 +99,7 @@ def test_resume_adds_epochs_to_a_finished_run(tmp_path, scenes):
     assert len((out / "loss.csv").read_text().splitlines()) == 3  # header + 2 epochs
 
 
-def test_cli_options_and_errors(tmp_path):
+def test_cli_options_and_errors(tmp_path, capsys):
     args = _parse(
         add_train_arguments,
         ["--data", "d.json", "--out", "m", "--arch", "yolov3-tiny", "--crop", "128x160"],
@@ -125,6 +125,7 @@ def test_cli_options_and_errors(tmp_path):
         assert options_from_args(_parse(add_train_arguments, argv)).template_size == size
     with pytest.raises(SystemExit):
         _parse(add_train_arguments, ["--data", "d", "--out", "m", "--template-size", "big"])
+    assert "e.g. 64x48, or auto, got 'big'" in capsys.readouterr().err
     assert options_from_args(args).match == "plain"
     with pytest.raises(ValueError, match="match must be one of plain, masked"):
         TrainOptions(data="d", out="m", match="fuzzy").validate()

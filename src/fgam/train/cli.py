@@ -41,7 +41,14 @@ def _size(text: str) -> tuple[int, int]:
 
 
 def _template_size(text: str) -> tuple[int, int] | None:
-    return None if text.strip().lower() == "auto" else _size(text)
+    if text.strip().lower() == "auto":
+        return None
+    try:
+        return _size(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(
+            f"expected HEIGHTxWIDTH, e.g. 64x48, or auto, got {text!r}"
+        ) from None
 
 
 def add_train_arguments(parser: argparse.ArgumentParser) -> None:
