@@ -7,9 +7,8 @@ Usage::
 
 Resizes every image of the COCO keypoints file ``--data`` by ``--scale`` (area averaging
 when shrinking, bilinear when enlarging), maps its boxes and points with the same
-transform as the pixels (pixel centres at integers: ``x' = (x + 0.5) * s - 0.5``), and
-writes the images under ``--out/images/`` and the labels to ``--out/<the same file
-name>``. Files already there from an earlier run of the same images are rewritten. Run
+transform as the pixels (:func:`fgam.synth.as_camera`), and writes the images under
+``--out/<the file's stem>/images/`` and the labels to ``--out/<the same file name>``. Files already there from an earlier run of the same images are rewritten. Run
 it on a split's two files to get a test set of the same camera: this is how the README's
 "another camera" rows are made, for ``fgam train`` and ``fgam evaluate`` to run on.
 """
@@ -22,23 +21,12 @@ import sys
 from pathlib import Path
 
 import cv2
+import numpy as np
 
 from fgam._atomic import atomic_write_with
-from fgam.dataset import Annotation, Dataset, ImageRecord, load_coco, save_coco
+from fgam.dataset import Dataset, ImageRecord, load_coco, save_coco
 from fgam.errors import FgamError
-
-
-def _mapped(v: float, s: float) -> float:
-    return (v + 0.5) * s - 0.5
-
-
-def _annotation(a: Annotation, sx: float, sy: float) -> Annotation:
-    x, y, w, h = a.bbox
-    return dataclasses.replace(
-        a,
-        bbox=(_mapped(x, sx), _mapped(y, sy), w * sx, h * sy),
-        point=(_mapped(a.point[0], sx), _mapped(a.point[1], sy)),
-    )
+from fgam.synth import as_camera
 
 
 def _write_png(path: Path, image) -> None:
@@ -54,14 +42,27 @@ def rescale(dataset: Dataset, scale: float, out: Path) -> Dataset:
     """Write `dataset`'s images resized by `scale` under ``out/images``; the new dataset."""
     records = []
     for i, rec in enumerate(dataset.images):
-        gray = dataset.read(rec)
-        w, h = max(1, round(rec.width * scale)), max(1, round(rec.height * scale))
-        interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
+        corners = [(a.bbox[0], a.bbox[1]) for a in rec.annotations]
+        image, mapped, (sx, sy) = as_camera(
+            dataset.read(rec), np.array([*dataset.points(rec), *corners]), scale
+        )
         name = f"images/{i:04d}.png"
-        _write_png(out / name, cv2.resize(gray, (w, h), interpolation=interp))
-        sx, sy = w / rec.width, h / rec.height
-        anns = tuple(_annotation(a, sx, sy) for a in rec.annotations)
-        records.append(ImageRecord(rec.id, name, h, w, anns))
+        _write_png(out / name, image)
+        m = len(rec.annotations)
+        anns = tuple(
+            dataclasses.replace(
+                a,
+                point=(float(mapped[j, 0]), float(mapped[j, 1])),
+                bbox=(
+                    float(mapped[m + j, 0]),
+                    float(mapped[m + j, 1]),
+                    a.bbox[2] * sx,
+                    a.bbox[3] * sy,
+                ),
+            )
+            for j, a in enumerate(rec.annotations)
+        )
+        records.append(ImageRecord(rec.id, name, image.shape[0], image.shape[1], anns))
     info = {**dataset.info, "rescaled": {"scale": scale}}
     return Dataset(out, records, dataset.categories, info)
 

@@ -4,14 +4,17 @@ Usage::
 
     python benchmarks/stress_fp.py [--model DIR | --train] [--family shelf plate]
                                    [--look standard harsh] [--n 1500] [--seed 1000]
-                                   [--workers 2] [--tol 7] [--report DIR] [--json]
+                                   [--workers 2] [--tol 7] [--scale 1] [--report DIR]
+                                   [--json]
 
 Renders ``--n`` scenes per family and look with :func:`fgam.synth.render_scene` (seeds
 ``(--seed, 0 .. n-1)``, in memory, never written to disk), localizes each with
 :class:`fgam.Localizer` and matches the points of ``Result.points`` to the labels one-to-one
-within ``--tol`` px (:func:`fgam.evaluate.match_points`). A point that matches no label is a
-false positive (FP), whether its result is ok or carries an alarm: ``Result.points`` are the
-points that passed every safeguard, so an integrator may weld them.
+within ``--tol`` px (:func:`fgam.evaluate.match_points`). A point that matches no label is
+a false positive (FP), whether its result is ok or carries an alarm: ``Result.points`` are
+the points that passed every safeguard, so an integrator may weld them. With ``--scale``,
+each scene and its labels are first resized as a camera that many times as fine would
+see them (:func:`fgam.synth.as_camera`), for a model trained on such a camera's images.
 
 Printed per family and look: TP, FP, FN, FP per 1,000 labelled points with its one-sided 95 %
 upper bound (exact binomial, Clopper-Pearson: with 0 FP about 3,000 / points), recall, the
@@ -61,7 +64,14 @@ from fgam.localizer import Localizer
 from fgam.misses import count_causes, format_causes, miss_causes
 from fgam.modeldir import default_model_dir, load_model_dir
 from fgam.safeguards import under_ncc_floor
-from fgam.synth import FAMILIES, LOOKS, render_scene, scene_rng, write_synthetic_dataset
+from fgam.synth import (
+    FAMILIES,
+    LOOKS,
+    as_camera,
+    render_scene,
+    scene_rng,
+    write_synthetic_dataset,
+)
 
 _CROP = 320
 
@@ -194,16 +204,21 @@ def _gallery_png(gray, result, labels, x: float, y: float, caption: str) -> byte
     return buf.tobytes()
 
 
-def _run_scene(job: tuple[str, str, float | None, int, int, float, str | None]) -> SceneOutcome:
+def _run_scene(
+    job: tuple[str, str, float | None, int, int, float, str | None, float],
+) -> SceneOutcome:
     """Render scene `(seed, index)`, localize it, score it; draw each wrong point."""
-    family, look, glare, seed, index, tol, gallery = job
+    family, look, glare, seed, index, tol, gallery, scale = job
     localizer = _WORKER["localizer"]
     t0 = time.perf_counter()
     scene = render_scene(scene_rng(seed, index), family=family, look=look, glare=glare)
-    t1 = time.perf_counter()
-    result, judged = localizer.inspect(scene.image)
-    t2 = time.perf_counter()
+    image = scene.image
     labels = np.array([lab.point for lab in scene.labels])
+    if scale != 1.0:
+        image, labels, _ = as_camera(image, labels, scale)
+    t1 = time.perf_counter()
+    result, judged = localizer.inspect(image)
+    t2 = time.perf_counter()
     wrong_judged = wrong_candidates(judged, labels, tol)
     wrong_logits = [c.logit for c in wrong_judged]
     sg = localizer.config.safeguards
@@ -211,7 +226,7 @@ def _run_scene(job: tuple[str, str, float | None, int, int, float, str | None]) 
         c.logit
         for c in wrong_judged
         if not under_ncc_floor(
-            scene.image, (c.x, c.y), c.score, localizer.templates[c.template].shape, sg
+            image, (c.x, c.y), c.score, localizer.templates[c.template].shape, sg
         )
     ]
     points = np.array([(p.x, p.y) for p in result.points]).reshape(-1, 2)
@@ -226,7 +241,7 @@ def _run_scene(job: tuple[str, str, float | None, int, int, float, str | None]) 
         if gallery is not None:
             name = f"{family}-{look}-{index:05d}-{j}.png"
             caption = f"{family}/{look} seed {seed} scene {index}: {dist:.1f} px off"
-            png = _gallery_png(scene.image, result, [tuple(v) for v in labels], p.x, p.y, caption)
+            png = _gallery_png(image, result, [tuple(v) for v in labels], p.x, p.y, caption)
             atomic_write_bytes(Path(gallery) / name, png)
             path = f"gallery/{name}"
         wrong.append(
@@ -393,7 +408,8 @@ def run(args: argparse.Namespace) -> dict:
     for family in args.family:
         for look in args.look:
             jobs = [
-                (family, look, args.glare, args.seed, i, args.tol, gallery) for i in range(args.n)
+                (family, look, args.glare, args.seed, i, args.tol, gallery, args.scale)
+                for i in range(args.n)
             ]
             t0 = time.perf_counter()
             outcomes = list(
@@ -407,6 +423,7 @@ def run(args: argparse.Namespace) -> dict:
         "n": args.n,
         "tol_px": args.tol,
         "glare": args.glare,
+        "scale": args.scale,
         "workers": args.workers,
         "results": [asdict(r) for r in rows],
     }
@@ -437,6 +454,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=1000, help="seed of the test scenes")
     p.add_argument("--glare", type=float, help="share of scenes with glare (default: the look's)")
     p.add_argument("--tol", type=float, default=7.0, help="tolerance in px (default 7)")
+    p.add_argument(
+        "--scale",
+        type=float,
+        default=1.0,
+        help="resize each scene by this factor, as a finer or coarser camera sees it "
+        "(fgam.synth.as_camera; default 1)",
+    )
     p.add_argument("--workers", type=int, default=1, choices=(1, 2, 3, 4))
     p.add_argument("--threads", type=int, default=1, help="onnxruntime threads per worker")
     p.add_argument("--report", type=Path, help="directory for summary.json and the gallery")
@@ -455,6 +479,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("need --n >= 1, --seed >= 0, --tol > 0, --threads >= 1, --train-n >= 1")
     if args.glare is not None and not 0.0 <= args.glare <= 1.0:
         parser.error("--glare must be from 0 to 1")
+    if not 0.1 <= args.scale <= 4.0:
+        parser.error("--scale must be from 0.1 to 4")
     if args.train and args.seed == args.train_seed:
         parser.error("--seed must differ from --train-seed: test on scenes not trained on")
     run(args)

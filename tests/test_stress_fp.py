@@ -111,9 +111,26 @@ def test_smoke_run_on_the_bundled_model(tmp_path):
 
 
 @pytest.mark.parametrize(
-    "bad", [["--n", "0"], ["--glare", "2"], ["--train", "--seed", "0", "--train-seed", "0"]]
+    "bad",
+    [
+        ["--n", "0"],
+        ["--glare", "2"],
+        ["--scale", "9"],
+        ["--train", "--seed", "0", "--train-seed", "0"],
+    ],
 )
 def test_bad_arguments_exit_2(stress, capsys, bad):
     with pytest.raises(SystemExit) as exc:
         stress.main(bad)
     assert exc.value.code == 2 and "error" in capsys.readouterr().err
+
+
+def test_scale_shows_the_scenes_as_a_finer_camera(stress, capsys):
+    """The labels move with the pixels: the bundled model, trained at scale 1, still finds
+    the tips of a camera 1.1 times as fine (within its templates' reach) at them."""
+    argv = ["--n", "2", "--family", "shelf", "--look", "standard", "--seed", "5"]
+    assert stress.main([*argv, "--scale", "1.1", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    (row,) = summary["results"]
+    assert summary["scale"] == 1.1 and row["points"] == 4
+    assert row["fp"] == 0 and row["tp"] >= 2

@@ -50,6 +50,7 @@ __all__ = [
     "check_glare",
     "default_glare",
     "render_scene",
+    "as_camera",
     "write_synthetic_dataset",
 ]
 
@@ -124,6 +125,40 @@ def render_scene(
     module = _FAMILY_MODULES[family]
     scene = module.render(rng, (h, w), module.LOOKS[look], glare)
     return dataclasses.replace(scene, family=family, look=look)
+
+
+def as_camera(
+    image: np.ndarray, points: np.ndarray, scale: float
+) -> tuple[np.ndarray, np.ndarray, tuple[float, float]]:
+    """`image` and its `points` as a camera `scale` times as fine would see them.
+
+    The image is resized to ``round(scale * size)`` (area averaging when shrinking,
+    bilinear when enlarging) and the points move with its pixels (pixel centres at
+    integers: ``x' = (x + 0.5) * s - 0.5`` on each axis).
+
+    Returns
+    -------
+    image : numpy.ndarray
+        The resized image.
+    points : numpy.ndarray
+        ``(m, 2)`` float64, the mapped points.
+    factors : (float, float)
+        The exact ``(sx, sy)`` of the resize (box sides scale by them).
+
+    Examples
+    --------
+    >>> img, pts, f = as_camera(np.zeros((10, 20), np.uint8), np.array([[4.5, 2.0]]), 2.0)
+    >>> img.shape, pts.tolist(), f
+    ((20, 40), [[9.5, 4.5]], (2.0, 2.0))
+    """
+    h, w = image.shape[:2]
+    nw, nh = max(1, round(w * scale)), max(1, round(h * scale))
+    interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
+    out = cv2.resize(image, (nw, nh), interpolation=interp)
+    sx, sy = nw / w, nh / h
+    pts = np.asarray(points, np.float64).reshape(-1, 2)
+    mapped = np.column_stack([(pts[:, 0] + 0.5) * sx - 0.5, (pts[:, 1] + 0.5) * sy - 0.5])
+    return out, mapped, (sx, sy)
 
 
 def _write_png(path: Path, image: np.ndarray) -> None:
