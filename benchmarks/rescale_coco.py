@@ -21,22 +21,11 @@ import dataclasses
 import sys
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from fgam._atomic import atomic_write_with
 from fgam.dataset import Dataset, ImageRecord, load_coco, save_coco
 from fgam.errors import FgamError
-from fgam.synth import as_camera
-
-
-def _write_png(path: Path, image) -> None:
-    def write(tmp: Path) -> None:
-        if not cv2.imwrite(str(tmp), image, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
-            raise OSError(f"could not write {path}")
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_with(path, write)
+from fgam.synth import _write_png, as_camera
 
 
 def rescale(dataset: Dataset, scale: float, out: Path) -> Dataset:
@@ -48,6 +37,7 @@ def rescale(dataset: Dataset, scale: float, out: Path) -> Dataset:
             dataset.read(rec), np.array([*dataset.points(rec), *corners]), scale
         )
         name = f"images/{i:04d}.png"
+        (out / name).parent.mkdir(parents=True, exist_ok=True)
         _write_png(out / name, image)
         m = len(rec.annotations)
         anns = tuple(

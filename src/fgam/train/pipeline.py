@@ -65,6 +65,7 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
         points,
         [a.bbox for r in dataset.images for a in r.annotations],
         template_size=options.template_size,
+        pool=ModelConfig.pool,
         seed=options.seed,
         mask_level=Safeguards(mask_clipped=options.match == "masked").mask_level,
     )
