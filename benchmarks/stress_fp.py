@@ -4,8 +4,8 @@ Usage::
 
     python benchmarks/stress_fp.py [--model DIR | --train] [--family shelf plate]
                                    [--look standard harsh] [--n 1500] [--seed 1000]
-                                   [--workers 2] [--tol 7] [--scale 1] [--report DIR]
-                                   [--json]
+                                   [--workers 2] [--tol 7] [--scale 1] [--size HxW]
+                                   [--report DIR] [--json]
 
 Renders ``--n`` scenes per family and look with :func:`fgam.synth.render_scene` (seeds
 ``(--seed, 0 .. n-1)``, in memory, never written to disk), localizes each with
@@ -15,6 +15,8 @@ a false positive (FP), whether its result is ok or carries an alarm: ``Result.po
 the points that passed every safeguard, so an integrator may weld them. With ``--scale``,
 each scene and its labels are first resized as a camera that many times as fine would
 see them (:func:`fgam.synth.as_camera`), for a model trained on such a camera's images.
+With ``--size``, the scenes are rendered at that image size instead of the camera's
+1024 x 1280 (a wider or narrower field of view at the same scale).
 
 Printed per family and look: TP, FP, FN, FP per 1,000 labelled points with its one-sided 95 %
 upper bound (exact binomial, Clopper-Pearson: with 0 FP about 3,000 / points), recall, the
@@ -58,6 +60,7 @@ import numpy as np
 
 from fgam._atomic import atomic_write_bytes, atomic_write_text
 from fgam._progress import progress
+from fgam.cli import size_arg
 from fgam.draw import draw_result
 from fgam.evaluate import match_points, threshold_gap, wrong_candidates
 from fgam.localizer import Localizer
@@ -66,6 +69,7 @@ from fgam.modeldir import default_model_dir, load_model_dir
 from fgam.safeguards import under_ncc_floor
 from fgam.synth import (
     FAMILIES,
+    IMAGE_SIZE,
     LOOKS,
     as_camera,
     render_scene,
@@ -205,13 +209,13 @@ def _gallery_png(gray, result, labels, x: float, y: float, caption: str) -> byte
 
 
 def _run_scene(
-    job: tuple[str, str, float | None, int, int, float, str | None, float],
+    job: tuple[str, str, float | None, int, int, float, str | None, float, tuple[int, int]],
 ) -> SceneOutcome:
     """Render scene `(seed, index)`, localize it, score it; draw each wrong point."""
-    family, look, glare, seed, index, tol, gallery, scale = job
+    family, look, glare, seed, index, tol, gallery, scale, size = job
     localizer = _WORKER["localizer"]
     t0 = time.perf_counter()
-    scene = render_scene(scene_rng(seed, index), family=family, look=look, glare=glare)
+    scene = render_scene(scene_rng(seed, index), size, family=family, look=look, glare=glare)
     image = scene.image
     labels = np.array([lab.point for lab in scene.labels])
     if scale != 1.0:
@@ -408,7 +412,7 @@ def run(args: argparse.Namespace) -> dict:
     for family in args.family:
         for look in args.look:
             jobs = [
-                (family, look, args.glare, args.seed, i, args.tol, gallery, args.scale)
+                (family, look, args.glare, args.seed, i, args.tol, gallery, args.scale, args.size)
                 for i in range(args.n)
             ]
             t0 = time.perf_counter()
@@ -424,6 +428,7 @@ def run(args: argparse.Namespace) -> dict:
         "tol_px": args.tol,
         "glare": args.glare,
         "scale": args.scale,
+        "size": list(args.size),
         "workers": args.workers,
         "results": [asdict(r) for r in rows],
     }
@@ -461,6 +466,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="resize each scene by this factor, as a finer or coarser camera sees it "
         "(fgam.synth.as_camera; default 1)",
     )
+    p.add_argument(
+        "--size",
+        type=size_arg,
+        default=IMAGE_SIZE,
+        metavar="HxW",
+        help="image size to render the scenes at (default 1024x1280, the camera's)",
+    )
     p.add_argument("--workers", type=int, default=1, choices=(1, 2, 3, 4))
     p.add_argument("--threads", type=int, default=1, help="onnxruntime threads per worker")
     p.add_argument("--report", type=Path, help="directory for summary.json and the gallery")
@@ -481,6 +493,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--glare must be from 0 to 1")
     if not 0.1 <= args.scale <= 4.0:
         parser.error("--scale must be from 0.1 to 4")
+    if min(args.size) < 400:
+        parser.error(f"--size must be at least 400x400, got {args.size[0]}x{args.size[1]}")
     if args.train and args.seed == args.train_seed:
         parser.error("--seed must differ from --train-seed: test on scenes not trained on")
     run(args)

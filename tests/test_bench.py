@@ -25,6 +25,13 @@ def test_percentiles():
     assert 90 <= p["p90"] <= 91 and 99 <= p["p99"] <= 100
 
 
+def test_sample_images_take_the_models_camera_size():
+    assert [im.shape for im in sample_images(2, size=(512, 960))] == [(512, 960)] * 2
+    assert sample_images(1)[0].shape == (1024, 1280)
+    assert sample_images(1, size=(64, 80))[0].shape == (1024, 1280)  # too small for a scene
+    np.testing.assert_array_equal(sample_images(1)[0], sample_images(1, size=(1024, 1280))[0])
+
+
 def test_bench_json_has_every_stage_the_baseline_and_a_torch_free_memory_figure(localizer, capsys):
     code = main(
         ["bench", "--runs", "5", "--pause-ms", "1", "--json", "--memory-calls", "20"]
@@ -32,6 +39,7 @@ def test_bench_json_has_every_stage_the_baseline_and_a_torch_free_memory_figure(
     )
     out = json.loads(capsys.readouterr().out)
     assert code == 0
+    assert out["image_size"] == list(localizer.config.image_size)
     stages = set(localizer.localize(sample_images(1)[0]).timings_ms)
     # the 5 calls go over the first 5 sample images: the share of them the model finds ok
     ok_share = np.mean([localizer.localize(img).ok for img in sample_images()[:5]])

@@ -56,6 +56,24 @@ def test_usage_errors_exit_2():
     assert exc.value.code == 2
 
 
+def test_synth_size_renders_another_field_of_view(tmp_path, capsys):
+    import cv2
+
+    data = tmp_path / "wide"
+    assert main(["synth", "--out", str(data), "--n", "1", "--seed", "5", "--size", "400x720"]) == 0
+    record = json.loads((data / "annotations.json").read_text())["images"][0]
+    assert (record["height"], record["width"]) == (400, 720)
+    assert cv2.imread(str(data / record["file_name"]), cv2.IMREAD_UNCHANGED).shape == (400, 720)
+    capsys.readouterr()
+    assert main(["synth", "--out", str(tmp_path / "small"), "--n", "1", "--size", "300x720"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "at least (400, 400)" in err[0]
+    assert not (tmp_path / "small" / "annotations.json").exists()
+    with pytest.raises(SystemExit) as exc:
+        main(["synth", "--out", str(tmp_path / "x"), "--size", "wide"])
+    assert exc.value.code == 2 and "HEIGHTxWIDTH" in capsys.readouterr().err
+
+
 def test_command_is_installed():
     from pathlib import Path
     from shutil import which

@@ -116,6 +116,8 @@ def test_smoke_run_on_the_bundled_model(tmp_path):
         ["--n", "0"],
         ["--glare", "2"],
         ["--scale", "9"],
+        ["--size", "300x600"],
+        ["--size", "wide"],
         ["--train", "--seed", "0", "--train-seed", "0"],
     ],
 )
@@ -134,3 +136,11 @@ def test_scale_shows_the_scenes_as_a_finer_camera(stress, capsys):
     (row,) = summary["results"]
     assert summary["scale"] == 1.1 and row["points"] == 4
     assert row["fp"] == 0 and row["tp"] >= 2
+
+
+def test_size_renders_another_field_of_view(stress, capsys):
+    argv = ["--n", "1", "--family", "shelf", "--look", "standard", "--seed", "5"]
+    assert stress.main([*argv, "--size", "512x1024", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    (row,) = summary["results"]
+    assert summary["size"] == [512, 1024] and row["points"] == 2 and row["fp"] == 0

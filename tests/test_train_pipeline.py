@@ -45,6 +45,7 @@ def test_train_writes_a_complete_model_dir_and_export_rebuilds_it(tmp_path, scen
     m = load_model_dir(out)
     config, templates, refiner = m.config, m.templates, m.refiner
     assert config.arch == "fgam" and config.input_size == (128, 160)
+    assert config.training["input_size"] == "given"
     assert config.image_size == (1024, 1280)
     assert (config.confidence, config.nms_iou, config.k) == (0.85, 0.5, 2)
     # ROIs below the confidence are searched only where an accept rule judges them
@@ -109,10 +110,17 @@ def test_cli_options_and_errors(tmp_path, capsys):
     assert opts.resolved_input() == (416, 416) and opts.batch_size == 8
     with pytest.raises(SystemExit):
         _parse(add_train_arguments, ["--data", "d", "--out", "m", "--input-size", "big"])
+    assert "e.g. 256x320, or auto, got 'big'" in capsys.readouterr().err
+    for text, size in (("auto", None), ("192x480", (192, 480))):
+        argv = ["--data", "d.json", "--out", "m", "--input-size", text]
+        assert options_from_args(_parse(add_train_arguments, argv)).input_size == size
     with pytest.raises(ValueError, match="multiples of 32"):
         TrainOptions(data="d", out="m", arch="yolov3-tiny", input_size=(256, 336)).validate()
     with pytest.raises(ValueError, match="crop"):
-        TrainOptions(data="d", out="m", crop=(512, 160)).validate()
+        TrainOptions(data="d", out="m", crop=(512, 160)).validate(auto=(256, 320))
+    TrainOptions(data="d", out="m", crop=(512, 160)).validate()  # the input is not known yet
+    with pytest.raises(ValueError, match="crop"):
+        TrainOptions(data="d", out="m", crop=(512, 160), input_size=(256, 320)).validate()
     with pytest.raises(ValueError, match="template sides"):
         TrainOptions(data="d", out="m", template_size=(40, 4)).validate()
     with pytest.raises(ValueError, match="preselect"):
@@ -182,6 +190,24 @@ def test_init_loads_darknet_weights_and_stage_one_keeps_them(tmp_path, scenes):
         state["model"]["front8.3.1.running_var"].numpy(), convs[4].running_var[:128]
     )
     assert state["meta"]["training"]["init"] == "yolov3-tiny.weights"
+
+
+def test_auto_input_follows_the_images_aspect_and_the_boxes_scale(tmp_path):
+    from fgam.dataset import load_coco
+    from fgam.train.scale import box_scale, network_input
+
+    wide = write_synthetic_dataset(tmp_path / "wide", 4, seed=3, size=(512, 1280))
+    boxes = [a.bbox for r in load_coco(wide).images for a in r.annotations]
+    out = tmp_path / "model"
+    argv = ["--data", str(wide), "--out", str(out), "--width", "0.25", "--epochs-frozen",
+            "1", "--epochs", "0", "--quiet"]  # fmt: skip
+    assert run_train(_parse(add_train_arguments, argv)) == 0
+    config = load_model_dir(out).config
+    assert config.input_size == network_input((512, 1280), box_scale(boxes))
+    h, w = config.input_size
+    assert w / h == pytest.approx(1280 / 512, rel=0.15)  # not the paper's 4:5
+    assert config.training["input_size"] == "auto"
+    assert config.training["crop"] == [min(128, h), 160]  # the default crop, within it
 
 
 def test_k_is_the_number_of_points_the_images_show(tmp_path, scenes):

@@ -1,16 +1,21 @@
-"""The tips' scale: template, search and refiner sizes from the labelled boxes."""
+"""The tips' scale: network input, template, search and refiner sizes from the labelled boxes."""
 
 import cv2
 import numpy as np
 import pytest
 
+from fgam.train.options import DEFAULT_INPUT
 from fgam.train.scale import (
     BASE_TEMPLATE,
+    INPUT_MULTIPLE,
+    MAX_INPUT_PIXELS,
     MAX_TEMPLATE_SCALE,
+    REFERENCE_IMAGE,
     SNAP,
     box_scale,
     candidate_scales,
     choose_scale,
+    network_input,
     scaled_sizes,
 )
 
@@ -32,6 +37,33 @@ def test_box_scale_is_the_median_side_over_the_papers_roi():
     assert box_scale([[0, 0, 50, 200], [0, 0, 300, 300], [0, 0, 60, 60]]) == pytest.approx(1.0)
     with pytest.raises(ValueError, match="no labelled box"):
         box_scale([])
+
+
+def test_network_input_shows_the_rois_at_the_defaults_size_with_the_images_aspect():
+    default = DEFAULT_INPUT["fgam"]
+    assert network_input(REFERENCE_IMAGE, 1.0) == default
+    # the bundled training boxes (scale 1.03), and the same scenes through a finer or a
+    # coarser camera: the same input
+    assert network_input((1024, 1280), 1.03) == default
+    assert network_input((1638, 2048), 1.65) == default
+    assert network_input((614, 768), 0.62) == default
+    # a wider field of view at the paper's scale: a wider input, the same resolution
+    assert network_input((1080, 1920), 1.0) == (256, 480)
+    assert network_input((1024, 1024), 1.0) == (256, 256)
+    # tips twice as large: half the resolution
+    assert network_input((1024, 1280), 2.0) == (128, 160)
+    for image, scale in (((1080, 1920), 0.9), ((700, 3000), 1.3), ((5000, 5000), 1.0)):
+        h, w = network_input(image, scale)
+        assert h % INPUT_MULTIPLE == 0 and w % INPUT_MULTIPLE == 0
+        assert (h / w) == pytest.approx(image[0] / image[1], rel=0.1)
+    # a wide field of view with small tips is held to about MAX_INPUT_PIXELS
+    h, w = network_input((5000, 5000), 1.0)
+    assert (h, w) == (576, 576) and h * w <= MAX_INPUT_PIXELS * 1.1
+    assert network_input((2048, 2448), 0.8) == (512, 640)
+    assert network_input((100, 100), 3.0) == (INPUT_MULTIPLE, INPUT_MULTIPLE)  # at least one
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="scale"):
+            network_input((1024, 1280), bad)
 
 
 def test_scales_near_one_keep_the_papers_sizes_alone():

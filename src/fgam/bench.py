@@ -233,7 +233,8 @@ def _memory_in_child(
         "from fgam.localizer import Localizer\n"
         "model, threads, opt, calls = json.loads(sys.argv[1])\n"
         "loc = Localizer.load(model, threads=threads, optimization=opt)\n"
-        "print(json.dumps(memory_profile(loc, sample_images(), calls)))\n"
+        "images = sample_images(size=loc.config.image_size)\n"
+        "print(json.dumps(memory_profile(loc, images, calls)))\n"
     )
     spec = json.dumps([None if model is None else str(model), threads, optimization, calls])
     # No time limit: the child makes as many calls as it was asked to.
@@ -330,11 +331,17 @@ def load_baseline(
     return session
 
 
-def sample_images(n: int = 8, seed: int = 7) -> list[np.ndarray]:
-    """`n` synthetic 1024x1280 scenes to time on."""
-    from fgam.synth import render_scene, scene_rng
+def sample_images(n: int = 8, seed: int = 7, size: Sequence[int] | None = None) -> list[np.ndarray]:
+    """`n` synthetic scenes to time on, of `size` ``(height, width)``.
 
-    return [render_scene(scene_rng(seed, i)).image for i in range(n)]
+    By default, and for sizes under the 400 x 400 a scene needs, they are 1024 x 1280.
+    """
+    from fgam.synth import IMAGE_SIZE, render_scene, scene_rng
+
+    if size is None or min(size) < 400:
+        size = IMAGE_SIZE
+    shape = (int(size[0]), int(size[1]))
+    return [render_scene(scene_rng(seed, i), shape).image for i in range(n)]
 
 
 def _print_block(title: str, block: dict[str, object], rate: str) -> None:
@@ -375,7 +382,7 @@ def bench_command(args: argparse.Namespace) -> int:
         except ModuleNotFoundError as exc:
             base = None
             baseline_error = f"the baseline needs the train extra ({exc.name} missing)"
-    images = sample_images()
+    images = sample_images(size=localizer.config.image_size)  # the model's camera
     for img in images[:3]:
         localizer.localize(img)
     pause = args.pause_ms / 1000.0
@@ -386,6 +393,7 @@ def bench_command(args: argparse.Namespace) -> int:
         "runs": args.runs,
         "onnxruntime": ort.__version__,
         "input_size": list(localizer.config.input_size),
+        "image_size": list(images[0].shape),
         "warm": time_localize(localizer, images, args.runs),
         "paced": time_localize(localizer, images, args.runs, pause),
     }
@@ -406,6 +414,7 @@ def bench_command(args: argparse.Namespace) -> int:
     print(
         f"fgam bench: {args.runs} calls per mode, {threads} thread(s), "
         f"onnxruntime {ort.__version__} (graph optimisation {optimization}), "
+        f"images {images[0].shape[0]}x{images[0].shape[1]}, "
         f"network input {localizer.config.input_size[0]}x{localizer.config.input_size[1]}, "
         f"matcher kernel path {path}"
     )

@@ -12,7 +12,7 @@ from pathlib import Path
 from fgam import __version__
 from fgam.errors import FgamError
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "size_arg"]
 
 
 def _cmd_localize(args: argparse.Namespace) -> int:
@@ -103,10 +103,16 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_synth(args: argparse.Namespace) -> int:
-    from fgam.synth import write_synthetic_dataset
+    from fgam.synth import IMAGE_SIZE, write_synthetic_dataset
 
     path = write_synthetic_dataset(
-        args.out, n=args.n, seed=args.seed, family=args.family, look=args.look, glare=args.glare
+        args.out,
+        n=args.n,
+        seed=args.seed,
+        size=args.size or IMAGE_SIZE,
+        family=args.family,
+        look=args.look,
+        glare=args.glare,
     )
     print(f"wrote {args.n} images and {path}")
     return 0
@@ -205,6 +211,17 @@ BENCH_MAX_MEMORY_CALLS = 1_000_000
 BENCH_MAX_PAUSE_MS = 1000.0
 
 
+def size_arg(text: str) -> tuple[int, int]:
+    """An argparse type: ``HEIGHTxWIDTH`` as two integers (e.g. ``256x320``)."""
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected HEIGHTxWIDTH, e.g. 256x320, got {text!r}"
+        ) from None
+    return h, w
+
+
 def _fraction(text: str) -> float:
     try:
         value = float(text)
@@ -281,6 +298,13 @@ def build_parser(training: bool = True) -> argparse.ArgumentParser:
         choices=("standard", "harsh"),
         default="standard",
         help="harsh: more distractors, stronger gradients, blur, noise, glare in most scenes",
+    )
+    p.add_argument(
+        "--size",
+        type=size_arg,
+        metavar="HxW",
+        help="image size (default 1024x1280, the paper's camera): another field of view "
+        "at the same scale; at least 400x400",
     )
     p.set_defaults(func=_cmd_synth)
 

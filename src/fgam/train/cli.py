@@ -11,6 +11,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from fgam.cli import size_arg
 from fgam.train.options import (
     ARCHS,
     DEFAULT_INPUT,
@@ -30,25 +31,20 @@ __all__ = [
 ]
 
 
-def _size(text: str) -> tuple[int, int]:
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected HEIGHTxWIDTH, e.g. 256x320, got {text!r}"
-        ) from None
-    return h, w
+def _size_or_auto(example: str):
+    """An argparse type: ``HEIGHTxWIDTH``, or ``auto`` (None)."""
 
+    def parse(text: str) -> tuple[int, int] | None:
+        if text.strip().lower() == "auto":
+            return None
+        try:
+            return size_arg(text)
+        except argparse.ArgumentTypeError:
+            raise argparse.ArgumentTypeError(
+                f"expected HEIGHTxWIDTH, e.g. {example}, or auto, got {text!r}"
+            ) from None
 
-def _template_size(text: str) -> tuple[int, int] | None:
-    if text.strip().lower() == "auto":
-        return None
-    try:
-        return _size(text)
-    except argparse.ArgumentTypeError:
-        raise argparse.ArgumentTypeError(
-            f"expected HEIGHTxWIDTH, e.g. 64x48, or auto, got {text!r}"
-        ) from None
+    return parse
 
 
 def add_train_arguments(parser: argparse.ArgumentParser) -> None:
@@ -65,14 +61,16 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
         + ", ".join(f"{a} {w}" for a, w in DEFAULT_WIDTH.items())
         + ")",
     )
+    fgam_input, tiny_input = ("x".join(map(str, DEFAULT_INPUT[a])) for a in ("fgam", "yolov3-tiny"))
     parser.add_argument(
         "--input-size",
-        type=_size,
+        type=_size_or_auto("256x320"),
         default=None,
-        metavar="HxW",
-        help="network input (default: "
-        + ", ".join(f"{a} {h}x{w}" for a, (h, w) in DEFAULT_INPUT.items())
-        + ")",
+        metavar="HxW|auto",
+        help="network input (default auto: for fgam, the images seen at the resolution "
+        f"that shows their labelled boxes as {fgam_input} shows the paper's 1024x1280 "
+        f"images, with their aspect ratio; for yolov3-tiny {tiny_input}; see "
+        "fgam.train.scale)",
     )
     parser.add_argument(
         "--init", type=Path, default=None, help="darknet yolov3-tiny.weights for the front"
@@ -95,11 +93,11 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default 2)")
     parser.add_argument(
-        "--crop", type=_size, default=None, metavar="HxW", help="train on random crops"
+        "--crop", type=size_arg, default=None, metavar="HxW", help="train on random crops"
     )
     parser.add_argument(
         "--template-size",
-        type=_template_size,
+        type=_size_or_auto("64x48"),
         default=d.template_size,
         metavar="HxW|auto",
         help="tip template for rods from the left or right; quarter-turned tips get WxH; "

@@ -17,8 +17,10 @@ __all__ = [
 
 #: Architectures ``fgam train --arch`` accepts.
 ARCHS = ("fgam", "yolov3-tiny")
-#: Default network input ``(height, width)`` per architecture: the FGAM model keeps the
-#: camera's 4:5 aspect ratio, the original Tiny-YOLOv3 uses darknet's 416 x 416.
+#: Network input ``(height, width)`` per architecture for the paper's camera: the FGAM
+#: model sees its 1024 x 1280 images at a quarter of their resolution (for other cameras
+#: ``fgam train`` scales it, :func:`fgam.train.scale.network_input`), the original
+#: Tiny-YOLOv3 uses darknet's 416 x 416 for every camera.
 DEFAULT_INPUT = {"fgam": (256, 320), "yolov3-tiny": (416, 416)}
 #: How ``fgam train --match`` lets NCC treat clipped pixels (see :class:`TrainOptions`).
 MATCH_MODES = ("plain", "masked")
@@ -48,7 +50,10 @@ class TrainOptions:
     width : float or None
         Channel width multiplier; None takes :data:`DEFAULT_WIDTH`.
     input_size : tuple of int or None
-        Network input ``(height, width)``; None takes :data:`DEFAULT_INPUT`.
+        Network input ``(height, width)``. None (the default): for ``fgam``, the input that
+        shows the training images' ROIs at the size :data:`DEFAULT_INPUT` shows the
+        paper's, with the images' own aspect ratio (:func:`fgam.train.scale.network_input`;
+        256 x 320 for the paper's camera); for ``yolov3-tiny``, :data:`DEFAULT_INPUT`.
     init : Path or None
         Darknet ``yolov3-tiny.weights`` for a pretrained front; None trains from scratch.
     epochs_frozen : int
@@ -142,33 +147,51 @@ class TrainOptions:
         """The width multiplier, with the architecture's default filled in."""
         return float(self.width if self.width is not None else DEFAULT_WIDTH[self.arch])
 
-    def resolved_input(self) -> tuple[int, int]:
-        """The network input size, with the architecture's default filled in."""
-        size = self.input_size if self.input_size is not None else DEFAULT_INPUT[self.arch]
+    def resolved_input(self, auto: tuple[int, int] | None = None) -> tuple[int, int]:
+        """The network input size: the option, else `auto` for ``fgam``, else the default.
+
+        `auto` is the input the training data asks for (``fgam train`` passes
+        :func:`fgam.train.scale.network_input`).
+        """
+        if self.input_size is not None:
+            size = self.input_size
+        elif auto is not None and self.arch == "fgam":
+            size = auto
+        else:
+            size = DEFAULT_INPUT[self.arch]
         return (int(size[0]), int(size[1]))
 
-    def resolved_crop(self) -> tuple[int, int] | None:
-        """The training crop, or None for whole images."""
-        h, w = self.resolved_input()
+    def resolved_crop(self, input_size: tuple[int, int] | None = None) -> tuple[int, int] | None:
+        """The training crop within `input_size`, or None for whole images.
+
+        `input_size` is the network's (default: :meth:`resolved_input`).
+        """
+        h, w = input_size if input_size is not None else self.resolved_input()
         crop = self.crop if self.crop is not None else DEFAULT_CROP[self.arch]
         crop = (min(int(crop[0]), h), min(int(crop[1]), w))
         return None if crop == (h, w) else crop
 
-    def validate(self) -> None:
-        """Raise ValueError naming the first bad option."""
+    def validate(self, auto: tuple[int, int] | None = None) -> None:
+        """Raise ValueError naming the first bad option.
+
+        `auto` is the input the data asks for (:meth:`resolved_input`); until it is known,
+        an automatic input cannot judge whether a crop fits it.
+        """
         if self.arch not in ARCHS:
             raise ValueError(f"unknown architecture {self.arch!r}; choose one of {ARCHS}")
         if self.resolved_width() <= 0:
             raise ValueError(f"width must be positive, got {self.width}")
         m = SIZE_MULTIPLE[self.arch]
-        h, w = self.resolved_input()
+        h, w = self.resolved_input(auto)
         if h <= 0 or w <= 0 or h % m or w % m:
             raise ValueError(
                 f"input size of {self.arch} must be positive multiples of {m}, got {h}x{w}"
             )
         if self.crop is not None:
             ch, cw = self.crop
-            if ch <= 0 or cw <= 0 or ch % m or cw % m or ch > h or cw > w:
+            known = self.input_size is not None or auto is not None or self.arch != "fgam"
+            inside = not known or (ch <= h and cw <= w)
+            if ch <= 0 or cw <= 0 or ch % m or cw % m or not inside:
                 raise ValueError(
                     f"crop must be positive multiples of {m} within the input {h}x{w}, "
                     f"got {ch}x{cw}"

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from fgam.dataset import load_coco, split_dataset
+from fgam.dataset import Dataset, load_coco, split_dataset
 from fgam.errors import DatasetError
 from fgam.modeldir import ModelConfig
 from fgam.train.anchors import kmeans_anchors, split_anchors
@@ -138,7 +138,8 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
             "batch_size": options.batch_size,
             "lr": options.lr,
             "lr_finetune": options.lr_finetune,
-            "crop": list(c) if (c := options.resolved_crop()) else None,
+            "crop": list(c) if (c := options.resolved_crop(arch.input_size)) else None,
+            "input_size": "given" if options.input_size is not None else "auto",
             "template_size": list(size),
             "template_scale": choice.summary(),
             "preselect": int(options.preselect),
@@ -237,6 +238,17 @@ def train_model(options: TrainOptions) -> Path:
         torch.set_num_threads(threads)
 
 
+def _auto_input(dataset: Dataset) -> tuple[int, int] | None:
+    """The network input the images and boxes ask for (None: no box to tell)."""
+    from fgam.train.scale import box_scale, network_input
+
+    boxes = [a.bbox for r in dataset.images for a in r.annotations]
+    if not boxes:
+        return None
+    size = Counter((r.height, r.width) for r in dataset.images).most_common(1)[0][0]
+    return network_input(size, box_scale(boxes))
+
+
 def _train(options: TrainOptions, out: Path) -> Path:
     t_start = time.perf_counter()
     dataset = load_coco(options.data)
@@ -246,8 +258,12 @@ def _train(options: TrainOptions, out: Path) -> Path:
         arch = ArchConfig.from_dict(resume_state["arch"])
         meta = resume_state["meta"]
     else:
+        auto = _auto_input(dataset)
+        options.validate(auto)
         arch = ArchConfig(
-            arch=options.arch, width=options.resolved_width(), input_size=options.resolved_input()
+            arch=options.arch,
+            width=options.resolved_width(),
+            input_size=options.resolved_input(auto),
         )
         meta = _prepare_meta(dataset, options, arch)
     val_ids = set(meta["val_ids"])

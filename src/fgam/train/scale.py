@@ -1,4 +1,4 @@
-"""The tips' scale: template, search and refiner sizes that follow the camera.
+"""The tips' scale: network input, template, search and refiner sizes that follow the camera.
 
 The paper's sizes (a 40 x 30 px template, a search 20 px around the box, refiner stages
 trained on offsets of 1.5 and 0.5 px) suit tips about 32 px across in ROIs of about
@@ -17,6 +17,13 @@ than the paper's sizes would. The comparison leaves out tips washed out beyond w
 runtime matches (:data:`fgam.train.options.PLAIN_CLIPPED_LIMIT` of the tip's patch at
 the clip level): a larger template may still place them by what surrounds them, but
 their points are turned down anyway.
+
+The network input follows the camera too (:func:`network_input`): the default input
+(256 x 320) sees the paper's 1024 x 1280 image at a quarter of its resolution, its
+100 px ROIs 25 px across. An image of another size or aspect ratio, or with larger or
+smaller boxes, is seen at the resolution that shows its ROIs at that size, in both
+directions alike, so that the detector's cells, anchors and receptive field meet tips as
+they were designed to.
 """
 
 from __future__ import annotations
@@ -38,12 +45,16 @@ __all__ = [
     "BASE_TEMPLATE",
     "MAX_TEMPLATE_SCALE",
     "REFERENCE_BOX",
+    "INPUT_MULTIPLE",
+    "MAX_INPUT_PIXELS",
+    "REFERENCE_IMAGE",
     "SNAP",
     "ScaleChoice",
     "ScaleTrial",
     "box_scale",
     "candidate_scales",
     "choose_scale",
+    "network_input",
     "scaled_sizes",
 ]
 
@@ -64,6 +75,14 @@ SNAP = 1.25
 MAX_TEMPLATE_SCALE = 1.6
 #: Template sides are kept within these bounds (those ``fgam train`` accepts).
 _SIDES = (8, 256)
+#: The paper's camera image ``(height, width)``, which the default network input sees.
+REFERENCE_IMAGE = (1024, 1280)
+#: Sides of an automatic network input are multiples of this (so is every side the
+#: ``fgam`` architecture's pooling needs).
+INPUT_MULTIPLE = 32
+#: An automatic network input holds about this many pixels at most (4 times the default
+#: 256 x 320: 512 x 640); the attention net's time grows with its area.
+MAX_INPUT_PIXELS = 4 * 256 * 320
 
 
 def box_scale(boxes: Sequence[Sequence[float]]) -> float:
@@ -93,6 +112,55 @@ def box_scale(boxes: Sequence[Sequence[float]]) -> float:
     if not sides:
         raise ValueError("no labelled box to take the scale from")
     return float(np.median(sides)) / REFERENCE_BOX
+
+
+def network_input(
+    image_size: Sequence[int], scale: float, default: Sequence[int] = (256, 320)
+) -> tuple[int, int]:
+    """The network input that shows an image's ROIs as `default` shows the paper's.
+
+    `default` sees the :data:`REFERENCE_IMAGE` at ``default / REFERENCE_IMAGE`` of its
+    resolution (a quarter). An image whose boxes are `scale` times :data:`REFERENCE_BOX`
+    is seen at that resolution over `scale`, in both directions: the same ROI size at the
+    input, and the image's own aspect ratio. Each side is rounded to a multiple of
+    :data:`INPUT_MULTIPLE` (at least one); an input beyond :data:`MAX_INPUT_PIXELS` is
+    first shrunk to it, so that a wide field of view with small tips stays affordable
+    (its ROIs then smaller at the input than the default's).
+
+    Parameters
+    ----------
+    image_size : (int, int)
+        ``(height, width)`` of the camera's images.
+    scale : float
+        :func:`box_scale` of the labelled boxes.
+    default : (int, int)
+        The architecture's input for the paper's camera.
+
+    Returns
+    -------
+    (int, int)
+        ``(height, width)`` of the network input.
+
+    Examples
+    --------
+    >>> network_input((1024, 1280), 1.03)
+    (256, 320)
+    >>> network_input((1080, 1920), 1.0)
+    (256, 480)
+    >>> network_input((1638, 2048), 1.65)
+    (256, 320)
+    >>> network_input((2048, 2448), 0.8)
+    (512, 640)
+    """
+    if scale <= 0 or not math.isfinite(scale):
+        raise ValueError(f"the boxes' scale must be a positive number, got {scale}")
+    resolution = default[1] / REFERENCE_IMAGE[1] / scale
+    h, w = image_size[0] * resolution, image_size[1] * resolution
+    if h * w > MAX_INPUT_PIXELS:
+        shrink = math.sqrt(MAX_INPUT_PIXELS / (h * w))
+        h, w = h * shrink, w * shrink
+    m = INPUT_MULTIPLE
+    return (max(m, int(round(h / m)) * m), max(m, int(round(w / m)) * m))
 
 
 def scaled_sizes(scale: float) -> tuple[tuple[int, int], int, tuple[float, float]]:

@@ -160,7 +160,7 @@ def train_network(
                 [train[i] for i in idx],
                 rng if options.augment else None,
                 params=augment_params,
-                crop=options.resolved_crop() if options.augment else None,
+                crop=options.resolved_crop(model.config.input_size) if options.augment else None,
             )
             x = x.contiguous(memory_format=torch.channels_last)
             loss, _ = loss_fn(model(x), boxes, points=points)
