@@ -192,7 +192,7 @@ def test_init_loads_darknet_weights_and_stage_one_keeps_them(tmp_path, scenes):
     assert state["meta"]["training"]["init"] == "yolov3-tiny.weights"
 
 
-def test_auto_input_follows_the_images_aspect_and_the_boxes_scale(tmp_path):
+def test_auto_input_follows_the_images_aspect_and_the_boxes_scale(tmp_path, capsys):
     from fgam.dataset import load_coco
     from fgam.train.scale import box_scale, network_input
 
@@ -200,7 +200,7 @@ def test_auto_input_follows_the_images_aspect_and_the_boxes_scale(tmp_path):
     boxes = [a.bbox for r in load_coco(wide).images for a in r.annotations]
     out = tmp_path / "model"
     argv = ["--data", str(wide), "--out", str(out), "--width", "0.25", "--epochs-frozen",
-            "1", "--epochs", "0", "--quiet"]  # fmt: skip
+            "1", "--epochs", "0"]  # fmt: skip
     assert run_train(_parse(add_train_arguments, argv)) == 0
     config = load_model_dir(out).config
     assert config.input_size == network_input((512, 1280), box_scale(boxes))
@@ -208,6 +208,11 @@ def test_auto_input_follows_the_images_aspect_and_the_boxes_scale(tmp_path):
     assert w / h == pytest.approx(1280 / 512, rel=0.15)  # not the paper's 4:5
     assert config.training["input_size"] == "auto"
     assert config.training["crop"] == [min(128, h), 160]  # the default crop, within it
+    # without --quiet, the sizes chosen for the camera are named on stderr
+    out_text, err = capsys.readouterr()
+    assert out_text.strip() == str(out)
+    summary = f"512x1280 images, boxes' scale {box_scale(boxes):.2f}: network input {h}x{w} (auto)"
+    assert summary in err and "template 40x30, search margin 20 px" in err
 
 
 def test_k_is_the_number_of_points_the_images_show(tmp_path, scenes):

@@ -25,6 +25,7 @@ __all__ = [
     "add_train_arguments",
     "run_train",
     "schedule_warning",
+    "sizes_summary",
     "acceptance_warning",
     "add_export_arguments",
     "run_export",
@@ -164,10 +165,35 @@ def run_train(args: argparse.Namespace) -> int:
 
     out = train_model(options_from_args(args))
     print(out)
+    if not args.quiet:
+        print(f"fgam train: {sizes_summary(out)}", file=sys.stderr)
     for warning in (schedule_warning(out, args.data), acceptance_warning(out)):
         if warning:
             print(f"fgam train: warning: {warning}", file=sys.stderr)
     return 0
+
+
+def sizes_summary(model_dir) -> str:
+    """One line on the sizes ``fgam train`` chose for the camera (or was given).
+
+    Parameters
+    ----------
+    model_dir : path
+        The model directory ``fgam train`` wrote.
+    """
+    from fgam.modeldir import load_model_dir
+
+    config = load_model_dir(model_dir).config
+    training = config.training or {}
+    (ih, iw), (th, tw) = config.input_size, config.template_size
+    scale = (training.get("template_scale") or {}).get("box_scale")
+    boxes = f", boxes' scale {scale:.2f}" if isinstance(scale, (int, float)) else ""
+    how = f" ({training['input_size']})" if training.get("input_size") else ""
+    image = "x".join(str(v) for v in config.image_size) if config.image_size else "?"
+    return (
+        f"{image} images{boxes}: network input {ih}x{iw}{how}, template {th}x{tw}, "
+        f"search margin {config.search_margin} px"
+    )
 
 
 #: ``fgam train`` warns when the best validation loss came in this last share of the
