@@ -267,6 +267,7 @@ def test_train_warns_when_the_accept_rule_keeps_few_right_points(tmp_path):
     data["verifier"]["cv"]["recall"] = 0.4
     (model / "fgam.json").write_text(json.dumps(data))
     assert "keeps only 40% of the right candidates" in acceptance_warning(model)
+    assert "train again with another --seed" in acceptance_warning(model)
     keys = ("image", "point", "logit", "detector_confidence", "label_distance_px")
     data["scores"]["acceptance"]["limiting_negatives"] = [
         dict(zip(keys, row, strict=True))

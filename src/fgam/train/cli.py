@@ -251,7 +251,10 @@ def acceptance_warning(model_dir) -> str | None:
         f"at zero false accepts on the training images the accept rule keeps only "
         f"{cv['recall']:.0%} of the right candidates (cross-validated, against "
         f"{cv['negatives']} wrong ones): expect many alarms; more labelled images, or "
-        "fewer distractors that look like the joint, raise it"
+        "fewer distractors that look like the joint, raise it. The threshold follows the "
+        "highest of those wrong candidates, which moves from one training to the next: "
+        "train again with another --seed and compare the models with `fgam evaluate` on "
+        "images neither was trained on"
     )
     limiting = config.scores.get("acceptance", {}).get("limiting_negatives") or []
     if limiting:
