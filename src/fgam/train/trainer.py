@@ -127,6 +127,7 @@ def train_network(
         opt_state, opt_stage = resume_state["optimizer"], resume_state["stage"]
     optimizer, stage = None, None
     augment_params = AugmentParams(glare_rate=options.glare_rate)
+    crop = options.resolved_crop(model.config.input_size) if options.augment else None
     postfix: dict[str, float] = {}
     epochs = progress(
         range(start_epoch, total_epochs),
@@ -160,7 +161,7 @@ def train_network(
                 [train[i] for i in idx],
                 rng if options.augment else None,
                 params=augment_params,
-                crop=options.resolved_crop(model.config.input_size) if options.augment else None,
+                crop=crop,
             )
             x = x.contiguous(memory_format=torch.channels_last)
             loss, _ = loss_fn(model(x), boxes, points=points)
