@@ -49,7 +49,12 @@ CASES = [
         "yolov3-tiny",
         needs_torch=True,
     ),
-    Case("benchmarks/model_flops.py", (), "yolov3-tiny", needs_torch=True),
+    Case(
+        "benchmarks/model_flops.py",
+        ("--input-size", "128x160", "--model", "{model}"),
+        "yolov3-tiny",
+        needs_torch=True,
+    ),
     Case(
         "benchmarks/quantize_int8.py",
         ("--model", "{model}", "--calibration", "{data}/annotations-train.json")
