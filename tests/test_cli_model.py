@@ -37,3 +37,24 @@ def test_demo_prints_points_and_writes_overlay(tmp_path, capsys):
     assert "point 0" in text and "point 1" in text
     assert "median of 5 warm calls" in text and "first (cold) call: total=" in text
     assert cv2.imread(str(out_png)) is not None
+
+
+def test_localize_warns_once_per_size_when_the_camera_is_not_the_models(tmp_path, capsys):
+    import numpy as np
+
+    from fgam.cli import camera_mismatch
+
+    same, small, other = tmp_path / "same.png", tmp_path / "small.png", tmp_path / "small2.png"
+    cv2.imwrite(str(same), np.full((1024, 1280), 80, np.uint8))
+    cv2.imwrite(str(small), np.full((512, 640), 80, np.uint8))
+    cv2.imwrite(str(other), np.full((512, 640), 90, np.uint8))
+    assert main(["localize", str(same)]) == 3
+    assert capsys.readouterr().err == ""
+    assert main(["localize", str(small), str(other), str(same)]) == 3
+    err = capsys.readouterr().err.splitlines()
+    assert err == [
+        f"fgam localize: warning: {small}: the image is 512x640, the model was trained on "
+        "1024x1280 images: expect alarms (train a model on this camera's images)"
+    ]
+    assert camera_mismatch((1024, 1280), (1024, 1280)) is None
+    assert "1080x1920" in camera_mismatch((1080, 1920, 3), (1024, 1280))

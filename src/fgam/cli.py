@@ -15,6 +15,22 @@ from fgam.errors import FgamError
 __all__ = ["main", "build_parser", "size_arg"]
 
 
+def camera_mismatch(shape: tuple[int, ...], image_size: tuple[int, int]) -> str | None:
+    """A warning when an image is not of the size the model was trained on, else None.
+
+    The network sees every image resized to its input and the templates match at the
+    image's own scale, so another camera, or this one set to another resolution, gives
+    squeezed or rescaled tips: alarms, at best.
+    """
+    h, w = int(shape[0]), int(shape[1])
+    if (h, w) == tuple(image_size):
+        return None
+    return (
+        f"the image is {h}x{w}, the model was trained on {image_size[0]}x{image_size[1]} "
+        "images: expect alarms (train a model on this camera's images)"
+    )
+
+
 def _cmd_localize(args: argparse.Namespace) -> int:
     from fgam.draw import check_overlay_path, write_overlay
     from fgam.errors import InvalidImage
@@ -34,8 +50,13 @@ def _cmd_localize(args: argparse.Namespace) -> int:
     loc = Localizer.load(args.model, threads=args.threads)
     status = 0
     results = []
+    warned: set[tuple[int, ...]] = set()
     for image in args.images:
         gray = as_gray(image)
+        warning = camera_mismatch(gray.shape, loc.config.image_size)
+        if warning is not None and gray.shape not in warned:
+            warned.add(gray.shape)
+            print(f"fgam localize: warning: {image}: {warning}", file=sys.stderr)
         result = loc.localize(gray)
         if not result.ok:
             status = 3
