@@ -48,30 +48,26 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--model", nargs="+", default=[], metavar="DIR", help="also these models' networks"
     )
     args = parser.parse_args(argv)
-    # with the keypoint head, as fgam train builds them
-    rows = [(a, DEFAULT_WIDTH[a], DEFAULT_INPUT[a], 1, "") for a in ("fgam", "yolov3-tiny")]
+    # (arch, width, input, model directory): the keypoint head as fgam train builds it,
+    # a model's as its config says
+    specs = [(a, DEFAULT_WIDTH[a], DEFAULT_INPUT[a], 1, "") for a in ("fgam", "yolov3-tiny")]
     if args.candidates:
-        rows += [(a, w, size, 1, "") for a, w, size in CANDIDATES]
-    rows += [("fgam", DEFAULT_WIDTH["fgam"], size, 1, "") for size in args.input_size]
-    for path in args.model:
-        try:
+        specs += [(a, w, size, 1, "") for a, w, size in CANDIDATES]
+    specs += [("fgam", DEFAULT_WIDTH["fgam"], size, 1, "") for size in args.input_size]
+    try:
+        for path in args.model:
             c = load_model_dir(path).config
-        except InvalidModel as exc:
-            print(f"model_flops.py: error: {exc}", file=sys.stderr)
-            return 2
-        rows.append((c.arch, c.width, tuple(c.input_size), int(c.keypoints), path))
-    configs = []
-    for arch, width, size, keypoints, _ in rows:
-        try:
-            configs.append(ArchConfig(arch, width, size, keypoints=keypoints))
-        except ValueError as exc:
-            print(f"model_flops.py: error: {exc}", file=sys.stderr)
-            return 2
+            specs.append((c.arch, c.width, tuple(c.input_size), int(c.keypoints), path))
+        rows = [(ArchConfig(a, w, size, keypoints=k), path) for a, w, size, k, path in specs]
+    except (InvalidModel, ValueError) as exc:
+        print(f"model_flops.py: error: {exc}", file=sys.stderr)
+        return 2
     print(f"{'arch':<12} {'width':>5} {'input':>9} {'params':>10} {'GFLOPs':>8}  model")
-    for (arch, width, size, _, path), config in zip(rows, configs, strict=True):
-        params, macs = profile_model(build_model(config), size)
+    for config, path in rows:
+        (h, w), width = config.input_size, config.width
+        params, macs = profile_model(build_model(config), (h, w))
         print(
-            f"{arch:<12} {width:>5} {size[0]:>4}x{size[1]:<4} {params:>10,} "
+            f"{config.arch:<12} {width:>5} {h:>4}x{w:<4} {params:>10,} "
             f"{2 * macs / 1e9:>8.3f}  {path}".rstrip()
         )
     return 0

@@ -36,7 +36,7 @@ import numpy as np
 
 from fgam.refine import RefinerFit, fit_refiner
 from fgam.templates import OrientationTemplate, cut_patch, find_orientations
-from fgam.train.options import PLAIN_CLIPPED_LIMIT
+from fgam.train.options import DEFAULT_INPUT, PLAIN_CLIPPED_LIMIT
 from fgam.types import Safeguards
 
 __all__ = [
@@ -82,7 +82,7 @@ REFERENCE_IMAGE = (1024, 1280)
 INPUT_MULTIPLE = 32
 #: An automatic network input holds about this many pixels at most (4 times the default
 #: 256 x 320: 512 x 640); the attention net's time grows with its area.
-MAX_INPUT_PIXELS = 4 * 256 * 320
+MAX_INPUT_PIXELS = 4 * DEFAULT_INPUT["fgam"][0] * DEFAULT_INPUT["fgam"][1]
 
 
 def box_scale(boxes: Sequence[Sequence[float]]) -> float:
@@ -115,7 +115,7 @@ def box_scale(boxes: Sequence[Sequence[float]]) -> float:
 
 
 def network_input(
-    image_size: Sequence[int], scale: float, default: Sequence[int] = (256, 320)
+    image_size: Sequence[int], scale: float, default: Sequence[int] = DEFAULT_INPUT["fgam"]
 ) -> tuple[int, int]:
     """The network input that shows an image's ROIs as `default` shows the paper's.
 
