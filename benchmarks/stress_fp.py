@@ -26,9 +26,9 @@ Then how close the wrong candidates came: every candidate the accept rule judged
 (:meth:`fgam.Localizer.inspect`, in the pass that localizes) with no label within
 ``--tol`` px is counted, and the highest logit among them is given with its distance
 below the rule's threshold (a candidate above it would be a wrong point if the
-safeguards' other checks let it pass); and the same for those the NCC floor lets past
-(:func:`fgam.safeguards.under_ncc_floor`: a score at least ``safeguards.ncc_floor``, or a
-patch with clipped pixels), the check that a rule weighing NCC at zero leans on.
+safeguards' other checks let it pass); and the same for those the other safeguards let
+past (``JudgedCandidate.checks`` empty: the NCC floor, which a rule weighing NCC at zero
+leans on, the check under glare, the overexposure and refiner checks).
 
 ``--train`` renders ``--train-n`` (100) scenes of ``--train-family`` with seed
 ``--train-seed`` into ``--workdir`` and trains a model there with plain ``fgam train``
@@ -66,7 +66,6 @@ from fgam.evaluate import match_points, threshold_gap, wrong_candidates
 from fgam.localizer import Localizer
 from fgam.misses import count_causes, format_causes, miss_causes
 from fgam.modeldir import default_model_dir, load_model_dir
-from fgam.safeguards import under_ncc_floor
 from fgam.synth import (
     FAMILIES,
     IMAGE_SIZE,
@@ -144,7 +143,7 @@ class SceneOutcome:
     wrong: list[Wrong] = field(default_factory=list)
     wrong_candidates: int = 0
     top_wrong_logit: float | None = None
-    top_wrong_logit_over_floor: float | None = None
+    top_wrong_logit_past_checks: float | None = None
     miss_causes: list[str] = field(default_factory=list)
 
 
@@ -172,8 +171,8 @@ class Summary:
     wrong: list[Wrong]
     wrong_candidates: int = 0
     top_wrong_logit: float | None = None
-    top_wrong_logit_over_floor: float | None = None
-    """Among the wrong candidates the NCC floor lets past."""
+    top_wrong_logit_past_checks: float | None = None
+    """Among the wrong candidates the safeguards besides the rule let past."""
     threshold: float | None = None
     misses: dict[str, int] = field(default_factory=dict)
     """The misses by the stage that lost them (:func:`fgam.misses.count_causes`)."""
@@ -225,14 +224,7 @@ def _run_scene(
     t2 = time.perf_counter()
     wrong_judged = wrong_candidates(judged, labels, tol)
     wrong_logits = [c.logit for c in wrong_judged]
-    sg = localizer.config.safeguards
-    over_floor = [
-        c.logit
-        for c in wrong_judged
-        if not under_ncc_floor(
-            image, (c.x, c.y), c.score, localizer.templates[c.template].shape, sg
-        )
-    ]
+    past_checks = [c.logit for c in wrong_judged if c.checks == ()]
     points = np.array([(p.x, p.y) for p in result.points]).reshape(-1, 2)
     pairs, fps, fns = match_points(points, labels, tol)
     threshold = None if localizer.verifier is None else localizer.verifier.threshold
@@ -263,7 +255,7 @@ def _run_scene(
         wrong,
         len(wrong_logits),
         max(wrong_logits, default=None),
-        max(over_floor, default=None),
+        max(past_checks, default=None),
         causes,
     )
 
@@ -301,8 +293,8 @@ def summarize(
     wrong = [w for o in outcomes for w in o.wrong]
     n = len(outcomes)
     top = [o.top_wrong_logit for o in outcomes if o.top_wrong_logit is not None]
-    top_floor = [
-        o.top_wrong_logit_over_floor for o in outcomes if o.top_wrong_logit_over_floor is not None
+    top_past = [
+        o.top_wrong_logit_past_checks for o in outcomes if o.top_wrong_logit_past_checks is not None
     ]
     return Summary(
         family=family,
@@ -325,7 +317,7 @@ def summarize(
         wrong=wrong,
         wrong_candidates=sum(o.wrong_candidates for o in outcomes),
         top_wrong_logit=max(top, default=None),
-        top_wrong_logit_over_floor=max(top_floor, default=None),
+        top_wrong_logit_past_checks=max(top_past, default=None),
         threshold=threshold,
         misses=count_causes(c for o in outcomes for c in o.miss_causes),
     )
@@ -354,15 +346,15 @@ def format_table(rows: Sequence[Summary], tol: float) -> str:
                 f"  {r.family}/{r.look}: {r.wrong_candidates} wrong candidates judged, the "
                 f"highest at logit {r.top_wrong_logit:.2f}, {side} the threshold {r.threshold:.2f}"
             )
-            if r.top_wrong_logit_over_floor is None:
-                line += "; the NCC floor turns every one down"
-            elif r.top_wrong_logit_over_floor == r.top_wrong_logit:
-                line += "; the NCC floor lets it past"
+            if r.top_wrong_logit_past_checks is None:
+                line += "; the other safeguards turn every one down"
+            elif r.top_wrong_logit_past_checks == r.top_wrong_logit:
+                line += "; the other safeguards let it past"
             else:
-                side = threshold_gap(r.top_wrong_logit_over_floor, r.threshold, above="ABOVE")
+                side = threshold_gap(r.top_wrong_logit_past_checks, r.threshold, above="ABOVE")
                 line += (
-                    f"; of those the NCC floor lets past, the highest at "
-                    f"{r.top_wrong_logit_over_floor:.2f}, {side}"
+                    f"; of those the other safeguards let past, the highest at "
+                    f"{r.top_wrong_logit_past_checks:.2f}, {side}"
                 )
             lines.append(line)
         else:

@@ -69,9 +69,9 @@ def test_summarize_counts_wrong_points_by_result(stress):
     # The closest wrong candidate over the scenes, and how far below the threshold.
     assert (s.wrong_candidates, s.top_wrong_logit, s.threshold) == (3, 3.1, 2.4)
     assert "3 wrong candidates judged, the highest at logit 3.10, 0.70 ABOVE the threshold" in text
-    # ... and among those the NCC floor lets past.
-    assert s.top_wrong_logit_over_floor == 1.0
-    assert "of those the NCC floor lets past, the highest at 1.00, 1.40 below" in text
+    # ... and among those the other safeguards let past.
+    assert s.top_wrong_logit_past_checks == 1.0
+    assert "of those the other safeguards let past, the highest at 1.00, 1.40 below" in text
     # The misses by the stage that lost them.
     assert s.misses["rule"] == 1 and s.misses["no_roi"] == 1 and sum(s.misses.values()) == 2
     assert "plate/harsh: 2 misses: 1 no ROI holds it, 1 its candidate turned down" in text

@@ -12,6 +12,7 @@ import numpy as np
 
 from fgam.attention import AttentionModel, preprocess
 from fgam.errors import FgamError, InvalidModel
+from fgam.glare import GlareCheck, GlareMatch
 from fgam.imageio import ImageLike, as_gray
 from fgam.matcher import LocateResult
 from fgam.modeldir import default_model_dir, load_model_dir
@@ -102,6 +103,7 @@ class Localizer:
             raise InvalidModel("the refiner does not fit the templates' shapes")
         # The largest template extent: search windows hold it, images must too.
         self._big = largest_shape(self.templates)
+        self._glare = GlareCheck.for_model(self.config, self.templates)
 
     @classmethod
     def load(
@@ -373,6 +375,7 @@ class Localizer:
                 refined=None if self.refiner is None or c.refine_failed else c.point,
                 step=c.step,
                 refine_failed=c.refine_failed,
+                glare=self._glare_match(gray, c),
             )
             reasons = assess(ev, roi, gray, sg, self.config.pool)
             x, y = ev.final
@@ -393,6 +396,11 @@ class Localizer:
             else:
                 points.append(point)
         return points, rejected
+
+    def _glare_match(self, gray: np.ndarray, c: Candidate) -> GlareMatch | None:
+        """The glare check's peak for a candidate (None: the model has no check, or the
+        candidate's patch is not clipped enough for it)."""
+        return None if self._glare is None else self._glare(gray, c.ncc_point, c.template)
 
     def _judge_candidates(
         self,
@@ -418,14 +426,14 @@ class Localizer:
         verdicts: list[tuple[Candidate, list[str]]] = []
         for c in cands:
             logit = None if c.features is None else float(next(logits))
-            if judged is not None:
-                judged.append(
-                    JudgedCandidate(
-                        index, c.point[0], c.point[1], c.score, c.template, logit, threshold
-                    )
-                )
             if logit is None:
                 verdicts.append((c, ["far_from_network"]))
+                if judged is not None:
+                    judged.append(
+                        JudgedCandidate(
+                            index, c.point[0], c.point[1], c.score, c.template, None, threshold
+                        )
+                    )
                 continue
             accepted = logit > threshold
             ev = PointEvidence(
@@ -439,8 +447,22 @@ class Localizer:
                 refine_failed=c.refine_failed,
                 net_point=roi.point,
                 point_radius=v.point_radius,
+                glare=self._glare_match(gray, c),
             )
             reasons = assess(ev, roi, gray, sg, self.config.pool)
+            if judged is not None:
+                judged.append(
+                    JudgedCandidate(
+                        index,
+                        c.point[0],
+                        c.point[1],
+                        c.score,
+                        c.template,
+                        logit,
+                        threshold,
+                        tuple(reasons),
+                    )
+                )
             if not accepted:
                 reasons.append("verifier")
             verdicts.append((c, reasons))

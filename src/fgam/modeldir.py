@@ -24,13 +24,16 @@ A model directory holds
     The verifier's context templates (:mod:`fgam.verify`); the rule itself is the
     ``verifier`` entry of ``fgam.json``.
 
-Format 4 added ``fill_confidence``; format 3 ``keypoints``, ``verifier`` and ``context``;
-format 2 ``refiner``; directories of formats 1 to 3 are still read. ``preselect`` (0 when
+Format 5 added ``glare_check``, ``glare_radius`` and ``glare_agree``; format 4 ``fill_confidence``;
+format 3 ``keypoints``, ``verifier`` and ``context``; format 2 ``refiner``; directories of
+formats 1 to 4 are still read. ``preselect`` (0 when
 absent: every template is matched in full) is how many templates per ROI a
 half-resolution pass keeps for the full match (:func:`fgam.matcher.locate`).
 ``fill_confidence`` (null when absent: no fill) is how far below ``confidence`` the
 localizer looks for ROIs when fewer than ``k`` reach it; it needs an accept rule and may
-not exceed ``confidence``.
+not exceed ``confidence``. ``glare_check`` (null when absent: never) is the clipped share
+of a point's patch from which :mod:`fgam.glare` checks it (``glare_radius`` and
+``glare_agree`` in px); it needs plain matching (``safeguards.mask_clipped`` false).
 
 :func:`load_model_dir` checks all of it before anything runs (every ``fgam.json`` field's
 type and range, each template, the refiner and context files) and raises
@@ -72,7 +75,7 @@ __all__ = [
     "save_model_dir",
 ]
 
-READABLE_VERSIONS = (1, 2, 3, 4)
+READABLE_VERSIONS = (1, 2, 3, 4, 5)
 CONFIG_NAME = "fgam.json"
 REFINER_NAME = "refine.npz"
 CONTEXT_NAME = "context.npz"
@@ -229,6 +232,7 @@ def parse_config(data: Any) -> ModelConfig:
         "keypoints": (0, 1),
         "pool": (1, MAX_POOL),
         "preselect": (0, None),
+        "glare_radius": (1, 64),
     }
     for key, (lo, hi) in ints.items():
         if key in d:
@@ -243,6 +247,10 @@ def parse_config(data: Any) -> ModelConfig:
             d[key] = _number(d[key], key, lo, hi)
     if d.get("fill_confidence") is not None:
         d["fill_confidence"] = _number(d["fill_confidence"], "fill_confidence", 1e-6, 1.0)
+    if d.get("glare_check") is not None:
+        d["glare_check"] = _number(d["glare_check"], "glare_check", 1e-6, 1.0)
+    if "glare_agree" in d:
+        d["glare_agree"] = _number(d["glare_agree"], "glare_agree", 0.0, 64.0)
     d["safeguards"] = _parse_safeguards(d.get("safeguards", {}))
     for key in ("training", "scores"):
         if key in d and not isinstance(d[key], dict):
@@ -268,6 +276,10 @@ def _check_consistency(config: ModelConfig) -> None:
         raise InvalidModel("a model needs at least one template")
     if config.verifier is not None and not config.keypoints:
         raise InvalidModel("a verifier needs the network's keypoints (keypoints = 1)")
+    if config.glare_check is not None and config.safeguards.mask_clipped:
+        raise InvalidModel(
+            "glare_check needs plain matching: masked matching leaves clipped pixels out"
+        )
     if config.fill_confidence is not None:
         if config.verifier is None:
             raise InvalidModel("fill_confidence needs an accept rule (verifier) to judge its ROIs")

@@ -14,12 +14,16 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from fgam.search import search_rois
 from fgam.templates import cut_patch, ncc
 from fgam.types import ROI, ModelConfig, Safeguards, centre_range, patch_box
+
+if TYPE_CHECKING:
+    from fgam.glare import GlareMatch
 
 __all__ = [
     "REASONS",
@@ -48,6 +52,8 @@ REASONS = {
     "far_from_network": "the matched point is farther from the network's point than fitted",
     "verifier": "the accept rule fitted on right and wrong training matches turns it down",
     "candidates_disagree": "two candidate points in the ROI pass every check",
+    "glare_low_ncc": "under glare, the template clipped alike matches under the NCC floor",
+    "glare_shift": "under glare, the template clipped alike puts the point elsewhere",
 }
 
 
@@ -63,7 +69,9 @@ class PointEvidence:
     ones, so the box prior and the rival-ratio rule (fitted on right matches alone) are
     left out. The NCC floor stays where the patch is unclipped (:func:`under_ncc_floor`):
     the verifier may weigh NCC at zero, and a score below the right training matches' lies
-    where it was never fitted.
+    where it was never fitted. A point whose patch is clipped carries, in models with the
+    check (:mod:`fgam.glare`), the peak of the template clipped alike near it (`glare`):
+    the point must agree with it, and its score must reach the NCC floor.
     """
 
     point: tuple[float, float]
@@ -76,6 +84,7 @@ class PointEvidence:
     refine_failed: bool = False
     net_point: tuple[float, float] | None = None
     point_radius: float | None = None
+    glare: GlareMatch | None = None
 
     @property
     def final(self) -> tuple[float, float]:
@@ -241,6 +250,13 @@ def assess(
             reasons.append("off_box")
     if _overexposed(gray, evidence.final, evidence.template, safeguards):
         reasons.append("overexposed")
+    if evidence.glare is not None:
+        g = evidence.glare
+        if g.score < safeguards.ncc_floor:
+            reasons.append("glare_low_ncc")
+        fx, fy = evidence.final
+        if float(np.hypot(fx - g.point[0], fy - g.point[1])) > g.agree:
+            reasons.append("glare_shift")
     if evidence.refine_failed:
         reasons.append("refine_failed")
     elif safeguards.refine_max_step is not None and evidence.step > safeguards.refine_max_step:

@@ -44,7 +44,7 @@ __all__ = [
 ]
 
 #: The model-directory format that :class:`ModelConfig` describes.
-FORMAT_VERSION = 4
+FORMAT_VERSION = 5
 #: The attention network's file name in a model directory.
 ONNX_NAME = "model.onnx"
 
@@ -316,6 +316,13 @@ class ModelConfig:
     threshold by :data:`fgam.verify.FILL_MARGIN` more. A scene with no ROI at `confidence`
     (another part, an empty fixture) gets no fill. None (models written before it, models
     without an accept rule): no fill.
+
+    A point whose template patch is at least `glare_check` clipped (pixels at
+    ``safeguards.saturation_level`` or above) is matched again within `glare_radius` px
+    against the template with as much of its brightest part flattened
+    (:mod:`fgam.glare`): it is turned down unless it lies within `glare_agree` px of that
+    peak and the peak's score reaches the NCC floor. None (models written before it,
+    models that mask clipped pixels): no such check.
     """
 
     arch: str
@@ -335,6 +342,9 @@ class ModelConfig:
     pool: int = 2
     search_margin: int = 20
     preselect: int = 0
+    glare_check: float | None = None
+    glare_radius: int = 8
+    glare_agree: float = 3.5
     safeguards: Safeguards = field(default_factory=Safeguards)
     training: dict[str, Any] = field(default_factory=dict)
     scores: dict[str, Any] = field(default_factory=dict)
@@ -456,8 +466,8 @@ class Rejection:
 class JudgedCandidate:
     """One of the matcher's candidates in an ROI, with the accept rule's logit (a diagnosis).
 
-    :meth:`fgam.Localizer.inspect` gives every one the rule judges; the safeguards'
-    other checks are not applied to it.
+    :meth:`fgam.Localizer.inspect` gives every one the rule judges, with what the
+    safeguards' other checks say of it (`checks`).
 
     Attributes
     ----------
@@ -477,6 +487,10 @@ class JudgedCandidate:
         The logit it had to exceed: ``Localizer.verifier.threshold``, and
         :data:`fgam.verify.FILL_MARGIN` more in an ROI below ``ModelConfig.confidence``
         (None without an accept rule).
+    checks : tuple of str or None
+        The keys of :data:`fgam.safeguards.REASONS` for which the safeguards besides the
+        rule turn it down (empty: they let it past); None where they did not judge it
+        (no accept rule, or beyond the network's reach).
     """
 
     roi: int
@@ -486,6 +500,7 @@ class JudgedCandidate:
     template: int
     logit: float | None
     threshold: float | None = None
+    checks: tuple[str, ...] | None = None
 
 
 @dataclass(frozen=True)

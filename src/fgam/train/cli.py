@@ -120,6 +120,15 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
         help="how NCC treats clipped pixels: plain correlates them too, so a washed-out tip "
         "is matched by its outline; masked leaves them out (default plain)",
     )
+    parser.add_argument(
+        "--glare-check",
+        type=float,
+        default=d.glare_check,
+        metavar="SHARE",
+        help="with plain matching, a point whose patch is at least this share clipped must "
+        "agree with the template clipped alike, whose score must reach the NCC floor "
+        f"(default {d.glare_check}; 0: never)",
+    )
     parser.add_argument("--no-augment", action="store_true", help="train without augmentation")
     parser.add_argument(
         "--glare-rate",
@@ -153,6 +162,7 @@ def options_from_args(args: argparse.Namespace) -> TrainOptions:
         template_size=args.template_size,
         preselect=args.preselect,
         match=args.match,
+        glare_check=args.glare_check,
         augment=not args.no_augment,
         glare_rate=args.glare_rate,
         progress=not args.quiet,

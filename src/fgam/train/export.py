@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from fgam.errors import InvalidModel
+from fgam.glare import GLARE_AGREE, GLARE_RADIUS
 from fgam.modeldir import ModelConfig, Safeguards, save_model_dir
 from fgam.refine import Refiner
 from fgam.train.checkpoint import load_checkpoint
@@ -148,6 +149,9 @@ def config_from_checkpoint(state: dict[str, Any]) -> ModelConfig:
             template_size=tuple(int(v) for v in meta.get("template_size", (40, 30))),
             search_margin=int(meta.get("search_margin", 20)),
             preselect=int(meta.get("preselect", 0)),
+            glare_check=meta.get("glare_check"),
+            glare_radius=int(meta.get("glare_radius", GLARE_RADIUS)),
+            glare_agree=float(meta.get("glare_agree", GLARE_AGREE)),
             safeguards=Safeguards(**meta.get("safeguards", {})),
             training=dict(meta.get("training", {})),
             scores=dict(meta.get("scores", {})),

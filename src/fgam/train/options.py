@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from fgam.glare import GLARE_SHARE
+
 __all__ = [
     "ARCHS",
     "DEFAULT_CROP",
@@ -112,6 +114,10 @@ class TrainOptions:
         :data:`PLAIN_CLIPPED_LIMIT` of its patch is clipped; ``"masked"`` leaves clipped
         pixels out of the sums (masked NCC) and judges a point by the share of the
         template's pixels and variance left unclipped.
+    glare_check : float
+        With plain matching, the clipped share of a point's patch from which it must agree
+        with the template clipped alike (:mod:`fgam.glare`; default
+        :data:`fgam.glare.GLARE_SHARE`; 0: never). Stored in ``fgam.json``.
     progress : bool
         Draw a progress bar on stderr.
     """
@@ -141,7 +147,14 @@ class TrainOptions:
     template_size: tuple[int, int] | None = None
     preselect: int = 2
     match: str = "plain"
+    glare_check: float = GLARE_SHARE
     progress: bool = True
+
+    def resolved_glare_check(self) -> float | None:
+        """The model's ``glare_check``: None with masked matching or a share of 0."""
+        if self.match == "masked" or self.glare_check == 0:
+            return None
+        return float(self.glare_check)
 
     def resolved_width(self) -> float:
         """The width multiplier, with the architecture's default filled in."""
@@ -214,6 +227,8 @@ class TrainOptions:
             raise ValueError(f"preselect must be >= 0, got {self.preselect}")
         if self.match not in MATCH_MODES:
             raise ValueError(f"match must be one of {', '.join(MATCH_MODES)}, got {self.match!r}")
+        if not 0.0 <= self.glare_check <= 1.0:
+            raise ValueError(f"glare_check must lie in [0, 1] (0: never), got {self.glare_check}")
         if self.template_size is not None:
             th, tw = self.template_size
             if not (8 <= th <= 256 and 8 <= tw <= 256):

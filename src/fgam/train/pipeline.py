@@ -22,6 +22,7 @@ import torch
 
 from fgam.dataset import Dataset, load_coco, split_dataset
 from fgam.errors import DatasetError
+from fgam.glare import GLARE_AGREE, GLARE_RADIUS
 from fgam.modeldir import ModelConfig
 from fgam.train.anchors import kmeans_anchors, split_anchors
 from fgam.train.checkpoint import load_checkpoint, save_checkpoint
@@ -102,6 +103,9 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
         template_size=size,
         search_margin=choice.chosen.search_margin,
         preselect=options.preselect,
+        glare_check=options.resolved_glare_check(),
+        glare_radius=max(1, round(GLARE_RADIUS * size[0] / 40)),
+        glare_agree=GLARE_AGREE * size[0] / 40,
     )
     config.safeguards.mask_clipped = options.match == "masked"
     if not config.safeguards.mask_clipped:
@@ -119,6 +123,9 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
         "template_size": size,
         "search_margin": int(choice.chosen.search_margin),
         "preselect": int(options.preselect),
+        "glare_check": options.resolved_glare_check(),
+        "glare_radius": max(1, round(GLARE_RADIUS * size[0] / 40)),
+        "glare_agree": GLARE_AGREE * size[0] / 40,
         "refiner": refine.refiner.to_arrays() if refine.refiner is not None else None,
         "refine_fit": refine.summary(),
         "safeguards": asdict(safeguards),
@@ -144,6 +151,7 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
             "template_scale": choice.summary(),
             "preselect": int(options.preselect),
             "match": options.match,
+            "glare_check": options.resolved_glare_check(),
             "glare_rate": options.glare_rate if options.augment else 0.0,
         },
         "scores": {},
