@@ -5,7 +5,7 @@ the template with an image whose brightest pixels are cut off, and its peak drif
 where the outline of the clipped area fits best: often by a pixel or two, under strong
 glare by five or more, and then a point 7 px from the tip can pass every other check. A
 tip whose patch is clipped by a share ``q`` looks, to a camera that clips uniformly, like
-the template with its ``q`` brightest pixels flattened to the level they start at
+the template with its ``q`` brightest pixels flattened to one level
 (:func:`flatten_brightest`). :class:`GlareCheck` matches that flattened template within a
 few pixels of the plain peak (OpenCV's ``TM_CCOEFF_NORMED`` over the window, unpooled, the
 peak refined to sub-pixel by a parabola along each axis). A point whose patch is that
@@ -49,7 +49,7 @@ GLARE_AGREE = 3.5
 
 
 def flatten_brightest(template: np.ndarray, share: float) -> np.ndarray:
-    """The template with its brightest `share` of pixels flattened to the level they start at.
+    """The template with its brightest `share` of pixels flattened to one level.
 
     Parameters
     ----------
@@ -63,14 +63,15 @@ def flatten_brightest(template: np.ndarray, share: float) -> np.ndarray:
     -------
     numpy.ndarray
         ``minimum(template, level)`` with ``level`` the template's value at the ``1 -
-        share`` quantile (the lower one of ties); `template` itself for ``share`` 0.
+        share`` quantile (``numpy.quantile``'s ``"lower"``: the value just below it where
+        it falls between two); `template` itself for ``share`` 0.
 
     Examples
     --------
     >>> t = np.arange(10, dtype=np.uint8).reshape(2, 5)
     >>> flatten_brightest(t, 0.3)
     array([[0, 1, 2, 3, 4],
-           [5, 6, 7, 7, 7]], dtype=uint8)
+           [5, 6, 6, 6, 6]], dtype=uint8)
     """
     if not 0.0 <= share <= 1.0:
         raise ValueError(f"share must lie in [0, 1], got {share}")
