@@ -322,3 +322,35 @@ def test_the_refiner_leaves_a_patch_with_a_clipped_pixel_alone_at_the_clip_level
     assert everywhere.step > 0 and everywhere.point != everywhere.ncc_point
     assert unclipped.step == 0.0 and unclipped.point == unclipped.ncc_point
     assert refine_candidates(*args, 255)[0].step == 0.0  # 255 is at the level too
+
+
+def test_an_roi_without_a_passing_candidate_names_the_rules_favourite(localizer, rng):
+    gray, tip = _two_tips(rng)
+    near_network = Verifier(
+        mean=(0.0,) * 5,
+        scale=(1.0,) * 5,
+        weights=(0.0, 0.0, -5.0, 0.0, 0.0, 0.0),  # the nearer the network's point, the better
+        bias=0.0,
+        threshold=1e9,  # accepts nothing
+        point_radius=30.0,
+        contexts=[np.ones(context_shape(tip.shape), np.float32)],
+    )
+    cfg = dataclasses.replace(localizer.config, pool=1)
+    cfg.safeguards = dataclasses.replace(cfg.safeguards, saturation_level=256, ncc_floor=0.0)
+    loc = dataclasses.replace(
+        localizer,
+        config=cfg,
+        templates=[tip],
+        refiner=None,
+        verifier=near_network,
+        search_margin=20.0,
+    )
+    from fgam.attention import ROI
+
+    for net_x in (74.5, 98.5):  # the network's point on the one tip, then the other
+        roi = ROI(box=(55.0, 45.0, 120.0, 95.0), confidence=0.9, point=(net_x, 69.5))
+        window = roi.search_window(20, tip.shape, 30.0)
+        res = locate(gray, [tip], [window], pool=1, candidates=4, exclusion=10)
+        point, rej = loc._judge_candidates(gray, roi, loc._refine(gray, [roi], res)[0], window)
+        assert point is None and rej.reasons == ("verifier",)
+        assert (rej.x, rej.y) == pytest.approx((net_x, 69.5), abs=0.05)

@@ -424,8 +424,10 @@ class Localizer:
         described = [c.features for c in cands if c.features is not None]
         logits = iter(v.logit(np.stack(described)) if described else ())
         verdicts: list[tuple[Candidate, list[str]]] = []
+        ranks: list[float] = []  # the rule's logit of each verdict, -inf where none
         for c in cands:
             logit = None if c.features is None else float(next(logits))
+            ranks.append(float("-inf") if logit is None else logit)
             if logit is None:
                 verdicts.append((c, ["far_from_network"]))
                 if judged is not None:
@@ -467,7 +469,10 @@ class Localizer:
                 reasons.append("verifier")
             verdicts.append((c, reasons))
         passing = [c for c, reasons in verdicts if not reasons]
-        best, reasons = (passing[0], []) if passing else verdicts[0]
+        # Without a passing candidate the alarm names the rule's favourite, the likeliest
+        # tip, and why it failed (the first in the matcher's order on ties).
+        favourite = max(range(len(verdicts)), key=lambda j: (ranks[j], -j))
+        best, reasons = (passing[0], []) if passing else verdicts[favourite]
         if len(passing) > 1:
             reasons = ["candidates_disagree"]
         x, y = best.point

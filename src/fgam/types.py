@@ -452,7 +452,26 @@ class Point:
 
 @dataclass(frozen=True)
 class Rejection:
-    """A candidate point that a safeguard turned down, kept for diagnosis and drawing."""
+    """A candidate point that a safeguard turned down, kept for diagnosis and drawing.
+
+    One per ROI that gives no point. With an accept rule, where none of the ROI's
+    candidates passes, it is the one the rule scores highest (the likeliest tip), with the
+    reasons it was turned down for; where two pass, the first, with
+    ``("candidates_disagree",)``.
+
+    Attributes
+    ----------
+    box : (x0, y0, x1, y1)
+        The ROI's box.
+    confidence : float
+        The detector's confidence in it.
+    x, y : float
+        The candidate point (full-image pixels; NaN where the ROI could not be searched).
+    score : float
+        Its pooled NCC score.
+    reasons : tuple of str
+        Keys of :data:`fgam.safeguards.REASONS`.
+    """
 
     box: tuple[float, float, float, float]
     confidence: float
