@@ -423,56 +423,45 @@ class Localizer:
         )
         described = [c.features for c in cands if c.features is not None]
         logits = iter(v.logit(np.stack(described)) if described else ())
-        verdicts: list[tuple[Candidate, list[str]]] = []
-        ranks: list[float] = []  # the rule's logit of each verdict, -inf where none
+        verdicts: list[tuple[Candidate, float, list[str]]] = []  # -inf: no logit
         for c in cands:
             logit = None if c.features is None else float(next(logits))
-            ranks.append(float("-inf") if logit is None else logit)
+            checks: tuple[str, ...] | None = None
             if logit is None:
-                verdicts.append((c, ["far_from_network"]))
-                if judged is not None:
-                    judged.append(
-                        JudgedCandidate(
-                            index, c.point[0], c.point[1], c.score, c.template, None, threshold
-                        )
-                    )
-                continue
-            accepted = logit > threshold
-            ev = PointEvidence(
-                point=c.ncc_point,
-                score=c.score,
-                second_score=float("-inf"),
-                template=self.templates[c.template],
-                window=window,
-                refined=None if self.refiner is None or c.refine_failed else c.point,
-                step=c.step,
-                refine_failed=c.refine_failed,
-                net_point=roi.point,
-                point_radius=v.point_radius,
-                glare=self._glare_match(gray, c),
-            )
-            reasons = assess(ev, roi, gray, sg, self.config.pool)
+                reasons = ["far_from_network"]
+            else:
+                ev = PointEvidence(
+                    point=c.ncc_point,
+                    score=c.score,
+                    second_score=float("-inf"),
+                    template=self.templates[c.template],
+                    window=window,
+                    refined=None if self.refiner is None or c.refine_failed else c.point,
+                    step=c.step,
+                    refine_failed=c.refine_failed,
+                    net_point=roi.point,
+                    point_radius=v.point_radius,
+                    glare=self._glare_match(gray, c),
+                )
+                reasons = assess(ev, roi, gray, sg, self.config.pool)
+                checks = tuple(reasons)
+                if not logit > threshold:
+                    reasons.append("verifier")
             if judged is not None:
                 judged.append(
                     JudgedCandidate(
-                        index,
-                        c.point[0],
-                        c.point[1],
-                        c.score,
-                        c.template,
-                        logit,
-                        threshold,
-                        tuple(reasons),
+                        index, c.point[0], c.point[1], c.score, c.template, logit, threshold, checks
                     )
                 )
-            if not accepted:
-                reasons.append("verifier")
-            verdicts.append((c, reasons))
-        passing = [c for c, reasons in verdicts if not reasons]
+            verdicts.append((c, float("-inf") if logit is None else logit, reasons))
+        passing = [c for c, _, reasons in verdicts if not reasons]
         # Without a passing candidate the alarm names the rule's favourite, the likeliest
         # tip, and why it failed (the first in the matcher's order on ties).
-        favourite = max(range(len(verdicts)), key=lambda j: (ranks[j], -j))
-        best, reasons = (passing[0], []) if passing else verdicts[favourite]
+        favourite = max(range(len(verdicts)), key=lambda j: (verdicts[j][1], -j))
+        if passing:
+            best, reasons = passing[0], []
+        else:
+            best, _, reasons = verdicts[favourite]
         if len(passing) > 1:
             reasons = ["candidates_disagree"]
         x, y = best.point

@@ -49,7 +49,7 @@ def _sha256(path: Path) -> str:
 def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str, Any]:
     """Templates, sub-pixel refiner, safeguards, split and anchors of a fresh run."""
     from fgam.safeguards import calibrate
-    from fgam.train.scale import choose_scale
+    from fgam.train.scale import BASE_TEMPLATE, choose_scale
     from fgam.types import Safeguards
     from fgam.verify import build_context_templates
 
@@ -91,6 +91,9 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
         raise DatasetError(["the training split holds no box"])
     anchors = kmeans_anchors(np.array(wh), len(arch.strides) * arch.num_anchors, options.seed)
     heads = split_anchors(anchors, arch.strides, arch.num_anchors)
+    # The check under glare scales with the template, as the search margin does.
+    grow = size[0] / BASE_TEMPLATE[0]
+    glare_radius, glare_agree = max(1, round(GLARE_RADIUS * grow)), GLARE_AGREE * grow
     config = ModelConfig(
         arch=arch.arch,
         input_size=arch.input_size,
@@ -104,8 +107,8 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
         search_margin=choice.chosen.search_margin,
         preselect=options.preselect,
         glare_check=options.resolved_glare_check(),
-        glare_radius=max(1, round(GLARE_RADIUS * size[0] / 40)),
-        glare_agree=GLARE_AGREE * size[0] / 40,
+        glare_radius=glare_radius,
+        glare_agree=glare_agree,
     )
     config.safeguards.mask_clipped = options.match == "masked"
     if not config.safeguards.mask_clipped:
@@ -123,9 +126,9 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
         "template_size": size,
         "search_margin": int(choice.chosen.search_margin),
         "preselect": int(options.preselect),
-        "glare_check": options.resolved_glare_check(),
-        "glare_radius": max(1, round(GLARE_RADIUS * size[0] / 40)),
-        "glare_agree": GLARE_AGREE * size[0] / 40,
+        "glare_check": config.glare_check,
+        "glare_radius": glare_radius,
+        "glare_agree": glare_agree,
         "refiner": refine.refiner.to_arrays() if refine.refiner is not None else None,
         "refine_fit": refine.summary(),
         "safeguards": asdict(safeguards),
@@ -151,7 +154,7 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
             "template_scale": choice.summary(),
             "preselect": int(options.preselect),
             "match": options.match,
-            "glare_check": options.resolved_glare_check(),
+            "glare_check": config.glare_check,
             "glare_rate": options.glare_rate if options.augment else 0.0,
         },
         "scores": {},
