@@ -22,7 +22,7 @@ class _Scenes:
         return np.array([lab.point for lab in self._scenes[rec].labels], np.float64)
 
 
-def _fit(localizer, scenes, preselect):
+def _fit(localizer, scenes, preselect, glare_copies=1):
     from fgam.modeldir import default_model_dir, load_model_dir
     from fgam.train.acceptance import fit_acceptance
 
@@ -35,6 +35,7 @@ def _fit(localizer, scenes, preselect):
         files.templates,
         files.refiner,
         files.verifier.contexts,
+        glare_copies=glare_copies,
     )
 
 
@@ -45,6 +46,19 @@ def test_a_preselecting_model_is_judged_on_the_full_search_too(localizer, scenes
     assert pre["positives"] > full["positives"]
     assert pre["negatives"] >= full["negatives"]
     assert pre["false_accepts"] == 0 and full["false_accepts"] == 0
+
+
+def test_glare_copies_add_candidates_in_their_images_folds(localizer, scenes):
+    plain = _fit(localizer, scenes, 2, glare_copies=0).summary
+    glared = _fit(localizer, scenes, 2, glare_copies=1).summary
+    assert (plain["glare_copies"], glared["glare_copies"]) == (0, 1)
+    # the copies' candidates join the fit, but each copy is judged in its image's fold
+    assert glared["verifier"]["positives"] > plain["verifier"]["positives"]
+    assert glared["verifier"]["images"] == plain["verifier"]["images"] == len(scenes)
+    # the network's points on the copies do not set the agreement radius
+    assert glared["point_radius_px"] == plain["point_radius_px"]
+    assert glared["network_points"] == plain["network_points"]
+    assert glared["verifier"]["false_accepts"] == 0
 
 
 def test_the_fit_names_the_wrong_candidates_that_set_its_threshold(localizer, scenes):
@@ -68,14 +82,16 @@ def test_limiting_negatives_skip_positives_and_name_each_place_once():
         CandidateOrigin(0, (300.0, 100.0), 0.5, 200.0),
         CandidateOrigin(0, (302.0, 101.0), 0.6, 201.0),  # the same peak, another search
         CandidateOrigin(1, (302.0, 101.0), 0.7, float("inf")),  # an image without labels
+        CandidateOrigin(1, (302.0, 101.0), 0.4, float("inf"), copy=1),  # under a glare
         CandidateOrigin(1, (50.0, 60.0), 0.2, float("inf")),
     ]
-    held = np.array([9.0, 5.0, 4.0, 3.0, 2.0])
-    labels = np.array([1.0, 0.0, 0.0, 0.0, 0.0])
-    out = limiting_negatives(held, labels, origins, ["a.png", "b.png"], tolerance=7.0, n=2)
+    held = np.array([9.0, 5.0, 4.0, 3.0, 2.5, 2.0])
+    labels = np.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    out = limiting_negatives(held, labels, origins, ["a.png", "b.png"], tolerance=7.0, n=3)
     assert out == [
         {
             "image": "a.png",
+            "glare_copy": 0,
             "point": [300.0, 100.0],
             "logit": 5.0,
             "detector_confidence": 0.5,
@@ -83,9 +99,18 @@ def test_limiting_negatives_skip_positives_and_name_each_place_once():
         },
         {
             "image": "b.png",
+            "glare_copy": 0,
             "point": [302.0, 101.0],
             "logit": 3.0,
             "detector_confidence": 0.7,
+            "label_distance_px": None,
+        },
+        {
+            "image": "b.png",
+            "glare_copy": 1,
+            "point": [302.0, 101.0],
+            "logit": 2.5,
+            "detector_confidence": 0.4,
             "label_distance_px": None,
         },
     ]

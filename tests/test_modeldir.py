@@ -317,6 +317,44 @@ def test_fill_confidence_round_trips_and_needs_a_rule_and_a_lower_level(tmp_path
     assert plain.fill_confidence is None and plain.roi_confidence == plain.confidence
 
 
+def test_format_5_rules_weigh_the_first_five_features_alone(tmp_path):
+    from fgam.verify import FEATURES, LEGACY_FEATURES, Verifier
+
+    templates = _templates()
+    shapes = [t.shape for t in templates]
+    config = _config()
+    config.keypoints = 1
+    v = _verifier(shapes)
+    n = len(LEGACY_FEATURES)
+    legacy = Verifier(
+        v.mean[:n],
+        v.scale[:n],
+        v.weights[:n] + v.weights[-1:],
+        -1.0,
+        0.0,
+        6.0,
+        v.contexts,
+        features=LEGACY_FEATURES,
+    )
+    out = save_model_dir(tmp_path / "m", b"x", config, templates, None, legacy)
+    _edit(out, format_version=5)
+    loaded = load_model_dir(out).verifier
+    assert loaded.features == LEGACY_FEATURES
+    x = np.random.default_rng(0).random((3, len(FEATURES)))
+    np.testing.assert_allclose(loaded.logit(x), legacy.logit(x))
+    # the glare features' columns are not read
+    x[:, n:] = np.nan
+    np.testing.assert_allclose(loaded.logit(x), legacy.logit(x))
+    # a format-5 file whose rule names the glare features was not written by fgam
+    new = save_model_dir(tmp_path / "n", b"x", config, templates, None, _verifier(shapes))
+    _edit(new, format_version=5)
+    with pytest.raises(InvalidModel, match="format-5 fgam.json's verifier weighs"):
+        load_model_dir(new)
+    # a rule of seven features cannot score a candidate described without its templates
+    with pytest.raises(ValueError, match="lacks a feature"):
+        _verifier(shapes).logit(x)
+
+
 def test_the_bundled_model_passes_every_check():
     from fgam.modeldir import default_model_dir
 

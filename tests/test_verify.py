@@ -11,6 +11,7 @@ from fgam.errors import InvalidModel
 from fgam.matcher import locate
 from fgam.verify import (
     FEATURES,
+    LEGACY_FEATURES,
     WEIGHT_SIGNS,
     Verifier,
     best_context_score,
@@ -19,6 +20,7 @@ from fgam.verify import (
     context_shape,
     describe_candidates,
     fit_verifier,
+    glare_features,
     load_context,
     save_context,
     unit_context,
@@ -34,7 +36,8 @@ def _candidates(rng, n_images=40, per_image=6):
             ncc = rng.uniform(0.8, 0.95) if right else rng.uniform(0.3, 0.75)
             dist = rng.uniform(0.0, 0.4) if right else rng.uniform(0.2, 2.0)
             ctx = rng.uniform(0.6, 0.9) if right else rng.uniform(-0.2, 0.6)
-            feats.append([ncc, rng.uniform(0, 0.9), dist, ctx, rng.uniform(0, 1.0)])
+            glare = [ncc + rng.normal(0, 0.02), rng.uniform(0, 0.3)]  # glare NCC, clipped
+            feats.append([ncc, rng.uniform(0, 0.9), dist, ctx, rng.uniform(0, 1.0), *glare])
             labels.append(1.0 if right else 0.0)
             groups.append(img)
     return np.array(feats), np.array(labels), np.array(groups)
@@ -60,7 +63,7 @@ def test_fit_puts_the_threshold_above_every_held_out_negative(rng):
     assert not accepted[y == 0].any()
     assert accepted[y == 1].mean() > 0.8
     # More NCC, closer to the network: more likely right.
-    base = np.array([[0.8, 0.2, 0.3, 0.7, 0.2]])
+    base = np.array([[0.8, 0.2, 0.3, 0.7, 0.2, 0.8, 0.1]])
     better = base.copy()
     better[0, 0] = 0.9
     farther = base.copy()
@@ -74,7 +77,7 @@ def test_fit_puts_the_threshold_above_every_held_out_negative(rng):
 
 def test_held_out_folds_cost_recall_when_one_image_holds_a_hard_negative(rng):
     x, y, g = _candidates(rng)
-    hard = np.array([[0.93, 0.1, 0.1, 0.85, 0.1]])  # a wrong candidate that looks right
+    hard = np.array([[0.93, 0.1, 0.1, 0.85, 0.1, 0.93, 0.0]])  # wrong, but looks right
     x2 = np.concatenate([x, hard])
     y2 = np.concatenate([y, [0.0]])
     g2 = np.concatenate([g, [999]])
@@ -95,8 +98,9 @@ def test_weights_keep_their_signs_where_the_data_would_flip_them(rng):
     ncc = np.clip(0.5 + 0.6 * context - 0.25 * y + rng.normal(0, 0.02, n), 0, 1)
     x = np.column_stack(
         [ncc, rng.uniform(0, 1, n), rng.uniform(0, 1, n), context, rng.uniform(0, 1, n)]
+        + [ncc + rng.normal(0, 0.01, n), rng.uniform(0, 0.5, n)]
     )
-    design = _design(x, x.mean(axis=0), x.std(axis=0))
+    design = _design(x, x.mean(axis=0), x.std(axis=0), FEATURES.index("net_dist"))
     free = _fit_logistic(design, y, 0.1)
     assert free[0] < 0  # the free fit prefers lower NCC
     held = _fit_logistic(design, y, 0.1, signs=WEIGHT_SIGNS)
@@ -104,8 +108,8 @@ def test_weights_keep_their_signs_where_the_data_would_flip_them(rng):
     assert held[0] == 0.0 and held[3] > 0
     # The fitted rule never scores a candidate lower for a higher NCC or context.
     v = fit_verifier(x, y, np.arange(n) // 6, 6.0, _contexts()).verifier
-    base = np.array([[0.7, 0.5, 0.3, 0.6, 0.5]])
-    for col, step in ((0, 0.2), (3, 0.2), (1, -0.3), (2, -0.2), (4, -0.3)):
+    base = np.array([[0.7, 0.5, 0.3, 0.6, 0.5, 0.7, 0.2]])
+    for col, step in ((0, 0.2), (3, 0.2), (1, -0.3), (2, -0.2), (4, -0.3), (5, 0.2)):
         moved = base.copy()
         moved[0, col] += step
         assert v.logit(moved)[0] >= v.logit(base)[0]
@@ -115,7 +119,7 @@ def test_sign_constraints_change_nothing_where_the_free_fit_keeps_them(rng):
     from fgam.verify import _design, _fit_logistic
 
     x, y, _ = _candidates(rng)
-    design = _design(x, x.mean(axis=0), x.std(axis=0))
+    design = _design(x, x.mean(axis=0), x.std(axis=0), FEATURES.index("net_dist"))
     free = _fit_logistic(design, y, 1.0)
     signs = np.sign(free[:-1]).astype(int)
     np.testing.assert_array_equal(_fit_logistic(design, y, 1.0, signs=signs), free)
@@ -178,12 +182,36 @@ def test_features_follow_their_definitions(rng):
     context = unit_context(cut_patch(gray, point, context_shape((40, 30))))
     f = candidate_features(gray, point, 0.8, 0.4, (103.0, 94.0), 0.7, [context], 10.0)
     assert f.shape == (len(FEATURES),)
-    ncc, rival, dist, ctx, step = f
+    ncc, rival, dist, ctx, step, glare_ncc, clipped = f
     assert ncc == 0.8 and rival == pytest.approx(0.5) and dist == pytest.approx(0.5)
     assert ctx == pytest.approx(1.0, abs=1e-5) and step == 0.7
+    assert np.isnan(glare_ncc) and np.isnan(clipped)  # no template given
     # No rival, no network point
     f = candidate_features(gray, point, 0.8, float("-inf"), None, 0.0, [context], 10.0)
     assert f[1] == 0.0 and f[2] == 1.0
+
+
+def test_glare_features_compare_the_patch_with_the_template_clipped_alike(rng):
+    from fgam.glare import flatten_brightest
+    from fgam.templates import cut_patch, ncc
+
+    template = rng.integers(40, 200, (40, 30)).astype(np.uint8)
+    gray = rng.integers(0, 60, (120, 120)).astype(np.uint8)
+    gray[40:80, 45:75] = template
+    point = (59.5, 59.5)  # the template's centre: the patch is the template itself
+    glare_ncc, clipped = glare_features(gray, point, template, 250)
+    assert clipped == 0.0 and glare_ncc == pytest.approx(1.0)
+    # A glare doubles the light on the tip and clips its brightest part: plain NCC drops,
+    # the glare NCC, against the template with as much of it flattened, does not.
+    lit = gray.copy()
+    lit[40:80, 45:75] = np.minimum(2 * template.astype(int), 255)
+    glare_ncc, clipped = glare_features(lit, point, template, 250)
+    patch = cut_patch(lit, point, template.shape)
+    assert clipped == pytest.approx(np.mean(2 * template.astype(int) >= 250))
+    assert glare_ncc == pytest.approx(ncc(patch, flatten_brightest(template, clipped)))
+    assert glare_ncc > 0.99 > ncc(patch, template)
+    features = candidate_features(lit, point, 0.5, 0.1, point, 0.0, [], 10.0, template, 250)
+    assert features[5:] == pytest.approx([glare_ncc, clipped])
 
 
 def _two_tips(rng, gap=24, count=2):
@@ -254,6 +282,7 @@ def test_two_acceptable_candidates_that_disagree_are_an_alarm(localizer, rng):
         threshold=9.0,  # accepts every candidate with NCC above 0.9
         point_radius=20.0,
         contexts=[np.ones(context_shape(tip.shape), np.float32)],
+        features=LEGACY_FEATURES,  # a rule fitted before the glare features
     )
     cfg = dataclasses.replace(localizer.config, pool=1)
     cfg.safeguards = dataclasses.replace(cfg.safeguards, saturation_level=256, ncc_floor=0.0)
@@ -327,9 +356,9 @@ def test_the_refiner_leaves_a_patch_with_a_clipped_pixel_alone_at_the_clip_level
 def test_an_roi_without_a_passing_candidate_names_the_rules_favourite(localizer, rng):
     gray, tip = _two_tips(rng)
     near_network = Verifier(
-        mean=(0.0,) * 5,
-        scale=(1.0,) * 5,
-        weights=(0.0, 0.0, -5.0, 0.0, 0.0, 0.0),  # the nearer the network's point, the better
+        mean=(0.0,) * 7,
+        scale=(1.0,) * 7,
+        weights=(0.0, 0.0, -5.0) + (0.0,) * 5,  # the nearer the network's point, the better
         bias=0.0,
         threshold=1e9,  # accepts nothing
         point_radius=30.0,

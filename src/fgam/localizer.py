@@ -419,7 +419,14 @@ class Localizer:
         sg = self.config.safeguards
         threshold = v.threshold + (FILL_MARGIN if roi.confidence < self.config.confidence else 0.0)
         cands = describe_refined(
-            gray, refined, roi.point, v.unit_contexts, v.point_radius, v.any_context
+            gray,
+            refined,
+            roi.point,
+            v.unit_contexts,
+            v.point_radius,
+            v.any_context,
+            template_images=self.templates,
+            clip_level=sg.saturation_level,
         )
         described = [c.features for c in cands if c.features is not None]
         logits = iter(v.logit(np.stack(described)) if described else ())

@@ -24,11 +24,12 @@ A model directory holds
     The verifier's context templates (:mod:`fgam.verify`); the rule itself is the
     ``verifier`` entry of ``fgam.json``.
 
-Format 5 added ``glare_check``, ``glare_radius`` and ``glare_agree``; format 4 ``fill_confidence``;
-format 3 ``keypoints``, ``verifier`` and ``context``; format 2 ``refiner``; directories of
-formats 1 to 4 are still read. ``preselect`` (0 when
-absent: every template is matched in full) is how many templates per ROI a
-half-resolution pass keeps for the full match (:func:`fgam.matcher.locate`).
+Format 6 added the glare features to the rule (``verifier.features`` may name
+``glare_ncc`` and ``clipped``); format 5 ``glare_check``, ``glare_radius`` and
+``glare_agree``; format 4 ``fill_confidence``; format 3 ``keypoints``, ``verifier`` and
+``context``; format 2 ``refiner``; directories of formats 1 to 5 are still read.
+``preselect`` (0 when absent: every template is matched in full) is how many templates per
+ROI a half-resolution pass keeps for the full match (:func:`fgam.matcher.locate`).
 ``fill_confidence`` (null when absent: no fill) is how far below ``confidence`` the
 localizer looks for ROIs when fewer than ``k`` reach it; it needs an accept rule and may
 not exceed ``confidence``. ``glare_check`` (null when absent: never) is the clipped share
@@ -59,7 +60,7 @@ from fgam.errors import InvalidModel
 from fgam.matcher import MAX_POOL
 from fgam.refine import Refiner, load_refiner, save_refiner
 from fgam.types import FORMAT_VERSION, MAX_SEARCH_MARGIN, ONNX_NAME, ModelConfig, Safeguards
-from fgam.verify import Verifier, load_context, save_context
+from fgam.verify import LEGACY_FEATURES, Verifier, load_context, save_context
 
 __all__ = [
     "FORMAT_VERSION",
@@ -75,7 +76,7 @@ __all__ = [
     "save_model_dir",
 ]
 
-READABLE_VERSIONS = (1, 2, 3, 4, 5)
+READABLE_VERSIONS = (1, 2, 3, 4, 5, 6)
 CONFIG_NAME = "fgam.json"
 REFINER_NAME = "refine.npz"
 CONTEXT_NAME = "context.npz"
@@ -260,6 +261,15 @@ def parse_config(data: Any) -> ModelConfig:
         d[key] = _text(d.get(key), key, optional=True)
     if d.get("verifier") is not None and not isinstance(d["verifier"], dict):
         raise _bad("verifier", "a JSON object or null", d["verifier"])
+    if (
+        version < 6
+        and d.get("verifier") is not None
+        and d["verifier"].get("features") != list(LEGACY_FEATURES)
+    ):
+        raise InvalidModel(
+            f"a format-{version} {CONFIG_NAME}'s verifier weighs {list(LEGACY_FEATURES)}, "
+            f"not {d['verifier'].get('features')!r}"
+        )
     config = ModelConfig(**d)
     _check_consistency(config)
     return config

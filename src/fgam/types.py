@@ -44,7 +44,7 @@ __all__ = [
 ]
 
 #: The model-directory format that :class:`ModelConfig` describes.
-FORMAT_VERSION = 5
+FORMAT_VERSION = 6
 #: The attention network's file name in a model directory.
 ONNX_NAME = "model.onnx"
 

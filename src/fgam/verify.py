@@ -17,13 +17,23 @@ the training images, says how likely it is to be the labelled point:
     orientation, the best of them, in rules fitted now (``any_context``); of the matched
     template's orientation in rules fitted before;
 ``step``
-    how far the sub-pixel refiner moves it (px; 0 without a refiner).
+    how far the sub-pixel refiner moves it (px; 0 without a refiner);
+``glare_ncc``
+    NCC of the template-sized patch at the point with the template whose brightest pixels
+    are flattened as the patch is clipped (:func:`fgam.glare.flatten_brightest`): what a
+    tip under glare looks like; plain NCC at the point where nothing is clipped;
+``clipped``
+    the share of that patch at the clip level or above.
 
 The logit is held to the direction each feature must pull in (:data:`WEIGHT_SIGNS`): a higher
-NCC or context score never lowers it; a stronger rival, a longer distance from the network's
-point or a longer refiner step never raises it. A weight the data would give the other sign
-(features that move together can do that) is held at zero instead, so that the rule cannot
-learn to prefer worse matches from the quirks of a hundred training images.
+NCC, glare NCC or context score never lowers it; a stronger rival, a longer distance from the
+network's point or a longer refiner step never raises it. A weight the data would give the
+other sign (features that move together can do that) is held at zero instead, so that the
+rule cannot learn to prefer worse matches from the quirks of a hundred training images. The
+clipped share is evidence neither way: its weight is free, and says how much of what a
+glare takes from the other scores the rule gives back, fitted on training images with
+glare laid over them as well (:func:`fgam.train.acceptance.fit_acceptance`). Rules fitted
+before the glare features score the first five alone (:data:`LEGACY_FEATURES`).
 
 The fit (:func:`fit_verifier`) takes positives (candidates within the tolerance of a label)
 and negatives (every other candidate: rival peaks in the windows, matches in detector
@@ -46,17 +56,21 @@ import numpy as np
 
 from fgam._atomic import atomic_write_with
 from fgam.errors import InvalidModel
+from fgam.glare import flatten_brightest
 from fgam.refine import Refiner
 from fgam.templates import cut_patch, ncc_with_unit, unit_vector
 from fgam.types import patch_box
 
 __all__ = [
     "FEATURES",
+    "LEGACY_FEATURES",
     "FILL_MARGIN",
     "WEIGHT_SIGNS",
+    "weight_signs",
     "Candidate",
     "describe_candidates",
     "describe_refined",
+    "glare_features",
     "refine_candidates",
     "Verifier",
     "context_score",
@@ -68,8 +82,11 @@ __all__ = [
     "save_context",
 ]
 
-#: Feature names, in the order of the verifier's weights.
-FEATURES = ("ncc", "rival", "net_dist", "context", "step")
+#: Feature names, in the order :func:`candidate_features` gives them.
+FEATURES = ("ncc", "rival", "net_dist", "context", "step", "glare_ncc", "clipped")
+
+#: The features of rules fitted before the glare features (fgam.json format 5 and older).
+LEGACY_FEATURES = FEATURES[:5]
 
 #: Margin, in logit units, between the highest held-out negative and the threshold.
 LOGIT_MARGIN = 1.0
@@ -80,8 +97,13 @@ LOGIT_MARGIN = 1.0
 FILL_MARGIN = 1.0
 
 #: Sign each weight of the logistic rule must have: those of :data:`FEATURES`, then of
-#: ``net_dist`` squared (+1: not negative, -1: not positive).
-WEIGHT_SIGNS = (1, -1, -1, 1, -1, -1)
+#: ``net_dist`` squared (+1: not negative, -1: not positive, 0: free).
+WEIGHT_SIGNS = (1, -1, -1, 1, -1, 1, 0, -1)
+
+
+def weight_signs(features: Sequence[str]) -> tuple[int, ...]:
+    """:data:`WEIGHT_SIGNS` of a rule over `features` (a subset of :data:`FEATURES`)."""
+    return tuple(WEIGHT_SIGNS[FEATURES.index(f)] for f in features) + (WEIGHT_SIGNS[-1],)
 
 
 @dataclass(frozen=True)
@@ -142,6 +164,9 @@ def describe_candidates(
     mask_level: int | None = None,
     reach: float | None = None,
     any_context: bool = False,
+    *,
+    template_images: Sequence[np.ndarray] | None = None,
+    clip_level: int = 250,
 ) -> list[Candidate]:
     """Refine and describe the matcher's candidates of one ROI.
 
@@ -172,6 +197,12 @@ def describe_candidates(
     any_context : bool
         The ``context`` feature is the best over every orientation's context template,
         not the matched template's alone (:attr:`Verifier.any_context`).
+    template_images : sequence of numpy.ndarray, optional
+        The matcher's templates, for the ``glare_ncc`` and ``clipped`` features (NaN
+        without them: rules over :data:`LEGACY_FEATURES` alone can score such candidates).
+    clip_level : int
+        Grey level from which a pixel counts as clipped
+        (``Safeguards.saturation_level``).
 
     Returns
     -------
@@ -181,7 +212,16 @@ def describe_candidates(
     refined = refine_candidates(
         gray, points, scores, templates, net_point, refiner, mask_level, reach
     )
-    return describe_refined(gray, refined, net_point, contexts, point_radius, any_context)
+    return describe_refined(
+        gray,
+        refined,
+        net_point,
+        contexts,
+        point_radius,
+        any_context,
+        template_images=template_images,
+        clip_level=clip_level,
+    )
 
 
 def refine_candidates(
@@ -228,11 +268,15 @@ def describe_refined(
     contexts: Sequence[np.ndarray],
     point_radius: float,
     any_context: bool = False,
+    *,
+    template_images: Sequence[np.ndarray] | None = None,
+    clip_level: int = 250,
 ) -> list[Candidate]:
     """:func:`refine_candidates`' candidates with the verifier's features (in reach only).
 
     A candidate's rival is the best score among the ROI's other candidates; its context is
-    scored against every one of `contexts` with `any_context`, else against its template's.
+    scored against every one of `contexts` with `any_context`, else against its template's;
+    its glare features against its template in `template_images` (NaN without them).
     """
     out = []
     for j, c in enumerate(candidates):
@@ -242,7 +286,16 @@ def describe_refined(
         rival = max((q.score for i, q in enumerate(candidates) if i != j), default=float("-inf"))
         units = contexts if any_context else [contexts[c.template]]
         features = candidate_features(
-            gray, c.point, c.score, rival, net_point, c.step, units, point_radius
+            gray,
+            c.point,
+            c.score,
+            rival,
+            net_point,
+            c.step,
+            units,
+            point_radius,
+            None if template_images is None else template_images[c.template],
+            clip_level,
         )
         out.append(dataclasses.replace(c, features=features))
     return out
@@ -308,7 +361,7 @@ def build_context_templates(
 
 @dataclass
 class Verifier:
-    """A fitted logistic accept rule over :data:`FEATURES`.
+    """A fitted logistic accept rule over :data:`FEATURES` (or :data:`LEGACY_FEATURES`).
 
     Attributes
     ----------
@@ -330,6 +383,10 @@ class Verifier:
     any_context : bool
         The ``context`` feature is the best over every orientation's context template
         (False in rules fitted before it was: the matched template's alone).
+    features : tuple of str
+        The features it weighs, in the order of `mean`, `scale` and `weights`:
+        :data:`FEATURES`, or :data:`LEGACY_FEATURES` in rules fitted before the glare
+        features.
     """
 
     mean: tuple[float, ...]
@@ -341,11 +398,20 @@ class Verifier:
     contexts: list[np.ndarray] = field(default_factory=list, repr=False)
     cv: dict[str, Any] = field(default_factory=dict)
     any_context: bool = False
+    features: tuple[str, ...] = FEATURES
     unit_contexts: list[np.ndarray] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         self.unit_contexts = [unit_context(c) for c in self.contexts]
-        n = len(FEATURES)
+        self.features = tuple(self.features)
+        if self.features not in (FEATURES, LEGACY_FEATURES):
+            raise InvalidModel(
+                f"verifier features {list(self.features)!r} are not this fgam's "
+                f"{list(FEATURES)} (or, in rules fitted before the glare features, "
+                f"{list(LEGACY_FEATURES)})"
+            )
+        self._columns = [FEATURES.index(f) for f in self.features]
+        n = len(self.features)
         if len(self.mean) != n or len(self.scale) != n or len(self.weights) != n + 1:
             raise InvalidModel(
                 f"the verifier needs {n} means and scales and {n + 1} weights, got "
@@ -358,10 +424,18 @@ class Verifier:
             raise InvalidModel(f"point_radius must be positive, got {self.point_radius}")
 
     def logit(self, features: np.ndarray) -> np.ndarray:
-        """Logits of ``(n, len(FEATURES))`` features (higher: more likely right)."""
-        return _design(np.atleast_2d(features), self.mean, self.scale) @ np.asarray(
-            self.weights
-        ) + float(self.bias)
+        """Logits of ``(n, len(FEATURES))`` features (higher: more likely right).
+
+        Raises
+        ------
+        ValueError
+            A feature the rule weighs is NaN (described without the templates).
+        """
+        x = np.atleast_2d(features)[:, self._columns]
+        if np.isnan(x).any():
+            raise ValueError("a candidate lacks a feature the rule weighs (NaN)")
+        design = _design(x, self.mean, self.scale, self.features.index("net_dist"))
+        return design @ np.asarray(self.weights) + float(self.bias)
 
     def accepts(self, features: np.ndarray) -> np.ndarray:
         """Boolean ``(n,)``: which candidates the rule accepts."""
@@ -370,7 +444,7 @@ class Verifier:
     def to_dict(self) -> dict[str, Any]:
         """The rule as plain JSON types (the context templates are stored apart)."""
         return {
-            "features": list(FEATURES),
+            "features": list(self.features),
             "mean": [float(v) for v in self.mean],
             "scale": [float(v) for v in self.scale],
             "weights": [float(v) for v in self.weights],
@@ -386,9 +460,11 @@ class Verifier:
         """Inverse of :meth:`to_dict`; raises :class:`InvalidModel` on bad fields."""
         if not isinstance(data, dict):
             raise InvalidModel("verifier must be a JSON object")
-        if list(data.get("features", [])) != list(FEATURES):
+        names = data.get("features")
+        if not isinstance(names, list) or tuple(names) not in (FEATURES, LEGACY_FEATURES):
             raise InvalidModel(
-                f"verifier features {data.get('features')!r} are not this fgam's {list(FEATURES)}"
+                f"verifier features {names!r} are not this fgam's {list(FEATURES)} (or, "
+                f"in rules fitted before the glare features, {list(LEGACY_FEATURES)})"
             )
         try:
             return cls(
@@ -401,6 +477,7 @@ class Verifier:
                 contexts=contexts,
                 cv=dict(data.get("cv", {})),
                 any_context=_flag(data.get("any_context", False)),
+                features=tuple(names),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise InvalidModel(f"verifier is malformed: {exc}") from exc
@@ -427,27 +504,50 @@ def candidate_features(
     step: float,
     contexts: Sequence[np.ndarray],
     point_radius: float,
+    template: np.ndarray | None = None,
+    clip_level: int = 250,
 ) -> np.ndarray:
     """Features of :data:`FEATURES` for one candidate.
 
     `contexts` are the :func:`unit_context` templates it is scored against (the best
     counts); `rival` is the best other candidate's score in the window (-inf: none);
-    without a network point the distance counts as the full radius.
+    without a network point the distance counts as the full radius. `template` is the
+    matched template, for :func:`glare_features` (both NaN without it).
     """
     ratio = rival / score if np.isfinite(rival) and score > 0 else 0.0
     if net_point is None:
         dist = 1.0
     else:
         dist = float(np.hypot(point[0] - net_point[0], point[1] - net_point[1])) / point_radius
+    glare = (
+        (float("nan"), float("nan"))
+        if template is None
+        else glare_features(gray, point, template, clip_level)
+    )
     return np.array(
-        [score, max(ratio, 0.0), dist, best_context_score(gray, point, contexts), step],
+        [score, max(ratio, 0.0), dist, best_context_score(gray, point, contexts), step, *glare],
         np.float64,
     )
 
 
-def _design(x: np.ndarray, mean: Sequence[float], scale: Sequence[float]) -> np.ndarray:
+def glare_features(
+    gray: np.ndarray, point: tuple[float, float], template: np.ndarray, clip_level: int
+) -> tuple[float, float]:
+    """``glare_ncc`` and ``clipped`` of a point: the template-sized patch (bilinear) at
+    `point` against `template` with as large a share of its brightest pixels flattened as
+    the patch holds at `clip_level` or above, and that share."""
+    patch = cut_patch(gray, point, template.shape)
+    share = float(np.count_nonzero(patch >= clip_level)) / patch.size
+    reference = flatten_brightest(template, share) if share > 0 else template
+    return float(unit_vector(patch) @ unit_vector(reference)), share
+
+
+def _design(
+    x: np.ndarray, mean: Sequence[float], scale: Sequence[float], net_dist: int
+) -> np.ndarray:
+    """Standardised features, then ``net_dist`` (column `net_dist` of `x`) squared."""
     z = (x - np.asarray(mean)) / np.asarray(scale)
-    dist = x[:, FEATURES.index("net_dist")]
+    dist = x[:, net_dist]
     return np.concatenate([z, dist[:, None] ** 2], axis=1)
 
 
@@ -540,6 +640,7 @@ def fit_verifier(
     margin: float = LOGIT_MARGIN,
     seed: int = 0,
     any_context: bool = False,
+    names: Sequence[str] = FEATURES,
 ) -> VerifierFit:
     """Fit the accept rule on labelled candidates, cross-validated over whole images.
 
@@ -564,6 +665,9 @@ def fit_verifier(
         Logit units between the highest held-out negative and the threshold.
     any_context : bool
         How the ``context`` feature was computed (:attr:`Verifier.any_context`).
+    names : sequence of str
+        The features the rule weighs (:attr:`Verifier.features`), taken from the columns
+        of `features`.
 
     Returns
     -------
@@ -571,7 +675,9 @@ def fit_verifier(
         The rule fitted on every candidate with the threshold from cross-validation, and
         its figures in ``verifier.cv``; None when there are no positives.
     """
-    x = np.asarray(features, np.float64)
+    names = tuple(names)
+    x = np.asarray(features, np.float64)[:, [FEATURES.index(f) for f in names]]
+    signs = weight_signs(names)
     y = np.asarray(labels, np.float64)
     g = np.asarray(groups)
     n_pos, n_neg = int(y.sum()), int(len(y) - y.sum())
@@ -584,7 +690,7 @@ def fit_verifier(
     fold = np.array([fold_of_image[v] for v in g])
     mean = x.mean(axis=0)
     scale = np.maximum(x.std(axis=0), 1e-6)
-    design = _design(x, mean, scale)
+    design = _design(x, mean, scale, names.index("net_dist"))
     best = None
     for penalty in penalties:
         held = np.empty(len(y))
@@ -592,9 +698,9 @@ def fit_verifier(
             test = fold == f
             train = ~test
             if folds > 1 and y[train].sum() > 0:
-                w = _fit_logistic(design[train], y[train], penalty, signs=WEIGHT_SIGNS)
+                w = _fit_logistic(design[train], y[train], penalty, signs=signs)
             else:
-                w = _fit_logistic(design, y, penalty, signs=WEIGHT_SIGNS)
+                w = _fit_logistic(design, y, penalty, signs=signs)
             held[test] = design[test] @ w[:-1] + w[-1]
         p = _sigmoid(held)
         loss = -float(
@@ -605,7 +711,7 @@ def fit_verifier(
     loss, penalty, held = best
     top_negative = float(held[y == 0].max()) if n_neg else float(held[y > 0].min()) - margin
     threshold = top_negative + margin
-    w = _fit_logistic(design, y, penalty, signs=WEIGHT_SIGNS)
+    w = _fit_logistic(design, y, penalty, signs=signs)
     false_accepts = int(np.sum((held > threshold) & (y == 0)))
     false_rejects = int(np.sum((held <= threshold) & (y > 0)))
     cv = {
@@ -632,6 +738,7 @@ def fit_verifier(
         contexts=[np.asarray(c, np.float32) for c in contexts],
         cv=cv,
         any_context=any_context,
+        features=names,
     )
     return VerifierFit(verifier, "fitted", held)
 

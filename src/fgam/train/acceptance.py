@@ -11,6 +11,11 @@ Runs after the network is trained, on the training images, as the runtime will s
    candidates.
    A candidate within the tolerance of a label is a positive; every other one (rival
    peaks, matches in boxes that hold no label, peaks on distractors) a negative.
+   Each training image is searched a second time with a glare laid over it
+   (:func:`fgam.train.augment.add_glare`, as the detector trains with, clipped at the
+   white level), so that the rule sees right and wrong candidates under glare too; its
+   candidates share the image's fold. The network's points on those copies do not set
+   ``point_radius``.
 3. :func:`fgam.verify.fit_verifier` fits the accept rule on them, cross-validated over
    whole images, with the threshold above every held-out negative. The negatives that set
    it are named in the summary (``limiting_negatives``), so that a line engineer whose
@@ -27,6 +32,7 @@ import numpy as np
 from fgam.attention import AttentionModel
 from fgam.refine import Refiner
 from fgam.search import CANDIDATES, search_rois
+from fgam.train.augment import AugmentParams, add_glare
 from fgam.types import ModelConfig
 from fgam.verify import Verifier, describe_candidates, fit_verifier, unit_context
 
@@ -88,12 +94,14 @@ def _nearest_label(point: tuple[float, float], labels: np.ndarray) -> float:
 
 @dataclass(frozen=True)
 class CandidateOrigin:
-    """Where a candidate of the fit comes from."""
+    """Where a candidate of the fit comes from: an image of the dataset, as labelled
+    (`copy` 0) or the `copy`-th time with a glare laid over it."""
 
     image: int
     point: tuple[float, float]
     confidence: float
     label_distance: float
+    copy: int = 0
 
 
 def limiting_negatives(
@@ -108,9 +116,10 @@ def limiting_negatives(
 
     `right` marks the positives (1) among the candidates. A negative within `tolerance`
     of one already named in the same image (the same peak from another search) is
-    skipped. Each is a dict of the image's name, the point, its
-    held-out logit, its ROI's detector confidence and its distance to the nearest label
-    (None in an image without labels).
+    skipped. Each is a dict of the image's name, which copy of it (0: as labelled, else
+    the copy with a glare laid over it), the point, its held-out logit, its ROI's
+    detector confidence and its distance to the nearest label (None in an image without
+    labels).
     """
     out: list[dict[str, Any]] = []
     named: list[CandidateOrigin] = []
@@ -119,7 +128,7 @@ def limiting_negatives(
             continue
         o = origins[i]
         if any(
-            q.image == o.image
+            (q.image, q.copy) == (o.image, o.copy)
             and np.hypot(q.point[0] - o.point[0], q.point[1] - o.point[1]) <= tolerance
             for q in named
         ):
@@ -129,6 +138,7 @@ def limiting_negatives(
         out.append(
             {
                 "image": names[o.image],
+                "glare_copy": o.copy,
                 "point": [round(o.point[0], 2), round(o.point[1], 2)],
                 "logit": round(float(held_out[i]), 4),
                 "detector_confidence": round(o.confidence, 4),
@@ -149,6 +159,7 @@ def fit_acceptance(
     contexts: list[np.ndarray],
     tolerance: float = 7.0,
     seed: int = 0,
+    glare_copies: int = 1,
 ) -> AcceptanceFit:
     """Fit the agreement radius and the accept rule on the training images.
 
@@ -164,12 +175,18 @@ def fit_acceptance(
         What the runtime matches and refines with.
     tolerance : float
         A candidate within this many px of a label is right.
+    seed : int
+        Seeds the folds and the glare of the copies.
+    glare_copies : int
+        Copies of each training image with a glare laid over it that are searched too
+        (0: none).
     """
-    images = [dataset.read(rec) for rec in dataset.images]
+    originals = [dataset.read(rec) for rec in dataset.images]
     labels = [dataset.points(rec) for rec in dataset.images]
-    # 1. the network's points at the runtime's confidence
+    names = [str(getattr(rec, "file_name", rec)) for rec in dataset.images]
+    # 1. the network's points at the runtime's confidence, on the images as labelled
     errors = []
-    for gray, lab in zip(images, labels, strict=True):
+    for gray, lab in zip(originals, labels, strict=True):
         for roi in detector.detect(gray):
             if roi.point is not None and lab.size:
                 errors.append(_nearest_label(roi.point, lab))
@@ -186,6 +203,16 @@ def fit_acceptance(
         summary["verifier"] = f"not fitted: {exc}"
         return AcceptanceFit(None, summary)
     summary["point_radius_px"] = round(radius, 3)
+    # Each image, then its copies under glare; a copy is judged in its image's fold.
+    images: list[tuple[int, int, np.ndarray]] = []  # (image, copy, pixels)
+    rng = np.random.default_rng(seed)
+    params = AugmentParams()
+    for idx, (gray, lab) in enumerate(zip(originals, labels, strict=True)):
+        images.append((idx, 0, gray))
+        for copy in range(1, glare_copies + 1):
+            glared = add_glare(gray, lab, rng, params)
+            images.append((idx, copy, np.clip(np.rint(glared), 0, 255).astype(np.uint8)))
+    summary["glare_copies"] = int(glare_copies)
     # 2. candidates in every ROI down to a low confidence
     units = [unit_context(c) for c in contexts]
     # With a preselection the runtime matches the orientations it picks; on new images it
@@ -193,7 +220,8 @@ def fit_acceptance(
     searches = [config] if config.preselect == 0 else [config, replace(config, preselect=0)]
     feats, ys, groups = [], [], []
     origins: list[CandidateOrigin] = []
-    for idx, (gray, lab) in enumerate(zip(images, labels, strict=True)):
+    for idx, copy, gray in images:
+        lab = labels[idx]
         rois = [
             r
             for r in detector.detect(gray, confidence=NEGATIVE_CONFIDENCE, k=ROIS_PER_IMAGE)
@@ -219,12 +247,14 @@ def fit_acceptance(
                     radius,
                     config.safeguards.mask_level,
                     any_context=True,
+                    template_images=templates,
+                    clip_level=config.safeguards.saturation_level,
                 ):
                     dist = _nearest_label(c.point, lab)
                     feats.append(c.features)
                     ys.append(1.0 if dist <= tolerance else 0.0)
                     groups.append(idx)
-                    origins.append(CandidateOrigin(idx, c.point, float(roi.confidence), dist))
+                    origins.append(CandidateOrigin(idx, c.point, float(roi.confidence), dist, copy))
     if not feats:
         summary["verifier"] = "not fitted: the detector found no ROI"
         return AcceptanceFit(None, summary)
@@ -240,8 +270,19 @@ def fit_acceptance(
     if fit.verifier is None:
         summary["verifier"] = f"not fitted: {fit.reason}"
         return AcceptanceFit(None, summary)
+    copies = np.array([o.copy for o in origins])
+    right = np.asarray(ys) > 0
+    kept = fit.held_out > fit.verifier.threshold
+    parts = {"as_labelled": copies == 0} | ({"under_glare": copies > 0} if glare_copies else {})
+    for name, part in parts.items():
+        n_right = int(np.sum(right & part))
+        rejected = int(np.sum(right & part & ~kept))
+        fit.verifier.cv[name] = {
+            "positives": n_right,
+            "false_rejects": rejected,
+            "recall": round(1.0 - rejected / n_right, 4) if n_right else None,
+        }
     summary["verifier"] = fit.verifier.cv
-    names = [str(getattr(rec, "file_name", rec)) for rec in dataset.images]
     summary["limiting_negatives"] = limiting_negatives(
         fit.held_out, np.asarray(ys), origins, names, tolerance
     )

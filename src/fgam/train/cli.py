@@ -255,11 +255,13 @@ def acceptance_warning(model_dir) -> str | None:
         why = config.scores.get("acceptance", {}).get("verifier", "no accept rule was fitted")
         return f"the model has no accept rule ({why}); it runs with the older checks"
     cv = config.verifier["cv"]
-    if cv["recall"] >= RECALL_WARNING:
+    # On the images as labelled: their glare copies are harder than the line's images.
+    recall = cv.get("as_labelled", cv)["recall"] or 0.0
+    if recall >= RECALL_WARNING:
         return None
     line = (
         f"at zero false accepts on the training images the accept rule keeps only "
-        f"{cv['recall']:.0%} of the right candidates (cross-validated, against "
+        f"{recall:.0%} of the right candidates (cross-validated, against "
         f"{cv['negatives']} wrong ones): expect many alarms; more labelled images, or "
         "fewer distractors that look like the joint, raise it. The threshold follows the "
         "highest of those wrong candidates, which moves from one training to the next: "
@@ -281,8 +283,9 @@ def _negative_place(negative: dict) -> str:
     x, y = negative["point"]
     dist = negative["label_distance_px"]
     where = "in an image without labels" if dist is None else f"{dist:.0f} px from a label"
+    image = negative["image"] + (" under a laid-over glare" if negative.get("glare_copy") else "")
     return (
-        f"{negative['image']} ({x:.0f}, {y:.0f}), detector confidence "
+        f"{image} ({x:.0f}, {y:.0f}), detector confidence "
         f"{negative['detector_confidence']:.2f}, {where}"
     )
 

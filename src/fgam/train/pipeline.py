@@ -162,7 +162,13 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
 
 
 def _fit_on_detections(
-    model, dataset, meta: dict[str, Any], arch: ArchConfig, threads: int, seed: int
+    model,
+    dataset,
+    meta: dict[str, Any],
+    arch: ArchConfig,
+    threads: int,
+    seed: int,
+    glare_copies: int,
 ) -> None:
     """Refit the safeguards in the detector's boxes and fit the accept rule, into `meta`.
 
@@ -170,7 +176,8 @@ def _fit_on_detections(
     the NCC statistics on the detector's own boxes makes them match what the runtime
     sees (kept on the labelled boxes when the detector holds fewer than half of the
     labelled points). With the network's keypoints, the agreement radius and the
-    verifier are fitted too (:mod:`fgam.train.acceptance`).
+    verifier are fitted too (:mod:`fgam.train.acceptance`), on the images as labelled and
+    `glare_copies` copies of each with a glare laid over it.
     """
     import tempfile
 
@@ -214,7 +221,14 @@ def _fit_on_detections(
             None if arrays is None else Refiner.from_arrays(arrays, [t.shape for t in templates])
         )
         fit = fit_acceptance(
-            detector, dataset, config, templates, refiner, meta["contexts"], seed=seed
+            detector,
+            dataset,
+            config,
+            templates,
+            refiner,
+            meta["contexts"],
+            seed=seed,
+            glare_copies=glare_copies,
         )
     meta["scores"]["acceptance"] = fit.summary
     if fit.verifier is not None:
@@ -325,7 +339,9 @@ def _train(options: TrainOptions, out: Path) -> Path:
         "val_detection": detection_scores(model, val, meta["anchors"], k=k),
         "train_detection": detection_scores(model, train, meta["anchors"], k=k),
     }
-    _fit_on_detections(model, dataset, meta, arch, options.threads or 2, options.seed)
+    # The rule sees glare as the detector did: not at all with glare augmentation off.
+    glare_copies = 1 if options.augment and options.glare_rate > 0 else 0
+    _fit_on_detections(model, dataset, meta, arch, options.threads or 2, options.seed, glare_copies)
     best["meta"] = meta
     save_checkpoint(out / BEST, {k: v for k, v in best.items() if k != "format"})
     return export_checkpoint(best, out)
