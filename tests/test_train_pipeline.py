@@ -264,22 +264,31 @@ def test_train_warns_when_the_accept_rule_keeps_few_right_points(tmp_path):
     shutil.copytree(default_model_dir(), model)
     assert acceptance_warning(model) is None  # the bundled rule keeps nearly every right one
     data = json.loads((model / "fgam.json").read_text())
-    data["verifier"]["cv"]["recall"] = 0.4
+    # The warning reads the recall on the images as labelled, not on their glare copies,
+    # which are harder than the line's images.
+    assert data["verifier"]["cv"]["recall"] < 0.9 <= data["verifier"]["cv"]["as_labelled"]["recall"]
+    data["verifier"]["cv"]["as_labelled"]["recall"] = 0.4
     (model / "fgam.json").write_text(json.dumps(data))
     assert "keeps only 40% of the right candidates" in acceptance_warning(model)
     assert "train again with another --seed" in acceptance_warning(model)
-    keys = ("image", "point", "logit", "detector_confidence", "label_distance_px")
+    # rules fitted before the glare copies have one recall
+    del data["verifier"]["cv"]["as_labelled"]
+    data["verifier"]["cv"]["recall"] = 0.5
+    (model / "fgam.json").write_text(json.dumps(data))
+    assert "keeps only 50% of the right candidates" in acceptance_warning(model)
+    keys = ("image", "glare_copy", "point", "logit", "detector_confidence", "label_distance_px")
     data["scores"]["acceptance"]["limiting_negatives"] = [
         dict(zip(keys, row, strict=True))
         for row in (
-            ("images/0055.png", [1111.84, 352.3], 4.59, 0.48, 600.1),
-            ("images/0003.png", [20.0, 30.0], 4.0, 0.3, None),
+            ("images/0055.png", 1, [1111.84, 352.3], 4.59, 0.48, 600.1),
+            ("images/0003.png", 0, [20.0, 30.0], 4.0, 0.3, None),
         )
     ]
     (model / "fgam.json").write_text(json.dumps(data))
     warning = acceptance_warning(model)
     assert (
-        "images/0055.png (1112, 352), detector confidence 0.48, 600 px from a label; "
+        "images/0055.png under a laid-over glare (1112, 352), detector confidence 0.48, "
+        "600 px from a label; "
         "images/0003.png (20, 30), detector confidence 0.30, in an image without labels"
     ) in warning
     data["verifier"], data["context"], data["fill_confidence"] = None, None, None
