@@ -464,10 +464,10 @@ class Localizer:
         passing = [c for c, _, reasons in verdicts if not reasons]
         # Without a passing candidate the alarm names the rule's favourite, the likeliest
         # tip, and why it failed (the first in the matcher's order on ties).
-        favourite = max(range(len(verdicts)), key=lambda j: (verdicts[j][1], -j))
         if passing:
             best, reasons = passing[0], []
         else:
+            favourite = max(range(len(verdicts)), key=lambda j: (verdicts[j][1], -j))
             best, _, reasons = verdicts[favourite]
         if len(passing) > 1:
             reasons = ["candidates_disagree"]

@@ -58,7 +58,7 @@ from fgam._atomic import atomic_write_with
 from fgam.errors import InvalidModel
 from fgam.glare import flatten_brightest
 from fgam.refine import Refiner
-from fgam.templates import cut_patch, ncc_with_unit, unit_vector
+from fgam.templates import cut_patch, ncc, ncc_with_unit, unit_vector
 from fgam.types import patch_box
 
 __all__ = [
@@ -405,11 +405,7 @@ class Verifier:
         self.unit_contexts = [unit_context(c) for c in self.contexts]
         self.features = tuple(self.features)
         if self.features not in (FEATURES, LEGACY_FEATURES):
-            raise InvalidModel(
-                f"verifier features {list(self.features)!r} are not this fgam's "
-                f"{list(FEATURES)} (or, in rules fitted before the glare features, "
-                f"{list(LEGACY_FEATURES)})"
-            )
+            raise InvalidModel(_unknown_features(list(self.features)))
         self._columns = [FEATURES.index(f) for f in self.features]
         n = len(self.features)
         if len(self.mean) != n or len(self.scale) != n or len(self.weights) != n + 1:
@@ -462,10 +458,7 @@ class Verifier:
             raise InvalidModel("verifier must be a JSON object")
         names = data.get("features")
         if not isinstance(names, list) or tuple(names) not in (FEATURES, LEGACY_FEATURES):
-            raise InvalidModel(
-                f"verifier features {names!r} are not this fgam's {list(FEATURES)} (or, "
-                f"in rules fitted before the glare features, {list(LEGACY_FEATURES)})"
-            )
+            raise InvalidModel(_unknown_features(names))
         try:
             return cls(
                 mean=tuple(_number(v) for v in data["mean"]),
@@ -481,6 +474,13 @@ class Verifier:
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise InvalidModel(f"verifier is malformed: {exc}") from exc
+
+
+def _unknown_features(names: Any) -> str:
+    return (
+        f"verifier features {names!r} are not this fgam's {list(FEATURES)} (or, in rules "
+        f"fitted before the glare features, {list(LEGACY_FEATURES)})"
+    )
 
 
 def _flag(v: Any) -> bool:
@@ -539,7 +539,7 @@ def glare_features(
     patch = cut_patch(gray, point, template.shape)
     share = float(np.count_nonzero(patch >= clip_level)) / patch.size
     reference = flatten_brightest(template, share) if share > 0 else template
-    return float(unit_vector(patch) @ unit_vector(reference)), share
+    return ncc(patch, reference), share
 
 
 def _design(
