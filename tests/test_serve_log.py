@@ -2,19 +2,22 @@
 
 import hashlib
 import json
+import os
 import sqlite3
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
 import pytest
 from _serve import alarm_image, encode, scene_images
 
-from fgam.attention import physical_cores
+from fgam.attention import cpu_cores, physical_cores
 from fgam.cli import main
 from fgam.dataset import load_coco
 from fgam.errors import FgamError
+from fgam.serve.affinity import CoreSteering
 from fgam.serve.log import PRUNE_BATCH, PRUNE_EVERY, Record, ResultsLog, Retention, open_readonly
 from fgam.serve.service import CellService, ServeConfig
 from fgam.serve.stats import compute_stats, parse_since
@@ -197,6 +200,10 @@ def test_the_sha256_beside_localizing_or_in_turn(tmp_path, threads):
         assert answer.payload["image"]["sha256"] == digest
         assert service.log.get(answer.id)["sha256"] == digest
         assert answer.payload["timings_ms"]["hash_wait"] >= 0
+        if service._spare_core() and CoreSteering().enabled:
+            # Beside: the hasher moved itself off the core of the thread that localized.
+            (hasher,) = [t for t in threading.enumerate() if t.name.startswith("fgam-sha256")]
+            assert os.sched_getaffinity(hasher.native_id) < set(cpu_cores())
     finally:
         service.close()
 

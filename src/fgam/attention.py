@@ -14,7 +14,15 @@ from fgam.errors import InvalidModel
 from fgam.matcher import MAX_AREA_FACTOR, area_downscale
 from fgam.types import ROI, ModelConfig, box_iou
 
-__all__ = ["ROI", "AttentionModel", "decode_heads", "nms", "physical_cores", "preprocess"]
+__all__ = [
+    "ROI",
+    "AttentionModel",
+    "cpu_cores",
+    "decode_heads",
+    "nms",
+    "physical_cores",
+    "preprocess",
+]
 
 #: Most onnxruntime threads a session may be given (more only slows it down).
 MAX_THREADS = 256
@@ -27,25 +35,32 @@ _OPT_LEVELS = {
 }
 
 
-def physical_cores() -> int:
-    """Number of physical CPU cores available to this process (logical count if unknown)."""
+def cpu_cores() -> dict[int, tuple[str, str]]:
+    """The CPUs this process may run on, each with the physical core it belongs to.
+
+    Returns ``{cpu: (package id, core id)}``; CPUs that share a core (SMT siblings) share a
+    key. Where the topology cannot be read, every CPU is a core of its own.
+    """
     try:
-        allowed = os.sched_getaffinity(0)
+        allowed = sorted(os.sched_getaffinity(0))
     except AttributeError:
-        allowed = set(range(os.cpu_count() or 1))
-    cores = set()
+        allowed = list(range(os.cpu_count() or 1))
+    cores = {}
     try:
         for cpu in allowed:
             base = Path(f"/sys/devices/system/cpu/cpu{cpu}/topology")
-            cores.add(
-                (
-                    (base / "physical_package_id").read_text().strip(),
-                    (base / "core_id").read_text().strip(),
-                )
+            cores[cpu] = (
+                (base / "physical_package_id").read_text().strip(),
+                (base / "core_id").read_text().strip(),
             )
     except OSError:
-        return max(1, len(allowed))
-    return max(1, len(cores))
+        return {cpu: ("", str(cpu)) for cpu in allowed}
+    return cores
+
+
+def physical_cores() -> int:
+    """Number of physical CPU cores available to this process (logical count if unknown)."""
+    return max(1, len(set(cpu_cores().values())))
 
 
 def preprocess(gray: np.ndarray, input_size: tuple[int, int]) -> np.ndarray:

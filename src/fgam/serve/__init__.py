@@ -9,6 +9,7 @@ Modules, one job each:
 * :mod:`fgam.serve.log` - the SQLite results log;
 * :mod:`fgam.serve.store` - kept images under a disk cap;
 * :mod:`fgam.serve.decode` - image bodies checked and decoded;
+* :mod:`fgam.serve.affinity` - the hasher thread kept off the localizing worker's core;
 * :mod:`fgam.serve.stats` - production statistics (``fgam stats``);
 * ``static/`` - the operators' page.
 

@@ -28,6 +28,7 @@ from fgam.calibration import Calibration
 from fgam.draw import draw_result
 from fgam.errors import FgamError, InvalidImage
 from fgam.localizer import Localizer, Point, Rejection, Result
+from fgam.serve.affinity import CoreSteering
 from fgam.serve.decode import MAX_PIXELS, UnsupportedFormat, decode_image
 from fgam.serve.log import Record, ResultsLog, Retention
 from fgam.serve.store import ImageStore
@@ -239,6 +240,7 @@ class CellService:
         self._cores = physical_cores()
         self._threads = localizer_threads(config)
         self._hasher = ThreadPoolExecutor(config.workers, thread_name_prefix="fgam-sha256")
+        self._steering = CoreSteering()
         self._localizing = 0
         self.started = time.time()
         self._lock = threading.Lock()
@@ -411,12 +413,14 @@ class CellService:
             image = decode_image(data, self.config.max_pixels)
             t2 = time.perf_counter()
             # While the workers localizing leave a core free, the SHA-256 is computed
-            # beside localizing (hashlib lets go of the GIL) and waited for when the row
-            # is written; else in turn, after localizing (beside a localizer with no core
-            # to spare, it slows it by its own time or more). Not beside decoding: both
-            # stream through the body (on this project's 2-core machine a BMP then
-            # decoded in 1.7 ms instead of 0.9).
-            hashing = self._hasher.submit(_sha256, data) if self._spare_core() else None
+            # beside localizing (hashlib lets go of the GIL), by a hasher thread that first
+            # moves off this thread's core, and waited for when the row is written; else
+            # in turn, after localizing (beside a localizer with no core to spare, it slows
+            # it by its own time or more).
+            hashing = None
+            if self._spare_core():
+                cpu = self._steering.current_cpu()
+                hashing = self._hasher.submit(self._hash_off_core, data, cpu)
             result = self._localize(image.gray)
         except InvalidImage as exc:
             raise self.refuse(
@@ -526,6 +530,13 @@ class CellService:
             mm if mm is not None else px,
             "mm" if mm is not None else "px",
         )
+
+    def _hash_off_core(self, data: bytes, cpu: int | None) -> str:
+        """The SHA-256 of `data`, on a hasher thread moved off the core of `cpu` (the
+        localizing worker's) first: else the scheduler often runs it there, by turns with
+        the worker (:mod:`fgam.serve.affinity`)."""
+        self._steering.move_off(cpu)
+        return _sha256(data)
 
     def _spare_core(self) -> bool:
         """True while the workers localizing leave a physical core free (this one counted)."""
