@@ -23,7 +23,8 @@ Usage::
    that floor is printed too. Then where the added time goes, step by step, from the
    server's timings.
 2. ``--clients`` clients at once for ``--seconds`` in all, half over HTTP and half over
-   TCP, cycling the formats: throughput, p50 and p99 latency, errors.
+   TCP, cycling the formats: throughput, p50 and p99 latency, errors; then the server's
+   resident memory, now and at its peak.
 
 The server runs in a subprocess on free loopback ports (``tests/_serve.py``) with a fresh
 database, a station calibration (so the points are converted to mm) and kept alarm images;
@@ -227,6 +228,21 @@ def server_cpu_ms(pid: int) -> tuple[float, float]:
     except (OSError, ValueError):
         return float("nan"), float("nan")
     return main / 1e6, total / 1e6
+
+
+def server_memory_mb(pid: int) -> dict[str, float]:
+    """The server's resident memory now and at its peak (MB; Linux's VmRSS and VmHWM, NaN
+    where there are none)."""
+    out = {"rss": float("nan"), "peak": float("nan")}
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key in ("VmRSS", "VmHWM"):
+                    out["rss" if key == "VmRSS" else "peak"] = int(value.split()[0]) / 1024
+    except (OSError, ValueError):
+        pass
+    return out
 
 
 def sequential(loc, server, bodies, names, rounds, bare_port):
@@ -486,6 +502,11 @@ def _report(figures: dict) -> None:
             f"  {proto:4s} {r['requests']:5d} requests  {r['throughput_per_s']:6.1f}/s  "
             f"p50 {r['p50']:6.1f} ms  p99 {r['p99']:6.1f} ms  errors {r['errors']}"
         )
+    mem = figures["server_memory_mb"]
+    print(
+        f"\nthe server's resident memory after part 2: {mem['rss']:.0f} MB, at its peak "
+        f"{mem['peak']:.0f} MB"
+    )
 
 
 def main() -> int:
@@ -550,6 +571,7 @@ def _run(args: argparse.Namespace, load_start: float, bare_port: int, replies) -
             loaded = {
                 proto: load(server, bodies, names, args.clients, half, proto) for proto in PROTOCOLS
             }
+            memory = server_memory_mb(server.proc.pid)
             if args.screenshot:
                 screenshot(server.port, args.screenshot, bodies[".bmp"][0])
         finally:
@@ -563,6 +585,7 @@ def _run(args: argparse.Namespace, load_start: float, bare_port: int, replies) -
             "end": os.getloadavg()[0],
         },
         "threads": args.threads,
+        "server_memory_mb": memory,
         "rounds": args.rounds,
         "clients": args.clients,
         "seconds": args.seconds,

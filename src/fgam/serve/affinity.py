@@ -3,9 +3,10 @@
 A thread woken by another is often placed by Linux's scheduler on the waker's CPU, even
 with another core idle, and the two then take turns on one core. The server hashes each
 image on a helper thread beside the worker that localizes it, so that the hash costs no
-time; placed on the worker's core, it costs its whole time (0.8 to 1.1 ms per BMP request on
-this project's 2-core machine, measured with ``benchmarks/load_serve.py``). The helper
-moves itself off that core before it starts.
+time; placed on the worker's core, it costs its whole time. On this project's 2-core AMD
+EPYC, ``benchmarks/load_serve.py`` found the server's ``localize`` of a BMP 1.1 to 1.2 ms
+slower than its own, and 0.0 to 0.3 ms slower once the helper moved itself off that core
+before it hashed, as it now does.
 
 Where the calling thread's CPU or the affinity calls are not available (not Linux, or one
 core), nothing is moved.
