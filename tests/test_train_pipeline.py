@@ -56,6 +56,9 @@ def test_train_writes_a_complete_model_dir_and_export_rebuilds_it(tmp_path, scen
     assert config.training["data_file"] == scenes.name
     assert len(config.training["data_sha256"]) == 64
     assert "recall" in config.scores["val_detection"]
+    timing = config.training
+    assert 0 < timing["train_seconds"] <= timing["wall_seconds"]
+    assert timing["train_seconds"] + timing["fit_seconds"] <= timing["wall_seconds"] + 0.1
     # plain matching by default, turning down points more than 80 % clipped
     assert config.training["match"] == "plain" and not config.safeguards.mask_clipped
     assert config.safeguards.saturation_fraction == 0.8

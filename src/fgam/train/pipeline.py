@@ -328,7 +328,6 @@ def _train(options: TrainOptions, out: Path) -> Path:
         "epochs": options.epochs,
         "best_epoch": result.best_epoch,
         "train_seconds": round(result.elapsed, 1),
-        "wall_seconds": round(time.perf_counter() - t_start, 1),
         "final_train_loss": last["train_loss"],
         "final_val_loss": last["val_loss"],
         "best_val_loss": result.best_val,
@@ -341,7 +340,11 @@ def _train(options: TrainOptions, out: Path) -> Path:
     }
     # The rule sees glare as the detector did: not at all with glare augmentation off.
     glare_copies = 1 if options.augment and options.glare_rate > 0 else 0
+    t_fit = time.perf_counter()
     _fit_on_detections(model, dataset, meta, arch, options.threads or 2, options.seed, glare_copies)
+    # The whole run but the export: data, network, scores, templates and the accept rule.
+    meta["training"]["fit_seconds"] = round(time.perf_counter() - t_fit, 1)
+    meta["training"]["wall_seconds"] = round(time.perf_counter() - t_start, 1)
     best["meta"] = meta
     save_checkpoint(out / BEST, {k: v for k, v in best.items() if k != "format"})
     return export_checkpoint(best, out)
