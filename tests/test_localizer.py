@@ -254,12 +254,15 @@ def test_fewer_than_k_rois_at_the_confidence_are_filled_from_below_it(localizer,
     assert full.ok and [r.confidence for r in full.rois] == [high, low]
     assert [(p.x, p.y) for p in full.points] == [(p.x, p.y) for p in usual.points]
     assert np.all(_errors(full, scene) <= 2.0)
-    # a candidate of the ROI below the confidence must clear the rule by one more margin
+    # a candidate of the ROI below the confidence must clear the rule by a margin more: the
+    # whole of FILL_MARGIN at the fill's floor, less the closer the ROI comes to `level`
     from fgam.verify import FILL_MARGIN
 
     thresholds = {c.roi: c.threshold for c in filled.candidates(scene.image)}
     rule = filled.verifier.threshold
-    assert thresholds == {0: rule, 1: pytest.approx(rule + FILL_MARGIN)}
+    margin = FILL_MARGIN * (level - low) / (level - 0.25)
+    assert 0 < margin < FILL_MARGIN
+    assert thresholds == {0: rule, 1: pytest.approx(rule + margin)}
     # the attention stage alone keeps to the model's confidence
     assert strict.detect(scene.image) == filled.detect(scene.image) == list(bare.rois)
     # no ROI at the confidence: nothing to complete, no fill

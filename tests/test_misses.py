@@ -38,7 +38,7 @@ def test_each_stage_is_named(rois, candidates, expected):
 
 
 def test_a_candidate_is_held_to_its_own_threshold():
-    rois = (ROI(BOX, 0.5),)  # a fill ROI: its candidates clear one more margin
+    rois = (ROI(BOX, 0.5),)  # a fill ROI: its candidates clear a margin more
     fill = JudgedCandidate(0, 101.0, 100.0, 0.7, 0, 3.0, 3.41)
     assert miss_cause(_result(rois), (fill,), LABEL, 7.0, 2.41) == "rule"
     sure = JudgedCandidate(0, 101.0, 100.0, 0.7, 0, 3.0, 2.41)

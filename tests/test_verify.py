@@ -383,3 +383,15 @@ def test_an_roi_without_a_passing_candidate_names_the_rules_favourite(localizer,
         point, rej = loc._judge_candidates(gray, roi, loc._refine(gray, [roi], res)[0], window)
         assert point is None and rej.reasons == ("verifier",)
         assert (rej.x, rej.y) == pytest.approx((net_x, 69.5), abs=0.05)
+
+
+def test_the_fill_margin_grows_from_nothing_at_the_confidence_to_the_whole_at_the_floor():
+    from fgam.verify import FILL_MARGIN, fill_margin
+
+    assert fill_margin(0.85, 0.85, 0.25) == fill_margin(0.99, 0.85, 0.25) == 0.0
+    assert fill_margin(0.25, 0.85, 0.25) == fill_margin(0.1, 0.85, 0.25) == FILL_MARGIN
+    assert fill_margin(0.55, 0.85, 0.25) == pytest.approx(FILL_MARGIN / 2)
+    steps = [fill_margin(c, 0.85, 0.25) for c in np.linspace(0.2, 0.9, 36)]
+    assert all(a >= b for a, b in zip(steps, steps[1:], strict=False))
+    # without a floor below the confidence, any ROI under it gets the whole margin
+    assert fill_margin(0.84, 0.85, None) == fill_margin(0.84, 0.85, 0.85) == FILL_MARGIN

@@ -31,7 +31,7 @@ from fgam.types import (
     clip_window,
     largest_shape,
 )
-from fgam.verify import FILL_MARGIN, Candidate, Verifier, describe_refined, refine_candidates
+from fgam.verify import Candidate, Verifier, describe_refined, fill_margin, refine_candidates
 
 __all__ = ["Point", "Rejection", "Result", "Localizer", "LocalizationAlarm", "localize"]
 
@@ -417,7 +417,8 @@ class Localizer:
         """
         v = self.verifier
         sg = self.config.safeguards
-        threshold = v.threshold + (FILL_MARGIN if roi.confidence < self.config.confidence else 0.0)
+        cfg = self.config
+        threshold = v.threshold + fill_margin(roi.confidence, cfg.confidence, cfg.fill_confidence)
         cands = describe_refined(
             gray,
             refined,

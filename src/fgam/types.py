@@ -313,7 +313,9 @@ class ModelConfig:
     washed-out one) still gets its chance, and its point must pass the same safeguards and
     accept rule, which was fitted on the candidates of boxes down to a lower confidence
     still (:data:`fgam.train.acceptance.NEGATIVE_CONFIDENCE`), and clear the rule's
-    threshold by :data:`fgam.verify.FILL_MARGIN` more. A scene with no ROI at `confidence`
+    threshold by up to :data:`fgam.verify.FILL_MARGIN` more, the whole of it at
+    `fill_confidence` and less the closer to `confidence` (:func:`fgam.verify.fill_margin`).
+    A scene with no ROI at `confidence`
     (another part, an empty fixture) gets no fill. None (models written before it, models
     without an accept rule): no fill.
 
@@ -503,9 +505,9 @@ class JudgedCandidate:
         has no accept rule or the peak lies beyond the reach of the network's point (never
         accepted).
     threshold : float or None
-        The logit it had to exceed: ``Localizer.verifier.threshold``, and
-        :data:`fgam.verify.FILL_MARGIN` more in an ROI below ``ModelConfig.confidence``
-        (None without an accept rule).
+        The logit it had to exceed: ``Localizer.verifier.threshold``, and in an ROI below
+        ``ModelConfig.confidence`` the margin :func:`fgam.verify.fill_margin` more (None
+        without an accept rule).
     checks : tuple of str or None
         The keys of :data:`fgam.safeguards.REASONS` for which the safeguards besides the
         rule turn it down (empty: they let it past); None where they did not judge it

@@ -65,6 +65,7 @@ __all__ = [
     "FEATURES",
     "LEGACY_FEATURES",
     "FILL_MARGIN",
+    "fill_margin",
     "WEIGHT_SIGNS",
     "weight_signs",
     "Candidate",
@@ -91,14 +92,30 @@ LEGACY_FEATURES = FEATURES[:5]
 #: Margin, in logit units, between the highest held-out negative and the threshold.
 LOGIT_MARGIN = 1.0
 
-#: Logit units more that a candidate must clear in an ROI the detector is unsure of (a fill
-#: ROI, below ``ModelConfig.confidence``): such boxes lie on what looks like a tip more
-#: often than the rule's fit saw, so their candidates need one more margin.
+#: Logit units more that a candidate must clear in the least sure ROI the localizer
+#: searches (a fill ROI at ``ModelConfig.fill_confidence``): such boxes lie on what looks
+#: like a tip more often than the rule's fit saw (see :func:`fill_margin`).
 FILL_MARGIN = 1.0
 
 #: Sign each weight of the logistic rule must have: those of :data:`FEATURES`, then of
 #: ``net_dist`` squared (+1: not negative, -1: not positive, 0: free).
 WEIGHT_SIGNS = (1, -1, -1, 1, -1, 1, 0, -1)
+
+
+def fill_margin(confidence: float, sure: float, floor: float | None) -> float:
+    """What a candidate must clear beyond the rule's threshold in an ROI of `confidence`.
+
+    Nothing in an ROI at or above `sure` (``ModelConfig.confidence``); below it, a margin
+    that grows as the detector's confidence falls, to :data:`FILL_MARGIN` at `floor`
+    (``ModelConfig.fill_confidence``) and below: a box the detector is nearly sure of is
+    held nearly as any sure one, a box it barely kept (where a fill once gave a wrong
+    point, at confidence 0.27) by the whole margin.
+    """
+    if confidence >= sure:
+        return 0.0
+    if floor is None or floor >= sure:
+        return FILL_MARGIN
+    return FILL_MARGIN * min(1.0, (sure - confidence) / (sure - floor))
 
 
 def weight_signs(features: Sequence[str]) -> tuple[int, ...]:
