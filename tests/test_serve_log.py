@@ -6,7 +6,6 @@ import os
 import sqlite3
 import subprocess
 import sys
-import threading
 import time
 
 import numpy as np
@@ -202,7 +201,7 @@ def test_the_sha256_beside_localizing_or_in_turn(tmp_path, threads):
         assert answer.payload["timings_ms"]["hash_wait"] >= 0
         if service._spare_core() and CoreSteering().enabled:
             # Beside: the hasher moved itself off the core of the thread that localized.
-            (hasher,) = [t for t in threading.enumerate() if t.name.startswith("fgam-sha256")]
+            (hasher,) = service._hasher._threads  # this service's one hasher thread
             assert os.sched_getaffinity(hasher.native_id) < set(cpu_cores())
     finally:
         service.close()
