@@ -416,8 +416,8 @@ class Localizer:
         Each goes into `judged` (unless None) with its logit, as from ROI `index`.
         """
         v = self.verifier
-        sg = self.config.safeguards
         cfg = self.config
+        sg = cfg.safeguards
         threshold = v.threshold + fill_margin(roi.confidence, cfg.confidence, cfg.fill_confidence)
         cands = describe_refined(
             gray,
