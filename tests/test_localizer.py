@@ -265,7 +265,17 @@ def test_fewer_than_k_rois_at_the_confidence_are_filled_from_below_it(localizer,
     assert thresholds == {0: rule, 1: pytest.approx(rule + margin)}
     # the attention stage alone keeps to the model's confidence
     assert strict.detect(scene.image) == filled.detect(scene.image) == list(bare.rois)
-    # no ROI at the confidence: nothing to complete, no fill
-    none = _with_confidence(tmp_path, "none", confidence=0.9999, fill_confidence=0.25)
-    result = none.localize(scene.image)
-    assert result.rois == () and "0 ROI(s) with confidence >= 0.9999" in result.alarm
+    # no ROI at the confidence: both come from below it, each held to its own margin
+    above = 0.9999
+    none = _with_confidence(tmp_path, "none", confidence=above, fill_confidence=0.25)
+    result, judged = none.inspect(scene.image)
+    assert [r.confidence for r in result.rois] == [high, low]
+    assert {c.roi: c.threshold for c in judged} == {
+        i: pytest.approx(rule + FILL_MARGIN * (above - c) / (above - 0.25))
+        for i, c in enumerate((high, low))
+    }
+    assert [(p.x, p.y) for p in result.points] == [(p.x, p.y) for p in usual.points]
+    # without a fill the same scene gets no ROI, and the alarm says at which confidence
+    bare_none = _with_confidence(tmp_path, "bare", confidence=above, fill_confidence=None)
+    result = bare_none.localize(scene.image)
+    assert result.rois == () and f"0 ROI(s) with confidence >= {above:g}" in result.alarm

@@ -221,8 +221,6 @@ class Localizer:
         rois = self.attention.rois_from_outputs(
             outputs, gray.shape, cfg.roi_confidence, cfg.k, cfg.nms_iou
         )
-        if rois and rois[0].confidence < cfg.confidence:
-            rois = []  # the fill completes a scene the detector is sure of, or none
         t3 = time.perf_counter()
         windows, res = self._search(gray, rois)
         t4 = time.perf_counter()

@@ -307,17 +307,15 @@ class ModelConfig:
     checks and writes it as ``fgam.json``.
 
     The detector's ROIs are those at or above `confidence` (the paper's 0.85), after NMS at
-    `nms_iou`, at most `k`. When at least one but fewer than `k` reach it and
-    `fill_confidence` is set, the next-best ROIs down to `fill_confidence` are searched too,
-    up to `k` in all: in a scene the detector is sure of, a tip it is unsure of (a
-    washed-out one) still gets its chance, and its point must pass the same safeguards and
-    accept rule, which was fitted on the candidates of boxes down to a lower confidence
-    still (:data:`fgam.train.acceptance.NEGATIVE_CONFIDENCE`), and clear the rule's
-    threshold by up to :data:`fgam.verify.FILL_MARGIN` more, the whole of it at
-    `fill_confidence` and less the closer to `confidence` (:func:`fgam.verify.fill_margin`).
-    A scene with no ROI at `confidence`
-    (another part, an empty fixture) gets no fill. None (models written before it, models
-    without an accept rule): no fill.
+    `nms_iou`, at most `k`. When fewer than `k` reach it and `fill_confidence` is set, the
+    next-best ROIs down to `fill_confidence` are searched too, up to `k` in all, in a scene
+    with no ROI at `confidence` as well: a tip the detector is unsure of (a washed-out one)
+    still gets its chance, and its point must pass the same safeguards and accept rule,
+    which was fitted on the candidates of boxes down to a lower confidence still
+    (:data:`fgam.train.acceptance.NEGATIVE_CONFIDENCE`), and clear the rule's threshold by
+    up to :data:`fgam.verify.FILL_MARGIN` more, the whole of it at `fill_confidence` and
+    less the closer to `confidence` (:func:`fgam.verify.fill_margin`). None (models
+    written before it, models without an accept rule): no fill.
 
     A point whose template patch is at least `glare_check` clipped (pixels at
     ``safeguards.saturation_level`` or above) is matched again within `glare_radius` px
