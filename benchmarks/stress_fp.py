@@ -28,7 +28,10 @@ Then how close the wrong candidates came: every candidate the accept rule judged
 below the rule's threshold (a candidate above it would be a wrong point if the
 safeguards' other checks let it pass); and the same for those the other safeguards let
 past (``JudgedCandidate.checks`` empty: the NCC floor, which a rule weighing NCC at zero
-leans on, the check under glare, the overexposure and refiner checks).
+leans on, the check under glare, the overexposure and refiner checks). A candidate of an ROI
+below the detector's confidence must clear the threshold by a margin more
+(:func:`fgam.verify.fill_margin`), so the closest wrong candidate to the threshold of its own
+ROI (``JudgedCandidate.threshold``) is given too, of all and of those let past.
 
 ``--train`` renders ``--train-n`` (100) scenes of ``--train-family`` with seed
 ``--train-seed`` into ``--workdir`` and trains a model there with plain ``fgam train``
@@ -145,6 +148,8 @@ class SceneOutcome:
     top_wrong_logit: float | None = None
     top_wrong_logit_past_checks: float | None = None
     miss_causes: list[str] = field(default_factory=list)
+    top_wrong_gap: float | None = None
+    top_wrong_gap_past_checks: float | None = None
 
 
 @dataclass
@@ -174,6 +179,11 @@ class Summary:
     top_wrong_logit_past_checks: float | None = None
     """Among the wrong candidates the safeguards besides the rule let past."""
     threshold: float | None = None
+    top_wrong_gap: float | None = None
+    """The highest logit of a wrong candidate less the threshold of its own ROI (a fill
+    ROI's margin included): above 0, the rule alone would have accepted it."""
+    top_wrong_gap_past_checks: float | None = None
+    """The same among those the safeguards besides the rule let past."""
     misses: dict[str, int] = field(default_factory=dict)
     """The misses by the stage that lost them (:func:`fgam.misses.count_causes`)."""
 
@@ -225,6 +235,9 @@ def _run_scene(
     wrong_judged = wrong_candidates(judged, labels, tol)
     wrong_logits = [c.logit for c in wrong_judged]
     past_checks = [c.logit for c in wrong_judged if c.checks == ()]
+    own = [c for c in wrong_judged if c.threshold is not None]
+    gaps = [c.logit - c.threshold for c in own]
+    gaps_past = [c.logit - c.threshold for c in own if c.checks == ()]
     points = np.array([(p.x, p.y) for p in result.points]).reshape(-1, 2)
     pairs, fps, fns = match_points(points, labels, tol)
     threshold = None if localizer.verifier is None else localizer.verifier.threshold
@@ -257,6 +270,8 @@ def _run_scene(
         max(wrong_logits, default=None),
         max(past_checks, default=None),
         causes,
+        max(gaps, default=None),
+        max(gaps_past, default=None),
     )
 
 
@@ -296,6 +311,10 @@ def summarize(
     top_past = [
         o.top_wrong_logit_past_checks for o in outcomes if o.top_wrong_logit_past_checks is not None
     ]
+    gaps = [o.top_wrong_gap for o in outcomes if o.top_wrong_gap is not None]
+    gaps_past = [
+        o.top_wrong_gap_past_checks for o in outcomes if o.top_wrong_gap_past_checks is not None
+    ]
     return Summary(
         family=family,
         look=look,
@@ -319,8 +338,15 @@ def summarize(
         top_wrong_logit=max(top, default=None),
         top_wrong_logit_past_checks=max(top_past, default=None),
         threshold=threshold,
+        top_wrong_gap=max(gaps, default=None),
+        top_wrong_gap_past_checks=max(gaps_past, default=None),
         misses=count_causes(c for o in outcomes for c in o.miss_causes),
     )
+
+
+def _gap(gap: float) -> str:
+    """A logit's distance to its threshold in words (`gap` = logit - threshold)."""
+    return threshold_gap(gap, 0.0, above="ABOVE")
 
 
 def format_table(rows: Sequence[Summary], tol: float) -> str:
@@ -357,6 +383,14 @@ def format_table(rows: Sequence[Summary], tol: float) -> str:
                     f"{r.top_wrong_logit_past_checks:.2f}, {side}"
                 )
             lines.append(line)
+            if r.top_wrong_gap is not None:
+                line = (
+                    f"  {r.family}/{r.look}: against the threshold of its own ROI (a fill ROI's "
+                    f"margin included), the closest at {_gap(r.top_wrong_gap)}"
+                )
+                if r.top_wrong_gap_past_checks is not None:
+                    line += f"; past the other safeguards {_gap(r.top_wrong_gap_past_checks)}"
+                lines.append(line)
         else:
             lines.append(f"  {r.family}/{r.look}: {r.wrong_candidates} wrong candidates judged")
     for r in rows:

@@ -50,9 +50,11 @@ def test_summarize_counts_wrong_points_by_result(stress):
     w_ok = stress.Wrong(3, 10.0, 20.0, 16.0, 0.63, 0.9, True, None, None)
     w_alarm = stress.Wrong(4, 1.0, 2.0, 300.0, 0.7, 0.88, False, "1 of 2 points found", None)
     outcomes = [
-        stress.SceneOutcome(3, 1, 1, 1, [0.5], True, 100.0, 30.0, [w_ok], 2, 3.1, 1.0, ["rule"]),
         stress.SceneOutcome(
-            4, 1, 1, 1, [0.3], False, 120.0, 40.0, [w_alarm], 1, -0.5, -0.5, ["no_roi"]
+            3, 1, 1, 1, [0.5], True, 100.0, 30.0, [w_ok], 2, 3.1, 1.0, ["rule"], 0.7, -1.4
+        ),
+        stress.SceneOutcome(
+            4, 1, 1, 1, [0.3], False, 120.0, 40.0, [w_alarm], 1, -0.5, -0.5, ["no_roi"], -1.9, -1.2
         ),
         stress.SceneOutcome(5, 2, 0, 0, [0.2, 0.6], True, 110.0, 35.0),
     ]
@@ -72,6 +74,9 @@ def test_summarize_counts_wrong_points_by_result(stress):
     # ... and among those the other safeguards let past.
     assert s.top_wrong_logit_past_checks == 1.0
     assert "of those the other safeguards let past, the highest at 1.00, 1.40 below" in text
+    # ... and against the threshold of each candidate's own ROI (a fill ROI's is higher).
+    assert (s.top_wrong_gap, s.top_wrong_gap_past_checks) == (0.7, -1.2)
+    assert "the closest at 0.70 ABOVE; past the other safeguards 1.20 below" in text
     # The misses by the stage that lost them.
     assert s.misses["rule"] == 1 and s.misses["no_roi"] == 1 and sum(s.misses.values()) == 2
     assert "plate/harsh: 2 misses: 1 no ROI holds it, 1 its candidate turned down" in text
@@ -105,7 +110,9 @@ def test_smoke_run_on_the_bundled_model(tmp_path):
             assert w["distance_px"] > 7.0 and (report / w["gallery"]).is_file()
         assert r["threshold"] == Localizer.load().verifier.threshold
         if r["fp"]:  # a wrong point is a wrong candidate the rule accepted
-            assert r["top_wrong_logit"] > r["threshold"]
+            assert r["top_wrong_logit"] > r["threshold"] and r["top_wrong_gap"] > 0
+        if r["top_wrong_logit"] is not None:  # its own ROI's threshold is at least the rule's
+            assert r["top_wrong_gap"] <= r["top_wrong_logit"] - r["threshold"] + 1e-9
     # The bundled model was trained on the shelf family: it finds those points.
     assert rows[0]["recall"] >= 0.75 and rows[0]["fp"] == 0
 
