@@ -219,3 +219,20 @@ def test_evaluate_splits_real_scenes_by_exposure(tmp_path, scenes, localizer):
     if row.top_wrong_logit is not None:
         assert row.top_wrong_logit <= row.threshold
     assert saved[-1]["threshold"] == row.threshold and "accept rule judged" in report
+    # Every miss, with its clipped share, its cause and the candidate that tells how.
+    misses = json.loads((tmp_path / "report" / "misses.json").read_text())
+    assert len(misses) == row.fn and sum(row.misses.values()) == row.fn
+    assert sorted(m["cause"] for m in misses) == sorted(
+        cause for cause, n in row.misses.items() for _ in range(n)
+    )
+    white_label = list(scenes[white[0]].labels[white[1]].point)
+    (tip,) = [m for m in misses if m["label"] == pytest.approx(white_label)]
+    assert tip["image"] == f"{white[0]}.png" and tip["clipped"] == 1.0
+    for m in misses:
+        c = m["candidate"]
+        if m["cause"] in ("rule", "safeguard", "out_of_reach"):
+            assert c["distance_px"] <= 7.0
+        if m["cause"] == "rule":
+            assert c["logit"] <= c["threshold"]
+        if m["cause"] == "no_roi":
+            assert c is None

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from fgam.evaluate import format_table, score_image, score_rows
-from fgam.misses import MISS_CAUSES, count_causes, format_causes, miss_cause
+from fgam.misses import MISS_CAUSES, count_causes, format_causes, miss_candidate, miss_cause
 from fgam.types import ROI, JudgedCandidate, Rejection, Result
 
 LABEL = (100.0, 100.0)
@@ -43,6 +43,22 @@ def test_a_candidate_is_held_to_its_own_threshold():
     assert miss_cause(_result(rois), (fill,), LABEL, 7.0, 2.41) == "rule"
     sure = JudgedCandidate(0, 101.0, 100.0, 0.7, 0, 3.0, 2.41)
     assert miss_cause(_result(rois), (sure,), LABEL, 7.0, 2.41) == "safeguard"
+
+
+def test_the_candidate_that_tells_the_story_of_a_miss():
+    rois = (ROI(BOX, 0.9), ROI((300.0, 300.0, 340.0, 330.0), 0.95))
+    result = _result(rois)
+    elsewhere = _cand(101.0, 100.0, 9.0, roi=1)  # another ROI's, whose box misses the label
+    low, high, unjudged = _cand(103.0, 100.0, 1.0), _cand(99.0, 96.0, 2.0), _cand(100, 101, None)
+    far, farther = _cand(112.0, 100.0, 4.0), _cand(125.0, 100.0, 5.0)
+    # within the tolerance, the one the rule scores highest; one without a logit last
+    assert miss_candidate(result, (elsewhere, low, unjudged, high, far), LABEL, 7.0) is high
+    assert miss_candidate(result, (unjudged, far), LABEL, 7.0) is unjudged
+    # none within it: the nearest of the ROIs that hold the label
+    assert miss_candidate(result, (farther, far, elsewhere), LABEL, 7.0) is far
+    # no ROI holds it, or its ROIs gave nothing
+    assert miss_candidate(_result(), (low,), LABEL, 7.0) is None
+    assert miss_candidate(result, (elsewhere,), LABEL, 7.0) is None
 
 
 def test_a_model_without_a_rule_reads_its_rejected_peak():

@@ -26,7 +26,7 @@ from fgam.dataset import load_coco
 from fgam.draw import write_overlay
 from fgam.localizer import Localizer, Result
 from fgam.matcher import locate
-from fgam.misses import count_causes, format_causes, miss_causes
+from fgam.misses import count_causes, format_causes, miss_candidate, miss_causes
 from fgam.safeguards import clipped_shares, overexposed_labels
 from fgam.types import JudgedCandidate, search_window
 
@@ -476,7 +476,9 @@ def evaluate(
     references : bool
         Also score the reference rows (else FGAM alone).
     report : path, optional
-        Directory for ``table.md``, ``table.json`` and an overlay PNG of every FGAM failure.
+        Directory for ``table.md``, ``table.json``, an overlay PNG of every FGAM failure
+        and ``misses.json``: every label FGAM missed, with the clipped share of its patch,
+        the stage that lost it and the candidate that tells how (:func:`miss_records`).
 
     Returns
     -------
@@ -489,6 +491,7 @@ def evaluate(
     models: dict[str, list[ImageScore]] = {}
     names: list[str] = []
     fgam_results: list[Result] = []
+    misses: list[dict] = []
     k = localizer.k
     threshold = None if localizer.verifier is None else float(localizer.verifier.threshold)
     for rec in progress(dataset.images, desc="evaluate", enabled=show_progress):
@@ -505,6 +508,9 @@ def evaluate(
         score.wrong_logits = wrong_candidate_logits(judged, labels, tol)
         missed = [j for j, found in enumerate(score.found) if not found]
         score.miss_causes = miss_causes(result, judged, labels, missed, tol, threshold)
+        misses += miss_records(
+            rec.file_name, result, judged, labels, missed, clipped, score.miss_causes, tol
+        )
         models.setdefault("FGAM", []).append(score)
         boxes = np.array([r.box for r in result.rois]).reshape(-1, 4)
         detect_ms = sum(result.timings_ms[s] for s in ("read", "attention", "decode"))
@@ -537,8 +543,51 @@ def evaluate(
         if m in models
     ]
     if report is not None:
-        _write_report(Path(report), rows, dataset, fgam_results, tol)
+        _write_report(Path(report), rows, dataset, fgam_results, misses, tol)
     return rows
+
+
+def miss_records(
+    image: str,
+    result: Result,
+    candidates: Sequence[JudgedCandidate],
+    labels: np.ndarray,
+    missed: Sequence[int],
+    clipped: Sequence[float],
+    causes: Sequence[str],
+    tol: float,
+) -> list[dict]:
+    """One JSON-ready record per missed label of an image: where it is, the clipped share
+    of its patch, the stage that lost it (`causes`, :func:`fgam.misses.miss_causes`) and
+    the candidate :func:`fgam.misses.miss_candidate` picks (its distance to the label, NCC
+    score, logit, the threshold it had to exceed and the checks that turned it down;
+    None where no ROI's candidate is near it)."""
+    out = []
+    for j, cause in zip(missed, causes, strict=True):
+        label = (float(labels[j][0]), float(labels[j][1]))
+        c = miss_candidate(result, candidates, label, tol)
+        nearest = None
+        if c is not None:
+            nearest = {
+                "x": c.x,
+                "y": c.y,
+                "distance_px": float(np.hypot(c.x - label[0], c.y - label[1])),
+                "score": c.score,
+                "logit": c.logit,
+                "threshold": c.threshold,
+                "checks": None if c.checks is None else list(c.checks),
+                "confidence": result.rois[c.roi].confidence,
+            }
+        out.append(
+            {
+                "image": image,
+                "label": list(label),
+                "clipped": float(clipped[j]) if len(clipped) else None,
+                "cause": cause,
+                "candidate": nearest,
+            }
+        )
+    return out
 
 
 #: The rows :func:`format_table` splits by exposure (the issue's: FGAM, template matching
@@ -643,10 +692,14 @@ def rows_json(rows: Sequence[Row]) -> str:
     return json.dumps([_finite_or_none(asdict(r)) for r in rows], indent=2, allow_nan=False)
 
 
-def _write_report(root: Path, rows, dataset, results: list[Result], tol: float) -> None:
+def _write_report(
+    root: Path, rows, dataset, results: list[Result], misses: list[dict], tol: float
+) -> None:
     root.mkdir(parents=True, exist_ok=True)
     atomic_write_text(root / "table.md", format_table(rows, tol))
     atomic_write_text(root / "table.json", rows_json(rows) + "\n")
+    text = json.dumps(_finite_or_none(misses), indent=2, allow_nan=False)
+    atomic_write_text(root / "misses.json", text + "\n")
     fgam_row = next(r for r in rows if r.model == "FGAM")
     failed = set(fgam_row.failures)
     fail_dir = root / "failures"

@@ -16,7 +16,14 @@ import numpy as np
 
 from fgam.types import JudgedCandidate, Result
 
-__all__ = ["MISS_CAUSES", "miss_cause", "miss_causes", "count_causes", "format_causes"]
+__all__ = [
+    "MISS_CAUSES",
+    "miss_cause",
+    "miss_causes",
+    "miss_candidate",
+    "count_causes",
+    "format_causes",
+]
 
 #: The causes, in the pipeline's order, with how a report names them.
 MISS_CAUSES: dict[str, str] = {
@@ -98,6 +105,33 @@ def miss_causes(
         miss_cause(result, candidates, (float(labels[j][0]), float(labels[j][1])), tol, threshold)
         for j in missed
     ]
+
+
+def miss_candidate(
+    result: Result,
+    candidates: Sequence[JudgedCandidate],
+    label: tuple[float, float],
+    tol: float,
+) -> JudgedCandidate | None:
+    """The candidate that tells what happened to a missed label, or None (no ROI holds it,
+    or its ROIs gave no candidate).
+
+    Among the candidates of the ROIs whose box holds `label`: of those within `tol` px,
+    the one the rule scores highest (one without a logit last, the nearest first among
+    equals); with none within `tol`, the nearest.
+    """
+    held = {i for i, roi in enumerate(result.rois) if _holds(roi.box, label)}
+    mine = [c for c in candidates if c.roi in held]
+    if not mine:
+        return None
+
+    def dist(c: JudgedCandidate) -> float:
+        return float(np.hypot(c.x - label[0], c.y - label[1]))
+
+    right = [c for c in mine if dist(c) <= tol]
+    if right:
+        return max(right, key=lambda c: (c.logit is not None, c.logit or 0.0, -dist(c)))
+    return min(mine, key=dist)
 
 
 def count_causes(causes: Iterable[str]) -> dict[str, int]:
