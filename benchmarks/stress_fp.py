@@ -31,7 +31,10 @@ past (``JudgedCandidate.checks`` empty: the NCC floor, which a rule weighing NCC
 leans on, the check under glare, the overexposure and refiner checks). A candidate of an ROI
 below the detector's confidence must clear the threshold by a margin more
 (:func:`fgam.verify.fill_margin`), so the closest wrong candidate to the threshold of its own
-ROI (``JudgedCandidate.threshold``) is given too, of all and of those let past.
+ROI (``JudgedCandidate.threshold``) is given too, of all and of those let past. The misses
+are counted by the stage that lost them (:mod:`fgam.misses`) and by the clipped share of the
+tip's patch (a tip over 80 % clipped must be an alarm); ``summary.json`` lists each, with the
+candidate that tells how (:func:`fgam.evaluate.miss_records`).
 
 ``--train`` renders ``--train-n`` (100) scenes of ``--train-family`` with seed
 ``--train-seed`` into ``--workdir`` and trains a model there with plain ``fgam train``
@@ -65,10 +68,18 @@ from fgam._atomic import atomic_write_bytes, atomic_write_text
 from fgam._progress import progress
 from fgam.cli import size_arg
 from fgam.draw import draw_result
-from fgam.evaluate import match_points, threshold_gap, wrong_candidates
+from fgam.evaluate import (
+    EXPOSURE_CLASSES,
+    exposure_class,
+    match_points,
+    miss_records,
+    threshold_gap,
+    wrong_candidates,
+)
 from fgam.localizer import Localizer
 from fgam.misses import count_causes, format_causes, miss_causes
 from fgam.modeldir import default_model_dir, load_model_dir
+from fgam.safeguards import clipped_shares
 from fgam.synth import (
     FAMILIES,
     IMAGE_SIZE,
@@ -150,6 +161,7 @@ class SceneOutcome:
     miss_causes: list[str] = field(default_factory=list)
     top_wrong_gap: float | None = None
     top_wrong_gap_past_checks: float | None = None
+    missed: list[dict] = field(default_factory=list)
 
 
 @dataclass
@@ -186,6 +198,11 @@ class Summary:
     """The same among those the safeguards besides the rule let past."""
     misses: dict[str, int] = field(default_factory=dict)
     """The misses by the stage that lost them (:func:`fgam.misses.count_causes`)."""
+    misses_by_exposure: dict[str, int] = field(default_factory=dict)
+    """The misses by the clipped share of the tip's patch
+    (:data:`fgam.evaluate.EXPOSURE_CLASSES`; over 80 % must be alarms)."""
+    missed: list[dict] = field(default_factory=list)
+    """Every miss: its scene, :func:`fgam.evaluate.miss_records`' fields."""
 
 
 # One localizer per worker process, loaded by the pool's initializer.
@@ -242,6 +259,13 @@ def _run_scene(
     pairs, fps, fns = match_points(points, labels, tol)
     threshold = None if localizer.verifier is None else localizer.verifier.threshold
     causes = miss_causes(result, judged, labels, fns, tol, threshold)
+    clipped = []
+    if fns:
+        level = localizer.config.safeguards.saturation_level
+        clipped = clipped_shares(image, labels, localizer.templates, level)
+    missed = miss_records(str(index), result, judged, labels, fns, clipped, causes, tol)
+    for m in missed:
+        m["scene"] = int(m.pop("image"))
     wrong = []
     for j in fps:
         p = result.points[j]
@@ -272,6 +296,7 @@ def _run_scene(
         causes,
         max(gaps, default=None),
         max(gaps_past, default=None),
+        missed,
     )
 
 
@@ -341,7 +366,17 @@ def summarize(
         top_wrong_gap=max(gaps, default=None),
         top_wrong_gap_past_checks=max(gaps_past, default=None),
         misses=count_causes(c for o in outcomes for c in o.miss_causes),
+        misses_by_exposure=_by_exposure(m for o in outcomes for m in o.missed),
+        missed=[m for o in outcomes for m in o.missed],
     )
+
+
+def _by_exposure(missed) -> dict[str, int]:
+    """How many of the `missed` records fall in each exposure class (all named)."""
+    counts = dict.fromkeys((name for name, _, _ in EXPOSURE_CLASSES), 0)
+    for m in missed:
+        counts[EXPOSURE_CLASSES[exposure_class(m["clipped"])][0]] += 1
+    return counts
 
 
 def _gap(gap: float) -> str:
@@ -396,6 +431,9 @@ def format_table(rows: Sequence[Summary], tol: float) -> str:
     for r in rows:
         if r.fn:
             lines.append(f"  {r.family}/{r.look}: {r.fn} misses: {format_causes(r.misses)}")
+            if any(r.misses_by_exposure.values()):
+                shares = ", ".join(f"{n} {k}" for k, n in r.misses_by_exposure.items() if n)
+                lines.append(f"  {r.family}/{r.look}: misses by the tip's clipped share: {shares}")
     for r in rows:
         for w in r.wrong:
             state = "ok" if w.result_ok else f"alarm: {w.alarm}"

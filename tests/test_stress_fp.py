@@ -58,6 +58,8 @@ def test_summarize_counts_wrong_points_by_result(stress):
         ),
         stress.SceneOutcome(5, 2, 0, 0, [0.2, 0.6], True, 110.0, 35.0),
     ]
+    for o, share in zip(outcomes[:2], (0.9, 0.3), strict=True):  # a record per miss
+        o.missed = [{"scene": o.index, "clipped": share, "cause": o.miss_causes[0]}]
     s = stress.summarize("plate", "harsh", outcomes, 1.0, threshold=2.4)
     assert (s.tp, s.fp, s.fn, s.points) == (4, 2, 2, 6)
     assert (s.fp_ok, s.fp_alarmed) == (1, 1)
@@ -80,6 +82,10 @@ def test_summarize_counts_wrong_points_by_result(stress):
     # The misses by the stage that lost them.
     assert s.misses["rule"] == 1 and s.misses["no_roi"] == 1 and sum(s.misses.values()) == 2
     assert "plate/harsh: 2 misses: 1 no ROI holds it, 1 its candidate turned down" in text
+    # ... and by the clipped share of the tip's patch, each listed.
+    assert s.misses_by_exposure == {"0 %": 0, "up to 50 %": 1, "50-80 %": 0, "over 80 %": 1}
+    assert "misses by the tip's clipped share: 1 up to 50 %, 1 over 80 %" in text
+    assert [m["scene"] for m in s.missed] == [3, 4]
 
 
 def test_smoke_run_on_the_bundled_model(tmp_path):
@@ -103,6 +109,9 @@ def test_smoke_run_on_the_bundled_model(tmp_path):
     for r in rows:
         assert r["tp"] + r["fn"] == 4 and r["fp"] == len(r["wrong"])
         assert sum(r["misses"].values()) == r["fn"]
+        assert sum(r["misses_by_exposure"].values()) == len(r["missed"]) == r["fn"]
+        for m in r["missed"]:
+            assert 0 <= m["scene"] < 2 and m["cause"] in r["misses"]
         assert r["fp_ok"] + r["fp_alarmed"] == r["fp"]
         assert r["fp_per_1000_upper95"] >= r["fp_per_1000"]
         assert r["render_ms_per_scene"] > 0 and r["localize_ms_per_scene"] > 0
