@@ -263,9 +263,8 @@ def _run_scene(
     if fns:
         level = localizer.config.safeguards.saturation_level
         clipped = clipped_shares(image, labels, localizer.templates, level)
-    missed = miss_records(str(index), result, judged, labels, fns, clipped, causes, tol)
-    for m in missed:
-        m["scene"] = int(m.pop("image"))
+    records = miss_records(result, judged, labels, fns, clipped, causes, tol)
+    missed = [{"scene": index, **m} for m in records]
     wrong = []
     for j in fps:
         p = result.points[j]

@@ -508,9 +508,8 @@ def evaluate(
         score.wrong_logits = wrong_candidate_logits(judged, labels, tol)
         missed = [j for j, found in enumerate(score.found) if not found]
         score.miss_causes = miss_causes(result, judged, labels, missed, tol, threshold)
-        misses += miss_records(
-            rec.file_name, result, judged, labels, missed, clipped, score.miss_causes, tol
-        )
+        records = miss_records(result, judged, labels, missed, clipped, score.miss_causes, tol)
+        misses += [{"image": rec.file_name, **m} for m in records]
         models.setdefault("FGAM", []).append(score)
         boxes = np.array([r.box for r in result.rois]).reshape(-1, 4)
         detect_ms = sum(result.timings_ms[s] for s in ("read", "attention", "decode"))
@@ -548,7 +547,6 @@ def evaluate(
 
 
 def miss_records(
-    image: str,
     result: Result,
     candidates: Sequence[JudgedCandidate],
     labels: np.ndarray,
@@ -557,11 +555,11 @@ def miss_records(
     causes: Sequence[str],
     tol: float,
 ) -> list[dict]:
-    """One JSON-ready record per missed label of an image: where it is, the clipped share
-    of its patch, the stage that lost it (`causes`, :func:`fgam.misses.miss_causes`) and
-    the candidate :func:`fgam.misses.miss_candidate` picks (its distance to the label, NCC
-    score, logit, the threshold it had to exceed and the checks that turned it down;
-    None where no ROI's candidate is near it)."""
+    """One JSON-ready record per missed label of an image (the caller adds which image):
+    where it is, the clipped share of its patch, the stage that lost it (`causes`,
+    :func:`fgam.misses.miss_causes`) and the candidate :func:`fgam.misses.miss_candidate`
+    picks (its distance to the label, NCC score, logit, the threshold it had to exceed and
+    the checks that turned it down; None where no ROI's candidate is near it)."""
     out = []
     for j, cause in zip(missed, causes, strict=True):
         label = (float(labels[j][0]), float(labels[j][1]))
@@ -580,7 +578,6 @@ def miss_records(
             }
         out.append(
             {
-                "image": image,
                 "label": list(label),
                 "clipped": float(clipped[j]) if len(clipped) else None,
                 "cause": cause,
