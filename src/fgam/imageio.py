@@ -16,7 +16,15 @@ import numpy as np
 
 from fgam.errors import InvalidImage
 
-__all__ = ["ImageLike", "MAX_PIXELS", "as_gray", "header_size", "read_image", "to_uint8"]
+__all__ = [
+    "ImageLike",
+    "MAX_PIXELS",
+    "as_gray",
+    "gray_bmp",
+    "header_size",
+    "read_image",
+    "to_uint8",
+]
 
 ImageLike = str | os.PathLike | np.ndarray
 
@@ -94,6 +102,55 @@ def header_size(data: bytes) -> tuple[int, int] | None:
     return None
 
 
+# Info header sizes of the BMP versions :func:`gray_bmp` reads (Windows 3, V4, V5).
+_BMP_INFO_SIZES = (40, 108, 124)
+
+
+def gray_bmp(data: bytes | bytearray | memoryview) -> np.ndarray | None:
+    """The pixels of an uncompressed 8-bit BMP with a gray palette, as the camera writes it.
+
+    The paper's camera sends such BMPs. Their pixels are palette indices, row by row, so
+    they are copied straight from the bytes (bottom-up rows turned, the palette applied):
+    the result of ``cv2.imdecode``, without its decoder's pass over every pixel.
+
+    Parameters
+    ----------
+    data : bytes-like
+        The whole file.
+
+    Returns
+    -------
+    numpy.ndarray or None
+        ``(height, width)`` uint8, each pixel its palette entry's gray level; None for any
+        other BMP (other depths, compression, a colour palette or one of fewer than 256
+        entries, a pixel array the data does not hold whole): decode those with OpenCV.
+    """
+    if len(data) < 54 or bytes(data[:2]) != b"BM":
+        return None
+    (offset,) = struct.unpack_from("<I", data, 10)
+    info, width, height, planes, bits, compression = struct.unpack_from("<IiiHHI", data, 14)
+    (colours,) = struct.unpack_from("<I", data, 46)
+    if info not in _BMP_INFO_SIZES or planes != 1 or bits != 8 or compression != 0:
+        return None
+    if width <= 0 or height == 0 or colours not in (0, 256):
+        return None
+    palette_at = 14 + info
+    rows = abs(height)
+    stride = (width + 3) // 4 * 4
+    if palette_at + 1024 > offset or offset + stride * rows > len(data):
+        return None
+    palette = np.frombuffer(data, np.uint8, 1024, palette_at).reshape(256, 4)
+    levels = palette[:, 0]
+    if not (np.array_equal(levels, palette[:, 1]) and np.array_equal(levels, palette[:, 2])):
+        return None
+    pixels = np.frombuffer(data, np.uint8, stride * rows, offset).reshape(rows, stride)[:, :width]
+    if height > 0:  # bottom-up, the usual order
+        pixels = pixels[::-1]
+    if np.array_equal(levels, np.arange(256, dtype=np.uint8)):
+        return np.ascontiguousarray(pixels)
+    return levels[pixels]
+
+
 @contextmanager
 def _decoder_messages() -> Iterator[list[str]]:
     """Collect what the decoders write to file descriptor 2 meanwhile, instead of showing it.
@@ -124,13 +181,18 @@ def _decoder_messages() -> Iterator[list[str]]:
 
 
 def _decode(data: bytes, name: str) -> np.ndarray:
-    """``cv2.imdecode`` of a file's bytes, its size checked first; InvalidImage on failure."""
+    """A file's bytes decoded (:func:`gray_bmp`, else ``cv2.imdecode``), its size checked
+    first; InvalidImage on failure."""
     size = header_size(data)
     if size is not None and size[0] * size[1] > MAX_PIXELS:
         raise InvalidImage(
             f"{name} declares {size[0]}x{size[1]} px, more than the {MAX_PIXELS} px "
             "(fgam.imageio.MAX_PIXELS) accepted"
         )
+    if data[:2] == b"BM":
+        gray = gray_bmp(data)
+        if gray is not None:
+            return gray
     img = None
     with _decoder_messages() as messages:
         try:

@@ -5,7 +5,9 @@ decodes anything, the width and height that the header declares
 (:func:`fgam.imageio.header_size`: PNG's IHDR, BMP's info header, TIFF's first directory,
 JPEG's start of frame) are checked against a pixel limit, so that a small file cannot make
 the server allocate gigabytes; a header without them is refused too. A BMP or JPEG cut
-short is refused (OpenCV would decode what is there and fill the rest).
+short is refused (OpenCV would decode what is there and fill the rest). An uncompressed
+8-bit BMP with a gray palette, as the camera sends, is read straight from its bytes
+(:func:`fgam.imageio.gray_bmp`); every other image is decoded by OpenCV.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import cv2
 import numpy as np
 
 from fgam.errors import InvalidImage
-from fgam.imageio import MAX_PIXELS, header_size, to_uint8
+from fgam.imageio import MAX_PIXELS, gray_bmp, header_size, to_uint8
 
 __all__ = ["DecodedImage", "UnsupportedFormat", "decode_image", "sniff_format", "MAX_PIXELS"]
 
@@ -84,6 +86,10 @@ def decode_image(data: bytes, max_pixels: int = MAX_PIXELS) -> DecodedImage:
         )
     if fmt == "jpeg" and b"\xff\xd9" not in data[-64:]:
         raise InvalidImage("the JPEG is truncated: no end-of-image marker")
+    if fmt == "bmp":
+        gray = gray_bmp(data)
+        if gray is not None:
+            return DecodedImage(gray, fmt, _EXT[fmt])
     try:
         img = cv2.imdecode(
             np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_ANYDEPTH
