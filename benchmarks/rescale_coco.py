@@ -10,8 +10,9 @@ when shrinking, bilinear when enlarging), maps its boxes and points with the sam
 transform as the pixels (:func:`fgam.synth.as_camera`), and writes the images under
 ``--out/<the file's stem>/images/`` and the labels to ``--out/<the same file name>``.
 Files already there from an earlier run of the same images are rewritten. Run it on a
-split's two files to get a test set of the same camera: this is how the README's
-"another camera" rows are made, for ``fgam train`` and ``fgam evaluate`` to run on.
+split's two files to get a test set of the same camera: this is how the "other
+cameras" rows of ``docs/measurements.md`` are made, for ``fgam train`` and ``fgam
+evaluate`` to run on.
 """
 
 from __future__ import annotations
