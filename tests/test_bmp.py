@@ -59,6 +59,8 @@ def test_the_pixels_are_those_opencv_decodes(height, width, palette, top_down, s
         struct.pack_into("<i", data, 22, -height)
     out = gray_bmp(data)
     assert out is not None and out.dtype == np.uint8 and out.flags.c_contiguous
+    assert out.flags.writeable  # its own pixels, never a view of the file's bytes
+    assert not np.shares_memory(out, np.frombuffer(data, np.uint8))
     np.testing.assert_array_equal(out, opencv(data))
     if palette == "identity":
         np.testing.assert_array_equal(out, image)

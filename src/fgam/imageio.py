@@ -147,7 +147,7 @@ def gray_bmp(data: bytes | bytearray | memoryview) -> np.ndarray | None:
     if height > 0:  # bottom-up, the usual order
         pixels = pixels[::-1]
     if np.array_equal(levels, np.arange(256, dtype=np.uint8)):
-        return np.ascontiguousarray(pixels)
+        return np.array(pixels, order="C")  # a copy: never a view of `data`
     return levels[pixels]
 
 
