@@ -39,6 +39,11 @@ def _holds(box: Sequence[float], point: tuple[float, float]) -> bool:
     return box[0] <= point[0] <= box[2] and box[1] <= point[1] <= box[3]
 
 
+def _rois_holding(result: Result, point: tuple[float, float]) -> list[int]:
+    """Indices in ``result.rois`` of the ROIs whose box holds `point`."""
+    return [i for i, roi in enumerate(result.rois) if _holds(roi.box, point)]
+
+
 def miss_cause(
     result: Result,
     candidates: Sequence[JudgedCandidate],
@@ -71,7 +76,7 @@ def miss_cause(
         above its threshold; ``safeguard`` when one passed the rule (or, without a rule,
         was the ROI's peak) and another check turned the point down.
     """
-    held = [i for i, roi in enumerate(result.rois) if _holds(roi.box, label)]
+    held = _rois_holding(result, label)
     if not held:
         return "no_roi"
 
@@ -120,7 +125,7 @@ def miss_candidate(
     the one the rule scores highest (one without a logit last, the nearest first among
     equals); with none within `tol`, the nearest.
     """
-    held = {i for i, roi in enumerate(result.rois) if _holds(roi.box, label)}
+    held = set(_rois_holding(result, label))
     mine = [c for c in candidates if c.roi in held]
     if not mine:
         return None
