@@ -238,6 +238,27 @@ def _with_confidence(tmp_path, name, **fields):
     return fgam.Localizer.load(out)
 
 
+
+def test_a_refiner_step_beyond_the_trusted_one_reports_the_ncc_peak(localizer, scenes, tmp_path):
+    scene = next(s for s in scenes if not s.overexposed)
+    usual = localizer.localize(scene.image)
+    from fgam.modeldir import default_model_dir
+
+    safeguards = json.loads((default_model_dir() / "fgam.json").read_text())["safeguards"]
+    # Every step longer than the bound: each candidate falls back to its NCC peak, the
+    # place a model without a refiner judges its candidates at; none is turned down for it.
+    distrust = _with_confidence(
+        tmp_path, "distrust", safeguards={**safeguards, "refine_max_step": 1e-6}
+    )
+    unrefined = _with_confidence(tmp_path, "unrefined", refiner=None)
+    result, judged = distrust.inspect(scene.image)
+    assert result.ok, result.alarm
+    peaks = {(c.x, c.y) for c in unrefined.candidates(scene.image)}
+    assert {(c.x, c.y) for c in judged} <= peaks
+    assert {(p.x, p.y) for p in result.points} <= peaks
+    assert [(p.x, p.y) for p in result.points] != [(p.x, p.y) for p in usual.points]
+    assert np.all(_errors(result, scene) <= 2.0)
+
 def test_fewer_than_k_rois_at_the_confidence_are_filled_from_below_it(localizer, scenes, tmp_path):
     assert localizer.config.fill_confidence == 0.25
     scene = next(s for s in scenes if not s.overexposed)

@@ -105,12 +105,16 @@ def test_refinement_checks(gray):
     sg = replace(SG, refine_max_step=1.5)
     near = replace(_evidence(), refined=(150.8, 150.6), step=1.0)
     assert assess(near, ROI_, gray, sg, pool=2) == []
-    far = replace(_evidence(), refined=(151.5, 151.5), step=2.1)
-    assert assess(far, ROI_, gray, sg, pool=2) == ["refine_far"]
-    assert assess(far, ROI_, gray, SG, pool=2) == []  # no bound without a fitted refiner
+    assert near.final == (150.8, 150.6)
+    # A step beyond the trusted one: the NCC peak is reported instead, and judged there.
+    far = replace(_evidence(), refined=(151.5, 151.5), step=2.1, max_step=1.5)
+    assert far.final == far.point
+    assert assess(far, ROI_, gray, sg, pool=2) == []
+    assert replace(far, max_step=None).final == (151.5, 151.5)  # no bound, no fall-back
+    assert replace(far, step=1.5).final == (151.5, 151.5)  # the bound itself is trusted
     failed = replace(_evidence(), refine_failed=True)
     assert assess(failed, ROI_, gray, sg, pool=2) == ["refine_failed"]
-    assert {"refine_far", "refine_failed"} <= set(REASONS)
+    assert "refine_failed" in REASONS
 
 
 def test_box_prior_judges_the_refined_point(gray):

@@ -362,8 +362,6 @@ class Localizer:
                 continue
             (c,) = refined[i]
             tidx = c.template
-            if judged is not None:
-                judged.append(JudgedCandidate(i, c.point[0], c.point[1], c.score, tidx, None))
             ev = PointEvidence(
                 point=c.ncc_point,
                 score=c.score,
@@ -373,10 +371,13 @@ class Localizer:
                 refined=None if self.refiner is None or c.refine_failed else c.point,
                 step=c.step,
                 refine_failed=c.refine_failed,
+                max_step=sg.refine_max_step,
                 glare=self._glare_match(gray, c),
             )
             reasons = assess(ev, roi, gray, sg, self.config.pool)
             x, y = ev.final
+            if judged is not None:
+                judged.append(JudgedCandidate(i, x, y, c.score, tidx, None))
             rej = Rejection(roi.box, roi.confidence, x, y, ev.score, tuple(reasons))
             if reasons:
                 rejected.append(rej)
@@ -429,10 +430,12 @@ class Localizer:
         )
         described = [c.features for c in cands if c.features is not None]
         logits = iter(v.logit(np.stack(described)) if described else ())
-        verdicts: list[tuple[Candidate, float, list[str]]] = []  # -inf: no logit
+        # (candidate, the point it reports, logit (-inf: none), reasons)
+        verdicts: list[tuple[Candidate, tuple[float, float], float, list[str]]] = []
         for c in cands:
             logit = None if c.features is None else float(next(logits))
             checks: tuple[str, ...] | None = None
+            final = c.point
             if logit is None:
                 reasons = ["far_from_network"]
             else:
@@ -445,32 +448,33 @@ class Localizer:
                     refined=None if self.refiner is None or c.refine_failed else c.point,
                     step=c.step,
                     refine_failed=c.refine_failed,
+                    max_step=sg.refine_max_step,
                     net_point=roi.point,
                     point_radius=v.point_radius,
                     glare=self._glare_match(gray, c),
                 )
                 reasons = assess(ev, roi, gray, sg, self.config.pool)
                 checks = tuple(reasons)
+                final = ev.final
                 if not logit > threshold:
                     reasons.append("verifier")
             if judged is not None:
                 judged.append(
                     JudgedCandidate(
-                        index, c.point[0], c.point[1], c.score, c.template, logit, threshold, checks
+                        index, final[0], final[1], c.score, c.template, logit, threshold, checks
                     )
                 )
-            verdicts.append((c, float("-inf") if logit is None else logit, reasons))
-        passing = [c for c, _, reasons in verdicts if not reasons]
+            verdicts.append((c, final, float("-inf") if logit is None else logit, reasons))
+        passing = [verdict for verdict in verdicts if not verdict[3]]
         # Without a passing candidate the alarm names the rule's favourite, the likeliest
         # tip, and why it failed (the first in the matcher's order on ties).
         if passing:
-            best, reasons = passing[0], []
+            best, (x, y), _, reasons = passing[0]
         else:
-            favourite = max(range(len(verdicts)), key=lambda j: (verdicts[j][1], -j))
-            best, _, reasons = verdicts[favourite]
+            favourite = max(range(len(verdicts)), key=lambda j: (verdicts[j][2], -j))
+            best, (x, y), _, reasons = verdicts[favourite]
         if len(passing) > 1:
             reasons = ["candidates_disagree"]
-        x, y = best.point
         rej = Rejection(roi.box, roi.confidence, x, y, best.score, tuple(reasons))
         if reasons:
             return None, rej

@@ -47,7 +47,6 @@ REASONS = {
     "off_box": "the point is not where the training labels put points in their boxes",
     "overexposed": "too much of the matched patch is overexposed",
     "duplicate": "another ROI found the same point",
-    "refine_far": "the sub-pixel refiner moves the point farther than it learned to trust",
     "refine_failed": "the patch at the point is flat, so the sub-pixel refiner cannot run",
     "far_from_network": "the matched point is farther from the network's point than fitted",
     "verifier": "the accept rule fitted on right and wrong training matches turns it down",
@@ -62,7 +61,9 @@ class PointEvidence:
     """What the matcher found inside one search window.
 
     `point` is the NCC peak; `refined` is where the sub-pixel refiner moved it (None when
-    there is no refiner, or it could not run) and `step` how far, in px. With the
+    there is no refiner, or it could not run) and `step` how far, in px. A step longer
+    than `max_step` (``Safeguards.refine_max_step``) lies beyond what the refiner learned
+    to trust, and the NCC peak is reported instead (:attr:`final`). With the
     network's point `net_point` and the fitted `point_radius`, the reported point must lie
     within that radius of it; a candidate judged so is checked by the verifier, which
     weighs its score and rival peaks against wrong training candidates as well as right
@@ -82,14 +83,18 @@ class PointEvidence:
     refined: tuple[float, float] | None = None
     step: float = 0.0
     refine_failed: bool = False
+    max_step: float | None = None
     net_point: tuple[float, float] | None = None
     point_radius: float | None = None
     glare: GlareMatch | None = None
 
     @property
     def final(self) -> tuple[float, float]:
-        """The point reported: the refined one when there is one, else the NCC peak."""
-        return self.refined if self.refined is not None else self.point
+        """The point reported: the refined one when there is one and its step is trusted,
+        else the NCC peak."""
+        if self.refined is None or (self.max_step is not None and self.step > self.max_step):
+            return self.point
+        return self.refined
 
 
 def saturated_fraction(
@@ -259,8 +264,6 @@ def assess(
             reasons.append("glare_shift")
     if evidence.refine_failed:
         reasons.append("refine_failed")
-    elif safeguards.refine_max_step is not None and evidence.step > safeguards.refine_max_step:
-        reasons.append("refine_far")
     return reasons
 
 

@@ -493,7 +493,9 @@ class JudgedCandidate:
     roi : int
         Index of its ROI in ``Result.rois`` of the same image.
     x, y : float
-        Full-image pixel coordinates, after the sub-pixel refiner.
+        Full-image pixel coordinates of the point it would give: after the sub-pixel
+        refiner, or the NCC peak where the refiner's step is longer than it trusts
+        (``Safeguards.refine_max_step``).
     score : float
         Pooled NCC score at the matcher's peak.
     template : int
