@@ -238,7 +238,6 @@ def _with_confidence(tmp_path, name, **fields):
     return fgam.Localizer.load(out)
 
 
-
 def test_a_refiner_step_beyond_the_trusted_one_reports_the_ncc_peak(localizer, scenes, tmp_path):
     scene = next(s for s in scenes if not s.overexposed)
     usual = localizer.localize(scene.image)
@@ -258,6 +257,7 @@ def test_a_refiner_step_beyond_the_trusted_one_reports_the_ncc_peak(localizer, s
     assert {(p.x, p.y) for p in result.points} <= peaks
     assert [(p.x, p.y) for p in result.points] != [(p.x, p.y) for p in usual.points]
     assert np.all(_errors(result, scene) <= 2.0)
+
 
 def test_fewer_than_k_rois_at_the_confidence_are_filled_from_below_it(localizer, scenes, tmp_path):
     assert localizer.config.fill_confidence == 0.25
