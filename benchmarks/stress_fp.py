@@ -28,12 +28,13 @@ Then how close the wrong candidates came: every candidate the accept rule judged
 below the rule's threshold (a candidate above it would be a wrong point if the
 safeguards' other checks let it pass); and the same for those the other safeguards let
 past (``JudgedCandidate.checks`` empty: the NCC floor, which a rule weighing NCC at zero
-leans on, the check under glare, the overexposure and refiner checks). A candidate of an ROI
+leans on, the check under glare, the overexposure check). A candidate of an ROI
 below the detector's confidence must clear the threshold by a margin more
 (:func:`fgam.verify.fill_margin`), so the closest wrong candidate to the threshold of its own
 ROI (``JudgedCandidate.threshold``) is given too, of all and of those let past. The misses
 are counted by the stage that lost them (:mod:`fgam.misses`) and by the clipped share of the
-tip's patch (a tip over 80 % clipped must be an alarm); ``summary.json`` lists each, with the
+tip's patch (a tip over 80 % clipped must be an alarm), and the recall of each of those
+classes is given over the labelled tips it holds; ``summary.json`` lists each miss, with the
 candidate that tells how (:func:`fgam.evaluate.miss_records`).
 
 ``--train`` renders ``--train-n`` (100) scenes of ``--train-family`` with seed
@@ -162,6 +163,7 @@ class SceneOutcome:
     top_wrong_gap: float | None = None
     top_wrong_gap_past_checks: float | None = None
     missed: list[dict] = field(default_factory=list)
+    labels_by_exposure: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass
@@ -203,6 +205,8 @@ class Summary:
     (:data:`fgam.evaluate.EXPOSURE_CLASSES`; over 80 % must be alarms)."""
     missed: list[dict] = field(default_factory=list)
     """Every miss: its scene, :func:`fgam.evaluate.miss_records`' fields."""
+    labels_by_exposure: dict[str, int] = field(default_factory=dict)
+    """The labelled tips by the clipped share of their patch, as `misses_by_exposure`."""
 
 
 # One localizer per worker process, loaded by the pool's initializer.
@@ -259,10 +263,8 @@ def _run_scene(
     pairs, fps, fns = match_points(points, labels, tol)
     threshold = None if localizer.verifier is None else localizer.verifier.threshold
     causes = miss_causes(result, judged, labels, fns, tol, threshold)
-    clipped = []
-    if fns:
-        level = localizer.config.safeguards.saturation_level
-        clipped = clipped_shares(image, labels, localizer.templates, level)
+    level = localizer.config.safeguards.saturation_level
+    clipped = clipped_shares(image, labels, localizer.templates, level)
     records = miss_records(result, judged, labels, fns, clipped, causes, tol)
     missed = [{"scene": index, **m} for m in records]
     wrong = []
@@ -296,6 +298,7 @@ def _run_scene(
         max(gaps, default=None),
         max(gaps_past, default=None),
         missed,
+        _by_exposure({"clipped": c} for c in clipped),
     )
 
 
@@ -367,6 +370,10 @@ def summarize(
         misses=count_causes(c for o in outcomes for c in o.miss_causes),
         misses_by_exposure=_by_exposure(m for o in outcomes for m in o.missed),
         missed=[m for o in outcomes for m in o.missed],
+        labels_by_exposure={
+            name: sum(o.labels_by_exposure.get(name, 0) for o in outcomes)
+            for name, _, _ in EXPOSURE_CLASSES
+        },
     )
 
 
@@ -433,6 +440,16 @@ def format_table(rows: Sequence[Summary], tol: float) -> str:
             if any(r.misses_by_exposure.values()):
                 shares = ", ".join(f"{n} {k}" for k, n in r.misses_by_exposure.items() if n)
                 lines.append(f"  {r.family}/{r.look}: misses by the tip's clipped share: {shares}")
+    for r in rows:
+        if any(r.labels_by_exposure.values()):
+            found = []
+            for k, n in r.labels_by_exposure.items():
+                if n:
+                    got = n - r.misses_by_exposure.get(k, 0)
+                    found.append(f"{k} {got:,} of {n:,} ({got / n:.3f})")
+            lines.append(
+                f"  {r.family}/{r.look}: recall by the tip's clipped share: " + ", ".join(found)
+            )
     for r in rows:
         for w in r.wrong:
             state = "ok" if w.result_ok else f"alarm: {w.alarm}"

@@ -60,6 +60,10 @@ def test_summarize_counts_wrong_points_by_result(stress):
     ]
     for o, share in zip(outcomes[:2], (0.9, 0.3), strict=True):  # a record per miss
         o.missed = [{"scene": o.index, "clipped": share, "cause": o.miss_causes[0]}]
+    # each scene's labelled tips by exposure: the missed one and the found ones
+    outcomes[0].labels_by_exposure = {"0 %": 1, "over 80 %": 1}
+    outcomes[1].labels_by_exposure = {"0 %": 1, "up to 50 %": 1}
+    outcomes[2].labels_by_exposure = {"0 %": 2}
     s = stress.summarize("plate", "harsh", outcomes, 1.0, threshold=2.4)
     assert (s.tp, s.fp, s.fn, s.points) == (4, 2, 2, 6)
     assert (s.fp_ok, s.fp_alarmed) == (1, 1)
@@ -85,6 +89,12 @@ def test_summarize_counts_wrong_points_by_result(stress):
     # ... and by the clipped share of the tip's patch, each listed.
     assert s.misses_by_exposure == {"0 %": 0, "up to 50 %": 1, "50-80 %": 0, "over 80 %": 1}
     assert "misses by the tip's clipped share: 1 up to 50 %, 1 over 80 %" in text
+    # ... and the recall of each class, over the tips it holds.
+    assert s.labels_by_exposure == {"0 %": 4, "up to 50 %": 1, "50-80 %": 0, "over 80 %": 1}
+    assert (
+        "recall by the tip's clipped share: 0 % 4 of 4 (1.000), up to 50 % 0 of 1 (0.000), "
+        "over 80 % 0 of 1 (0.000)"
+    ) in text
     assert [m["scene"] for m in s.missed] == [3, 4]
 
 
@@ -110,6 +120,9 @@ def test_smoke_run_on_the_bundled_model(tmp_path):
         assert r["tp"] + r["fn"] == 4 and r["fp"] == len(r["wrong"])
         assert sum(r["misses"].values()) == r["fn"]
         assert sum(r["misses_by_exposure"].values()) == len(r["missed"]) == r["fn"]
+        assert sum(r["labels_by_exposure"].values()) == r["points"]
+        for k, n in r["misses_by_exposure"].items():
+            assert n <= r["labels_by_exposure"][k]
         for m in r["missed"]:
             assert 0 <= m["scene"] < 2 and m["cause"] in r["misses"]
         assert r["fp_ok"] + r["fp_alarmed"] == r["fp"]
