@@ -278,6 +278,7 @@ class Safeguards:
     refine_max_step : float or None
         Longest sub-pixel refinement step in px that is trusted (None: no bound): 1.5
         times the longest step :func:`fgam.refine.fit_refiner` saw on held-out tips.
+        Beyond it the step is not taken, and the NCC peak is the point judged.
     """
 
     ncc_floor: float = 0.5
