@@ -298,7 +298,7 @@ def _run_scene(
         max(gaps, default=None),
         max(gaps_past, default=None),
         missed,
-        _by_exposure({"clipped": c} for c in clipped),
+        _by_exposure(clipped),
     )
 
 
@@ -368,7 +368,7 @@ def summarize(
         top_wrong_gap=max(gaps, default=None),
         top_wrong_gap_past_checks=max(gaps_past, default=None),
         misses=count_causes(c for o in outcomes for c in o.miss_causes),
-        misses_by_exposure=_by_exposure(m for o in outcomes for m in o.missed),
+        misses_by_exposure=_by_exposure(m["clipped"] for o in outcomes for m in o.missed),
         missed=[m for o in outcomes for m in o.missed],
         labels_by_exposure={
             name: sum(o.labels_by_exposure.get(name, 0) for o in outcomes)
@@ -377,11 +377,11 @@ def summarize(
     )
 
 
-def _by_exposure(missed) -> dict[str, int]:
-    """How many of the `missed` records fall in each exposure class (all named)."""
+def _by_exposure(shares) -> dict[str, int]:
+    """How many of the clipped `shares` fall in each exposure class (all named)."""
     counts = dict.fromkeys((name for name, _, _ in EXPOSURE_CLASSES), 0)
-    for m in missed:
-        counts[EXPOSURE_CLASSES[exposure_class(m["clipped"])][0]] += 1
+    for share in shares:
+        counts[EXPOSURE_CLASSES[exposure_class(share)][0]] += 1
     return counts
 
 

@@ -579,7 +579,7 @@ def miss_records(
         out.append(
             {
                 "label": list(label),
-                "clipped": float(clipped[j]) if len(clipped) else None,
+                "clipped": float(clipped[j]),
                 "cause": cause,
                 "candidate": nearest,
             }

@@ -189,10 +189,9 @@ def _decode(data: bytes, name: str) -> np.ndarray:
             f"{name} declares {size[0]}x{size[1]} px, more than the {MAX_PIXELS} px "
             "(fgam.imageio.MAX_PIXELS) accepted"
         )
-    if data[:2] == b"BM":
-        gray = gray_bmp(data)
-        if gray is not None:
-            return gray
+    gray = gray_bmp(data)
+    if gray is not None:
+        return gray
     img = None
     with _decoder_messages() as messages:
         try:
