@@ -39,7 +39,11 @@ def test_synth_split_train_evaluate_localize(tmp_path, capsys):
     # The network's points and the accept rule: fitted, with no false accept held out.
     assert config["keypoints"] == 1 and (model / "context.npz").is_file()
     cv = config["verifier"]["cv"]
-    assert cv["false_accepts"] == 0 and cv["negatives"] > 0 and cv["recall"] > 0.9
+    assert cv["false_accepts"] == 0 and cv["negatives"] > 0
+    # Most right candidates kept on the images as labelled (what `fgam train` warns on);
+    # their copies under a laid-over glare, harder, are counted apart.
+    assert cv["as_labelled"]["recall"] > 0.9
+    assert cv["under_glare"]["positives"] > 0 and cv["under_glare"]["recall"] > 0.5
     assert config["confidence"] == 0.85 and config["fill_confidence"] == 0.25
     fit = config["scores"]["acceptance"]
     # the agreement radius: 1.5 times the network's largest point error on its tips, + 2 px
