@@ -9,20 +9,25 @@ pytest.importorskip("torch")
 
 
 class _Scenes:
-    """The few members of :class:`fgam.dataset.Dataset` that the fit reads, over scenes."""
+    """The few members of :class:`fgam.dataset.Dataset` that the fit reads, over scenes;
+    `unlabelled` maps a scene to the index of a label left out of it."""
 
-    def __init__(self, scenes):
+    def __init__(self, scenes, unlabelled=None):
         self.images = list(range(len(scenes)))
         self._scenes = scenes
+        self._unlabelled = unlabelled or {}
 
     def read(self, rec):
         return self._scenes[rec].image
 
     def points(self, rec):
-        return np.array([lab.point for lab in self._scenes[rec].labels], np.float64)
+        labels = [lab.point for lab in self._scenes[rec].labels]
+        if rec in self._unlabelled:
+            del labels[self._unlabelled[rec]]
+        return np.array(labels, np.float64).reshape(-1, 2)
 
 
-def _fit(localizer, scenes, preselect, glare_copies=1):
+def _fit(localizer, scenes, preselect, glare_copies=1, unlabelled=None):
     from fgam.modeldir import default_model_dir, load_model_dir
     from fgam.train.acceptance import fit_acceptance
 
@@ -30,7 +35,7 @@ def _fit(localizer, scenes, preselect, glare_copies=1):
     config = dataclasses.replace(files.config, preselect=preselect)
     return fit_acceptance(
         localizer.attention,
-        _Scenes(scenes),
+        _Scenes(scenes, unlabelled),
         config,
         files.templates,
         files.refiner,
@@ -74,6 +79,23 @@ def test_the_fit_names_the_wrong_candidates_that_set_its_threshold(localizer, sc
         assert n["logit"] + cv["margin"] <= cv["threshold"] + 1e-3
 
 
+def test_a_joint_left_unlabelled_sets_the_threshold_and_is_named_with_its_label_count(
+    localizer, scenes
+):
+    fit = _fit(localizer, scenes, 2, glare_copies=0, unlabelled={3: 1})
+    limiting = fit.summary["limiting_negatives"]
+    # the tip left unlabelled is matched as well as any labelled one: the highest negative
+    top = limiting[0]
+    tip = scenes[3].labels[1].point
+    assert top["image"] == "3"
+    assert np.hypot(top["point"][0] - tip[0], top["point"][1] - tip[1]) <= 7.0
+    assert top["image_labels"] == 1
+    assert all(n["image_labels"] == (1 if n["image"] == "3" else 2) for n in limiting)
+    # it holds the threshold above the right candidates' logits of a faithful labelling
+    faithful = _fit(localizer, scenes, 2, glare_copies=0).summary["verifier"]
+    assert fit.summary["verifier"]["threshold"] > faithful["threshold"] + 1.0
+
+
 def test_limiting_negatives_skip_positives_and_name_each_place_once():
     from fgam.train.acceptance import CandidateOrigin, limiting_negatives
 
@@ -88,6 +110,11 @@ def test_limiting_negatives_skip_positives_and_name_each_place_once():
     held = np.array([9.0, 5.0, 4.0, 3.0, 2.5, 2.0])
     labels = np.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
     out = limiting_negatives(held, labels, origins, ["a.png", "b.png"], tolerance=7.0, n=3)
+    counted = limiting_negatives(
+        held, labels, origins, ["a.png", "b.png"], tolerance=7.0, n=3, label_counts=[1, 0]
+    )
+    assert [n.pop("image_labels") for n in counted] == [1, 0, 0]
+    assert counted == out
     assert out == [
         {
             "image": "a.png",

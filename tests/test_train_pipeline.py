@@ -273,6 +273,7 @@ def test_train_warns_when_the_accept_rule_keeps_few_right_points(tmp_path):
     data["verifier"]["cv"]["as_labelled"]["recall"] = 0.4
     (model / "fgam.json").write_text(json.dumps(data))
     assert "keeps only 40% of the right candidates" in acceptance_warning(model)
+    assert "a joint left unlabelled counts as a wrong one" in acceptance_warning(model)
     assert "train again with another --seed" in acceptance_warning(model)
     # rules fitted before the glare copies have one recall
     del data["verifier"]["cv"]["as_labelled"]
@@ -293,6 +294,19 @@ def test_train_warns_when_the_accept_rule_keeps_few_right_points(tmp_path):
         "images/0055.png under a laid-over glare (1112, 352), detector confidence 0.48, "
         "600 px from a label; "
         "images/0003.png (20, 30), detector confidence 0.30, in an image without labels"
+    ) in warning
+    # with the images' label counts (fgam train writes them since), an image holding
+    # fewer labels than most (k = 2 here) is pointed out; one without labels is not
+    assert data["k"] == 2
+    limiting = data["scores"]["acceptance"]["limiting_negatives"]
+    for negative, held in zip(limiting, (1, 0), strict=True):
+        negative["image_labels"] = held
+    (model / "fgam.json").write_text(json.dumps(data))
+    warning = acceptance_warning(model)
+    assert (
+        "600 px from a label, in an image with 1 of the 2 labels most hold: one left "
+        "unlabelled?; images/0003.png (20, 30), detector confidence 0.30, in an image "
+        "without labels ("
     ) in warning
     data["verifier"], data["context"], data["fill_confidence"] = None, None, None
     data["scores"]["acceptance"] = {"verifier": "not fitted: the detector found no ROI"}

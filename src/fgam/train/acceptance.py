@@ -111,6 +111,7 @@ def limiting_negatives(
     names: list[str],
     tolerance: float,
     n: int = LIMITING_NEGATIVES,
+    label_counts: list[int] | None = None,
 ) -> list[dict[str, Any]]:
     """The `n` wrong candidates with the highest held-out logits, each place once.
 
@@ -118,8 +119,10 @@ def limiting_negatives(
     of one already named in the same image (the same peak from another search) is
     skipped. Each is a dict of the image's name, which copy of it (0: as labelled, else
     the copy with a glare laid over it), the point, its held-out logit, its ROI's
-    detector confidence and its distance to the nearest label (None in an image without
-    labels).
+    detector confidence, its distance to the nearest label (None in an image without
+    labels) and, given `label_counts` (per image of `names`), how many labels its image
+    holds (``image_labels``: fewer than the line's usual count hints at a joint left
+    unlabelled, which the fit can only count as wrong).
     """
     out: list[dict[str, Any]] = []
     named: list[CandidateOrigin] = []
@@ -135,16 +138,17 @@ def limiting_negatives(
             continue
         named.append(o)
         dist = o.label_distance
-        out.append(
-            {
-                "image": names[o.image],
-                "glare_copy": o.copy,
-                "point": [round(o.point[0], 2), round(o.point[1], 2)],
-                "logit": round(float(held_out[i]), 4),
-                "detector_confidence": round(o.confidence, 4),
-                "label_distance_px": round(dist, 1) if np.isfinite(dist) else None,
-            }
-        )
+        entry: dict[str, Any] = {
+            "image": names[o.image],
+            "glare_copy": o.copy,
+            "point": [round(o.point[0], 2), round(o.point[1], 2)],
+            "logit": round(float(held_out[i]), 4),
+            "detector_confidence": round(o.confidence, 4),
+            "label_distance_px": round(dist, 1) if np.isfinite(dist) else None,
+        }
+        if label_counts is not None:
+            entry["image_labels"] = int(label_counts[o.image])
+        out.append(entry)
         if len(out) == n:
             break
     return out
@@ -284,6 +288,11 @@ def fit_acceptance(
         }
     summary["verifier"] = fit.verifier.cv
     summary["limiting_negatives"] = limiting_negatives(
-        fit.held_out, np.asarray(ys), origins, names, tolerance
+        fit.held_out,
+        np.asarray(ys),
+        origins,
+        names,
+        tolerance,
+        label_counts=[len(lab) for lab in labels],
     )
     return AcceptanceFit(fit.verifier, summary)

@@ -262,15 +262,17 @@ def acceptance_warning(model_dir) -> str | None:
     line = (
         f"at zero false accepts on the training images the accept rule keeps only "
         f"{recall:.0%} of the right candidates (cross-validated, against "
-        f"{cv['negatives']} wrong ones): expect many alarms; more labelled images, or "
-        "fewer distractors that look like the joint, raise it. The threshold follows the "
-        "highest of those wrong candidates, which moves from one training to the next: "
-        "train again with another --seed and compare the models with `fgam evaluate` on "
-        "images neither was trained on"
+        f"{cv['negatives']} wrong ones): expect many alarms. The threshold follows the "
+        "highest of those wrong candidates. Look at them: a joint left unlabelled counts "
+        "as a wrong one (label it); parts that look like the joint down to their "
+        "surroundings hold the threshold up however many images are labelled (fewer of "
+        "them in view lowers it). It also moves from one training to the next: train "
+        "again with another --seed and compare the models with `fgam evaluate` on images "
+        "neither was trained on"
     )
     limiting = config.scores.get("acceptance", {}).get("limiting_negatives") or []
     if limiting:
-        places = "; ".join(_negative_place(n) for n in limiting[:3])
+        places = "; ".join(_negative_place(n, config.k) for n in limiting[:3])
         line += (
             f". The wrong candidates that set the threshold: {places} "
             "(all in fgam.json, scores.acceptance.limiting_negatives)"
@@ -278,11 +280,15 @@ def acceptance_warning(model_dir) -> str | None:
     return line
 
 
-def _negative_place(negative: dict) -> str:
-    """``file (x, y), detector confidence c, d px from a label`` for the warning."""
+def _negative_place(negative: dict, k: int) -> str:
+    """``file (x, y), detector confidence c, d px from a label`` for the warning, and
+    whether its image holds some labels but fewer than the `k` most images hold."""
     x, y = negative["point"]
     dist = negative["label_distance_px"]
     where = "in an image without labels" if dist is None else f"{dist:.0f} px from a label"
+    held = negative.get("image_labels")  # fgam.json files before it lack it
+    if held is not None and 0 < held < k:
+        where += f", in an image with {held} of the {k} labels most hold: one left unlabelled?"
     image = negative["image"] + (" under a laid-over glare" if negative.get("glare_copy") else "")
     return (
         f"{image} ({x:.0f}, {y:.0f}), detector confidence "
