@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 
 import numpy as np
@@ -234,6 +235,51 @@ def test_k_is_the_number_of_points_the_images_show(tmp_path, scenes):
     config = load_model_dir(out).config
     assert config.k == 1
     assert config.scores["val_detection"]["k"] == 1
+
+
+def test_train_names_the_images_holding_fewer_labels_than_most(tmp_path, scenes, capsys):
+    from fgam.dataset import (
+        CATEGORY,
+        Annotation,
+        Dataset,
+        ImageRecord,
+        load_coco,
+        save_coco,
+    )
+    from fgam.train.cli import label_count_note
+
+    assert label_count_note(scenes) is None  # every scene holds its 2
+    data = load_coco(scenes)
+    recs = list(data.images)
+    recs[1] = dataclasses.replace(recs[1], annotations=recs[1].annotations[:1])
+    recs[2] = dataclasses.replace(recs[2], annotations=())  # a scene without a joint
+    path = save_coco(dataclasses.replace(data, images=recs), tmp_path / "short.json")
+    named = load_coco(path, check_files=False).images[1].file_name  # as the file holds it
+    expected = (
+        f"fgam train: note: 1 of the 4 labelled images holds fewer labels than most (2): "
+        f"{named} (1). A joint left unlabelled counts as a wrong candidate"
+    )
+    out = tmp_path / "model"
+    argv = ["--data", str(path), "--out", str(out), "--width", "0.25", "--input-size",
+            "128x160", "--epochs-frozen", "1", "--epochs", "1", "--quiet"]  # fmt: skip
+    assert run_train(_parse(add_train_arguments, argv)) == 0
+    assert expected in capsys.readouterr().err
+
+    # many: the first five are named; k is the most common count, so a third label is
+    # not a shortage
+    def rec(i, n):
+        anns = tuple(
+            Annotation(10 * i + j, i, 1, (0.0, 0.0, 10.0, 10.0), (5.0, 5.0)) for j in range(n)
+        )
+        return ImageRecord(i, f"images/{i}.png", 64, 64, anns)
+
+    many = [rec(i, 1) for i in range(7)] + [rec(i, 2) for i in range(7, 15)] + [rec(15, 3)]
+    path = save_coco(Dataset(tmp_path, many, [CATEGORY]), tmp_path / "many.json")
+    note = label_count_note(path)
+    assert note.startswith(
+        "7 of the 16 labelled images hold fewer labels than most (2): images/0.png (1), "
+        "images/1.png (1), images/2.png (1), images/3.png (1), images/4.png (1) and 2 more. "
+    )
 
 
 def test_template_size_and_match_options_set_the_templates_and_matching(tmp_path, scenes):

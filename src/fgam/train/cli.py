@@ -26,6 +26,7 @@ __all__ = [
     "run_train",
     "schedule_warning",
     "sizes_summary",
+    "label_count_note",
     "acceptance_warning",
     "add_export_arguments",
     "run_export",
@@ -173,6 +174,9 @@ def run_train(args: argparse.Namespace) -> int:
     """Run ``fgam train``; prints the model directory written."""
     from fgam.train.pipeline import train_model
 
+    note = label_count_note(args.data)
+    if note:
+        print(f"fgam train: note: {note}", file=sys.stderr)
     out = train_model(options_from_args(args))
     print(out)
     if not args.quiet:
@@ -203,6 +207,53 @@ def sizes_summary(model_dir) -> str:
     return (
         f"{image} images{boxes}: network input {ih}x{iw}{how}, template {th}x{tw}, "
         f"search margin {config.search_margin} px"
+    )
+
+
+#: ``fgam train`` names at most this many images holding fewer labels than most.
+SHORT_IMAGES_NAMED = 5
+
+
+def label_count_note(data) -> str | None:
+    """A line on the images that hold some labels but fewer than most, or None.
+
+    The number of points an image of the line shows (``k``) is the most common count, as
+    ``fgam train`` sets it. An image with fewer, but some, may hold a joint left
+    unlabelled, which the accept rule's fit can only count as a wrong candidate: one such
+    can cost it most of its recall. Images without labels are not named (they are
+    scenes without a joint).
+
+    Parameters
+    ----------
+    data : path
+        The COCO file ``fgam train`` is given.
+
+    Raises
+    ------
+    DatasetError
+        The file cannot be read or is not a valid dataset.
+    """
+    from collections import Counter
+
+    from fgam.dataset import load_coco
+
+    dataset = load_coco(data, check_files=False)
+    counts = [len(r.annotations) for r in dataset.images if r.annotations]
+    if not counts:
+        return None
+    k = Counter(counts).most_common(1)[0][0]
+    short = [r for r in dataset.images if 0 < len(r.annotations) < k]
+    if not short:
+        return None
+    named = ", ".join(f"{r.file_name} ({len(r.annotations)})" for r in short[:SHORT_IMAGES_NAMED])
+    if len(short) > SHORT_IMAGES_NAMED:
+        named += f" and {len(short) - SHORT_IMAGES_NAMED} more"
+    return (
+        f"{len(short)} of the {len(counts)} labelled images "
+        f"{'holds' if len(short) == 1 else 'hold'} fewer labels than most "
+        f"({k}): {named}. A joint left unlabelled counts as a wrong candidate, and one can "
+        "cost the accept rule most of its right ones: label it, or leave the image as it "
+        "is where that joint is out of view"
     )
 
 
