@@ -97,11 +97,13 @@ def _reasons(template, point, glare: GlareMatch | None) -> list[str]:
     return assess(ev, roi, _scene(250.0), Safeguards(ncc_floor=0.7, saturation_fraction=0.8), 2)
 
 
-def test_a_clipped_point_must_agree_with_the_clipped_template_and_reach_the_floor(template):
+def test_a_clipped_point_must_agree_with_the_clipped_template_and_reach_its_floor(template):
     near = (TIP[0] + 2.0, TIP[1])
-    assert _reasons(template, near, GlareMatch(TIP, 0.8, 3.5)) == []
+    assert _reasons(template, near, GlareMatch(TIP, 0.8, 3.5, 0.7)) == []
     assert _reasons(template, near, None) == []
-    assert _reasons(template, near, GlareMatch(TIP, 0.5, 3.5)) == ["glare_low_ncc"]
+    assert _reasons(template, near, GlareMatch(TIP, 0.5, 3.5, 0.7)) == ["glare_low_ncc"]
+    assert _reasons(template, near, GlareMatch(TIP, 0.5, 3.5, 0.4)) == []
+    assert _reasons(template, near, GlareMatch(TIP, 0.5, 3.5)) == []  # no floor
     off = (TIP[0] + 5.0, TIP[1])  # 5 px from the clipped template's peak
     assert _reasons(template, off, GlareMatch(TIP, 0.8, 3.5)) == ["glare_shift"]
     assert _reasons(template, off, GlareMatch(TIP, 0.8, 6.0)) == []
@@ -128,11 +130,23 @@ def test_the_model_file_reads_and_checks_the_glare_fields():
 
     cfg = parse_config(_config(glare_check=0.25, glare_radius=8, glare_agree=3.5))
     assert (cfg.glare_check, cfg.glare_radius, cfg.glare_agree) == (0.25, 8, 3.5)
+    assert cfg.glare_floor is None  # no floor: the accept rule weighs that score
+    assert parse_config(_config(glare_check=0.25, glare_floor=0.6)).glare_floor == 0.6
+    six = _config(format_version=6, glare_check=0.25)
+    six["safeguards"]["ncc_floor"] = 0.69
+    assert parse_config(six).glare_floor == 0.69  # formats 5 and 6 held it to the NCC floor
+    assert GlareCheck.for_model(parse_config(six), [np.zeros((3, 3), np.uint8)]).floor == 0.69
     old = _config(format_version=4)
     for key in ("glare_check", "glare_radius", "glare_agree"):
         del old[key]
     assert parse_config(old).glare_check is None  # models written before: no check
-    for bad in (dict(glare_check=1.5), dict(glare_radius=0), dict(glare_agree=-1.0)):
+    for bad in (
+        dict(glare_check=1.5),
+        dict(glare_radius=0),
+        dict(glare_agree=-1.0),
+        dict(glare_floor=1.5),
+        dict(glare_floor="0.5"),
+    ):
         with pytest.raises(InvalidModel, match="glare_"):
             parse_config(_config(**bad))
     masked = _config(glare_check=0.25)

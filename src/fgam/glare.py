@@ -9,12 +9,13 @@ the template with its ``q`` brightest pixels flattened to one level
 (:func:`flatten_brightest`). :class:`GlareCheck` matches that flattened template within a
 few pixels of the plain peak (OpenCV's ``TM_CCOEFF_NORMED`` over the window, unpooled, the
 peak refined to sub-pixel by a parabola along each axis). A point whose patch is that
-clipped is accepted only where the two agree (within ``agree`` px) and the flattened
-template's score, which compares the image with a template that clips as it does and is
-of the kind of an unclipped tip's plain NCC, reaches the NCC floor, which never judges
-plain NCC of a clipped patch (:func:`fgam.safeguards.assess`). The point reported stays
-the plain, refined one: the check only turns points down, so the accept rule and what it
-was fitted on are unchanged.
+clipped is accepted only where the two agree (within ``agree`` px) and, where the model
+sets one (``ModelConfig.glare_floor``), the flattened template's score reaches a floor
+(:func:`fgam.safeguards.assess`). Models ``fgam train`` writes now set none: the accept
+rule weighs the same evidence (``glare_ncc`` in :mod:`fgam.verify`), fitted on right and
+wrong candidates under glare, where models of formats 5 and 6 held that score to the
+plain NCC floor, fitted on neither. The point reported stays the plain, refined one: the
+check only turns points down, so the accept rule and what it was fitted on are unchanged.
 """
 
 from __future__ import annotations
@@ -94,11 +95,14 @@ class GlareMatch:
         NCC of the flattened template there.
     agree : float
         How far (px) the point judged may lie from `point`.
+    floor : float or None
+        The score it must reach (None: none).
     """
 
     point: tuple[float, float]
     score: float
     agree: float
+    floor: float | None = None
 
 
 @dataclass(frozen=True)
@@ -118,6 +122,8 @@ class GlareCheck:
         How far (px) the point may lie from that peak.
     level : int
         The saturation level (``Safeguards.saturation_level``).
+    floor : float or None
+        The score the flattened template's peak must reach (None: none).
     """
 
     templates: tuple[np.ndarray, ...]
@@ -125,6 +131,7 @@ class GlareCheck:
     radius: int = GLARE_RADIUS
     agree: float = GLARE_AGREE
     level: int = 250
+    floor: float | None = None
 
     @classmethod
     def for_model(cls, config, templates: Sequence[np.ndarray]) -> GlareCheck | None:
@@ -137,6 +144,7 @@ class GlareCheck:
             int(config.glare_radius),
             float(config.glare_agree),
             int(config.safeguards.saturation_level),
+            config.glare_floor,
         )
 
     def __call__(
@@ -170,7 +178,7 @@ class GlareCheck:
         # Map position (i, j) holds the template's corner; its centre lies (w - 1) / 2 on.
         x = x0 + ix + dx + 0.5 * (w - 1)
         y = y0 + iy + dy + 0.5 * (h - 1)
-        return GlareMatch((float(x), float(y)), float(scores[iy, ix]), self.agree)
+        return GlareMatch((float(x), float(y)), float(scores[iy, ix]), self.agree, self.floor)
 
 
 def _parabola_peak(v: np.ndarray) -> float:

@@ -51,7 +51,7 @@ REASONS = {
     "far_from_network": "the matched point is farther from the network's point than fitted",
     "verifier": "the accept rule fitted on right and wrong training matches turns it down",
     "candidates_disagree": "two candidate points in the ROI pass every check",
-    "glare_low_ncc": "under glare, the template clipped alike matches under the NCC floor",
+    "glare_low_ncc": "under glare, the template clipped alike matches under its floor",
     "glare_shift": "under glare, the template clipped alike puts the point elsewhere",
 }
 
@@ -72,7 +72,8 @@ class PointEvidence:
     the verifier may weigh NCC at zero, and a score below the right training matches' lies
     where it was never fitted. A point whose patch is clipped carries, in models with the
     check (:mod:`fgam.glare`), the peak of the template clipped alike near it (`glare`):
-    the point must agree with it, and its score must reach the NCC floor.
+    the point must agree with it, and its score must reach the model's floor where it
+    sets one (``ModelConfig.glare_floor``).
     """
 
     point: tuple[float, float]
@@ -257,7 +258,7 @@ def assess(
         reasons.append("overexposed")
     if evidence.glare is not None:
         g = evidence.glare
-        if g.score < safeguards.ncc_floor:
+        if g.floor is not None and g.score < g.floor:
             reasons.append("glare_low_ncc")
         fx, fy = evidence.final
         if float(np.hypot(fx - g.point[0], fy - g.point[1])) > g.agree:

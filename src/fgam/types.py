@@ -44,7 +44,7 @@ __all__ = [
 ]
 
 #: The model-directory format that :class:`ModelConfig` describes.
-FORMAT_VERSION = 6
+FORMAT_VERSION = 7
 #: The attention network's file name in a model directory.
 ONNX_NAME = "model.onnx"
 
@@ -322,8 +322,10 @@ class ModelConfig:
     ``safeguards.saturation_level`` or above) is matched again within `glare_radius` px
     against the template with as much of its brightest part flattened
     (:mod:`fgam.glare`): it is turned down unless it lies within `glare_agree` px of that
-    peak and the peak's score reaches the NCC floor. None (models written before it,
-    models that mask clipped pixels): no such check.
+    peak and, where `glare_floor` is set, the peak's score reaches it. None (models
+    written before it, models that mask clipped pixels): no such check. `glare_floor`
+    None (models ``fgam train`` writes now): no floor, the accept rule weighing that
+    score among its features; models of formats 5 and 6 hold the NCC floor there.
     """
 
     arch: str
@@ -346,6 +348,7 @@ class ModelConfig:
     glare_check: float | None = None
     glare_radius: int = 8
     glare_agree: float = 3.5
+    glare_floor: float | None = None
     safeguards: Safeguards = field(default_factory=Safeguards)
     training: dict[str, Any] = field(default_factory=dict)
     scores: dict[str, Any] = field(default_factory=dict)
