@@ -164,6 +164,7 @@ class SceneOutcome:
     top_wrong_gap_past_checks: float | None = None
     missed: list[dict] = field(default_factory=list)
     labels_by_exposure: dict[str, int] = field(default_factory=dict)
+    stopped: list[dict] = field(default_factory=list)
 
 
 @dataclass
@@ -207,6 +208,10 @@ class Summary:
     """Every miss: its scene, :func:`fgam.evaluate.miss_records`' fields."""
     labels_by_exposure: dict[str, int] = field(default_factory=dict)
     """The labelled tips by the clipped share of their patch, as `misses_by_exposure`."""
+    stopped: list[dict] = field(default_factory=list)
+    """Every wrong candidate the rule alone would accept (its logit above its own ROI's
+    threshold): its scene, point, distance to the nearest label (px), gap and the other
+    safeguards' checks that turned it down."""
 
 
 # One localizer per worker process, loaded by the pool's initializer.
@@ -259,6 +264,18 @@ def _run_scene(
     own = [c for c in wrong_judged if c.threshold is not None]
     gaps = [c.logit - c.threshold for c in own]
     gaps_past = [c.logit - c.threshold for c in own if c.checks == ()]
+    stopped = [
+        {
+            "scene": index,
+            "x": c.x,
+            "y": c.y,
+            "distance_px": float(np.min(np.hypot(*(labels - (c.x, c.y)).T))),
+            "gap": c.logit - c.threshold,
+            "checks": list(c.checks or ()),
+        }
+        for c in own
+        if c.logit > c.threshold
+    ]
     points = np.array([(p.x, p.y) for p in result.points]).reshape(-1, 2)
     pairs, fps, fns = match_points(points, labels, tol)
     threshold = None if localizer.verifier is None else localizer.verifier.threshold
@@ -299,6 +316,7 @@ def _run_scene(
         max(gaps_past, default=None),
         missed,
         _by_exposure(clipped),
+        stopped,
     )
 
 
@@ -374,6 +392,7 @@ def summarize(
             name: sum(o.labels_by_exposure.get(name, 0) for o in outcomes)
             for name, _, _ in EXPOSURE_CLASSES
         },
+        stopped=[c for o in outcomes for c in o.stopped],
     )
 
 
@@ -434,6 +453,17 @@ def format_table(rows: Sequence[Summary], tol: float) -> str:
                 lines.append(line)
         else:
             lines.append(f"  {r.family}/{r.look}: {r.wrong_candidates} wrong candidates judged")
+    for r in rows:
+        if r.stopped:
+            lines.append(
+                f"  {r.family}/{r.look}: {len(r.stopped)} wrong candidate(s) the rule alone "
+                "would accept: "
+                + "; ".join(
+                    f"scene {c['scene']} ({c['distance_px']:.1f} px off, {_gap(c['gap'])}): "
+                    + (", ".join(c["checks"]) or "no other safeguard turns it down")
+                    for c in r.stopped
+                )
+            )
     for r in rows:
         if r.fn:
             lines.append(f"  {r.family}/{r.look}: {r.fn} misses: {format_causes(r.misses)}")

@@ -64,6 +64,9 @@ def test_summarize_counts_wrong_points_by_result(stress):
     outcomes[0].labels_by_exposure = {"0 %": 1, "over 80 %": 1}
     outcomes[1].labels_by_exposure = {"0 %": 1, "up to 50 %": 1}
     outcomes[2].labels_by_exposure = {"0 %": 2}
+    # a wrong candidate above its ROI's threshold, turned down by another safeguard
+    stopped = {"scene": 3, "x": 1.0, "y": 2.0, "distance_px": 7.04, "gap": 0.7}
+    outcomes[0].stopped = [{**stopped, "checks": ["glare_shift"]}]
     s = stress.summarize("plate", "harsh", outcomes, 1.0, threshold=2.4)
     assert (s.tp, s.fp, s.fn, s.points) == (4, 2, 2, 6)
     assert (s.fp_ok, s.fp_alarmed) == (1, 1)
@@ -96,6 +99,12 @@ def test_summarize_counts_wrong_points_by_result(stress):
         "over 80 % 0 of 1 (0.000)"
     ) in text
     assert [m["scene"] for m in s.missed] == [3, 4]
+    # What stopped each wrong candidate that the rule alone would accept.
+    assert s.stopped == [{**stopped, "checks": ["glare_shift"]}]
+    assert (
+        "plate/harsh: 1 wrong candidate(s) the rule alone would accept: "
+        "scene 3 (7.0 px off, 0.70 ABOVE): glare_shift"
+    ) in text
 
 
 def test_smoke_run_on_the_bundled_model(tmp_path):
