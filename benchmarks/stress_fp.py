@@ -72,8 +72,10 @@ from fgam.draw import draw_result
 from fgam.evaluate import (
     EXPOSURE_CLASSES,
     exposure_class,
+    format_stopped,
     match_points,
     miss_records,
+    stopped_candidates,
     threshold_gap,
     wrong_candidates,
 )
@@ -264,18 +266,7 @@ def _run_scene(
     own = [c for c in wrong_judged if c.threshold is not None]
     gaps = [c.logit - c.threshold for c in own]
     gaps_past = [c.logit - c.threshold for c in own if c.checks == ()]
-    stopped = [
-        {
-            "scene": index,
-            "x": c.x,
-            "y": c.y,
-            "distance_px": float(np.min(np.hypot(*(labels - (c.x, c.y)).T))),
-            "gap": c.logit - c.threshold,
-            "checks": list(c.checks or ()),
-        }
-        for c in own
-        if c.logit > c.threshold
-    ]
+    stopped = [{"scene": index, **c} for c in stopped_candidates(judged, labels, tol)]
     points = np.array([(p.x, p.y) for p in result.points]).reshape(-1, 2)
     pairs, fps, fns = match_points(points, labels, tol)
     threshold = None if localizer.verifier is None else localizer.verifier.threshold
@@ -457,12 +448,7 @@ def format_table(rows: Sequence[Summary], tol: float) -> str:
         if r.stopped:
             lines.append(
                 f"  {r.family}/{r.look}: {len(r.stopped)} wrong candidate(s) the rule alone "
-                "would accept: "
-                + "; ".join(
-                    f"scene {c['scene']} ({c['distance_px']:.1f} px off, {_gap(c['gap'])}): "
-                    + (", ".join(c["checks"]) or "no other safeguard turns it down")
-                    for c in r.stopped
-                )
+                f"would accept: {format_stopped(r.stopped)}"
             )
     for r in rows:
         if r.fn:

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from fgam.evaluate import match_points, score_image, score_rows
 
@@ -104,5 +105,27 @@ def test_wrong_candidates_are_those_beyond_the_tolerance_and_the_closest_is_repo
     assert "0.25, lies 2.15 below its threshold 2.40" in format_table([row])
     row.top_wrong_logit = 3.0
     assert "3.00, lies 0.60 above its threshold" in format_table([row])
+    # The wrong candidates above their own ROI's threshold, and what stopped them.
+    from fgam.evaluate import stopped_candidates
+
+    cands += [
+        JudgedCandidate(1, 100.0, 7.5, 0.7, 1, 2.7, 2.4, ("glare_shift",)),  # 7.5 px off
+        JudgedCandidate(1, 180.0, 0.0, 0.7, 1, 2.7, 3.4, ()),  # under a fill ROI's threshold
+        JudgedCandidate(1, 0.0, 7.0, 0.7, 1, 2.9, 2.4, ()),  # right: 7 px from a label
+    ]
+    stopped = stopped_candidates(cands, labels, 7.0)
+    assert len(stopped) == 1 and stopped[0]["checks"] == ["glare_shift"]
+    assert stopped[0]["distance_px"] == pytest.approx(7.5)
+    assert stopped[0]["gap"] == pytest.approx(0.3)
+    scores[1].stopped = [{"image": "b", **stopped[0]}]
+    row = score_rows("FGAM", scores, ["a", "b"], threshold=2.4)
+    assert row.stopped == scores[1].stopped
+    assert (
+        "1 of them lies above the threshold of its ROI, so that only the other safeguards "
+        "stop it: b (7.5 px off, 0.30 above): glare_shift."
+    ) in format_table([row])
+    row.stopped = row.stopped * 2
+    assert "2 of them lie above the threshold of their ROI" in format_table([row])
+    assert stopped_candidates(cands[:1], np.zeros((0, 2)), 7.0) == []  # no threshold
     # A model without an accept rule says nothing of it.
     assert "accept rule" not in format_table([score_rows("FGAM", scores, ["a", "b"])])

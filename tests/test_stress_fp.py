@@ -103,7 +103,7 @@ def test_summarize_counts_wrong_points_by_result(stress):
     assert s.stopped == [{**stopped, "checks": ["glare_shift"]}]
     assert (
         "plate/harsh: 1 wrong candidate(s) the rule alone would accept: "
-        "scene 3 (7.0 px off, 0.70 ABOVE): glare_shift"
+        "scene 3 (7.0 px off, 0.70 above): glare_shift"
     ) in text
 
 

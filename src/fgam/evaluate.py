@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -45,6 +46,8 @@ __all__ = [
     "score_rois",
     "score_rows",
     "template_peaks",
+    "format_stopped",
+    "stopped_candidates",
     "threshold_gap",
     "wrong_candidates",
     "wrong_candidate_logits",
@@ -98,8 +101,9 @@ class ImageScore:
     its prediction (NaN when missed, or when the model gives no point); `clipped` the
     clipped share of its patch (see :func:`clipped_shares`), empty when not measured;
     `wrong_logits` the accept rule's logits of the wrong candidates it judged (FGAM only,
-    :func:`wrong_candidate_logits`); `miss_causes` the :data:`fgam.misses.MISS_CAUSES` key
-    of each missed label (FGAM only).
+    :func:`wrong_candidate_logits`); `stopped` those the rule alone would accept, with what
+    turned them down (FGAM only, :func:`stopped_candidates`); `miss_causes` the
+    :data:`fgam.misses.MISS_CAUSES` key of each missed label (FGAM only).
     """
 
     tp: int
@@ -114,6 +118,7 @@ class ImageScore:
     clipped: list[float] = field(default_factory=list)
     wrong_logits: list[float] = field(default_factory=list)
     miss_causes: list[str] = field(default_factory=list)
+    stopped: list[dict] = field(default_factory=list)
 
     @property
     def all_correct(self) -> bool:
@@ -127,7 +132,9 @@ class Row:
 
     For FGAM, `wrong_candidates` counts the wrong candidates its accept rule judged,
     `top_wrong_logit` is the highest logit among them (None: none) and `threshold` the
-    rule's (None for the other rows, and for a model without a rule); `misses` counts its
+    rule's (None for the other rows, and for a model without a rule); `stopped` lists the
+    wrong candidates the rule alone would accept, each with its image and the other
+    safeguards' checks that turned it down (:func:`stopped_candidates`); `misses` counts its
     misses by the stage that lost them (:func:`fgam.misses.count_causes`; empty for the
     other rows).
     """
@@ -151,6 +158,7 @@ class Row:
     top_wrong_logit: float | None = None
     threshold: float | None = None
     misses: dict[str, int] = field(default_factory=dict)
+    stopped: list[dict] = field(default_factory=list)
 
 
 def match_points(
@@ -340,6 +348,46 @@ def wrong_candidates(
     ]
 
 
+def stopped_candidates(
+    candidates: Sequence[JudgedCandidate], labels: np.ndarray, tol: float
+) -> list[dict]:
+    """The :func:`wrong_candidates` whose logit lies above the threshold of their own ROI:
+    those the accept rule alone would accept, and that only the other safeguards stop.
+
+    Each is a dict of its point (``x``, ``y``), its distance to the nearest label
+    (``distance_px``; inf without labels), how far above the threshold it lies (``gap``)
+    and the :data:`fgam.safeguards.REASONS` keys that turned it down (``checks``; empty:
+    none did).
+    """
+    labels = np.asarray(labels, np.float64).reshape(-1, 2)
+    out = []
+    for c in wrong_candidates(candidates, labels, tol):
+        if c.threshold is None or c.logit <= c.threshold:
+            continue
+        dist = float(np.hypot(*(labels - (c.x, c.y)).T).min()) if len(labels) else math.inf
+        out.append(
+            {
+                "x": c.x,
+                "y": c.y,
+                "distance_px": dist,
+                "gap": c.logit - c.threshold,
+                "checks": list(c.checks or ()),
+            }
+        )
+    return out
+
+
+def format_stopped(stopped: Sequence[dict]) -> str:
+    """The :func:`stopped_candidates` in words, each with its ``image`` or ``scene``."""
+
+    def one(c: dict) -> str:
+        where = c.get("image", f"scene {c.get('scene')}")
+        why = ", ".join(c["checks"]) or "no other safeguard turned it down"
+        return f"{where} ({c['distance_px']:.1f} px off, {c['gap']:.2f} above): {why}"
+
+    return "; ".join(one(c) for c in stopped)
+
+
 def wrong_candidate_logits(
     candidates: Sequence[JudgedCandidate], labels: np.ndarray, tol: float
 ) -> list[float]:
@@ -381,6 +429,7 @@ def score_rows(
         top_wrong_logit=max((v for s in scores for v in s.wrong_logits), default=None),
         threshold=threshold,
         misses=count_causes(c for s in scores for c in s.miss_causes) if causes else {},
+        stopped=[c for s in scores for c in s.stopped],
     )
 
 
@@ -506,6 +555,8 @@ def evaluate(
         preds = np.array([(p.x, p.y) for p in result.points]).reshape(-1, 2)
         score = score_image(preds, labels, tol, result.timings_ms["total"], over, clipped)
         score.wrong_logits = wrong_candidate_logits(judged, labels, tol)
+        stopped = stopped_candidates(judged, labels, tol)
+        score.stopped = [{"image": rec.file_name, **c} for c in stopped]
         missed = [j for j, found in enumerate(score.found) if not found]
         score.miss_causes = miss_causes(result, judged, labels, missed, tol, threshold)
         records = miss_records(result, judged, labels, missed, clipped, score.miss_causes, tol)
@@ -634,6 +685,13 @@ def format_table(rows: Sequence[Row], tol: float = 7.0) -> str:
             foot += (
                 f"{tol:g} px of a label); the highest logit among them, "
                 f"{fgam.top_wrong_logit:.2f}, lies {side} its threshold {fgam.threshold:.2f}.\n"
+            )
+        if fgam.stopped:
+            n = len(fgam.stopped)
+            lie, its, them = ("lies", "its", "it") if n == 1 else ("lie", "their", "them")
+            foot += (
+                f"{n} of them {lie} above the threshold of {its} ROI, so that only the other "
+                f"safeguards stop {them}: {format_stopped(fgam.stopped)}.\n"
             )
     if fgam is not None and fgam.fn:
         foot += f"FGAM's {fgam.fn} misses, by the stage that lost them: "
