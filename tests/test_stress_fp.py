@@ -92,6 +92,9 @@ def test_summarize_counts_wrong_points_by_result(stress):
     # ... and by the clipped share of the tip's patch, each listed.
     assert s.misses_by_exposure == {"0 %": 0, "up to 50 %": 1, "50-80 %": 0, "over 80 %": 1}
     assert "misses by the tip's clipped share: 1 up to 50 %, 1 over 80 %" in text
+    # ... and each class's by the stage that lost them
+    assert "    up to 50 % clipped: 1 no ROI holds it\n" in text
+    assert "    over 80 % clipped: 1 its candidate turned down by the accept rule\n" in text
     # ... and the recall of each class, over the tips it holds.
     assert s.labels_by_exposure == {"0 %": 4, "up to 50 %": 1, "50-80 %": 0, "over 80 %": 1}
     assert (
