@@ -325,7 +325,8 @@ class ModelConfig:
     peak and, where `glare_floor` is set, the peak's score reaches it. None (models
     written before it, models that mask clipped pixels): no such check. `glare_floor`
     None (models ``fgam train`` writes now): no floor, the accept rule weighing that
-    score among its features; models of formats 5 and 6 hold the NCC floor there.
+    template's NCC at the point (``glare_ncc``); models of formats 5 and 6 hold the NCC
+    floor there.
     """
 
     arch: str
