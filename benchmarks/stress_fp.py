@@ -456,14 +456,14 @@ def format_table(rows: Sequence[Summary], tol: float) -> str:
             if any(r.misses_by_exposure.values()):
                 shares = ", ".join(f"{n} {k}" for k, n in r.misses_by_exposure.items() if n)
                 lines.append(f"  {r.family}/{r.look}: misses by the tip's clipped share: {shares}")
-                for name, n in r.misses_by_exposure.items():
-                    if n:
-                        causes = count_causes(
-                            m["cause"]
-                            for m in r.missed
-                            if EXPOSURE_CLASSES[exposure_class(m["clipped"])][0] == name
-                        )
-                        lines.append(f"    {name} clipped: {format_causes(causes)}")
+                by_class: dict[str, list[str]] = {}
+                for m in r.missed:
+                    name = EXPOSURE_CLASSES[exposure_class(m["clipped"])][0]
+                    by_class.setdefault(name, []).append(m["cause"])
+                for name in r.misses_by_exposure:  # in the classes' order
+                    if name in by_class:
+                        causes = format_causes(count_causes(by_class[name]))
+                        lines.append(f"    {name} clipped: {causes}")
     for r in rows:
         if any(r.labels_by_exposure.values()):
             found = []

@@ -201,3 +201,15 @@ def test_read_checks_the_size(tmp_path):
     cv2.imwrite(str(tmp_path / names[0]), np.zeros((10, 10), np.uint8))
     with pytest.raises(InvalidImage, match="10x10"):
         data.read(data.images[0])
+
+
+def test_the_usual_label_count_is_the_most_common_among_labelled_images(tmp_path):
+    def rec(i: int, n: int) -> ImageRecord:
+        anns = tuple(Annotation(10 * i + j, i, 1, (0, 0, 4, 4), (2.0, 2.0)) for j in range(n))
+        return ImageRecord(i, f"{i}.png", 8, 8, anns)
+
+    # images without labels do not count: 2 is the usual count, not 0
+    records = [rec(1, 2), rec(2, 1), rec(3, 0), rec(4, 0), rec(5, 2), rec(6, 0)]
+    dataset = Dataset(tmp_path, records, [])
+    assert dataset.usual_label_count() == 2
+    assert Dataset(tmp_path, [rec(1, 0)], []).usual_label_count() == 0

@@ -38,6 +38,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections import Counter
 from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -156,6 +157,12 @@ class Dataset:
     def points(self, rec: ImageRecord) -> np.ndarray:
         """The points of `rec` as a float64 ``(m, 2)`` array of ``(x, y)``."""
         return np.array([a.point for a in rec.annotations], np.float64).reshape(-1, 2)
+
+    def usual_label_count(self) -> int:
+        """How many points an image of this line shows: the most common count among the
+        images that hold any (0 where none does)."""
+        counts = Counter(len(r.annotations) for r in self.images if r.annotations)
+        return counts.most_common(1)[0][0] if counts else 0
 
     def __len__(self) -> int:
         return len(self.images)

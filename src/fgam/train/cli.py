@@ -217,11 +217,11 @@ SHORT_IMAGES_NAMED = 5
 def label_count_note(data) -> str | None:
     """A line on the images that hold some labels but fewer than most, or None.
 
-    The number of points an image of the line shows (``k``) is the most common count, as
-    ``fgam train`` sets it. An image with fewer, but some, may hold a joint left
-    unlabelled, which the accept rule's fit can only count as a wrong candidate: one such
-    can cost it most of its recall. Images without labels are not named (they are
-    scenes without a joint).
+    The number of points an image of the line shows (``k``) is the most common count
+    (:meth:`fgam.dataset.Dataset.usual_label_count`), as ``fgam train`` sets it. An image
+    with fewer, but some, may hold a joint left unlabelled, which the accept rule's fit can
+    only count as a wrong candidate: one such can cost it most of its recall. Images
+    without labels are not named (they are scenes without a joint).
 
     Parameters
     ----------
@@ -233,23 +233,19 @@ def label_count_note(data) -> str | None:
     DatasetError
         The file cannot be read or is not a valid dataset.
     """
-    from collections import Counter
-
     from fgam.dataset import load_coco
 
     dataset = load_coco(data, check_files=False)
-    counts = [len(r.annotations) for r in dataset.images if r.annotations]
-    if not counts:
-        return None
-    k = Counter(counts).most_common(1)[0][0]
+    k = dataset.usual_label_count()
     short = [r for r in dataset.images if 0 < len(r.annotations) < k]
     if not short:
         return None
+    labelled = sum(1 for r in dataset.images if r.annotations)
     named = ", ".join(f"{r.file_name} ({len(r.annotations)})" for r in short[:SHORT_IMAGES_NAMED])
     if len(short) > SHORT_IMAGES_NAMED:
         named += f" and {len(short) - SHORT_IMAGES_NAMED} more"
     return (
-        f"{len(short)} of the {len(counts)} labelled images "
+        f"{len(short)} of the {labelled} labelled images "
         f"{'holds' if len(short) == 1 else 'hold'} fewer labels than most "
         f"({k}): {named}. A joint left unlabelled counts as a wrong candidate, and one can "
         "cost the accept rule most of its right ones: label it, or leave the image as it "

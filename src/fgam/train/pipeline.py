@@ -77,8 +77,7 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
         images, points, [o.members for o in orientations], [t.shape for t in templates]
     )
     image_size = Counter(im.shape for im in images).most_common(1)[0][0]
-    # k: the number of points an image of this line shows (the most common count).
-    k = Counter(len(r.annotations) for r in dataset.images if r.annotations).most_common(1)[0][0]
+    k = dataset.usual_label_count()
     n_val = min(n - 1, max(1, int(round(n * options.val_fraction))))
     train_set, val_set = split_dataset(dataset, n_val, options.seed)
     # anchors from the training boxes in network-input pixels
