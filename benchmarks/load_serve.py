@@ -19,9 +19,11 @@ Usage::
    it does not depend on two runs of the localizer taking the same time. Each round also
    posts every body to a bare socket server in a process of its own
    (:func:`bare_http_server`: it reads the body and sends a fixed reply, nothing else), the
-   floor that moving the body over loopback sets on this machine; HTTP's added time beyond
-   that floor is printed too. Then where the added time goes, step by step, from the
-   server's timings.
+   floor that moving the body over loopback sets on this machine, and to a bare ASGI app
+   under uvicorn (:func:`bare_asgi_server`: the body into one buffer, one hop to a worker
+   thread and back, the same reply), the floor of the stack the server is built on; HTTP's
+   added time beyond each floor is printed too. Then where the added time goes, step by
+   step, from the server's timings.
 2. ``--clients`` clients at once for ``--seconds`` in all, half over HTTP and half over
    TCP, cycling the formats: throughput, p50 and p99 latency, errors; then the server's
    resident memory, now and at its peak.
@@ -189,16 +191,63 @@ def _answer_bare(conn: socket.socket, response: bytes) -> None:
         conn.sendall(response)
 
 
-def start_bare_server():
-    """:func:`bare_http_server` in a process of its own (as the server runs in one), on a
-    free loopback port, forked before this process starts any thread; returns the process,
-    the port and the pipe to send it its reply on."""
+def bare_asgi_server(listener: socket.socket, replies) -> None:
+    """Serve on `listener` with uvicorn, configured as ``fgam serve`` configures it, an ASGI
+    app that does the least a localize request needs, with the bytes first received on the
+    pipe `replies` as its reply: the Content-Length body copied into one buffer as it
+    arrives, one hop to a worker thread that does nothing and back, the fixed reply. Its
+    round trip beyond the bare socket server's is what uvicorn and the two hops cost."""
+    import asyncio
+    from concurrent.futures import ThreadPoolExecutor
+
+    import uvicorn
+
+    reply = replies.recv()
+    head = {
+        "type": "http.response.start",
+        "status": 200,
+        "headers": [
+            (b"content-type", b"application/json"),
+            (b"content-length", str(len(reply)).encode()),
+        ],
+    }
+    pool = ThreadPoolExecutor(2)
+
+    async def app(scope, receive, send) -> None:
+        length = int(dict(scope["headers"]).get(b"content-length", b"0"))
+        view, got = memoryview(bytearray(length)), 0
+        while True:
+            message = await receive()
+            chunk = message.get("body", b"")
+            view[got : got + len(chunk)] = chunk
+            got += len(chunk)
+            if not message.get("more_body", False):
+                break
+        await asyncio.get_running_loop().run_in_executor(pool, len, view)
+        await send(head)
+        await send({"type": "http.response.body", "body": reply})
+
+    config = uvicorn.Config(
+        app,
+        log_level="warning",
+        access_log=False,
+        timeout_keep_alive=30,
+        limit_concurrency=1024,
+        lifespan="off",
+    )
+    uvicorn.Server(config).run(sockets=[listener])
+
+
+def start_bare_server(target=bare_http_server):
+    """`target` (:func:`bare_http_server` or :func:`bare_asgi_server`) in a process of its
+    own (as the server runs in one), on a free loopback port, forked before this process
+    starts any thread; returns the process, the port and the pipe to send it its reply on."""
     listener = socket.socket()
     listener.bind(("127.0.0.1", 0))
     listener.listen()
     replies, child_end = multiprocessing.Pipe()
     proc = multiprocessing.get_context("fork").Process(
-        target=bare_http_server, args=(listener, child_end), daemon=True
+        target=target, args=(listener, child_end), daemon=True
     )
     proc.start()
     port = listener.getsockname()[1]
@@ -245,12 +294,15 @@ def server_memory_mb(pid: int) -> dict[str, float]:
     return out
 
 
-def sequential(loc, server, bodies, names, rounds, bare_port):
+def sequential(loc, server, bodies, names, rounds, bare_port, asgi_port):
     """One request at a time, each just after its image decoded and localized here; and
-    the same bodies posted to the bare server on `bare_port` (:func:`bare_http_server`)."""
+    the same bodies posted to the bare servers on `bare_port` (:func:`bare_http_server`)
+    and `asgi_port` (:func:`bare_asgi_server`)."""
     http, tcp = HttpClient(server.port), TcpClient(server.tcp_port)
-    bare = HttpClient(bare_port)
-    floor: dict[str, list[float]] = {ext: [] for ext in FORMATS}
+    floors = {"bare": HttpClient(bare_port), "asgi": HttpClient(asgi_port)}
+    floor: dict[str, dict[str, list[float]]] = {
+        kind: {ext: [] for ext in FORMATS} for kind in floors
+    }
     rows: dict[str, list[dict[str, float]]] = {f"{p} {e}": [] for p in PROTOCOLS for e in FORMATS}
     idle: dict[str, list[float]] = {"GET /v1/health": [], "TCP PING": []}
     # Every request of a round, each one just after this process decoded and localized:
@@ -258,7 +310,7 @@ def sequential(loc, server, bodies, names, rounds, bare_port):
     # round trip on this machine, and each body posted to the bare server. Each round in
     # its own order (seeded), so that no row always comes first, or after the same one.
     order = [("idle", key) for key in idle] + [(e, p) for e in FORMATS for p in PROTOCOLS]
-    order += [(e, "bare") for e in FORMATS]
+    order += [(e, kind) for e in FORMATS for kind in floors]
     rng = random.Random(0)
     try:
         for r in range(rounds):
@@ -276,11 +328,11 @@ def sequential(loc, server, bodies, names, rounds, bare_port):
                     idle[proto].append((time.perf_counter() - t0) * 1000.0)
                     continue
                 k = r % len(bodies[ext])
-                if proto == "bare":
+                if proto in floors:
                     loc.localize(decode_image(bodies[ext][k]).gray)
                     t0 = time.perf_counter()
-                    bare.post(bodies[ext][k])
-                    floor[ext].append((time.perf_counter() - t0) * 1000.0)
+                    floors[proto].post(bodies[ext][k])
+                    floor[proto][ext].append((time.perf_counter() - t0) * 1000.0)
                     continue
                 # The server is idle from here to the request (the CPU it uses meanwhile
                 # is then this request's).
@@ -330,12 +382,14 @@ def sequential(loc, server, bodies, names, rounds, bare_port):
     finally:
         http.close()
         tcp.close()
-        bare.close()
+        for client in floors.values():
+            client.close()
     out = {key: {k: median([e[k] for e in es]) for k in es[0]} for key, es in rows.items()}
     for ext in FORMATS:
         r = out[f"http {ext}"]
-        r["bare"] = median(floor[ext])
-        r["beyond_bare"] = r["added"] - r["bare"]
+        for kind in floors:
+            r[kind] = median(floor[kind][ext])
+            r[f"beyond_{kind}"] = r["added"] - r[kind]
     return out, {key: median(v) for key, v in idle.items()}
 
 
@@ -469,6 +523,15 @@ def _report(figures: dict) -> None:
         + ", ".join(f"{FORMAT_NAMES[ext]} {r['beyond_bare']:.2f}" for ext, r in http_rows)
         + " ms"
     )
+    print(
+        "  and to a bare ASGI app under uvicorn, configured as fgam serve configures it (the"
+        " body into\n  one buffer, one hop to a worker thread that does nothing and back,"
+        " the same reply): "
+        + ", ".join(f"{FORMAT_NAMES[ext]} {r['asgi']:.2f}" for ext, r in http_rows)
+        + " ms round trip;\n  HTTP added beyond that (added - the bare ASGI round trip): "
+        + ", ".join(f"{FORMAT_NAMES[ext]} {r['beyond_asgi']:.2f}" for ext, r in http_rows)
+        + " ms"
+    )
     print("\n   where the added time goes (medians, ms; they need not sum to the median added):")
     print(
         "   body = the body's arrival (HTTP) or the file read (TCP), queue = the wait for a"
@@ -528,13 +591,17 @@ def main() -> int:
         args.threads = localizer_threads(ServeConfig())
     load_start = os.getloadavg()[0]
     bare, bare_port, replies = start_bare_server()
+    asgi, asgi_port, asgi_replies = start_bare_server(bare_asgi_server)
     try:
-        return _run(args, load_start, bare_port, replies)
+        return _run(args, load_start, (bare_port, asgi_port), (replies, asgi_replies))
     finally:
         bare.kill()
+        asgi.kill()
 
 
-def _run(args: argparse.Namespace, load_start: float, bare_port: int, replies) -> int:
+def _run(
+    args: argparse.Namespace, load_start: float, floor_ports: tuple[int, int], replies: tuple
+) -> int:
     """Part 1 and 2 against a server of their own, and the report."""
     images = _images()
     bodies: dict[str, list[bytes]] = {}
@@ -564,8 +631,9 @@ def _run(args: argparse.Namespace, load_start: float, bare_port: int, replies) -
             for ext in FORMATS:  # warm up the server's session and decoders
                 reply = warm.post(bodies[ext][0])[1]
             warm.close()
-            replies.send(reply)  # the bare server answers with a reply of the server's
-            seq, idle = sequential(loc, server, bodies, names, args.rounds, bare_port)
+            for pipe in replies:  # the bare servers answer with a reply of the server's
+                pipe.send(reply)
+            seq, idle = sequential(loc, server, bodies, names, args.rounds, *floor_ports)
             load_mid = os.getloadavg()[0]
             half = args.seconds / 2
             loaded = {
