@@ -71,6 +71,14 @@ FORMATS = (".bmp", ".png", ".jpg")
 FORMAT_NAMES = {".bmp": "BMP", ".png": "PNG", ".jpg": "JPEG"}
 PROTOCOLS = ("http", "tcp")
 TARGET_MS = 2.0
+# The floors each body is also posted to, and what the report calls them.
+FLOORS = {
+    "bare": "the same bodies posted to a bare socket server in Python (it reads the headers and"
+    " the body\n  into one buffer and sends a fixed reply of the server's size, nothing else)",
+    "asgi": "and to a bare ASGI app under uvicorn, configured as fgam serve configures it (the"
+    " body into\n  one buffer, one hop to a worker thread that does nothing and back, the same"
+    " reply)",
+}
 # The server's steps besides decoding and localizing (timings_ms keys).
 STEPS = ("body", "queue", "calibration", "hash_wait", "keep", "log")
 
@@ -514,24 +522,14 @@ def _report(figures: dict) -> None:
         + " (round trip)"
     )
     http_rows = [(ext, seq[f"http {ext}"]) for ext in FORMATS]
-    print(
-        "  the same bodies posted to a bare socket server in Python (it reads the headers and"
-        " the body\n  into one buffer and sends a fixed reply of the server's size, nothing"
-        " else): "
-        + ", ".join(f"{FORMAT_NAMES[ext]} {r['bare']:.2f}" for ext, r in http_rows)
-        + " ms round trip;\n  HTTP added beyond that floor (added - the bare round trip): "
-        + ", ".join(f"{FORMAT_NAMES[ext]} {r['beyond_bare']:.2f}" for ext, r in http_rows)
-        + " ms"
-    )
-    print(
-        "  and to a bare ASGI app under uvicorn, configured as fgam serve configures it (the"
-        " body into\n  one buffer, one hop to a worker thread that does nothing and back,"
-        " the same reply): "
-        + ", ".join(f"{FORMAT_NAMES[ext]} {r['asgi']:.2f}" for ext, r in http_rows)
-        + " ms round trip;\n  HTTP added beyond that (added - the bare ASGI round trip): "
-        + ", ".join(f"{FORMAT_NAMES[ext]} {r['beyond_asgi']:.2f}" for ext, r in http_rows)
-        + " ms"
-    )
+    for kind, what in FLOORS.items():
+        print(
+            f"  {what}: "
+            + ", ".join(f"{FORMAT_NAMES[ext]} {r[kind]:.2f}" for ext, r in http_rows)
+            + " ms round trip;\n  HTTP added beyond it (added - that round trip): "
+            + ", ".join(f"{FORMAT_NAMES[ext]} {r['beyond_' + kind]:.2f}" for ext, r in http_rows)
+            + " ms"
+        )
     print("\n   where the added time goes (medians, ms; they need not sum to the median added):")
     print(
         "   body = the body's arrival (HTTP) or the file read (TCP), queue = the wait for a"
