@@ -340,12 +340,12 @@ def wrong_candidates(
     """The `candidates` (:meth:`Localizer.inspect`) the accept rule gave a logit that lie
     farther than `tol` px from every label."""
     labels = np.asarray(labels, np.float64).reshape(-1, 2)
-    return [
-        c
-        for c in candidates
-        if c.logit is not None
-        and (not len(labels) or float(np.hypot(*(labels - (c.x, c.y)).T).min()) > tol)
-    ]
+    return [c for c in candidates if c.logit is not None and _label_distance(c, labels) > tol]
+
+
+def _label_distance(c: JudgedCandidate, labels: np.ndarray) -> float:
+    """Distance (px) from `c` to the nearest of `labels` (``(m, 2)``; inf where m is 0)."""
+    return float(np.hypot(*(labels - (c.x, c.y)).T).min()) if len(labels) else math.inf
 
 
 def stopped_candidates(
@@ -364,12 +364,11 @@ def stopped_candidates(
     for c in wrong_candidates(candidates, labels, tol):
         if c.threshold is None or c.logit <= c.threshold:
             continue
-        dist = float(np.hypot(*(labels - (c.x, c.y)).T).min()) if len(labels) else math.inf
         out.append(
             {
                 "x": c.x,
                 "y": c.y,
-                "distance_px": dist,
+                "distance_px": _label_distance(c, labels),
                 "gap": c.logit - c.threshold,
                 "checks": list(c.checks or ()),
             }
