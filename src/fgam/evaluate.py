@@ -361,18 +361,20 @@ def stopped_candidates(
     """
     labels = np.asarray(labels, np.float64).reshape(-1, 2)
     out = []
-    for c in wrong_candidates(candidates, labels, tol):
-        if c.threshold is None or c.logit <= c.threshold:
+    for c in candidates:
+        if c.logit is None or c.threshold is None or c.logit <= c.threshold:
             continue
-        out.append(
-            {
-                "x": c.x,
-                "y": c.y,
-                "distance_px": _label_distance(c, labels),
-                "gap": c.logit - c.threshold,
-                "checks": list(c.checks or ()),
-            }
-        )
+        dist = _label_distance(c, labels)  # only for the few above their threshold
+        if dist > tol:
+            out.append(
+                {
+                    "x": c.x,
+                    "y": c.y,
+                    "distance_px": dist,
+                    "gap": c.logit - c.threshold,
+                    "checks": list(c.checks or ()),
+                }
+            )
     return out
 
 
