@@ -26,7 +26,8 @@ import numpy as np
 
 from fgam.dataset import Dataset, ImageRecord, load_coco, save_coco
 from fgam.errors import FgamError
-from fgam.synth import _write_png, as_camera
+from fgam.imageio import write_image
+from fgam.synth import as_camera
 
 
 def rescale(dataset: Dataset, scale: float, out: Path) -> Dataset:
@@ -39,7 +40,7 @@ def rescale(dataset: Dataset, scale: float, out: Path) -> Dataset:
         )
         name = f"images/{i:04d}.png"
         (out / name).parent.mkdir(parents=True, exist_ok=True)
-        _write_png(out / name, image)
+        write_image(out / name, image)
         m = len(rec.annotations)
         anns = tuple(
             dataclasses.replace(

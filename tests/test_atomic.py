@@ -8,6 +8,7 @@ import stat
 import pytest
 
 from fgam._atomic import atomic_write_bytes, atomic_write_text, atomic_write_with
+from fgam.errors import InvalidOutput
 
 
 def _mode(path) -> int:
@@ -38,3 +39,11 @@ def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
         atomic_write_with(path, fail)
     assert path.read_text() == "old"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.txt"]
+
+
+def test_a_directory_in_the_files_place_is_an_invalid_output(tmp_path):
+    folder = tmp_path / "out.json"
+    folder.mkdir()
+    with pytest.raises(InvalidOutput, match="it is a directory, not a file"):
+        atomic_write_text(folder, "{}")
+    assert list(folder.iterdir()) == [] and list(tmp_path.iterdir()) == [folder]

@@ -163,3 +163,65 @@ def test_other_writers_lines_are_written_back(capfd):
         os.write(2, b"libpng warning: iCCP: known incorrect sRGB profile\nanother thread\n")
     assert messages == ["libpng warning: iCCP: known incorrect sRGB profile"]
     assert capfd.readouterr().err == "another thread\n"
+
+
+def test_a_jpeg_with_stray_bytes_before_a_marker_still_gives_its_size(gray):
+    data = cv2.imencode(".jpg", gray)[1].tobytes()
+    app0_end = 4 + struct.unpack(">H", data[4:6])[0]  # SOI, then APP0 and its length
+    stray = data[:app0_end] + b"\x00" + data[app0_end:]  # libjpeg skips the byte
+    assert header_size(stray) == header_size(data) == (64, 48)
+    assert cv2.imdecode(np.frombuffer(stray, np.uint8), 0).shape == (48, 64)
+
+
+def test_a_format_without_a_size_in_its_header_is_held_to_max_pixels(tmp_path, monkeypatch):
+    import fgam.imageio
+
+    path = tmp_path / "big.webp"
+    path.write_bytes(cv2.imencode(".webp", np.zeros((40, 50), np.uint8))[1].tobytes())
+    assert header_size(path.read_bytes()) is None
+    assert read_image(path).shape == (40, 50)
+    monkeypatch.setattr(fgam.imageio, "MAX_PIXELS", 1999)
+    with pytest.raises(InvalidImage, match="is 50x40 px, more than the 1999 px"):
+        read_image(path)
+
+
+def test_files_that_are_not_readable_images_are_invalid_images(tmp_path):
+    import fgam.imageio
+
+    huge = tmp_path / "huge.png"
+    with open(huge, "wb") as f:  # sparse: no disk used
+        f.truncate(fgam.imageio.MAX_FILE_BYTES + 1)
+    with pytest.raises(InvalidImage, match="more than the 536870912"):
+        read_image(huge)
+    with pytest.raises(InvalidImage, match="File name too long"):
+        read_image(tmp_path / ("x" * 5000))
+    with pytest.raises(InvalidImage, match="embedded null"):
+        read_image("a\x00b.png")
+    if hasattr(os, "mkfifo"):
+        fifo = tmp_path / "pipe.png"
+        os.mkfifo(fifo)
+        with pytest.raises(InvalidImage, match="is not a regular file"):
+            read_image(fifo)
+
+
+def _with_orientation(jpeg: bytes, orientation: int) -> bytes:
+    """`jpeg` with an EXIF segment holding one tag: Orientation (0x0112)."""
+    ifd = struct.pack("<H", 1) + struct.pack("<HHIHH", 0x0112, 3, 1, orientation, 0)
+    tiff = b"II*\x00" + struct.pack("<I", 8) + ifd + struct.pack("<I", 0)
+    app1 = b"Exif\x00\x00" + tiff
+    return jpeg[:2] + b"\xff\xe1" + struct.pack(">H", len(app1) + 2) + app1 + jpeg[2:]
+
+
+def test_a_jpegs_exif_orientation_is_applied_as_the_server_applies_it(tmp_path):
+    from fgam.serve.decode import decode_image
+
+    gray = np.zeros((48, 64), np.uint8)
+    gray[:8, :16] = 255  # a bright block in the top-left corner
+    plain = cv2.imencode(".jpg", gray, [cv2.IMWRITE_JPEG_QUALITY, 100])[1].tobytes()
+    for orientation, expected in ((3, np.rot90(gray, 2)), (6, np.rot90(gray, -1))):
+        path = tmp_path / f"o{orientation}.jpg"
+        path.write_bytes(_with_orientation(plain, orientation))
+        img = read_image(path)
+        assert img.shape == expected.shape
+        assert np.abs(img.astype(int) - expected).max() < 40
+        assert np.array_equal(img, decode_image(path.read_bytes()).gray)

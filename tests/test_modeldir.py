@@ -384,3 +384,12 @@ def test_the_cli_says_what_is_wrong_in_one_line(tmp_path):
     assert run.returncode == 2
     assert run.stderr.count("\n") == 1 and "pool must be an integer" in run.stderr
     assert run.stdout == ""
+
+
+def test_a_file_or_an_impossible_name_is_not_a_model_directory(tmp_path):
+    afile = tmp_path / "model"
+    afile.write_text("not a model")
+    with pytest.raises(InvalidModel, match="is not a directory"):
+        load_model_dir(afile)
+    with pytest.raises(InvalidModel, match="File name too long"):
+        load_model_dir(tmp_path / ("m" * 5000))

@@ -64,3 +64,12 @@ def test_family_and_look_reach_the_dataset(tmp_path, capsys):
     assert info["family"] == "plate" and info["look"] == "harsh" and "glare" not in info
     scene = render_scene(scene_rng(0, 0), family="plate", look="harsh")
     assert np.array_equal(cv2.imread(str(out / "images" / "0000.png"), 0), scene.image)
+
+
+def test_a_size_out_of_range_leaves_no_folder(tmp_path, capsys):
+    for size in ("300x720", "50000x50000"):
+        out = tmp_path / size
+        assert main(["synth", "--out", str(out), "--n", "1", "--size", size]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "at most (8192, 8192)" in err[0]
+        assert not out.exists()

@@ -60,8 +60,15 @@ def atomic_write_with(path: str | os.PathLike, write: Callable[[Path], None]) ->
     extension (``cv2.imwrite``, ``matplotlib``) work. The file gets the permissions of the
     file it replaces, or those of a newly created file (``0o666`` less the umask). On any
     error the temporary file is removed and `path` is left as it was.
+
+    Raises
+    ------
+    InvalidOutput
+        `path` is a directory.
     """
     path = Path(path)
+    if path.is_dir():
+        raise InvalidOutput(f"cannot write {str(path)!r}: it is a directory, not a file")
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
         mode = stat.S_IMODE(path.stat().st_mode)

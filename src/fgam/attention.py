@@ -257,9 +257,13 @@ class AttentionModel:
         opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         opts.log_severity_level = 3
         try:
+            # The file's bytes, not its name: onnxruntime cannot take every name the file
+            # system allows (one that is not valid UTF-8, say).
             self.session = ort.InferenceSession(
-                str(onnx_path), sess_options=opts, providers=["CPUExecutionProvider"]
+                Path(onnx_path).read_bytes(), sess_options=opts, providers=["CPUExecutionProvider"]
             )
+        except OSError as exc:
+            raise InvalidModel(f"{onnx_path} cannot be read: {exc.strerror or exc}") from exc
         except Exception as exc:  # onnxruntime raises its own untyped errors
             raise InvalidModel(f"{onnx_path} could not be loaded by onnxruntime: {exc}") from exc
         inputs = self.session.get_inputs()

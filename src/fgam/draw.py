@@ -9,8 +9,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from fgam._atomic import atomic_write_with, check_writable
+from fgam._atomic import check_writable
 from fgam.errors import InvalidOutput
+from fgam.imageio import write_image
 from fgam.localizer import Result
 
 __all__ = ["check_overlay_path", "draw_result", "write_overlay"]
@@ -87,7 +88,9 @@ def check_overlay_path(path: str | os.PathLike) -> Path:
         ``.jpg``, ``.bmp``, ``.tif``), or the location is not writable.
     """
     p = Path(path)
-    if not cv2.haveImageWriter(str(p)):
+    # OpenCV is asked of the extension alone: it crashes on a name that is not valid
+    # UTF-8, which the file system allows.
+    if not p.suffix.isascii() or not cv2.haveImageWriter("overlay" + p.suffix):
         what = (
             f"{p.suffix!r} is not an image format OpenCV writes"
             if p.suffix
@@ -113,10 +116,4 @@ def write_overlay(
         See :func:`check_overlay_path`, which is called first.
     """
     check_overlay_path(path)
-    img = draw_result(gray, result, labels)
-
-    def _write(p: Path) -> None:
-        if not cv2.imwrite(str(p), img):
-            raise OSError(f"could not write {path}")
-
-    return atomic_write_with(path, _write)
+    return write_image(path, draw_result(gray, result, labels))

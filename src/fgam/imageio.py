@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import os
+import stat
 import struct
 import tempfile
 import threading
@@ -14,16 +15,19 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from fgam.errors import InvalidImage
+from fgam._atomic import atomic_write_bytes
+from fgam.errors import InvalidImage, InvalidOutput
 
 __all__ = [
     "ImageLike",
+    "MAX_FILE_BYTES",
     "MAX_PIXELS",
     "as_gray",
     "gray_bmp",
     "header_size",
     "read_image",
     "to_uint8",
+    "write_image",
 ]
 
 ImageLike = str | os.PathLike | np.ndarray
@@ -34,10 +38,17 @@ MAX_PIXELS = 64 * 1024 * 1024
 The size is read from the file's header before anything is decoded, so a small file
 whose header claims a huge image is refused without allocating it."""
 
+MAX_FILE_BYTES = 8 * MAX_PIXELS
+"""Largest image file :func:`read_image` reads, in bytes (512 MiB: an uncompressed 16-bit
+four-channel image of :data:`MAX_PIXELS`)."""
+
 _log = logging.getLogger(__name__)
 
 # Lines the image libraries under OpenCV write to stderr: libpng, libjpeg, OpenCV's log.
 _DECODER_PREFIXES = ("libpng ", "Corrupt JPEG", "Premature end of JPEG", "[ERROR:", "[ WARN:")
+# Any depth and colour, turned as the file's EXIF orientation says (as labelling tools show
+# it, and as the server's decoder reads it); IMREAD_UNCHANGED would ignore the orientation.
+_READ_FLAGS = cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR
 # Serialises the redirection of file descriptor 2 (process-wide) around a decode.
 _STDERR_LOCK = threading.Lock()
 
@@ -46,8 +57,11 @@ def _jpeg_size(data: bytes) -> tuple[int, int] | None:
     # Walk the markers to the first start-of-frame; (width, height) or None.
     i, n = 2, len(data)
     while i + 4 <= n:
-        if data[i] != 0xFF:
-            return None
+        if data[i] != 0xFF:  # stray bytes before a marker: skipped, as libjpeg does
+            i = data.find(b"\xff", i)
+            if i < 0:
+                return None
+            continue
         marker = data[i + 1]
         if marker == 0xFF:
             i += 1
@@ -175,7 +189,8 @@ def _decoder_messages() -> Iterator[list[str]]:
             sink.seek(0)
             other = []
             for line in sink.read().decode(errors="replace").splitlines():
-                (lines if line.startswith(_DECODER_PREFIXES) else other).append(line)
+                if line.strip():  # the decoders' messages end in blank lines too
+                    (lines if line.startswith(_DECODER_PREFIXES) else other).append(line)
             if other:
                 os.write(2, ("\n".join(other) + "\n").encode())
 
@@ -195,9 +210,7 @@ def _decode(data: bytes, name: str) -> np.ndarray:
     img = None
     with _decoder_messages() as messages:
         try:
-            img = (
-                cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
-            )
+            img = cv2.imdecode(np.frombuffer(data, np.uint8), _READ_FLAGS) if data else None
         except cv2.error as exc:
             messages.append(str(exc).strip().splitlines()[-1])
     if img is None or img.size == 0:
@@ -205,6 +218,11 @@ def _decode(data: bytes, name: str) -> np.ndarray:
         raise InvalidImage(f"{name} could not be decoded: not an image OpenCV can read{why}")
     for line in messages:
         _log.debug("%s: %s", name, line)
+    if img.shape[0] * img.shape[1] > MAX_PIXELS:  # a format whose header was not read
+        raise InvalidImage(
+            f"{name} is {img.shape[1]}x{img.shape[0]} px, more than the {MAX_PIXELS} px "
+            "(fgam.imageio.MAX_PIXELS) accepted"
+        )
     return img
 
 
@@ -227,6 +245,7 @@ def to_uint8(image: np.ndarray) -> np.ndarray:
 def read_image(path: str | os.PathLike) -> np.ndarray:
     """Read an image file (BMP, PNG, TIFF, JPEG; 8 or 16 bit; gray or colour) as uint8 gray.
 
+    A JPEG's EXIF orientation is applied, as labelling tools and the cell server apply it.
     The header's size is checked against :data:`MAX_PIXELS` before decoding. What the
     decoders say of a slightly corrupt file is kept off stderr (and logged at debug level):
     file descriptor 2 is redirected while OpenCV decodes, under a process-wide lock, so
@@ -235,15 +254,34 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     Raises
     ------
     InvalidImage
-        The file is missing, is not an image OpenCV can decode, declares more than
-        :data:`MAX_PIXELS` pixels, or has an unsupported format.
+        The file is missing or unreadable, is larger than :data:`MAX_FILE_BYTES`, is not
+        an image OpenCV can decode, has more than :data:`MAX_PIXELS` pixels, or has an
+        unsupported format.
     """
     p = Path(path)
-    if p.is_dir():
+    try:
+        st = p.stat()
+    except (FileNotFoundError, NotADirectoryError):
+        raise InvalidImage(f"image file {str(p)!r} does not exist (no such file)") from None
+    except (OSError, ValueError) as exc:  # a name too long, a NUL in it, ...
+        raise InvalidImage(
+            f"image file {str(p)[:200]!r}: {getattr(exc, 'strerror', None) or exc}"
+        ) from None
+    if stat.S_ISDIR(st.st_mode):
         raise InvalidImage(f"{str(p)!r} is a directory, not an image file")
-    if not p.is_file():
-        raise InvalidImage(f"image file {str(p)!r} does not exist (no such file)")
-    img = _decode(p.read_bytes(), repr(str(p)))
+    if not stat.S_ISREG(st.st_mode):
+        raise InvalidImage(f"{str(p)!r} is not a regular file")
+    try:
+        size = st.st_size
+        if size > MAX_FILE_BYTES:
+            raise InvalidImage(
+                f"{str(p)!r} is {size} bytes, more than the {MAX_FILE_BYTES} "
+                "(fgam.imageio.MAX_FILE_BYTES) an image file may have"
+            )
+        data = p.read_bytes()
+    except OSError as exc:
+        raise InvalidImage(f"{str(p)!r} cannot be read: {exc.strerror or exc}") from None
+    img = _decode(data, repr(str(p)))
     if img.ndim == 3:
         if img.shape[2] == 4:
             img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY)
@@ -301,3 +339,26 @@ def as_gray(image: ImageLike, min_size: tuple[int, int] = (1, 1)) -> np.ndarray:
             f"{min_size[0]}x{min_size[1]}"
         )
     return gray
+
+
+def write_image(path: str | os.PathLike, image: np.ndarray, params: tuple[int, ...] = ()) -> Path:
+    """Write `image` to `path` atomically, in the format its extension names.
+
+    Encoded in memory and written by Python (OpenCV's own file functions crash on a name
+    that is not valid UTF-8).
+
+    Raises
+    ------
+    InvalidOutput
+        OpenCV cannot encode `image` in that format.
+    """
+    p = Path(path)
+    ok = False
+    if p.suffix.isascii():  # OpenCV is given the extension alone
+        try:
+            ok, data = cv2.imencode(p.suffix, image, list(params))
+        except cv2.error:
+            ok = False
+    if not ok:
+        raise InvalidOutput(f"cannot encode an image as {p.suffix!r} for {str(p)!r}")
+    return atomic_write_bytes(p, data.tobytes())

@@ -60,6 +60,7 @@ import numpy as np
 
 from fgam._atomic import atomic_write_text, atomic_write_with
 from fgam.errors import InvalidModel
+from fgam.imageio import write_image
 from fgam.matcher import MAX_POOL
 from fgam.refine import Refiner, load_refiner, save_refiner
 from fgam.types import FORMAT_VERSION, MAX_SEARCH_MARGIN, ONNX_NAME, ModelConfig, Safeguards
@@ -375,8 +376,14 @@ def load_model_dir(model_dir: str | os.PathLike) -> ModelFiles:
         of the wrong type or range (the message names it).
     """
     root = Path(model_dir)
-    if not root.is_dir():
-        raise InvalidModel(f"model directory {str(root)!r} does not exist")
+    try:
+        is_dir, exists = root.is_dir(), root.exists()
+    except (OSError, ValueError) as exc:  # a name too long, a NUL in it, ...
+        why = getattr(exc, "strerror", None) or exc
+        raise InvalidModel(f"model directory {str(root)[:200]!r}: {why}") from None
+    if not is_dir:
+        what = "is not a directory" if exists else "does not exist"
+        raise InvalidModel(f"model directory {str(root)!r} {what}")
     cfg_path = root / CONFIG_NAME
     if not cfg_path.is_file():
         raise InvalidModel(f"{str(root)!r} is not a model directory: {CONFIG_NAME} is missing")
@@ -393,7 +400,10 @@ def load_model_dir(model_dir: str | os.PathLike) -> ModelFiles:
     templates = []
     for name in config.templates:
         path = root / name
-        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.is_file() else None
+        img = None
+        if path.is_file():  # read by Python: OpenCV's imread crashes on some names
+            raw = np.frombuffer(path.read_bytes(), np.uint8)
+            img = cv2.imdecode(raw, cv2.IMREAD_UNCHANGED) if raw.size else None
         if img is None or img.ndim != 2 or img.dtype != np.uint8:
             raise InvalidModel(f"template {path} is missing or not an 8-bit grayscale image")
         check_template(str(path), img, config.pool)
@@ -459,12 +469,7 @@ def save_model_dir(
     root = Path(out_dir)
     root.mkdir(parents=True, exist_ok=True)
     for name, t in zip(names, arrays, strict=True):
-
-        def _write(p: Path, t: np.ndarray = t) -> None:
-            if not cv2.imwrite(str(p), t):
-                raise OSError(f"could not write {p}")
-
-        atomic_write_with(root / name, _write)
+        write_image(root / name, t)
     if refiner is not None:
         save_refiner(root / REFINER_NAME, refiner)
     if verifier is not None:

@@ -32,9 +32,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from fgam._atomic import atomic_write_with
 from fgam._progress import progress
 from fgam.dataset import CATEGORY, Annotation, Dataset, ImageRecord, save_coco
+from fgam.imageio import write_image
 from fgam.scenes import plate, shelf
 from fgam.scenes._scene import IMAGE_SIZE, SIDES, Scene, SceneLabel, check_glare, scene_rng
 
@@ -116,15 +116,23 @@ def render_scene(
     Raises
     ------
     ValueError
-        For an unknown family or look, a glare outside ``[0, 1]`` or a size under 400 x 400.
+        For an unknown family or look, a glare outside ``[0, 1]``, or a size outside 400
+        to 8192 px a side.
     """
     glare = default_glare(family, look) if glare is None else check_glare(glare)
-    h, w = int(size[0]), int(size[1])
-    if h < 400 or w < 400:
-        raise ValueError(f"size must be at least (400, 400), got {size}")
+    h, w = _check_size(size)
     module = _FAMILY_MODULES[family]
     scene = module.render(rng, (h, w), module.LOOKS[look], glare)
     return dataclasses.replace(scene, family=family, look=look)
+
+
+def _check_size(size: tuple[int, int]) -> tuple[int, int]:
+    """`size` as ``(h, w)``; ValueError unless both lie from 400 to 8192 px (the largest
+    image :func:`fgam.imageio.read_image` reads is 8192 x 8192)."""
+    h, w = int(size[0]), int(size[1])
+    if not (400 <= h <= 8192 and 400 <= w <= 8192):
+        raise ValueError(f"size must be at least (400, 400) and at most (8192, 8192), got {size}")
+    return h, w
 
 
 def as_camera(
@@ -159,14 +167,6 @@ def as_camera(
     pts = np.asarray(points, np.float64).reshape(-1, 2)
     mapped = np.column_stack([(pts[:, 0] + 0.5) * sx - 0.5, (pts[:, 1] + 0.5) * sy - 0.5])
     return out, mapped, (sx, sy)
-
-
-def _write_png(path: Path, image: np.ndarray) -> None:
-    def write(tmp: Path) -> None:
-        if not cv2.imwrite(str(tmp), image, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
-            raise OSError(f"could not write {path}")
-
-    atomic_write_with(path, write)
 
 
 def write_synthetic_dataset(
@@ -212,6 +212,7 @@ def write_synthetic_dataset(
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     look_glare = default_glare(family, look)
     glare = look_glare if glare is None else check_glare(glare)
+    _check_size(size)  # before any folder is made
     out = Path(out_dir)
     (out / "images").mkdir(parents=True, exist_ok=True)
     records = []
@@ -219,7 +220,7 @@ def write_synthetic_dataset(
     for i in progress(range(n), desc="synth", enabled=show_progress):
         scene = render_scene(scene_rng(int(seed), i), size, family=family, look=look, glare=glare)
         name = f"images/{i:04d}.png"
-        _write_png(out / name, scene.image)
+        write_image(out / name, scene.image, (cv2.IMWRITE_PNG_COMPRESSION, 1))
         anns = []
         for lab in scene.labels:
             anns.append(Annotation(ann_id, i + 1, CATEGORY["id"], lab.bbox, lab.point))
