@@ -6,6 +6,8 @@ the part of the image its boards covered within 0.3 px of the true lens (median 
 and its focal length is within 1 %.
 """
 
+import json
+
 import cv2
 import numpy as np
 import pytest
@@ -240,3 +242,92 @@ def test_bad_files_raise_calibration_error(tmp_path):
         calibrate_camera(tmp_path, "9x6", 10.0)
     with pytest.raises(CalibrationError, match="COLSxROWS"):
         calibrate_camera(tmp_path, "9by6", 10.0)
+
+
+def test_random_pairs_are_refused_not_fitted_exactly(tmp_path, capsys):
+    # Any 4 pairs fit a homography exactly: RANSAC keeps 4 of 8 random pairs at 0 mm,
+    # which must not pass for a calibration.
+    rng = np.random.default_rng(5)
+    pixels = rng.uniform(0, 1000, size=(8, 2))
+    robot = rng.uniform(0, 300, size=(8, 2))
+    with pytest.raises(CalibrationError, match=r"only \d of 8 pairs agree within 1.0 mm"):
+        fit_calibration(pixels, robot)
+    pairs = tmp_path / "pairs.csv"
+    pairs.write_text(
+        "".join(f"{a},{b},{c},{d}\n" for (a, b), (c, d) in zip(pixels, robot, strict=True))
+    )
+    out = tmp_path / "calib.json"
+    assert main(["calibrate", "--pairs", str(pairs), "--out", str(out)]) == 2
+    assert "at least 5, and more than half" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_a_fit_kept_by_half_the_pairs_or_fewer_is_refused():
+    rng = np.random.default_rng(9)
+    _, px_to_mm = plane_homography()
+    pixels = rng.uniform([40, 40], [600, 440], size=(10, 2))
+    robot = apply(px_to_mm, pixels)
+    robot[5:] = rng.uniform(0, 300, size=(5, 2))  # half the pairs mistyped
+    with pytest.raises(CalibrationError, match="only 5 of 10 pairs agree"):
+        fit_calibration(pixels, robot)
+    robot[5] = apply(px_to_mm, pixels[5:6])[0]  # 6 of 10 agree
+    calib = fit_calibration(pixels, robot)
+    assert sum(r.inlier for r in calib.residuals) == 6 and calib.rms_mm < 1e-3
+
+
+def test_a_first_line_with_numbers_is_a_pair_not_a_header(tmp_path):
+    pairs = tmp_path / "pairs.csv"
+    pairs.write_text("\n".join(["100,100,0,0x", *GOOD]) + "\n")
+    with pytest.raises(CalibrationError, match="line 1: '0x' is not a finite number"):
+        read_pairs(pairs)
+    pairs.write_text("\n".join(["x_px, y_px, X_mm, Y_mm", *GOOD]) + "\n")
+    assert read_pairs(pairs)[0].shape == (5, 2)
+
+
+def test_malformed_files_are_calibration_errors(tmp_path):
+    big = tmp_path / "big.csv"
+    big.write_text("\n".join([*GOOD, "1," + "9" * 200_000 + ",2,3"]) + "\n")
+    with pytest.raises(CalibrationError, match="line 6: not CSV"):
+        read_pairs(big)
+    deep = tmp_path / "deep.json"
+    deep.write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(CalibrationError, match="nested too deeply"):
+        Calibration.load(deep)
+    with pytest.raises(CalibrationError, match="nested too deeply"):
+        CameraModel.load(deep)
+    camera = true_camera().to_dict()
+    for key, value in (("images_used", 5), ("image_size", [0, -5])):
+        path = tmp_path / f"{key}.json"
+        path.write_text(json.dumps({**camera, key: value}))
+        with pytest.raises(CalibrationError, match="camera file"):
+            CameraModel.load(path)
+    with pytest.raises(CalibrationError, match="at most 100 a side"):
+        calibrate_camera(tmp_path, "100000x100000", 10.0)
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--port", "70000"], "argument --port: must be a port from 1 to 65535, got 70000"),
+        (["--tcp-port", "0"], "argument --tcp-port: must be a port from 1 to 65535, got 0"),
+        (["--keep-max-mb", "inf"], "argument --keep-max-mb: must be a finite number > 0"),
+        (["--max-body-mb", "nan"], "argument --max-body-mb: must be a finite number > 0"),
+        (["--port", "abc"], "argument --port: must be an integer, got 'abc'"),
+        (["--workers", "1.5"], "argument --workers: must be an integer, got '1.5'"),
+    ],
+)
+def test_serve_refuses_ports_and_sizes_out_of_range(capsys, args, message):
+    with pytest.raises(SystemExit) as exc:
+        main(["serve", *args])
+    assert exc.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_an_output_that_cannot_be_written_is_refused_before_the_fit(tmp_path, capsys):
+    pairs = tmp_path / "pairs.csv"
+    pairs.write_text("\n".join(GOOD) + "\n")
+    folder = tmp_path / "calib.json"
+    folder.mkdir()
+    assert main(["calibrate", "--pairs", str(pairs), "--out", str(folder)]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == "" and "exists and is not a file" in captured.err

@@ -50,6 +50,10 @@ CAMERA_FORMAT = "fgam-camera"
 _IMAGE_SUFFIXES = {".bmp", ".png", ".tif", ".tiff", ".jpg", ".jpeg"}
 # Below this ratio of singular values a point set spans no plane (it lies on a line).
 _COLLINEAR_RATIO = 1e-3
+#: Fewest pairs a RANSAC fit (more than 4 pairs) must keep: one more than any 4 fit exactly.
+MIN_RANSAC_INLIERS = 5
+#: Most inner corners along either side of a calibration board.
+MAX_BOARD_CORNERS = 100
 
 
 class CalibrationError(FgamError, ValueError):
@@ -142,18 +146,15 @@ class CameraModel:
             dist = np.asarray(d["dist_coeffs"], dtype=np.float64).ravel()
             h, w = (int(v) for v in d["image_size"])
             rms = float(d.get("rms_px", float("nan")))
+            used = tuple(str(v) for v in d.get("images_used", ()))
+            without = tuple(str(v) for v in d.get("images_without_board", ()))
         if k.shape != (3, 3) or not np.isfinite(k).all() or dist.size not in (4, 5, 8, 12, 14):
             raise CalibrationError(f"{source} has a malformed camera matrix or coefficients")
         if not np.isfinite(dist).all():
             raise CalibrationError(f"{source} has non-finite distortion coefficients")
-        return cls(
-            k,
-            dist,
-            (h, w),
-            rms,
-            tuple(d.get("images_used", ())),
-            tuple(d.get("images_without_board", ())),
-        )
+        if h < 1 or w < 1:
+            raise CalibrationError(f"{source} has an image size of {h}x{w}")
+        return cls(k, dist, (h, w), rms, used, without)
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write the model as JSON, atomically."""
@@ -290,6 +291,8 @@ def _read_json(path: str | os.PathLike) -> Any:
         return json.loads(text)
     except json.JSONDecodeError as exc:
         raise CalibrationError(f"{str(path)!r} is not JSON: {exc}") from None
+    except RecursionError:
+        raise CalibrationError(f"{str(path)!r} is not an fgam file: nested too deeply") from None
 
 
 @contextmanager
@@ -313,8 +316,9 @@ def _apply_homography(h: np.ndarray, pts: np.ndarray) -> np.ndarray:
 def read_pairs(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     """Read calibration pairs from a CSV file: ``x, y, X, Y`` per line.
 
-    ``x, y`` are image pixels, ``X, Y`` robot-plane mm. A first line that is not numeric is
-    taken as a header; blank lines and lines starting with ``#`` are skipped.
+    ``x, y`` are image pixels, ``X, Y`` robot-plane mm. A first line none of whose fields
+    is a number is taken as a header; blank lines and lines starting with ``#`` are
+    skipped.
 
     Returns
     -------
@@ -330,7 +334,12 @@ def read_pairs(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     text = _read_text(p, "pairs file", encoding="utf-8-sig")
     rows: list[list[float]] = []
     first = True
-    for lineno, fields in enumerate(csv.reader(io.StringIO(text)), start=1):
+    lines = csv.reader(io.StringIO(text))
+    try:
+        numbered = list(enumerate(lines, start=1))
+    except csv.Error as exc:
+        raise CalibrationError(f"{p.name} line {lines.line_num}: not CSV: {exc}") from None
+    for lineno, fields in numbered:
         fields = [f.strip() for f in fields]
         if not any(fields) or fields[0].startswith("#"):
             continue
@@ -341,7 +350,7 @@ def read_pairs(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
             except ValueError:
                 v = None
             values.append(v)
-        if first and any(v is None for v in values):
+        if first and all(v is None for v in values):
             first = False
             continue  # a header line
         first = False
@@ -446,10 +455,18 @@ def fit_calibration(
     if h is None or not np.isfinite(h).all() or abs(np.linalg.det(h)) < 1e-300:
         raise CalibrationError("the pairs give no homography (degenerate configuration)")
     inlier = mask.ravel().astype(bool) if mask is not None else np.ones(len(px), bool)
-    if inlier.sum() < 4 or not _spans_plane(mm[inlier]):
+    # Any 4 pairs fit a homography exactly, so a RANSAC fit proves something only where
+    # more agree with it: at least MIN_RANSAC_INLIERS, and more than half of the pairs.
+    n_in = int(inlier.sum())
+    if len(px) > 4 and (n_in < MIN_RANSAC_INLIERS or 2 * n_in <= len(px)):
         raise CalibrationError(
-            f"only {int(inlier.sum())} pair(s) agree within {ransac_mm} mm; check the pairs "
-            "or raise the RANSAC threshold"
+            f"only {n_in} of {len(px)} pairs agree within {ransac_mm} mm (a fit needs at "
+            f"least {MIN_RANSAC_INLIERS}, and more than half); check the pairs or raise the "
+            "RANSAC threshold"
+        )
+    if not _spans_plane(mm[inlier]):
+        raise CalibrationError(
+            f"the {n_in} pairs that agree within {ransac_mm} mm are collinear; check the pairs"
         )
     err = np.hypot(*(_apply_homography(h, src) - mm).T)
     residuals = tuple(
@@ -478,6 +495,10 @@ def _parse_board(board: str | Sequence[int]) -> tuple[int, int]:
         cols, rows = (int(v) for v in board)
     if cols < 2 or rows < 2:
         raise CalibrationError(f"the board needs at least 2x2 inner corners, got {cols}x{rows}")
+    if max(cols, rows) > MAX_BOARD_CORNERS:
+        raise CalibrationError(
+            f"a board of {cols}x{rows} inner corners: at most {MAX_BOARD_CORNERS} a side"
+        )
     return cols, rows
 
 

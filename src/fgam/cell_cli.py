@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 from fgam.errors import FgamError
@@ -18,8 +19,10 @@ _SERVE_MODULES = {"fastapi", "uvicorn", "starlette", "pydantic", "anyio", "h11"}
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from fgam._atomic import check_writable
     from fgam.calibration import CameraModel, fit_calibration, read_pairs
 
+    check_writable(args.out)
     pixels, robot = read_pairs(args.pairs)
     camera = CameraModel.load(args.camera) if args.camera else None
     calib = fit_calibration(pixels, robot, camera=camera, ransac_mm=args.ransac_mm)
@@ -39,8 +42,10 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def _cmd_calibrate_camera(args: argparse.Namespace) -> int:
+    from fgam._atomic import check_writable
     from fgam.calibration import calibrate_camera
 
+    check_writable(args.out)
     model = calibrate_camera(args.images, args.board, args.square_mm)
     k, d = model.camera_matrix, model.dist_coeffs
     n = len(model.images_used) + len(model.images_without_board)
@@ -145,8 +150,20 @@ def _cmd_review(args: argparse.Namespace) -> int:
     return 0
 
 
+# The argparse types raise ArgumentTypeError on every bad value, so that argparse names
+# the option ("argument --window: ..."), not the type function.
+
+
+def _convert(kind: type, text: str) -> int | float:
+    try:
+        return kind(text)
+    except ValueError:
+        what = "an integer" if kind is int else "a number"
+        raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}") from None
+
+
 def _non_negative(text: str) -> int:
-    value = int(text)
+    value = _convert(int, text)
     if value < 0:
         raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
     return value
@@ -154,12 +171,19 @@ def _non_negative(text: str) -> int:
 
 def _positive(kind: type) -> type:
     def parse(text: str):  # noqa: ANN202
-        value = kind(text)
-        if not value > 0:
-            raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+        value = _convert(kind, text)
+        if not (value > 0 and math.isfinite(value)):
+            raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
         return value
 
     return parse
+
+
+def _port(text: str) -> int:
+    value = _convert(int, text)
+    if not 1 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"must be a port from 1 to 65535, got {text}")
+    return value
 
 
 def add_cell_commands(sub: argparse._SubParsersAction) -> None:
@@ -191,8 +215,8 @@ def add_cell_commands(sub: argparse._SubParsersAction) -> None:
         help="a station and its calibration (repeat for several capture poses)",
     )
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default loopback)")
-    p.add_argument("--port", type=int, default=8080, help="HTTP port (default 8080)")
-    p.add_argument("--tcp-port", type=int, default=5020, help="TCP line protocol port (5020)")
+    p.add_argument("--port", type=_port, default=8080, help="HTTP port (default 8080)")
+    p.add_argument("--tcp-port", type=_port, default=5020, help="TCP line protocol port (5020)")
     p.add_argument("--no-tcp", action="store_true", help="no TCP line protocol")
     p.add_argument("--db", type=Path, default=Path("results.sqlite"), help="results log")
     p.add_argument("--keep", type=Path, help="folder for the images of alarmed requests")
