@@ -5,6 +5,7 @@ import json
 import pytest
 
 from fgam.cli import main
+from fgam.evaluate import failure_overlay_names
 
 
 @pytest.mark.slow
@@ -79,8 +80,8 @@ def test_synth_split_train_evaluate_localize(tmp_path, capsys):
     # The learned sub-pixel refiner brings FGAM closer than template matching alone.
     assert fgam_row["mean_error_px"] < rows["Template matching (ITMM) alone"]["mean_error_px"]
     assert (report / "table.md").is_file() and (report / "table.json").is_file()
-    for name in fgam_row["failures"]:
-        assert (report / "failures" / (name.split("/")[-1].rsplit(".", 1)[0] + ".png")).is_file()
+    overlays = failure_overlay_names(fgam_row["failures"])
+    assert sorted(p.name for p in (report / "failures").glob("*")) == sorted(overlays.values())
 
     image = data / "images" / "0000.png"
     code = main(["localize", str(image), "--model", str(model), "--json"])

@@ -129,3 +129,15 @@ def test_wrong_candidates_are_those_beyond_the_tolerance_and_the_closest_is_repo
     assert stopped_candidates(cands[:1], np.zeros((0, 2)), 7.0) == []  # no threshold
     # A model without an accept rule says nothing of it.
     assert "accept rule" not in format_table([score_rows("FGAM", scores, ["a", "b"])])
+
+
+def test_precision_and_recall_without_points_or_labels_are_undefined_not_zero():
+    from fgam.evaluate import format_table
+
+    none = np.zeros((0, 2))
+    row = score_rows("FGAM", [score_image(none, none, 7, 5.0)], ["empty.png"])
+    assert (row.tp, row.fp, row.fn) == (0, 0, 0)
+    assert np.isnan(row.precision) and np.isnan(row.recall) and np.isnan(row.mean_error_px)
+    assert "| FGAM | 0 | 0 | 0 | - | - | - | - | 1.000 | 5.0 |" in format_table([row])
+    found_none = score_rows("FGAM", [score_image(none, np.array([[1.0, 1.0]]), 7, 5.0)], ["a"])
+    assert np.isnan(found_none.precision) and found_none.recall == 0.0

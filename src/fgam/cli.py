@@ -140,10 +140,9 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
 
 def _cmd_split(args: argparse.Namespace) -> int:
+    from fgam._atomic import check_writable
     from fgam.dataset import load_coco, save_coco, split_dataset
 
-    data = load_coco(args.data)
-    train, test = split_dataset(data, n_test=args.test, seed=args.seed)
     stem = Path(args.data).with_suffix("")
     out_train = Path(args.out_train or f"{stem}-train.json")
     out_test = Path(args.out_test or f"{stem}-test.json")
@@ -153,6 +152,10 @@ def _cmd_split(args: argparse.Namespace) -> int:
             "the training file, the test file and the dataset must be three different files "
             f"(got {out_train} and {out_test} for {args.data})"
         )
+    for out in (out_train, out_test):  # both, before either is written
+        check_writable(out)
+    data = load_coco(args.data)
+    train, test = split_dataset(data, n_test=args.test, seed=args.seed)
     save_coco(train, out_train)
     save_coco(test, out_test)
     print(f"{len(train.images)} training images -> {out_train}")
@@ -161,11 +164,10 @@ def _cmd_split(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from fgam._atomic import check_writable
-    from fgam.evaluate import evaluate_command
+    from fgam.evaluate import check_report, evaluate_command
 
     if args.report is not None:
-        check_writable(args.report, directory=True)  # before the evaluation, not after it
+        check_report(args.report)  # before the evaluation, not after it
     return evaluate_command(args)
 
 
@@ -187,25 +189,37 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return run_export(args)
 
 
+# The argparse types below raise ArgumentTypeError on every bad value, so that argparse
+# names the option ("argument --seed: must be ..."), not the type function.
+
+
 def _positive_float(text: str) -> float:
-    value = float(text)
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
     if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
+    return value
+
+
+def _integer(text: str, low: int) -> int:
+    """`text` as an integer of at least `low`, else an ArgumentTypeError saying so."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer >= {low}, got {text!r}") from None
+    if value < low:
+        raise argparse.ArgumentTypeError(f"must be >= {low}, got {value}")
     return value
 
 
 def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
+    return _integer(text, 1)
 
 
 def _non_negative_int(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
+    return _integer(text, 0)
 
 
 def _number_in(kind: type, low: float, high: float):
@@ -332,7 +346,7 @@ def build_parser(training: bool = True) -> argparse.ArgumentParser:
     p = sub.add_parser("split", help="split a COCO dataset into train and test files")
     p.add_argument("data", type=Path, help="COCO keypoints JSON")
     p.add_argument("--test", type=_positive_int, required=True, help="number of test images")
-    p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument("--seed", type=_non_negative_int, default=0, help="random seed")
     p.add_argument("--out-train", type=Path, help="default: DATA-train.json")
     p.add_argument("--out-test", type=Path, help="default: DATA-test.json")
     p.set_defaults(func=_cmd_split)

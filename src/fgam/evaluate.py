@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -21,10 +22,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from fgam._atomic import atomic_write_text
+from fgam._atomic import atomic_write_text, check_writable
 from fgam._progress import progress
-from fgam.dataset import load_coco
+from fgam.dataset import Dataset, load_coco
 from fgam.draw import write_overlay
+from fgam.errors import DatasetError
 from fgam.localizer import Localizer, Result
 from fgam.matcher import locate
 from fgam.misses import count_causes, format_causes, miss_candidate, miss_causes
@@ -51,8 +53,10 @@ __all__ = [
     "threshold_gap",
     "wrong_candidates",
     "wrong_candidate_logits",
+    "check_report",
     "evaluate",
     "evaluate_command",
+    "failure_overlay_names",
     "format_table",
 ]
 
@@ -415,8 +419,9 @@ def score_rows(
         tp=tp,
         fp=fp,
         fn=fn,
-        precision=tp / (tp + fp) if tp + fp else 0.0,
-        recall=tp / (tp + fn) if tp + fn else 0.0,
+        # Undefined (NaN, shown "-") where no point was given, or none was labelled.
+        precision=tp / (tp + fp) if tp + fp else float("nan"),
+        recall=tp / (tp + fn) if tp + fn else float("nan"),
         mean_error_px=float(np.mean(errors)) if errors else float("nan"),
         max_error_px=float(np.max(errors)) if errors else float("nan"),
         images_all_correct=float(np.mean([s.all_correct for s in scores])) if scores else 0.0,
@@ -537,7 +542,17 @@ def evaluate(
         scored by :func:`match_rois`), FGAM last. Every row holds its recall and mean
         error per exposure class (``by_exposure``), the labels' clipped shares measured
         at the model's ``safeguards.saturation_level``.
+
+    Raises
+    ------
+    DatasetError
+        The dataset has no images.
+    InvalidOutput
+        `report` or a file in it cannot be written (checked before the evaluation).
     """
+    _check_images(dataset)
+    if report is not None:
+        check_report(report)  # before the evaluation, not after it
     models: dict[str, list[ImageScore]] = {}
     names: list[str] = []
     fgam_results: list[Result] = []
@@ -663,9 +678,10 @@ def format_table(rows: Sequence[Row], tol: float = 7.0) -> str:
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n"
     )
     body = "".join(
-        f"| {r.model} | {r.tp} | {r.fp} | {r.fn} | {r.precision:.3f} | {r.recall:.3f} "
-        f"| {r.mean_error_px:.2f} | {r.max_error_px:.2f} | {r.images_all_correct:.3f} "
-        f"| {r.time_ms_median:.1f} |\n"
+        f"| {r.model} | {r.tp} | {r.fp} | {r.fn} | {_num(r.precision, '.3f')} "
+        f"| {_num(r.recall, '.3f')} | {_num(r.mean_error_px, '.2f')} "
+        f"| {_num(r.max_error_px, '.2f')} | {r.images_all_correct:.3f} "
+        f"| {_num(r.time_ms_median, '.1f')} |\n"
         for r in points
     )
     n = rows[0].n_images if rows else 0
@@ -705,8 +721,8 @@ def format_table(rows: Sequence[Row], tol: float = 7.0) -> str:
             "| Images all correct | Time (ms, median) |\n"
             "|---|---:|---:|---:|---:|---:|---:|---:|\n"
             f"| {detector.model} | {detector.tp} | {detector.fp} | {detector.fn} "
-            f"| {detector.precision:.3f} | {detector.recall:.3f} "
-            f"| {detector.images_all_correct:.3f} | {detector.time_ms_median:.1f} |\n"
+            f"| {_num(detector.precision, '.3f')} | {_num(detector.recall, '.3f')} "
+            f"| {detector.images_all_correct:.3f} | {_num(detector.time_ms_median, '.1f')} |\n"
             "\nAn ROI is right when it holds a labelled point no other ROI claims.\n"
         )
     split = [r for m in EXPOSURE_ROWS for r in rows if r.model == m and r.by_exposure]
@@ -748,6 +764,63 @@ def rows_json(rows: Sequence[Row]) -> str:
     return json.dumps([_finite_or_none(asdict(r)) for r in rows], indent=2, allow_nan=False)
 
 
+#: Files of a report, beside its ``failures/`` folder of overlays.
+REPORT_FILES = ("table.md", "table.json", "misses.json")
+
+
+def check_report(report: str | Path) -> Path:
+    """Check, before an evaluation, that its report can be written to the folder `report`.
+
+    Raises
+    ------
+    InvalidOutput
+        `report` is a file, or one of its :data:`REPORT_FILES` or its ``failures/`` is in
+        the way (a folder for a file, or a file for the folder), or it is not writable.
+    """
+    root = check_writable(report, directory=True)
+    for name in REPORT_FILES:
+        check_writable(root / name)
+    check_writable(root / "failures", directory=True)
+    return root
+
+
+def _check_images(dataset: Dataset, source: str | Path | None = None) -> None:
+    """Refuse a dataset with no images: there is nothing to evaluate."""
+    if not dataset.images:
+        what = "the dataset" if source is None else str(source)
+        raise DatasetError([f"{what} lists no images: there is nothing to evaluate"])
+
+
+def failure_overlay_names(file_names: Sequence[str]) -> dict[str, str]:
+    """The overlay name in ``failures/`` of each failing image: readable, and one per image.
+
+    A name is the image's path in the dataset with its folders joined by ``__`` and
+    ``.png`` added (``a/x.png`` gives ``a__x.png``, ``b/x.bmp`` gives ``b__x.bmp.png``),
+    ``.`` and ``..`` left out. A name already given (on a case-blind file system too) gets
+    ``~2``, ``~3``, ... before its ``.png``.
+
+    Examples
+    --------
+    >>> failure_overlay_names(["a/x.png", "b/x.png", "a__x.png", "x.bmp"])
+    {'a/x.png': 'a__x.png', 'b/x.png': 'b__x.png', 'a__x.png': 'a__x~2.png', 'x.bmp': 'x.bmp.png'}
+    """
+    names: dict[str, str] = {}
+    taken: set[str] = set()
+    for file_name in file_names:
+        parts = [p for p in re.split(r"[\\/]+", file_name) if p not in ("", ".", "..")]
+        parts = parts or ["image"]
+        if parts[-1].lower().endswith(".png"):
+            parts[-1] = parts[-1][: -len(".png")] or "image"
+        base = "__".join(parts)
+        name, n = base + ".png", 1
+        while name.lower() in taken:
+            n += 1
+            name = f"{base}~{n}.png"
+        taken.add(name.lower())
+        names[file_name] = name
+    return names
+
+
 def _write_report(
     root: Path, rows, dataset, results: list[Result], misses: list[dict], tol: float
 ) -> None:
@@ -756,19 +829,20 @@ def _write_report(
     atomic_write_text(root / "table.json", rows_json(rows) + "\n")
     text = json.dumps(_finite_or_none(misses), indent=2, allow_nan=False)
     atomic_write_text(root / "misses.json", text + "\n")
-    fgam_row = next(r for r in rows if r.model == "FGAM")
-    failed = set(fgam_row.failures)
-    fail_dir = root / "failures"
+    fgam_row = next((r for r in rows if r.model == "FGAM"), None)
+    failed = set(fgam_row.failures) if fgam_row is not None else set()
+    names = failure_overlay_names([r.file_name for r in dataset.images if r.file_name in failed])
     for rec, result in zip(dataset.images, results, strict=True):
         if rec.file_name in failed:
             labels = dataset.points(rec)
-            name = Path(rec.file_name).stem + ".png"
-            write_overlay(fail_dir / name, dataset.read(rec), result, labels)
+            path = root / "failures" / names[rec.file_name]
+            write_overlay(path, dataset.read(rec), result, labels)
 
 
 def evaluate_command(args: argparse.Namespace) -> int:
     """``fgam evaluate``: print table I for a test set."""
     dataset = load_coco(args.data)
+    _check_images(dataset, args.data)
     localizer = Localizer.load(args.model)
     baseline = Localizer.load(args.baseline) if args.baseline else None
     rows = evaluate(

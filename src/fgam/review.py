@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from fgam._atomic import atomic_write_with, check_writable
 from fgam.dataset import CATEGORY, Annotation, Dataset, ImageRecord, save_coco
 from fgam.errors import FgamError
 from fgam.serve.log import open_readonly, query_rows
@@ -63,6 +64,39 @@ def _candidate(
     return (x0, y0, x1 - x0, y1 - y0), (x, y)
 
 
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _result_problem(result: Any) -> str | None:
+    """What is wrong with a logged ``Result.to_dict()`` for a review, or None."""
+    if not isinstance(result, dict):
+        return "its result is not a JSON object"
+    size = result.get("image_size")
+    if not (
+        isinstance(size, list)
+        and len(size) == 2
+        and all(_is_number(v) and v >= 1 and v == int(v) for v in size)
+    ):
+        return f"its result has no valid image_size (got {size!r})"
+    for key in ("points", "rejected"):
+        items = result.get(key)
+        if not isinstance(items, list):
+            return f"its result has no {key} list"
+        for i, c in enumerate(items):
+            if not isinstance(c, dict):
+                return f"{key}[{i}] of its result is not a JSON object"
+            box = c.get("box")
+            if not (isinstance(box, list) and len(box) == 4 and all(map(_is_number, box))):
+                return f"{key}[{i}] of its result has no valid box (got {box!r})"
+            if any(c.get(k) is not None and not _is_number(c.get(k)) for k in ("x", "y")):
+                return f"{key}[{i}] of its result has a point that is not a number"
+            reasons = c.get("reasons", [])
+            if not (isinstance(reasons, list) and all(isinstance(r, str) for r in reasons)):
+                return f"{key}[{i}] of its result has reasons that are not a list of codes"
+    return None
+
+
 def write_review(
     db: str | os.PathLike,
     keep: str | os.PathLike,
@@ -71,6 +105,9 @@ def write_review(
     limit: int = 0,
 ) -> ReviewSummary:
     """Write the kept alarm images and a COCO file of their candidates to `out`.
+
+    Every alarm is checked before anything is written: a malformed record refuses the
+    whole review, and nothing is written.
 
     Parameters
     ----------
@@ -88,17 +125,24 @@ def write_review(
     Raises
     ------
     FgamError
-        No such database or keep folder.
+        No such database or keep folder, a file that is not a results log, or an alarm
+        record whose result is malformed (naming the record).
+    InvalidOutput
+        `out`, its ``images/`` or its ``review.json`` cannot be written.
     """
     keep_dir = Path(keep)
     if not keep_dir.is_dir():
         raise FgamError(f"keep folder {str(keep_dir)!r} does not exist")
-    rows = query_rows(open_readonly(db), since=since, limit=limit, alarms_kept=True)
     out_dir = Path(out)
     images_dir = out_dir / "images"
+    check_writable(out_dir, directory=True)
+    check_writable(images_dir, directory=True)
+    check_writable(out_dir / "review.json")
+    rows = query_rows(open_readonly(db), since=since, limit=limit, alarms_kept=True)
     records, missing, notes = [], [], []
+    copied: dict[str, int] = {}  # file name in images/ -> its image id
+    sources: list[Path] = []  # the kept images to copy, in image id order
     ann_id = 1
-    copied: dict[str, int] = {}
     for row in reversed(rows):  # oldest first
         src = kept_file(keep_dir, row["kept"])
         result = row.get("result")
@@ -108,9 +152,13 @@ def write_review(
         if src.name in copied:  # the same image alarmed again: annotated once
             notes.append({"image_id": copied[src.name], "record_id": row["id"], "repeat": True})
             continue
+        problem = _result_problem(result)
+        if problem is not None:
+            raise FgamError(
+                f"results log {str(db)!r}: alarm record {row['id']}: {problem}; nothing was written"
+            )
         image_id = copied[src.name] = len(copied) + 1
-        images_dir.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(src, images_dir / src.name)
+        sources.append(src)
         h, w = (int(v) for v in result["image_size"])
         anns, cands = [], []
         for status, items in (("accepted", result["points"]), ("rejected", result["rejected"])):
@@ -144,6 +192,17 @@ def write_review(
         "missing_images": missing,
     }
     dataset = Dataset(out_dir, records, [dict(CATEGORY)], info)
-    coco = save_coco(dataset, out_dir / "review.json")
+    written: list[Path] = []  # images this call created, removed again if it fails
+    try:
+        for src in sources:
+            dst = images_dir / src.name
+            if not dst.exists():
+                written.append(dst)
+            atomic_write_with(dst, lambda p, src=src: shutil.copyfile(src, p))
+        coco = save_coco(dataset, out_dir / "review.json")
+    except BaseException:
+        for dst in written:
+            dst.unlink(missing_ok=True)
+        raise
     n_ann = sum(len(r.annotations) for r in records)
     return ReviewSummary(len(records), n_ann, missing, coco)

@@ -15,14 +15,15 @@ import os
 import sqlite3
 import threading
 import time
-from contextlib import closing
+from collections.abc import Iterator
+from contextlib import closing, contextmanager
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
 from fgam.errors import FgamError
 
-__all__ = ["Record", "ResultsLog", "Retention", "open_readonly", "STATUSES"]
+__all__ = ["Record", "ResultsLog", "Retention", "open_readonly", "reading", "STATUSES"]
 
 STATUSES = ("ok", "alarm", "refused")
 
@@ -117,20 +118,78 @@ def _row_dict(cursor: sqlite3.Cursor, row: tuple) -> dict[str, Any]:
     d = {col[0]: value for col, value in zip(cursor.description, row, strict=True)}
     for key in _JSON_COLUMNS:
         if d.get(key) is not None:
-            d[key] = json.loads(d[key])
+            try:
+                d[key] = json.loads(d[key])
+            except (TypeError, ValueError):
+                where = getattr(cursor.connection, "path", None)
+                log = "the results log" if where is None else f"results log {str(where)!r}"
+                raise FgamError(f"{log}: record {d.get('id')}: {key} is not valid JSON") from None
     return d
 
 
+class _Reader(sqlite3.Connection):
+    """A read-only connection to a log that knows its file, to name it in errors."""
+
+    path: Path
+
+
 def open_readonly(path: str | os.PathLike) -> sqlite3.Connection:
-    """A read-only connection to an existing log (rows come back as dicts)."""
+    """A read-only connection to an existing log (rows come back as dicts).
+
+    Raises
+    ------
+    FgamError
+        `path` does not exist, is not an SQLite database, or is one without the log's
+        ``results`` table (not an fgam results log).
+    """
     p = Path(path)
     if not p.is_file():
         raise FgamError(f"results database {str(p)!r} does not exist")
-    conn = sqlite3.connect(
-        f"{p.resolve().as_uri()}?mode=ro", uri=True, timeout=10.0, check_same_thread=False
-    )
+    conn = None
+    try:
+        conn = sqlite3.connect(
+            f"{p.resolve().as_uri()}?mode=ro",
+            uri=True,
+            timeout=10.0,
+            check_same_thread=False,
+            factory=_Reader,
+        )
+        conn.path = p
+        have = {r[1] for r in conn.execute("PRAGMA table_info(results)").fetchall()}
+    except sqlite3.DatabaseError as exc:
+        if conn is not None:
+            conn.close()
+        raise FgamError(f"results database {str(p)!r}: {exc}") from None
+    lacking = [c for c in ("id", *_COLUMNS) if c not in have]
+    if lacking:
+        conn.close()
+        # SQLite takes a 0-byte file for an empty database: say what it is instead.
+        if not have:
+            what = "an empty file" if p.stat().st_size == 0 else "a database with no results table"
+        else:
+            more = f" and {len(lacking) - 3} more" if len(lacking) > 3 else ""
+            what = f"its results table lacks the column(s) {', '.join(lacking[:3])}{more}"
+        raise FgamError(f"{str(p)!r} is not an fgam results log ({what})")
     conn.row_factory = _row_dict
     return conn
+
+
+@contextmanager
+def reading(conn: sqlite3.Connection) -> Iterator[sqlite3.Connection]:
+    """Use `conn`, then close it; an SQLite error on the way becomes one naming the log.
+
+    Raises
+    ------
+    FgamError
+        The database could not be read (a truncated or corrupt file, a locked database).
+    """
+    try:
+        with closing(conn):
+            yield conn
+    except sqlite3.DatabaseError as exc:
+        where = getattr(conn, "path", None)
+        name = "results database" if where is None else f"results database {str(where)!r}"
+        raise FgamError(f"{name}: {exc}") from None
 
 
 @dataclass(frozen=True)
@@ -296,7 +355,7 @@ class ResultsLog:
 
     def get(self, record_id: int) -> dict[str, Any] | None:
         """The row with `record_id`, or None."""
-        with closing(self.reader()) as conn:
+        with reading(self.reader()) as conn:
             return conn.execute("SELECT * FROM results WHERE id = ?", (record_id,)).fetchone()
 
     def query(
@@ -352,5 +411,5 @@ def query_rows(
     sql += " ORDER BY id DESC"
     if limit > 0:
         sql += f" LIMIT {int(limit)}"
-    with closing(conn):
+    with reading(conn):
         return conn.execute(sql, args).fetchall()

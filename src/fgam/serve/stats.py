@@ -7,13 +7,13 @@ import re
 import sqlite3
 import time
 from collections import Counter
-from contextlib import closing
 from datetime import datetime, timezone
 from typing import Any
 
 import numpy as np
 
 from fgam.errors import FgamError
+from fgam.serve.log import reading
 
 __all__ = ["compute_stats", "format_stats", "parse_since"]
 
@@ -75,12 +75,17 @@ def compute_stats(
         answered; None when none was answered), ``alarms_by_reason``, ``refused_by_reason``,
         ``stations`` (answered per station), ``latency_ms`` (``p50``, ``p90``, ``p99``,
         ``n``), ``first`` and ``last`` (unix times).
+
+    Raises
+    ------
+    FgamError
+        The log could not be read (a truncated or corrupt file).
     """
     where, args = "", []
     if since is not None:
         where, args = " WHERE time >= ?", [float(since)]
     conn.row_factory = None
-    with closing(conn):
+    with reading(conn):
         rows = conn.execute(
             f"SELECT status, reason, count(*), min(time), max(time) FROM results{where} "
             "GROUP BY status, reason",
