@@ -213,3 +213,30 @@ def test_the_usual_label_count_is_the_most_common_among_labelled_images(tmp_path
     dataset = Dataset(tmp_path, records, [])
     assert dataset.usual_label_count() == 2
     assert Dataset(tmp_path, [rec(1, 0)], []).usual_label_count() == 0
+
+
+def test_one_joint_labelled_twice_is_a_problem(tmp_path):
+    doc = _doc(_write_images(tmp_path, 2))
+    twin = {**doc["annotations"][0], "id": 99, "keypoints": [21.0, 13.0, 2]}
+    doc["annotations"].append(twin)
+    with pytest.raises(DatasetError) as exc:
+        load_coco(_save(tmp_path, doc))
+    assert exc.value.problems == [
+        "image 1 'img/0.png': annotations 10 and 99 label the same point (20.25, 12.5) "
+        "(within 2.0 px): one joint labelled twice?"
+    ]
+    twin["keypoints"] = [24.0, 12.5, 2]  # 3.75 px away: another joint
+    assert len(load_coco(_save(tmp_path, doc)).images[0].annotations) == 2
+
+
+def test_a_bom_and_integral_float_sizes_are_read(tmp_path):
+    doc = _doc(_write_images(tmp_path, 2))
+    doc["images"][0]["height"], doc["images"][0]["width"] = float(H), float(W)
+    path = tmp_path / "data.json"
+    path.write_bytes(b"\xef\xbb\xbf" + json.dumps(doc).encode())
+    data = load_coco(path)
+    assert (data.images[0].height, data.images[0].width) == (H, W)
+    assert isinstance(data.images[0].height, int)
+    doc["images"][0]["height"] = 40.5
+    with pytest.raises(DatasetError, match="'height' must be a positive integer, got 40.5"):
+        load_coco(_save(tmp_path, doc))

@@ -269,7 +269,8 @@ def test_train_names_the_images_holding_fewer_labels_than_most(tmp_path, scenes,
     # not a shortage
     def rec(i, n):
         anns = tuple(
-            Annotation(10 * i + j, i, 1, (0.0, 0.0, 10.0, 10.0), (5.0, 5.0)) for j in range(n)
+            Annotation(10 * i + j, i, 1, (0.0, 0.0, 10.0, 10.0), (2.0 + 3 * j, 5.0))
+            for j in range(n)
         )
         return ImageRecord(i, f"images/{i}.png", 64, 64, anns)
 
@@ -386,3 +387,44 @@ def test_train_warns_when_the_best_epoch_comes_late(tmp_path):
     assert warning_with(best_epoch=total - training["epochs"] // 5 + 1) is not None
     assert warning_with(best_epoch=9, epochs=9, epochs_frozen=0) is None
     assert warning_with(best_epoch=None) is None
+
+
+def test_dataset_warnings_name_images_with_extra_labels_or_another_size(tmp_path, scenes):
+    from fgam.dataset import CATEGORY, Annotation, Dataset, ImageRecord, save_coco
+    from fgam.train.cli import dataset_warnings
+
+    assert dataset_warnings(scenes) == []
+
+    def rec(i, n, size=(64, 64)):
+        anns = tuple(
+            Annotation(10 * i + j, i, 1, (0.0, 0.0, 10.0, 10.0), (2.0 + 3 * j, 5.0))
+            for j in range(n)
+        )
+        return ImageRecord(i, f"images/{i}.png", *size, anns)
+
+    recs = [rec(i, 2) for i in range(8)] + [rec(8, 3), rec(9, 2, (48, 64)), rec(10, 0, (64, 48))]
+    path = save_coco(Dataset(tmp_path, recs, [CATEGORY]), tmp_path / "mixed.json")
+    extra, sizes = dataset_warnings(path)
+    assert extra.startswith(
+        "1 of 11 images holds more labels than most (2): images/8.png (3). The model gives "
+        "at most 2 points per image"
+    )
+    assert sizes.startswith(
+        "2 of 11 images are not 64x64 px like the rest: images/9.png (48x64), "
+        "images/10.png (64x48). The network sees every image resized"
+    )
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [
+        ("lr", float("nan"), "lr must be a positive learning rate, got nan"),
+        ("lr_finetune", float("inf"), "lr_finetune must be a positive learning rate, got inf"),
+        ("lr", 0.0, "lr must be a positive learning rate"),
+        ("width", float("nan"), "width must be positive and at most 4"),
+        ("width", 1e6, "width must be positive and at most 4"),
+    ],
+)
+def test_options_refuse_rates_and_widths_that_are_not_finite(field, value, match):
+    with pytest.raises(ValueError, match=match):
+        TrainOptions(data="d", out="m", **{field: value}).validate()

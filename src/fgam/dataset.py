@@ -168,6 +168,10 @@ class Dataset:
         return len(self.images)
 
 
+#: Two labels of one image this close (px) are one joint labelled twice.
+DUPLICATE_PX = 2.0
+
+
 def _is_int(v: Any) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
@@ -204,7 +208,7 @@ def load_coco(path: str | os.PathLike, check_files: bool = True) -> Dataset:
     """
     path = Path(path)
     try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
+        doc = json.loads(path.read_text(encoding="utf-8-sig"))  # a BOM is allowed
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise DatasetError([f"{path}: cannot read the JSON file: {exc}"]) from exc
     if not isinstance(doc, dict):
@@ -252,8 +256,11 @@ def load_coco(path: str | os.PathLike, check_files: bool = True) -> Dataset:
         else:
             names[name] = img["id"]
         for key in ("height", "width"):
-            if not _is_int(img.get(key)) or img[key] <= 0:
-                problems.append(f"{tag}: '{key}' must be a positive integer, got {img.get(key)!r}")
+            value = img.get(key)
+            if isinstance(value, float) and value.is_integer():  # 1024.0, as some tools write
+                img[key] = value = int(value)
+            if not _is_int(value) or value <= 0:
+                problems.append(f"{tag}: '{key}' must be a positive integer, got {value!r}")
                 ok = False
         images[img["id"]] = img
         if ok and check_files:
@@ -375,6 +382,16 @@ def load_coco(path: str | os.PathLike, check_files: bool = True) -> Dataset:
                     visibility=vis,
                 )
             )
+
+    for anns in per_image.values():  # one joint labelled twice
+        for i, a in enumerate(anns):
+            for b in anns[i + 1 :]:
+                if math.dist(a.point, b.point) <= DUPLICATE_PX:
+                    problems.append(
+                        f"{_image_tag(images[a.image_id])}: annotations {a.id} and {b.id} "
+                        f"label the same point {a.point} (within {DUPLICATE_PX} px): one "
+                        "joint labelled twice?"
+                    )
 
     for cat_id in sorted(used_categories):
         declared = categories[cat_id].get("keypoints")

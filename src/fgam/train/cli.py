@@ -26,6 +26,7 @@ __all__ = [
     "run_train",
     "schedule_warning",
     "sizes_summary",
+    "dataset_warnings",
     "label_count_note",
     "acceptance_warning",
     "add_export_arguments",
@@ -174,6 +175,8 @@ def run_train(args: argparse.Namespace) -> int:
     """Run ``fgam train``; prints the model directory written."""
     from fgam.train.pipeline import train_model
 
+    for warning in dataset_warnings(args.data):
+        print(f"fgam train: warning: {warning}", file=sys.stderr)
     note = label_count_note(args.data)
     if note:
         print(f"fgam train: note: {note}", file=sys.stderr)
@@ -241,9 +244,7 @@ def label_count_note(data) -> str | None:
     if not short:
         return None
     labelled = sum(1 for r in dataset.images if r.annotations)
-    named = ", ".join(f"{r.file_name} ({len(r.annotations)})" for r in short[:SHORT_IMAGES_NAMED])
-    if len(short) > SHORT_IMAGES_NAMED:
-        named += f" and {len(short) - SHORT_IMAGES_NAMED} more"
+    named = _named(short, lambda r: str(len(r.annotations)))
     return (
         f"{len(short)} of the {labelled} labelled images "
         f"{'holds' if len(short) == 1 else 'hold'} fewer labels than most "
@@ -251,6 +252,63 @@ def label_count_note(data) -> str | None:
         "cost the accept rule most of its right ones: label it, or leave the image as it "
         "is where that joint is out of view"
     )
+
+
+def _named(records: list, what) -> str:
+    """The first :data:`SHORT_IMAGES_NAMED` of `records` as ``name (what)``, and a count of
+    the rest."""
+    named = ", ".join(f"{r.file_name} ({what(r)})" for r in records[:SHORT_IMAGES_NAMED])
+    if len(records) > SHORT_IMAGES_NAMED:
+        named += f" and {len(records) - SHORT_IMAGES_NAMED} more"
+    return named
+
+
+def dataset_warnings(data) -> list[str]:
+    """Lines on what the training set holds that the model will not see as labelled.
+
+    - Images with more labels than most (``k``, as ``fgam train`` sets it): the localizer
+      gives at most k points per image, so on such a part it would find k of its joints
+      and leave the others without an alarm.
+    - Images of another size than most: every image is resized to the one network input
+      and the model records that one size, so the others are seen squeezed or stretched.
+
+    Parameters
+    ----------
+    data : path
+        The COCO file ``fgam train`` is given.
+
+    Raises
+    ------
+    DatasetError
+        The file cannot be read or is not a valid dataset.
+    """
+    from collections import Counter
+
+    from fgam.dataset import load_coco
+
+    dataset = load_coco(data, check_files=False)
+    lines = []
+    k = dataset.usual_label_count()
+    extra = [r for r in dataset.images if len(r.annotations) > k]
+    if extra:
+        lines.append(
+            f"{len(extra)} of {len(dataset.images)} images "
+            f"{'holds' if len(extra) == 1 else 'hold'} more labels than most ({k}): "
+            f"{_named(extra, lambda r: str(len(r.annotations)))}. The model gives at most "
+            f"{k} points per image, so on such a part it finds {k} joints and no alarm for "
+            "the rest: label every image of the line alike (or train a model per part)"
+        )
+    sizes = Counter((r.height, r.width) for r in dataset.images)
+    if len(sizes) > 1:
+        (h, w), _ = sizes.most_common(1)[0]
+        other = [r for r in dataset.images if (r.height, r.width) != (h, w)]
+        lines.append(
+            f"{len(other)} of {len(dataset.images)} images are not {h}x{w} px like the "
+            f"rest: {_named(other, lambda r: f'{r.height}x{r.width}')}. The network sees "
+            "every image resized to one input, so these are squeezed or stretched: train "
+            "one model per camera setting"
+        )
+    return lines
 
 
 #: ``fgam train`` warns when the best validation loss came in this last share of the

@@ -192,8 +192,8 @@ class TrainOptions:
         """
         if self.arch not in ARCHS:
             raise ValueError(f"unknown architecture {self.arch!r}; choose one of {ARCHS}")
-        if self.resolved_width() <= 0:
-            raise ValueError(f"width must be positive, got {self.width}")
+        if not (0 < self.resolved_width() <= 4):
+            raise ValueError(f"width must be positive and at most 4, got {self.width}")
         m = SIZE_MULTIPLE[self.arch]
         h, w = self.resolved_input(auto)
         if h <= 0 or w <= 0 or h % m or w % m:
@@ -213,8 +213,9 @@ class TrainOptions:
             raise ValueError("epoch counts must be >= 0 and not both 0")
         if self.batch_size < 1:
             raise ValueError(f"batch size must be >= 1, got {self.batch_size}")
-        if self.lr <= 0 or self.lr_finetune <= 0:
-            raise ValueError("learning rates must be positive")
+        for name, lr in (("lr", self.lr), ("lr_finetune", self.lr_finetune)):
+            if not (0 < lr < 1e3):  # NaN and infinities too
+                raise ValueError(f"{name} must be a positive learning rate, got {lr}")
         if not 0.0 < self.val_fraction < 1.0:
             raise ValueError(f"val_fraction must lie in (0, 1), got {self.val_fraction}")
         if self.gradient not in ("darknet", "squared"):
