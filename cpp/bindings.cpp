@@ -138,7 +138,7 @@ py::array_t<float> area_downscale(const py::array_t<uint8_t, py::array::c_style>
 PYBIND11_MODULE(_matcher, m) {
   m.doc() = "NCC template matching kernels of fgam (see fgam.matcher).";
   m.def("kernel_path", []() { return std::string(fgam::path_name(fgam::best_path())); },
-        "Name of the fastest kernel path this CPU supports (never avx512bw, slower than avx2).");
+        "Name of the fastest kernel path this CPU supports (never avx512bw: see best_path).");
   m.def(
       "available_paths",
       []() {

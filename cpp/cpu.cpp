@@ -145,7 +145,8 @@ bool path_supported(int path) {
 
 int best_path() {
   // avx512bw is left to `path`: without VNNI its 3 instructions per 64 products ran slower
-  // than avx2's per 32 on Sapphire Rapids (bench_matcher.py), so avx2 serves such CPUs.
+  // than avx2's per 32 on Sapphire Rapids (bench_matcher.py), so avx2 serves such CPUs. On
+  // Zen 5 it ran faster than avx2, but Zen 5 has VNNI; no CPU with BW alone was measured.
   for (int p = kNumPaths - 1; p > kScalar; --p)
     if (p != kAvx512Bw && path_supported(p)) return p;
   return kScalar;
