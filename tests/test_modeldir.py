@@ -393,3 +393,26 @@ def test_a_file_or_an_impossible_name_is_not_a_model_directory(tmp_path):
         load_model_dir(afile)
     with pytest.raises(InvalidModel, match="File name too long"):
         load_model_dir(tmp_path / ("m" * 5000))
+
+
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        (lambda c: c["anchors"][0].pop(), r"output head_8 has shape \[1, 24, 32, 40\], the "),
+        (lambda c: c.update(num_classes=2), r"asks \[1, 27, 32, 40\] \(3 anchors x 9 values"),
+    ],
+    ids=["anchors", "classes"],
+)
+def test_heads_that_do_not_fit_the_configuration_are_refused_at_load(tmp_path, change, match):
+    import shutil
+
+    from fgam import Localizer
+    from fgam.modeldir import default_model_dir
+
+    model = tmp_path / "model"
+    shutil.copytree(default_model_dir(), model)
+    config = json.loads((model / "fgam.json").read_text())
+    change(config)
+    (model / "fgam.json").write_text(json.dumps(config))
+    with pytest.raises(InvalidModel, match=match):
+        Localizer.load(model)

@@ -278,6 +278,20 @@ class AttentionModel:
                 f"{onnx_path} has {len(self.session.get_outputs())} outputs, "
                 f"expected one per stride {config.strides}"
             )
+        # Where the file states its outputs' shapes, they must fit the configuration now,
+        # not at the first image.
+        nv = 5 + config.num_classes + 2 * config.keypoints
+        heads = zip(self.session.get_outputs(), config.strides, config.anchors, strict=True)
+        for out, stride, head_anchors in heads:
+            expected = [1, len(head_anchors) * nv, h // stride, w // stride]
+            shape = list(out.shape)
+            if len(shape) != 4 or any(
+                isinstance(d, int) and d != e for d, e in zip(shape, expected, strict=True)
+            ):
+                raise InvalidModel(
+                    f"{onnx_path}: output {out.name} has shape {shape}, the configuration asks "
+                    f"{expected} ({len(head_anchors)} anchors x {nv} values at stride {stride})"
+                )
         self._input_name = inputs[0].name
 
     def forward(self, tensor: np.ndarray) -> list[np.ndarray]:
