@@ -240,3 +240,17 @@ def test_a_bom_and_integral_float_sizes_are_read(tmp_path):
     doc["images"][0]["height"] = 40.5
     with pytest.raises(DatasetError, match="'height' must be a positive integer, got 40.5"):
         load_coco(_save(tmp_path, doc))
+
+
+def test_visible_leaves_out_occluded_labels_unless_all_are(tmp_path):
+    doc = _doc(_write_images(tmp_path, 3))
+    doc["annotations"][1]["keypoints"][2] = 1  # occluded
+    data = load_coco(_save(tmp_path, doc))
+    shown = data.visible()
+    assert [len(r.annotations) for r in shown.images] == [1, 0, 1]
+    assert [len(r.annotations) for r in data.images] == [1, 1, 1]  # the dataset is unchanged
+    assert shown.points(shown.images[0]).tolist() == [[20.25, 12.5]]
+    for ann in doc["annotations"]:
+        ann["keypoints"][2] = 1
+    every = load_coco(_save(tmp_path, doc))
+    assert every.visible() is every  # an export that marks every label so

@@ -428,3 +428,43 @@ def test_dataset_warnings_name_images_with_extra_labels_or_another_size(tmp_path
 def test_options_refuse_rates_and_widths_that_are_not_finite(field, value, match):
     with pytest.raises(ValueError, match=match):
         TrainOptions(data="d", out="m", **{field: value}).validate()
+
+
+def test_the_tips_look_is_learned_from_visible_labels_alone(scenes):
+    from fgam.dataset import load_coco
+    from fgam.train.model import ArchConfig
+    from fgam.train.pipeline import _prepare_meta
+
+    data = load_coco(scenes)
+    hidden = data.images[0].annotations[0]
+    occluded = dataclasses.replace(
+        data,
+        images=[
+            dataclasses.replace(r, annotations=tuple(
+                dataclasses.replace(a, visibility=1) if a is hidden else a for a in r.annotations
+            ))
+            for r in data.images
+        ],
+    )  # fmt: skip
+    dropped = dataclasses.replace(
+        data,
+        images=[
+            dataclasses.replace(r, annotations=tuple(a for a in r.annotations if a is not hidden))
+            for r in data.images
+        ],
+    )
+    options = TrainOptions(data=scenes, out="m")
+    arch = ArchConfig("fgam", 0.25, (128, 160))
+    meta_occluded = _prepare_meta(occluded, options, arch)
+    meta_dropped = _prepare_meta(dropped, options, arch)
+    meta_all = _prepare_meta(data, options, arch)
+    for a, b in zip(meta_occluded["templates"], meta_dropped["templates"], strict=True):
+        assert np.array_equal(a, b)
+    assert meta_occluded["safeguards"] == meta_dropped["safeguards"]
+    assert meta_occluded["refine_fit"] == meta_dropped["refine_fit"]
+    # the occluded label still counts as a point of the training set
+    assert meta_occluded["training"]["n_points"] == meta_all["training"]["n_points"]
+    assert not all(
+        np.array_equal(a, b)
+        for a, b in zip(meta_all["templates"], meta_dropped["templates"], strict=True)
+    )

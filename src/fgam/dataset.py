@@ -158,6 +158,23 @@ class Dataset:
         """The points of `rec` as a float64 ``(m, 2)`` array of ``(x, y)``."""
         return np.array([a.point for a in rec.annotations], np.float64).reshape(-1, 2)
 
+    def visible(self) -> Dataset:
+        """The dataset without its occluded labels (COCO visibility 1), or itself where it
+        has none, or where every label is occluded (an export that marks them all so).
+
+        What a tip looks like (templates, the refiner, the safeguards' floors) is learned
+        from the tips that can be seen; every label still trains the detector and the
+        accept rule.
+        """
+        labels = [a for r in self.images for a in r.annotations]
+        if all(a.visibility == 2 for a in labels) or all(a.visibility != 2 for a in labels):
+            return self
+        images = [
+            replace(r, annotations=tuple(a for a in r.annotations if a.visibility == 2))
+            for r in self.images
+        ]
+        return replace(self, images=images)
+
     def usual_label_count(self) -> int:
         """How many points an image of this line shows: the most common count among the
         images that hold any (0 where none does)."""

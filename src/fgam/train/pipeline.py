@@ -60,11 +60,12 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
     if n_points == 0:
         raise DatasetError(["the training set holds no labelled point"])
     images = [dataset.read(r) for r in dataset.images]
-    points = [dataset.points(r) for r in dataset.images]
+    shown = dataset.visible()  # the tips' look is learned from those that can be seen
+    points = [shown.points(r) for r in shown.images]
     choice = choose_scale(
         images,
         points,
-        [a.bbox for r in dataset.images for a in r.annotations],
+        [a.bbox for r in shown.images for a in r.annotations],
         template_size=options.template_size,
         pool=ModelConfig.pool,
         seed=options.seed,
@@ -114,7 +115,7 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
         config.safeguards.saturation_fraction = PLAIN_CLIPPED_LIMIT
     refine = choice.refine
     config.safeguards.refine_max_step = refine.max_step
-    safeguards = calibrate(dataset, templates, config)
+    safeguards = calibrate(shown, templates, config)
     data = Path(options.data)
     return {
         "anchors": heads,
@@ -203,7 +204,7 @@ def _fit_on_detections(
         meta["scores"]["safeguards_fit"] = "labelled boxes (the detector found too few)"
         if held >= 0.5 * n_points:
             try:
-                safeguards = calibrate(dataset, meta["templates"], config, boxes=boxes)
+                safeguards = calibrate(dataset.visible(), meta["templates"], config, boxes=boxes)
             except ValueError:
                 pass
             else:
