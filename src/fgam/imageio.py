@@ -271,13 +271,12 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
         raise InvalidImage(f"{str(p)!r} is a directory, not an image file")
     if not stat.S_ISREG(st.st_mode):
         raise InvalidImage(f"{str(p)!r} is not a regular file")
+    if st.st_size > MAX_FILE_BYTES:
+        raise InvalidImage(
+            f"{str(p)!r} is {st.st_size} bytes, more than the {MAX_FILE_BYTES} "
+            "(fgam.imageio.MAX_FILE_BYTES) an image file may have"
+        )
     try:
-        size = st.st_size
-        if size > MAX_FILE_BYTES:
-            raise InvalidImage(
-                f"{str(p)!r} is {size} bytes, more than the {MAX_FILE_BYTES} "
-                "(fgam.imageio.MAX_FILE_BYTES) an image file may have"
-            )
         data = p.read_bytes()
     except OSError as exc:
         raise InvalidImage(f"{str(p)!r} cannot be read: {exc.strerror or exc}") from None

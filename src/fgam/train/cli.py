@@ -175,9 +175,10 @@ def run_train(args: argparse.Namespace) -> int:
     """Run ``fgam train``; prints the model directory written."""
     from fgam.train.pipeline import train_model
 
-    for warning in dataset_warnings(args.data):
+    dataset = _dataset(args.data)  # read once for both
+    for warning in dataset_warnings(dataset):
         print(f"fgam train: warning: {warning}", file=sys.stderr)
-    note = label_count_note(args.data)
+    note = label_count_note(dataset)
     if note:
         print(f"fgam train: note: {note}", file=sys.stderr)
     out = train_model(options_from_args(args))
@@ -228,17 +229,15 @@ def label_count_note(data) -> str | None:
 
     Parameters
     ----------
-    data : path
-        The COCO file ``fgam train`` is given.
+    data : path or Dataset
+        The COCO file ``fgam train`` is given, or that file read.
 
     Raises
     ------
     DatasetError
         The file cannot be read or is not a valid dataset.
     """
-    from fgam.dataset import load_coco
-
-    dataset = load_coco(data, check_files=False)
+    dataset = _dataset(data)
     k = dataset.usual_label_count()
     short = [r for r in dataset.images if 0 < len(r.annotations) < k]
     if not short:
@@ -252,6 +251,14 @@ def label_count_note(data) -> str | None:
         "cost the accept rule most of its right ones: label it, or leave the image as it "
         "is where that joint is out of view"
     )
+
+
+def _dataset(data):
+    """`data` if it is a read dataset, else the COCO file it names, read without its images
+    (DatasetError where it cannot be)."""
+    from fgam.dataset import Dataset, load_coco
+
+    return data if isinstance(data, Dataset) else load_coco(data, check_files=False)
 
 
 def _named(records: list, what) -> str:
@@ -274,19 +281,12 @@ def dataset_warnings(data) -> list[str]:
 
     Parameters
     ----------
-    data : path
-        The COCO file ``fgam train`` is given.
-
-    Raises
-    ------
-    DatasetError
-        The file cannot be read or is not a valid dataset.
+    data : path or Dataset
+        As :func:`label_count_note` takes it.
     """
     from collections import Counter
 
-    from fgam.dataset import load_coco
-
-    dataset = load_coco(data, check_files=False)
+    dataset = _dataset(data)
     lines = []
     k = dataset.usual_label_count()
     extra = [r for r in dataset.images if len(r.annotations) > k]
