@@ -12,7 +12,7 @@ from fgam.glare import GlareCheck, GlareMatch, flatten_brightest
 from fgam.matcher import locate
 from fgam.safeguards import PointEvidence, assess, saturated_fraction
 from fgam.templates import cut_patch
-from fgam.types import ROI, Safeguards
+from fgam.types import FORMAT_VERSION, ROI, Safeguards
 
 TIP = (100.3, 80.6)
 SHAPE = (40, 30)
@@ -136,10 +136,10 @@ def test_the_model_file_reads_and_checks_the_glare_fields():
     six["safeguards"]["ncc_floor"] = 0.69
     assert parse_config(six).glare_floor == 0.69  # formats 5 and 6 held it to the NCC floor
     assert GlareCheck.for_model(parse_config(six), [np.zeros((3, 3), np.uint8)]).floor == 0.69
-    # written again (format 7), each keeps its floor, or none
+    # written again (the current format), each keeps its floor, or none
     for d, floor in ((six, 0.69), (_config(glare_check=0.25), None)):
         again = json.loads(parse_config(d).to_json())
-        assert again["format_version"] == 7 and again["glare_floor"] == floor
+        assert again["format_version"] == FORMAT_VERSION and again["glare_floor"] == floor
         assert parse_config(again).glare_floor == floor
     old = _config(format_version=4)
     for key in ("glare_check", "glare_radius", "glare_agree"):

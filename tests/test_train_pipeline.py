@@ -48,6 +48,7 @@ def test_train_writes_a_complete_model_dir_and_export_rebuilds_it(tmp_path, scen
     assert config.arch == "fgam" and config.input_size == (128, 160)
     assert config.training["input_size"] == "given"
     assert config.image_size == (1024, 1280)
+    assert config.bit_depth is None  # 8-bit images
     assert (config.confidence, config.nms_iou, config.k) == (0.85, 0.5, 2)
     # ROIs below the confidence are searched only where an accept rule judges them
     assert config.fill_confidence == (FILL_CONFIDENCE if m.verifier is not None else None)
@@ -91,6 +92,22 @@ def test_train_writes_a_complete_model_dir_and_export_rebuilds_it(tmp_path, scen
         rebuilt = load_model_dir(again).refiner
         for u, v in zip(refiner.weights[0], rebuilt.weights[0], strict=True):
             np.testing.assert_array_equal(u, v)
+
+
+def test_train_keeps_the_bit_depth_of_16_bit_images(tmp_path, capsys):
+    import cv2
+
+    data = write_synthetic_dataset(tmp_path / "s", 4, seed=11)
+    for img in json.loads(data.read_text())["images"]:
+        path = data.parent / img["file_name"]
+        twelve = cv2.imread(str(path), cv2.IMREAD_UNCHANGED).astype(np.uint16) * 16
+        assert cv2.imwrite(str(path), twelve)  # a 12-bit camera's PNGs
+    out = tmp_path / "model"
+    argv = ["--data", str(data), "--out", str(out), "--width", "0.25", "--input-size",
+            "64x80", "--epochs-frozen", "1", "--epochs", "0"]  # fmt: skip
+    assert run_train(_parse(add_train_arguments, argv)) == 0
+    assert load_model_dir(out).config.bit_depth == 12
+    assert "16-bit images read as 12-bit" in capsys.readouterr().err
 
 
 def test_resume_adds_epochs_to_a_finished_run(tmp_path, scenes):

@@ -52,7 +52,7 @@ def _cmd_localize(args: argparse.Namespace) -> int:
     results = []
     warned: set[tuple[int, ...]] = set()
     for image in args.images:
-        gray = as_gray(image)
+        gray = as_gray(image, bit_depth=loc.config.bit_depth)
         warning = camera_mismatch(gray.shape, loc.config.image_size)
         if warning is not None and gray.shape not in warned:
             warned.add(gray.shape)
@@ -93,14 +93,14 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from fgam.synth import render_scene, scene_rng
 
     check_overlay_path(args.out)
+    loc = Localizer.load(args.model)
     if args.image:
-        gray, labels = as_gray(args.image), []
+        gray, labels = as_gray(args.image, bit_depth=loc.config.bit_depth), []
         source = str(args.image)
     else:
         scene = render_scene(scene_rng(args.seed, 0))
         gray, labels = scene.image, [lab.point for lab in scene.labels]
         source = f"synthetic scene (seed {args.seed})"
-    loc = Localizer.load(args.model)
     cold = loc.localize(gray)  # the first call also warms up onnxruntime
     warm = [loc.localize(gray) for _ in range(DEMO_WARM_CALLS)]
     result = warm[-1]

@@ -27,10 +27,16 @@ sub-pixel floats allowed; boxes are in the same frame.
 Images without annotations are allowed (scenes with nothing to find).
 
 Image files are read with OpenCV and returned as uint8 2-D arrays: colour is converted to
-grey; 16-bit images are scaled by their actual bit depth ``b`` (the smallest ``b >= 8``
-with ``max < 2**b``, so 10-, 12- and 16-bit data all fill the 8-bit range) as
-``round(v * 255 / (2**b - 1))``. Training and matching normalise contrast, so the
-per-image gain this implies does not matter; rounding loses less than half a grey level.
+grey; 16-bit images are scaled as ``round(v * 255 / (2**b - 1))`` by one bit depth ``b``
+for the whole dataset, :attr:`Dataset.bit_depth`: the bits its 16-bit images use
+(:func:`fgam.imageio.used_bit_depth`, the smallest ``b >= 8`` with ``max < 2**b``), the
+largest over its files, which :func:`load_coco` finds as it checks them. So 10-, 12- and
+16-bit data fill the 8-bit range, and one camera's images keep one gain: the detector
+sees grey levels as they are (``I / 255``), and the clip level of the safeguards is a
+grey level, so a gain that changed with each image's brightest pixel would change what
+both see. A model keeps the depth it was trained at (``bit_depth`` in ``fgam.json``) and
+reads 16-bit images at it (:func:`fgam.imageio.to_uint8`; an image using more bits is
+scaled by its own). Rounding loses less than half a grey level.
 """
 
 from __future__ import annotations
@@ -48,7 +54,7 @@ import numpy as np
 
 from fgam._atomic import atomic_write_text
 from fgam.errors import DatasetError, InvalidImage
-from fgam.imageio import read_image
+from fgam.imageio import read_gray, read_image, used_bit_depth
 
 __all__ = [
     "CATEGORY",
@@ -127,12 +133,18 @@ class Dataset:
         The COCO categories as found in the file.
     info : dict
         The COCO ``info`` block (empty if the file had none).
+    bit_depth : int or None
+        The bits per pixel that 16-bit images are read at (see the module docstring):
+        the largest any of its 16-bit files uses, as :func:`load_coco` found it, or a
+        model's; None where it holds no 16-bit file or its files were not read (each
+        16-bit image then at its own).
     """
 
     root: Path
     images: list[ImageRecord]
     categories: list[dict]
     info: dict = field(default_factory=dict)
+    bit_depth: int | None = None
 
     def path(self, rec: ImageRecord) -> Path:
         """The file of `rec`."""
@@ -146,7 +158,7 @@ class Dataset:
         InvalidImage
             If the file cannot be read or its size differs from the record.
         """
-        img = read_image(self.path(rec))
+        img = read_image(self.path(rec), self.bit_depth)
         if img.shape != (rec.height, rec.width):
             raise InvalidImage(
                 f"image {rec.id} {rec.file_name!r}: file is {img.shape[1]}x{img.shape[0]} "
@@ -211,7 +223,8 @@ def load_coco(path: str | os.PathLike, check_files: bool = True) -> Dataset:
     path : path
         The JSON file; ``file_name`` values are relative to its folder.
     check_files : bool
-        Also open every image file and compare its size with the record (the default).
+        Also open every image file and compare its size with the record (the default),
+        and find the dataset's ``bit_depth``.
 
     Returns
     -------
@@ -231,6 +244,7 @@ def load_coco(path: str | os.PathLike, check_files: bool = True) -> Dataset:
     if not isinstance(doc, dict):
         raise DatasetError([f"{path}: the top level must be a JSON object"])
     problems: list[str] = []
+    depth: int | None = None  # the largest bit depth a 16-bit file uses
     lists = {}
     for key in ("images", "annotations", "categories"):
         value = doc.get(key)
@@ -282,10 +296,12 @@ def load_coco(path: str | os.PathLike, check_files: bool = True) -> Dataset:
         images[img["id"]] = img
         if ok and check_files:
             try:
-                arr = read_image(root / name)
+                arr = read_gray(root / name)
             except InvalidImage as exc:
                 problems.append(f"{tag}: {exc}")
                 continue
+            if arr.dtype == np.uint16:
+                depth = max(depth or 8, used_bit_depth(arr))
             if arr.shape != (img["height"], img["width"]):
                 problems.append(
                     f"{tag}: file is {arr.shape[1]}x{arr.shape[0]} (WxH), "
@@ -430,7 +446,7 @@ def load_coco(path: str | os.PathLike, check_files: bool = True) -> Dataset:
         for img in images.values()
     ]
     info = doc.get("info") if isinstance(doc.get("info"), dict) else {}
-    return Dataset(root, records, list(categories.values()), dict(info))
+    return Dataset(root, records, list(categories.values()), dict(info), depth)
 
 
 def _relative_name(dataset: Dataset, rec: ImageRecord, folder: Path) -> str:

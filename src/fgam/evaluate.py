@@ -16,7 +16,7 @@ import math
 import re
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -553,6 +553,8 @@ def evaluate(
     _check_images(dataset)
     if report is not None:
         check_report(report)  # before the evaluation, not after it
+    # 16-bit images read as the localizer reads a file: at its model's bit depth
+    dataset = replace(dataset, bit_depth=localizer.config.bit_depth)
     models: dict[str, list[ImageScore]] = {}
     names: list[str] = []
     fgam_results: list[Result] = []

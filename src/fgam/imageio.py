@@ -25,8 +25,10 @@ __all__ = [
     "as_gray",
     "gray_bmp",
     "header_size",
+    "read_gray",
     "read_image",
     "to_uint8",
+    "used_bit_depth",
     "write_image",
 ]
 
@@ -226,24 +228,68 @@ def _decode(data: bytes, name: str) -> np.ndarray:
     return img
 
 
-def to_uint8(image: np.ndarray) -> np.ndarray:
+def used_bit_depth(image: np.ndarray) -> int:
+    """The bits that the values of a uint8 or uint16 image use.
+
+    8 for uint8; for uint16 the smallest ``b >= 8`` with ``max < 2**b`` (a 12-bit camera's
+    image that reaches 4095 uses 12, a dark one less).
+
+    Examples
+    --------
+    >>> used_bit_depth(np.array([[0, 3000]], np.uint16))
+    12
+    >>> used_bit_depth(np.array([[0, 100]], np.uint16)), used_bit_depth(np.zeros(1, np.uint8))
+    (8, 8)
+    """
+    if image.dtype == np.uint8:
+        return 8
+    return max(8, int(image.max()).bit_length() if image.size else 0)
+
+
+def to_uint8(image: np.ndarray, bit_depth: int | None = None) -> np.ndarray:
     """Convert a uint8 or uint16 gray image to uint8.
 
-    16-bit images are scaled by their used bit depth ``b`` (the smallest ``b >= 8`` with
-    ``max < 2**b``) as ``round(v * 255 / (2**b - 1))``, so 10-, 12- and 16-bit data all fill
-    the 8-bit range and a dark 16-bit image is not crushed to black.
+    A 16-bit image is scaled as ``round(v * 255 / (2**b - 1))``, where ``b`` is the
+    camera's `bit_depth` or, where the image uses more bits (:func:`used_bit_depth`), that:
+    so 10-, 12- and 16-bit data fill the 8-bit range, and nothing the camera measured is
+    clipped. Without `bit_depth`, ``b`` is the image's own used depth, which makes a dark
+    image brighter than a bright one of the same camera; :func:`read_image` and the
+    localizer are given the depth of the model's training images.
+
+    Parameters
+    ----------
+    image : ndarray
+        uint8 or uint16, any shape.
+    bit_depth : int, optional
+        The camera's bits per pixel (8 to 16) for 16-bit images; uint8 images are returned
+        as they are.
+
+    Raises
+    ------
+    InvalidImage
+        Another pixel type.
+    ValueError
+        A `bit_depth` outside 8 to 16.
+
+    Examples
+    --------
+    >>> dark = np.array([[0, 1000, 2000]], np.uint16)
+    >>> to_uint8(dark).tolist(), to_uint8(dark, bit_depth=12).tolist()
+    ([[0, 125, 249]], [[0, 62, 125]])
     """
+    if bit_depth is not None and not 8 <= bit_depth <= 16:
+        raise ValueError(f"bit_depth must be 8 to 16, got {bit_depth!r}")
     if image.dtype == np.uint8:
         return image
     if image.dtype == np.uint16:
-        top = int(image.max()) if image.size else 0
-        bits = max(8, top.bit_length())
+        bits = max(used_bit_depth(image), bit_depth or 8)
         return np.rint(image * (255.0 / (2**bits - 1))).astype(np.uint8)
     raise InvalidImage(f"pixel type {image.dtype} is not supported (8 or 16 bit only)")
 
 
-def read_image(path: str | os.PathLike) -> np.ndarray:
-    """Read an image file (BMP, PNG, TIFF, JPEG; 8 or 16 bit; gray or colour) as uint8 gray.
+def read_gray(path: str | os.PathLike) -> np.ndarray:
+    """Read an image file (BMP, PNG, TIFF, JPEG; 8 or 16 bit; gray or colour) as gray pixels
+    of the file's own depth, uint8 or uint16 (:func:`read_image` gives uint8).
 
     A JPEG's EXIF orientation is applied, as labelling tools and the cell server apply it.
     The header's size is checked against :data:`MAX_PIXELS` before decoding. What the
@@ -256,7 +302,7 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     InvalidImage
         The file is missing or unreadable, is larger than :data:`MAX_FILE_BYTES`, is not
         an image OpenCV can decode, has more than :data:`MAX_PIXELS` pixels, or has an
-        unsupported format.
+        unsupported format or pixel type.
     """
     p = Path(path)
     try:
@@ -290,22 +336,42 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
             img = img[:, :, 0]
         else:
             raise InvalidImage(f"{str(p)!r} has {img.shape[2]} channels")
-    try:
-        return np.ascontiguousarray(to_uint8(img))
-    except InvalidImage as exc:
-        raise InvalidImage(f"{str(p)!r}: {exc}") from None
+    if img.dtype not in (np.uint8, np.uint16):
+        raise InvalidImage(
+            f"{str(p)!r}: pixel type {img.dtype} is not supported (8 or 16 bit only)"
+        )
+    return np.ascontiguousarray(img)
 
 
-def as_gray(image: ImageLike, min_size: tuple[int, int] = (1, 1)) -> np.ndarray:
+def read_image(path: str | os.PathLike, bit_depth: int | None = None) -> np.ndarray:
+    """Read an image file (BMP, PNG, TIFF, JPEG; 8 or 16 bit; gray or colour) as uint8 gray.
+
+    :func:`read_gray`, then :func:`to_uint8` with `bit_depth` (16-bit files: the camera's
+    bits per pixel; None: each file's own used depth).
+
+    Raises
+    ------
+    InvalidImage
+        As :func:`read_gray`.
+    """
+    return np.ascontiguousarray(to_uint8(read_gray(path), bit_depth))
+
+
+def as_gray(
+    image: ImageLike, min_size: tuple[int, int] = (1, 1), bit_depth: int | None = None
+) -> np.ndarray:
     """Return `image` as a C-contiguous 2-D uint8 array.
 
     Parameters
     ----------
     image : path or ndarray
-        A file path (see :func:`read_image`), a 2-D uint8 array, or an ``(H, W, 3)`` BGR uint8
-        array (as OpenCV reads colour images).
+        A file path (see :func:`read_image`), a 2-D gray array, or an ``(H, W, 3)`` BGR array
+        (as OpenCV reads colour images); arrays of uint8, or of uint16 as a camera of more
+        than 8 bits gives them.
     min_size : (int, int)
         Smallest accepted ``(height, width)``.
+    bit_depth : int, optional
+        For 16-bit pixels: the camera's bits per pixel (see :func:`to_uint8`).
 
     Raises
     ------
@@ -313,12 +379,10 @@ def as_gray(image: ImageLike, min_size: tuple[int, int] = (1, 1)) -> np.ndarray:
         For any other type, dtype or shape, with the reason.
     """
     if isinstance(image, (str, os.PathLike)):
-        gray = read_image(image)
+        gray = read_image(image, bit_depth)
     elif isinstance(image, np.ndarray):
-        if image.dtype != np.uint8:
-            raise InvalidImage(
-                f"image arrays must be uint8, got {image.dtype} (read 16-bit files by path)"
-            )
+        if image.dtype not in (np.uint8, np.uint16):
+            raise InvalidImage(f"image arrays must be uint8 or uint16, got {image.dtype}")
         if image.size == 0:
             raise InvalidImage(f"the image array is empty (shape {image.shape})")
         if image.ndim == 2:
@@ -329,7 +393,7 @@ def as_gray(image: ImageLike, min_size: tuple[int, int] = (1, 1)) -> np.ndarray:
             raise InvalidImage(
                 f"image arrays must be 2-D gray or HxWx3 BGR, got shape {image.shape}"
             )
-        gray = np.ascontiguousarray(gray)
+        gray = np.ascontiguousarray(to_uint8(gray, bit_depth))
     else:
         raise InvalidImage(f"expected an image path or a numpy array, got {type(image).__name__}")
     if gray.shape[0] < min_size[0] or gray.shape[1] < min_size[1]:

@@ -156,7 +156,7 @@ class Localizer:
     def detect(self, image: ImageLike) -> list[ROI]:
         """The attention stage alone: the ROIs of an image at the model's `confidence`
         (without the fill of :meth:`localize`), highest confidence first."""
-        return self.attention.detect(as_gray(image, self._big))
+        return self.attention.detect(as_gray(image, self._big, self.config.bit_depth))
 
     def localize(self, image: ImageLike) -> Result:
         """Localize the points of interest in one image.
@@ -164,8 +164,10 @@ class Localizer:
         Parameters
         ----------
         image : path or ndarray
-            A file path (BMP, PNG, TIFF, JPEG; 8 or 16 bit), a 2-D uint8 array or an
-            ``(H, W, 3)`` BGR uint8 array. Any size; ROIs are mapped back to it.
+            A file path (BMP, PNG, TIFF, JPEG; 8 or 16 bit), a 2-D gray array or an
+            ``(H, W, 3)`` BGR array, of uint8 or uint16. 16-bit pixels are read at the
+            model's ``bit_depth`` (:func:`fgam.imageio.to_uint8`). Any size; ROIs are
+            mapped back to it.
 
         Returns
         -------
@@ -213,7 +215,7 @@ class Localizer:
     def _run(self, image: ImageLike, judged: list[JudgedCandidate] | None) -> Result:
         """The pipeline; the candidates the rule judges go into `judged` unless None."""
         t0 = time.perf_counter()
-        gray = as_gray(image, self._big)
+        gray = as_gray(image, self._big, self.config.bit_depth)
         t1 = time.perf_counter()
         cfg = self.config
         outputs = self.attention.forward(preprocess(gray, cfg.input_size))

@@ -24,11 +24,11 @@ A model directory holds
     The verifier's context templates (:mod:`fgam.verify`); the rule itself is the
     ``verifier`` entry of ``fgam.json``.
 
-Format 7 added ``glare_floor``; format 6 the glare features to the rule
+Format 8 added ``bit_depth``; format 7 ``glare_floor``; format 6 the glare features to the rule
 (``verifier.features`` may name ``glare_ncc`` and ``clipped``); format 5 ``glare_check``,
 ``glare_radius`` and ``glare_agree``; format 4 ``fill_confidence``; format 3
 ``keypoints``, ``verifier`` and ``context``; format 2 ``refiner``; directories of formats
-1 to 6 are still read. ``preselect`` (0 when absent: every template is matched in full) is
+1 to 7 are still read. ``preselect`` (0 when absent: every template is matched in full) is
 how many templates per ROI a half-resolution pass keeps for the full match
 (:func:`fgam.matcher.locate`).
 ``fill_confidence`` (null when absent: no fill) is how far below ``confidence`` the
@@ -37,7 +37,8 @@ not exceed ``confidence``. ``glare_check`` (null when absent: never) is the clip
 of a point's patch from which :mod:`fgam.glare` checks it (``glare_radius`` and
 ``glare_agree`` in px; ``glare_floor``, null when absent, the score the template clipped
 alike must reach there, which formats 5 and 6 took from ``safeguards.ncc_floor``); it
-needs plain matching (``safeguards.mask_clipped`` false).
+needs plain matching (``safeguards.mask_clipped`` false). ``bit_depth`` (null when absent:
+each 16-bit image at its own) is the bits per pixel 16-bit images are read at, 8 to 16.
 
 :func:`load_model_dir` checks all of it before anything runs (every ``fgam.json`` field's
 type and range, each template, the refiner and context files) and raises
@@ -80,7 +81,7 @@ __all__ = [
     "save_model_dir",
 ]
 
-READABLE_VERSIONS = (1, 2, 3, 4, 5, 6, 7)
+READABLE_VERSIONS = (1, 2, 3, 4, 5, 6, 7, 8)
 CONFIG_NAME = "fgam.json"
 REFINER_NAME = "refine.npz"
 CONTEXT_NAME = "context.npz"
@@ -256,6 +257,8 @@ def parse_config(data: Any) -> ModelConfig:
         d["glare_check"] = _number(d["glare_check"], "glare_check", 1e-6, 1.0)
     if "glare_agree" in d:
         d["glare_agree"] = _number(d["glare_agree"], "glare_agree", 0.0, 64.0)
+    if d.get("bit_depth") is not None:
+        d["bit_depth"] = _integer(d["bit_depth"], "bit_depth", 8, 16)
     d["safeguards"] = _parse_safeguards(d.get("safeguards", {}))
     if version < 7 and d.get("glare_check") is not None:
         d["glare_floor"] = d["safeguards"].ncc_floor  # as formats 5 and 6 checked

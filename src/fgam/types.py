@@ -44,7 +44,7 @@ __all__ = [
 ]
 
 #: The model-directory format that :class:`ModelConfig` describes.
-FORMAT_VERSION = 7
+FORMAT_VERSION = 8
 #: The attention network's file name in a model directory.
 ONNX_NAME = "model.onnx"
 
@@ -327,6 +327,11 @@ class ModelConfig:
     None (models ``fgam train`` writes now): no floor, the accept rule weighing that
     template's NCC at the point (``glare_ncc``); models of formats 5 and 6 hold the NCC
     floor there.
+
+    `bit_depth` is the bits per pixel that the training set's 16-bit images used (the
+    largest over them): 16-bit images are read at it (:func:`fgam.imageio.to_uint8`), so
+    that the camera's grey levels keep the gain the model learned them at. None (8-bit
+    training images, models written before it): each 16-bit image at its own.
     """
 
     arch: str
@@ -350,6 +355,7 @@ class ModelConfig:
     glare_radius: int = 8
     glare_agree: float = 3.5
     glare_floor: float | None = None
+    bit_depth: int | None = None
     safeguards: Safeguards = field(default_factory=Safeguards)
     training: dict[str, Any] = field(default_factory=dict)
     scores: dict[str, Any] = field(default_factory=dict)

@@ -52,8 +52,13 @@ def sniff_format(data: bytes) -> str | None:
     return None
 
 
-def decode_image(data: bytes, max_pixels: int = MAX_PIXELS) -> DecodedImage:
+def decode_image(
+    data: bytes, max_pixels: int = MAX_PIXELS, bit_depth: int | None = None
+) -> DecodedImage:
     """Decode an image body (PNG, BMP, TIFF or JPEG; 8 or 16 bit; gray or colour) to gray uint8.
+
+    A 16-bit image is scaled at `bit_depth`, the camera's bits per pixel (the model's
+    ``bit_depth``; None: the image's own, see :func:`fgam.imageio.to_uint8`).
 
     Raises
     ------
@@ -100,4 +105,4 @@ def decode_image(data: bytes, max_pixels: int = MAX_PIXELS) -> DecodedImage:
         raise InvalidImage(f"the {fmt.upper()} could not be decoded (truncated or corrupt)")
     if img.shape[0] * img.shape[1] > max_pixels:  # e.g. an orientation or page the header hid
         raise InvalidImage(f"the image has {img.size} px, more than the {max_pixels} accepted")
-    return DecodedImage(np.ascontiguousarray(to_uint8(img)), fmt, _EXT[fmt])
+    return DecodedImage(np.ascontiguousarray(to_uint8(img, bit_depth)), fmt, _EXT[fmt])

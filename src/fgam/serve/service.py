@@ -410,7 +410,7 @@ class CellService:
         """
         t_start = t1 = time.perf_counter()
         try:
-            image = decode_image(data, self.config.max_pixels)
+            image = decode_image(data, self.config.max_pixels, self.localizer.config.bit_depth)
             t2 = time.perf_counter()
             # While the workers localizing leave a core free, the SHA-256 is computed
             # beside localizing (hashlib lets go of the GIL), by a hasher thread that first
@@ -575,7 +575,9 @@ class CellService:
             if path is None:
                 return None
             try:
-                gray = decode_image(path.read_bytes(), self.config.max_pixels).gray
+                gray = decode_image(
+                    path.read_bytes(), self.config.max_pixels, self.localizer.config.bit_depth
+                ).gray
             except (OSError, InvalidImage):
                 return None
             result = result_from_dict(row["result"])

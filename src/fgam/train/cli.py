@@ -208,9 +208,10 @@ def sizes_summary(model_dir) -> str:
     boxes = f", boxes' scale {scale:.2f}" if isinstance(scale, (int, float)) else ""
     how = f" ({training['input_size']})" if training.get("input_size") else ""
     image = "x".join(str(v) for v in config.image_size) if config.image_size else "?"
+    depth = f", 16-bit images read as {config.bit_depth}-bit" if config.bit_depth else ""
     return (
         f"{image} images{boxes}: network input {ih}x{iw}{how}, template {th}x{tw}, "
-        f"search margin {config.search_margin} px"
+        f"search margin {config.search_margin} px{depth}"
     )
 
 

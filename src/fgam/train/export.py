@@ -152,6 +152,7 @@ def config_from_checkpoint(state: dict[str, Any]) -> ModelConfig:
             glare_check=meta.get("glare_check"),
             glare_radius=int(meta.get("glare_radius", GLARE_RADIUS)),
             glare_agree=float(meta.get("glare_agree", GLARE_AGREE)),
+            bit_depth=meta.get("bit_depth"),
             safeguards=Safeguards(**meta.get("safeguards", {})),
             training=dict(meta.get("training", {})),
             scores=dict(meta.get("scores", {})),

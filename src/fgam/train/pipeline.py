@@ -13,7 +13,7 @@ from __future__ import annotations
 import hashlib
 import time
 from collections import Counter
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -129,6 +129,7 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
         "glare_check": config.glare_check,
         "glare_radius": glare_radius,
         "glare_agree": glare_agree,
+        "bit_depth": dataset.bit_depth,
         "refiner": refine.refiner.to_arrays() if refine.refiner is not None else None,
         "refine_fit": refine.summary(),
         "safeguards": asdict(safeguards),
@@ -282,6 +283,8 @@ def _train(options: TrainOptions, out: Path) -> Path:
         resume_state = load_checkpoint(out / LAST)
         arch = ArchConfig.from_dict(resume_state["arch"])
         meta = resume_state["meta"]
+        # read as the run began (runs from before bit_depth: each 16-bit image at its own)
+        dataset = replace(dataset, bit_depth=meta.get("bit_depth"))
     else:
         auto = _auto_input(dataset)
         options.validate(auto)
