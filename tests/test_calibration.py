@@ -305,6 +305,29 @@ def test_malformed_files_are_calibration_errors(tmp_path):
         calibrate_camera(tmp_path, "100000x100000", 10.0)
 
 
+def test_files_of_another_version_or_an_impossible_camera_are_refused(tmp_path):
+    camera = true_camera().to_dict()
+    saved = Calibration(np.eye(3), None, (), 0.0).to_dict()
+    assert camera["version"] == saved["version"] == 1
+    for version in (2, "1", None, 1.0):
+        for name, d, load in (("cam", camera, CameraModel.load), ("cal", saved, Calibration.load)):
+            path = tmp_path / f"{name}.json"
+            path.write_text(json.dumps({**d, "version": version}))
+            with pytest.raises(CalibrationError, match=f"of version {version!r}; this fgam reads"):
+                load(path)
+    unversioned = tmp_path / "unversioned.json"
+    unversioned.write_text(json.dumps({k: v for k, v in saved.items() if k != "version"}))
+    assert Calibration.load(unversioned).rms_mm == 0.0  # written by hand, read as version 1
+    singular = np.array(camera["camera_matrix"])
+    for row, col, value in ((0, 0, 0.0), (1, 1, -800.0), (2, 2, 0.0), (2, 0, 1e-3)):
+        bad = singular.copy()
+        bad[row, col] = value
+        path = tmp_path / "k.json"
+        path.write_text(json.dumps({**camera, "camera_matrix": bad.tolist()}))
+        with pytest.raises(CalibrationError, match="is not one of a camera"):
+            CameraModel.load(path)
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [

@@ -58,3 +58,9 @@ def test_localize_warns_once_per_size_when_the_camera_is_not_the_models(tmp_path
     ]
     assert camera_mismatch((1024, 1280), (1024, 1280)) is None
     assert "1080x1920" in camera_mismatch((1080, 1920, 3), (1024, 1280))
+    # an image smaller than the templates: the error alone, no warning before it
+    tiny = tmp_path / "tiny.png"
+    cv2.imwrite(str(tiny), np.full((20, 20), 80, np.uint8))
+    assert main(["localize", str(tiny)]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and "smaller than 40x40" in err[0], err

@@ -254,3 +254,14 @@ def test_visible_leaves_out_occluded_labels_unless_all_are(tmp_path):
         ann["keypoints"][2] = 1
     every = load_coco(_save(tmp_path, doc))
     assert every.visible() is every  # an export that marks every label so
+
+
+def test_a_windows_file_name_gets_a_hint_where_the_file_is(tmp_path):
+    names = _write_images(tmp_path, 2)
+    doc = _doc([names[0].replace("/", "\\"), "img\\absent.png"])
+    with pytest.raises(DatasetError) as err:
+        load_coco(_save(tmp_path, doc))
+    found, absent = err.value.problems
+    assert "does not exist" in found
+    assert "(file names are '/'-separated: 'img/0.png' exists)" in found
+    assert "does not exist" in absent and "separated" not in absent

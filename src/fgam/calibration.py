@@ -47,6 +47,8 @@ __all__ = [
 
 CALIBRATION_FORMAT = "fgam-calibration"
 CAMERA_FORMAT = "fgam-camera"
+#: The version of both files this fgam writes and reads.
+FILE_VERSION = 1
 _IMAGE_SUFFIXES = {".bmp", ".png", ".tif", ".tiff", ".jpg", ".jpeg"}
 # Below this ratio of singular values a point set spans no plane (it lies on a line).
 _COLLINEAR_RATIO = 1e-3
@@ -129,7 +131,7 @@ class CameraModel:
         """JSON-compatible form (what :meth:`save` writes)."""
         return {
             "format": CAMERA_FORMAT,
-            "version": 1,
+            "version": FILE_VERSION,
             "camera_matrix": self.camera_matrix.tolist(),
             "dist_coeffs": self.dist_coeffs.tolist(),
             "image_size": list(self.image_size),
@@ -152,6 +154,12 @@ class CameraModel:
             raise CalibrationError(f"{source} has a malformed camera matrix or coefficients")
         if not np.isfinite(dist).all():
             raise CalibrationError(f"{source} has non-finite distortion coefficients")
+        fx, fy = k[0, 0], k[1, 1]
+        if not (fx > 0 and fy > 0) or k[2].tolist() != [0.0, 0.0, 1.0] or k[1, 0] != 0:
+            raise CalibrationError(
+                f"{source}: the camera matrix is not one of a camera (focal lengths "
+                f"{fx!r} and {fy!r} must be positive, its last row 0 0 1)"
+            )
         if h < 1 or w < 1:
             raise CalibrationError(f"{source} has an image size of {h}x{w}")
         return cls(k, dist, (h, w), rms, used, without)
@@ -224,7 +232,7 @@ class Calibration:
         """JSON-compatible form (what :meth:`save` writes)."""
         return {
             "format": CALIBRATION_FORMAT,
-            "version": 1,
+            "version": FILE_VERSION,
             "homography": self.homography.tolist(),
             "camera": None if self.camera is None else self.camera.to_dict(),
             "rms_mm": self.rms_mm,
@@ -302,6 +310,11 @@ def _reading(source: str, fmt: str, d: Any, kind: str) -> Iterator[None]:
     try:
         if d.get("format") != fmt:
             raise CalibrationError(f"{source} is not an fgam {kind} (format)")
+        version = d.get("version", FILE_VERSION)
+        if type(version) is not int or version != FILE_VERSION:
+            raise CalibrationError(
+                f"{source} is of version {version!r}; this fgam reads version {FILE_VERSION}"
+            )
         yield
     except CalibrationError:
         raise

@@ -52,7 +52,7 @@ def _cmd_localize(args: argparse.Namespace) -> int:
     results = []
     warned: set[tuple[int, ...]] = set()
     for image in args.images:
-        gray = as_gray(image, bit_depth=loc.config.bit_depth)
+        gray = as_gray(image, loc.min_image_shape, loc.config.bit_depth)
         warning = camera_mismatch(gray.shape, loc.config.image_size)
         if warning is not None and gray.shape not in warned:
             warned.add(gray.shape)
@@ -95,7 +95,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     check_overlay_path(args.out)
     loc = Localizer.load(args.model)
     if args.image:
-        gray, labels = as_gray(args.image, bit_depth=loc.config.bit_depth), []
+        gray, labels = as_gray(args.image, loc.min_image_shape, loc.config.bit_depth), []
         source = str(args.image)
     else:
         scene = render_scene(scene_rng(args.seed, 0))

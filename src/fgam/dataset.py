@@ -298,7 +298,10 @@ def load_coco(path: str | os.PathLike, check_files: bool = True) -> Dataset:
             try:
                 arr = read_gray(root / name)
             except InvalidImage as exc:
-                problems.append(f"{tag}: {exc}")
+                posix, hint = name.replace("\\", "/"), ""
+                if posix != name and (root / posix).is_file():  # a Windows export's name
+                    hint = f" (file names are '/'-separated: {posix!r} exists)"
+                problems.append(f"{tag}: {exc}{hint}")
                 continue
             if arr.dtype == np.uint16:
                 depth = max(depth or 8, used_bit_depth(arr))

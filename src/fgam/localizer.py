@@ -153,6 +153,12 @@ class Localizer:
         """Number of points expected per image."""
         return self.config.k
 
+    @property
+    def min_image_shape(self) -> tuple[int, int]:
+        """The smallest ``(height, width)`` of an image it localizes in: its largest
+        template's."""
+        return self._big
+
     def detect(self, image: ImageLike) -> list[ROI]:
         """The attention stage alone: the ROIs of an image at the model's `confidence`
         (without the fill of :meth:`localize`), highest confidence first."""
