@@ -16,6 +16,7 @@ from fgam.calibration import (
     Calibration,
     CalibrationError,
     CameraModel,
+    PairResidual,
     calibrate_camera,
     fit_calibration,
     read_pairs,
@@ -188,6 +189,9 @@ def test_calibrate_cli_prints_errors_and_flags_rejected(tmp_path, capsys):
 
 
 GOOD = ["0,0,0,0", "100,0,10,0", "100,100,10,10", "0,100,0,10", "50,20,5,2"]
+# A rectangle of marks whose last two robot points are swapped: any 4 pairs fit exactly,
+# but this fit's horizon (where its denominator w is 0) runs between the marks.
+SWAPPED = ["100,100,10,10", "1100,100,110,10", "1100,900,10,90", "100,900,110,90"]
 
 
 @pytest.mark.parametrize(
@@ -196,6 +200,15 @@ GOOD = ["0,0,0,0", "100,0,10,0", "100,100,10,10", "0,100,0,10", "50,20,5,2"]
         (GOOD[:3], "3 pair(s) given; a homography needs at least 4"),
         (["0,0,0,0", "10,10,1,1", "20,20,2,2", "30,30,3,3", "40,40,4,4"], "collinear"),
         (["0,0,0,0", "100,0,10,0", "50,0,5,0", "0,100,0,10"], "three of the 4 pixel points"),
+        (
+            ["0,0,0,0", "100,0,10,0", "200,0,20,0", "300,0,30,0", "0,100,0,10"],
+            "4 of the 5 pixel points are collinear: a homography needs 4 points, no three",
+        ),
+        (
+            ["0,0,0,0", "100,3,10,0", "200,0,20,0", "300,1,30,0", "0,100,0,10"],
+            "4 of the 5 robot points are collinear",
+        ),
+        (SWAPPED, "the pairs are crossed (a robot point swapped with another?)"),
         ([*GOOD[:4], "100,100,20,20"], "duplicated pixel point (100, 100)"),
         ([*GOOD[:4], "60,60,10,10"], "duplicated robot point (10, 10)"),
         ([*GOOD[:4], "abc,1,2,3"], "line 5: 'abc' is not a finite number"),
@@ -211,6 +224,9 @@ GOOD = ["0,0,0,0", "100,0,10,0", "100,100,10,10", "0,100,0,10", "50,20,5,2"]
         "too-few",
         "collinear",
         "three-collinear",
+        "four-of-five-collinear",
+        "four-of-five-robot-collinear",
+        "swapped",
         "dup-pixel",
         "dup-robot",
         "text",
@@ -242,6 +258,8 @@ def test_bad_files_raise_calibration_error(tmp_path):
         calibrate_camera(tmp_path, "9x6", 10.0)
     with pytest.raises(CalibrationError, match="COLSxROWS"):
         calibrate_camera(tmp_path, "9by6", 10.0)
+    with pytest.raises(CalibrationError, match="is not a folder"):
+        calibrate_camera(bad, "9x6", 10.0)
 
 
 def test_random_pairs_are_refused_not_fitted_exactly(tmp_path, capsys):
@@ -354,3 +372,86 @@ def test_an_output_that_cannot_be_written_is_refused_before_the_fit(tmp_path, ca
     assert main(["calibrate", "--pairs", str(pairs), "--out", str(folder)]) == 2
     captured = capsys.readouterr()
     assert captured.out == "" and "exists and is not a file" in captured.err
+
+
+def _rows(rows):
+    arr = np.array([[float(v) for v in r.split(",")] for r in rows])
+    return arr[:, :2], arr[:, 2:]
+
+
+def test_swapped_robot_points_are_refused_and_never_map_to_the_origin():
+    pixels, robot = _rows(SWAPPED)
+    with pytest.raises(CalibrationError, match=r"the pairs are crossed \(a robot point swapped"):
+        fit_calibration(pixels, robot)
+    # What an older fgam wrote for them: its w is +0.8 at two pairs and -0.8 at the others,
+    # and OpenCV mapped the points near w = 0 to (0, 0).
+    h, _ = cv2.findHomography(pixels, robot, 0)
+    old = Calibration(
+        h / h[2, 2],
+        residuals=tuple(
+            PairResidual(tuple(a), tuple(b), 0.0, True) for a, b in zip(pixels, robot, strict=True)
+        ),
+        rms_mm=0.0,
+    )
+    mapped = old.to_robot([[600, 500], [600, 500.00001], [600, 499.9]])
+    assert np.isnan(mapped).all()
+
+
+def test_a_hand_edited_file_with_swapped_pairs_is_refused(tmp_path):
+    pixels, robot = _rows(SWAPPED)
+    robot[[2, 3]] = robot[[3, 2]]  # the pairs in their right order
+    path = fit_calibration(pixels, robot).save(tmp_path / "calib.json")
+    assert Calibration.load(path).rms_mm < 1e-6
+    d = json.loads(path.read_text())
+    d["pairs"][2]["robot_mm"], d["pairs"][3]["robot_mm"] = (
+        d["pairs"][3]["robot_mm"],
+        d["pairs"][2]["robot_mm"],
+    )
+    robot[[2, 3]] = robot[[3, 2]]
+    h, _ = cv2.findHomography(pixels, robot, 0)
+    d["homography"] = (h / h[2, 2]).tolist()
+    path.write_text(json.dumps(d))
+    with pytest.raises(CalibrationError, match=r"calib.json.*: the pairs are crossed"):
+        Calibration.load(path)
+
+
+def test_to_robot_gives_nan_on_and_beyond_the_horizon():
+    _, px_to_mm = plane_homography()
+    pixels = np.array([[50.0, 60.0], [590.0, 40.0], [610.0, 430.0], [30.0, 450.0], [300, 250]])
+    calib = fit_calibration(pixels, apply(px_to_mm, pixels))
+    # The image's horizon: the line the homography sends to infinity, far off the image.
+    a, b, c = calib.homography[2]
+    normal = np.array([a, b]) / np.hypot(a, b)
+    on = -c * normal / np.hypot(a, b)  # the point of the horizon nearest the image origin
+    assert abs(a * on[0] + b * on[1] + c) < 1e-9 and np.hypot(*on) > 5000
+    toward = -np.sign(c) * normal  # from the marks across the horizon
+    points = [on, on + toward * 1e-6, on + toward * 100, on + toward * 1e5, on - toward * 100]
+    mapped = calib.to_robot(points)
+    assert np.isnan(mapped[:4]).all()  # on it, just and far beyond it: no robot point
+    assert np.isfinite(mapped[4]).all() and np.abs(mapped[4]).max() > 1e3  # before it
+    inside = calib.to_robot([[320, 240], on + toward * 100])
+    np.testing.assert_allclose(inside[0], apply(px_to_mm, [[320, 240]])[0], atol=1e-6)
+    assert np.isnan(inside[1]).all()
+
+
+def test_four_collinear_of_six_pairs_with_four_in_general_position_fit():
+    _, px_to_mm = plane_homography()
+    line = [[100.0, 240.0], [230.0, 240.0], [370.0, 240.0], [500.0, 240.0]]
+    pixels = np.array([*line, [150.0, 80.0], [450.0, 420.0]])
+    calib = fit_calibration(pixels, apply(px_to_mm, pixels))
+    assert all(r.inlier for r in calib.residuals) and calib.rms_mm < 1e-4
+    test = np.random.default_rng(2).uniform([0, 0], [640, 480], size=(30, 2))
+    assert np.abs(calib.to_robot(test) - apply(px_to_mm, test)).max() < 1e-3
+
+
+def test_ransac_inliers_on_one_line_but_one_are_refused():
+    # 4 of 6 pairs on one line pass before the fit; the one pair off it that agrees with
+    # them (5 inliers) leaves the fit undetermined once RANSAC rejects the sixth.
+    pixels = np.array([[0, 0], [100, 0], [200, 0], [300, 0], [0, 100], [300, 100]], float)
+    robot = pixels * 0.1
+    robot[5] += [7.0, -5.0]
+    with pytest.raises(
+        CalibrationError,
+        match=r"4 of the 5 pairs that agree within 1.0 mm are collinear \(pixel points\)",
+    ):
+        fit_calibration(pixels, robot)

@@ -52,6 +52,10 @@ FILE_VERSION = 1
 _IMAGE_SUFFIXES = {".bmp", ".png", ".tif", ".tiff", ".jpg", ".jpeg"}
 # Below this ratio of singular values a point set spans no plane (it lies on a line).
 _COLLINEAR_RATIO = 1e-3
+# The homography's denominator w = H[2] . (x, y, 1) must keep one sign over the pairs, at
+# least this share of its largest magnitude there (w ~ 1 / depth: a depth ratio of 1000);
+# to_robot returns NaN where it is smaller or of the other sign (at or beyond the horizon).
+_HORIZON_RATIO = 1e-3
 #: Fewest pairs a RANSAC fit (more than 4 pairs) must keep: one more than any 4 fit exactly.
 MIN_RANSAC_INLIERS = 5
 #: Most inner corners along either side of a calibration board.
@@ -208,6 +212,24 @@ class Calibration:
     camera: CameraModel | None = None
     residuals: tuple[PairResidual, ...] = field(default=())
     rms_mm: float = float("nan")
+    # The sign of the homography's denominator w at the inlier pairs and the least |w| a
+    # point must have to be mapped (set from the residuals; w > 0 without pairs).
+    _w_sign: float = field(default=1.0, init=False, repr=False, compare=False)
+    _w_floor: float = field(default=0.0, init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        w = _denominators(self.homography, self._inlier_points())
+        if len(w) and np.isfinite(w).all() and np.abs(w).max() > 0:
+            big = w[np.argmax(np.abs(w))]
+            object.__setattr__(self, "_w_sign", float(np.sign(big)))
+            object.__setattr__(self, "_w_floor", float(_HORIZON_RATIO * abs(big)))
+
+    def _inlier_points(self) -> np.ndarray:
+        """The inlier pairs' pixels as the homography takes them (undistorted)."""
+        pts = np.array([r.pixel for r in self.residuals if r.inlier], np.float64).reshape(-1, 2)
+        if self.camera is not None and len(pts):
+            pts = self.camera.undistort(pts)
+        return pts
 
     def to_robot(self, points: Any) -> np.ndarray:
         """Map pixel points ``(x, y)`` (OpenCV convention) to robot-plane ``(X, Y)`` in mm.
@@ -219,14 +241,22 @@ class Calibration:
         Returns
         -------
         ndarray
-            ``(n, 2)`` float64 millimetres.
+            ``(n, 2)`` float64 millimetres. A point the homography cannot map to the work
+            plane gives ``(nan, nan)``: one on or beyond the image's horizon (the line the
+            homography sends to infinity), where its denominator is ~0 or of the other sign
+            than at the calibration's pairs (no robot point; never a silent ``(0, 0)``).
         """
         pts = _points(points)
         if not len(pts):
             return pts.copy()
         if self.camera is not None:
             pts = self.camera.undistort(pts)
-        return _apply_homography(self.homography, pts)
+        h = self.homography
+        w = _denominators(h, pts)
+        seen = self._w_sign * w > self._w_floor
+        out = np.full(pts.shape, np.nan)
+        out[seen] = (pts[seen] @ h[:2, :2].T + h[:2, 2]) / w[seen, None]
+        return out
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-compatible form (what :meth:`save` writes)."""
@@ -278,7 +308,10 @@ class Calibration:
         if h.shape != (3, 3) or not np.isfinite(h).all() or abs(np.linalg.det(h)) < 1e-300:
             raise CalibrationError(f"{source} has a malformed homography")
         cam = None if camera is None else CameraModel.from_dict(camera, source)
-        return cls(h, cam, residuals, rms)
+        calib = cls(h, cam, residuals, rms)
+        if _crosses_horizon(h, calib._inlier_points()):
+            raise CalibrationError(f"{source}: {_CROSSED}; calibrate again")
+        return calib
 
 
 def _read_text(path: str | os.PathLike, what: str = "", encoding: str = "utf-8") -> str:
@@ -324,6 +357,31 @@ def _reading(source: str, fmt: str, d: Any, kind: str) -> Iterator[None]:
 
 def _apply_homography(h: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return cv2.perspectiveTransform(pts.reshape(-1, 1, 2), h).reshape(-1, 2).astype(np.float64)
+
+
+def _denominators(h: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """The homography's denominators ``w = H[2] . (x, y, 1)`` at `pts`."""
+    return pts @ h[2, :2] + h[2, 2]
+
+
+_CROSSED = (
+    "the pairs are crossed (a robot point swapped with another?): their homography puts "
+    "the horizon between the marks, so no camera sees them in this order"
+)
+
+
+def _crosses_horizon(h: np.ndarray, pts: np.ndarray) -> bool:
+    """True where the denominator w of `h` does not keep one sign over `pts`, by a margin
+    of _HORIZON_RATIO of its largest magnitude: the line `h` sends to infinity (the
+    horizon) then crosses their convex hull, which a camera looking at a plane never
+    gives (w is linear in x, y: one sign at the points is one sign over their hull)."""
+    if not len(pts):
+        return False
+    w = _denominators(h, pts)
+    big = float(np.abs(w).max())
+    if not (np.isfinite(w).all() and big > 0):
+        return True
+    return bool(w.min() <= _HORIZON_RATIO * big and w.max() >= -_HORIZON_RATIO * big)
 
 
 def read_pairs(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
@@ -388,17 +446,34 @@ def _spans_plane(pts: np.ndarray) -> bool:
     return bool(s[0] > 0 and s[-1] / s[0] > _COLLINEAR_RATIO)
 
 
-def _any_three_collinear(pts: np.ndarray) -> bool:
+def _all_but_one_collinear(pts: np.ndarray) -> bool:
+    """True where one line holds all of the n >= 4 points but (at most) one.
+
+    A homography needs 4 points with no three on a line; n >= 4 points hold such 4 unless
+    a line holds n - 1 of them (for 4 points: three on a line). Points are "on a line"
+    where their RMS distance from their own best line is under _COLLINEAR_RATIO of the
+    RMS spread of all the points along their main axis.
+    """
     n = len(pts)
-    scale = float(np.ptp(pts, axis=0).max()) or 1.0
+    if n < 4:
+        return False
+    spread = np.linalg.svd(pts - pts.mean(axis=0), compute_uv=False)[0] / math.sqrt(n)
+    if not spread > 0:
+        return True
     for i in range(n):
-        for j in range(i + 1, n):
-            for k in range(j + 1, n):
-                a, b, c = pts[i], pts[j], pts[k]
-                cross = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
-                if abs(cross) < _COLLINEAR_RATIO * scale * scale:
-                    return True
+        rest = np.delete(pts, i, axis=0)
+        thin = np.linalg.svd(rest - rest.mean(axis=0), compute_uv=False)[-1]
+        if thin / math.sqrt(n - 1) < _COLLINEAR_RATIO * spread:
+            return True
     return False
+
+
+def _on_one_line(n: int, what: str) -> str:
+    """'k of the n <what> are collinear', for n points of which a line holds k = n - 1."""
+    return f"{'three' if n == 4 else n - 1} of the {n} {what} are collinear"
+
+
+_NO_THREE = "a homography needs 4 points, no three on a line"
 
 
 def _check_pairs(pixels: np.ndarray, robot: np.ndarray) -> None:
@@ -417,11 +492,8 @@ def _check_pairs(pixels: np.ndarray, robot: np.ndarray) -> None:
             )
         if not _spans_plane(pts):
             raise CalibrationError(f"the {name} points are collinear: they must span the plane")
-        if n == 4 and _any_three_collinear(pts):
-            raise CalibrationError(
-                f"three of the 4 {name} points are collinear: a homography needs 4 points, "
-                "no three on a line"
-            )
+        if _all_but_one_collinear(pts):
+            raise CalibrationError(f"{_on_one_line(n, f'{name} points')}: {_NO_THREE}")
 
 
 def fit_calibration(
@@ -451,7 +523,9 @@ def fit_calibration(
     Raises
     ------
     CalibrationError
-        Fewer than 4 pairs, duplicated or collinear points, or a degenerate fit.
+        Fewer than 4 pairs, duplicated points, collinear points (a line holding all of the
+        pairs, or the RANSAC inliers, but one), a degenerate fit, or crossed pairs (a fit
+        whose horizon, the line it maps to infinity, runs between the pairs).
     """
     px = _points(pixels, "pixel points")
     mm = _points(robot, "robot points")
@@ -481,6 +555,14 @@ def fit_calibration(
         raise CalibrationError(
             f"the {n_in} pairs that agree within {ransac_mm} mm are collinear; check the pairs"
         )
+    for name, pts in (("pixel", px), ("robot", mm)):
+        if _all_but_one_collinear(pts[inlier]):
+            agree = f"pairs that agree within {ransac_mm} mm"
+            raise CalibrationError(
+                f"{_on_one_line(n_in, agree)} ({name} points): {_NO_THREE}; check the pairs"
+            )
+    if _crosses_horizon(h, src[inlier]):
+        raise CalibrationError(_CROSSED)
     err = np.hypot(*(_apply_homography(h, src) - mm).T)
     residuals = tuple(
         PairResidual(
@@ -571,7 +653,8 @@ def calibrate_camera(
     if isinstance(images, (str, os.PathLike)):
         folder = Path(images)
         if not folder.is_dir():
-            raise CalibrationError(f"image folder {str(folder)!r} does not exist")
+            what = "is not a folder" if folder.exists() else "does not exist"
+            raise CalibrationError(f"image folder {str(folder)!r} {what}")
         paths = sorted(p for p in folder.iterdir() if p.suffix.lower() in _IMAGE_SUFFIXES)
     else:
         paths = [Path(p) for p in images]
