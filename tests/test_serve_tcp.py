@@ -2,6 +2,7 @@
 
 import asyncio
 import re
+import select
 import socket
 import sqlite3
 import time
@@ -26,7 +27,9 @@ from _serve import (  # noqa: E402
 
 from fgam.calibration import Calibration, fit_calibration  # noqa: E402
 from fgam.serve.service import CellService, ServeConfig  # noqa: E402
-from fgam.serve.tcp import TcpServer  # noqa: E402
+from fgam.serve.tcp import MAX_PENDING_PER_HOST, TcpServer  # noqa: E402
+
+TOKEN = "s3cret-token-0123456789"
 
 
 @pytest.fixture(scope="module")
@@ -45,6 +48,74 @@ def cell(tmp_path_factory):
     server = Server(work, "--calibration", f"line1={calib}", "--image-dir", str(images)).start()
     yield server
     server.stop()
+
+
+@pytest.fixture(scope="module")
+def guarded(tmp_path_factory):
+    """A server with a token."""
+    work = tmp_path_factory.mktemp("tcp-guarded")
+    (work / "token").write_text(TOKEN + "\n")
+    (work / "images").mkdir()
+    cv2.imwrite(str(work / "images" / "s.png"), scene_images(1)[0])
+    server = Server(
+        work, "--token-file", str(work / "token"), "--image-dir", str(work / "images")
+    ).start()
+    yield server
+    server.stop()
+
+
+def connect(port: int, source: str = "127.0.0.1", timeout: float = 10) -> socket.socket:
+    """A TCP connection to the server on loopback, from the loopback address `source`."""
+    return socket.create_connection(("127.0.0.1", port), timeout, source_address=(source, 0))
+
+
+def reply_of(sock: socket.socket) -> str:
+    """The next reply line on `sock` ("" when the server has closed it)."""
+    data = b""
+    while not data.endswith(b"\n") and (chunk := sock.recv(1)):
+        data += chunk
+    return data.decode("ascii")
+
+
+def serve_during(service: CellService, scenario, **options):
+    """``scenario(port)`` (blocking socket code) on a thread, while a :class:`TcpServer`
+    over `service` with `options` serves on the event loop; what it returns."""
+
+    async def run():
+        port = free_port()
+        server = TcpServer(service, "127.0.0.1", port, **options)
+        await server.start()
+        try:
+            return await asyncio.to_thread(scenario, port)
+        finally:
+            await server.stop()
+
+    return asyncio.run(run())
+
+
+def logged(service: CellService, reply: str) -> dict:
+    """The log row whose id ends `reply`."""
+    match = re.search(r" id=(\d+)\r\n$", reply)
+    assert match, reply
+    return service.log.get(int(match.group(1)))
+
+
+@pytest.fixture(scope="module")
+def open_service(tmp_path_factory):
+    """A cell service without a token, for servers run in this process."""
+    db = tmp_path_factory.mktemp("tcp-open") / "r.sqlite"
+    service = CellService(ServeConfig(db=db, workers=1, threads=1))
+    yield service
+    service.close()
+
+
+@pytest.fixture(scope="module")
+def token_service(tmp_path_factory):
+    """A cell service with a token, for servers run in this process."""
+    db = tmp_path_factory.mktemp("tcp-token") / "r.sqlite"
+    service = CellService(ServeConfig(db=db, token=TOKEN, workers=1, threads=1))
+    yield service
+    service.close()
 
 
 def test_ok_line_in_mm_matches_http(cell):
@@ -181,3 +252,137 @@ def test_a_silent_connection_is_closed_after_the_idle_timeout(tmp_path):
             assert reply == b"OK\r\n" and closed == b"" and 0.2 < waited < 5
     finally:
         service.close()
+
+
+def test_fields_may_be_separated_by_tabs(cell):
+    client = LineClient(cell.tcp_port)
+    try:
+        spaced = client.send("LOCALIZE line1 part 0.bmp").split()
+        tabbed = client.send("LOCALIZE\tline1\tpart 0.bmp").split()
+        mixed = client.send("localize \t-\t  part 0.bmp\t").split()
+        unknown = client.send("HELLO\tthere robot")
+        assert client.send("PING\t") == "OK\r\n"
+    finally:
+        client.close()
+    assert spaced[0] == tabbed[0] == mixed[0] == "OK"
+    assert spaced[1:5] == tabbed[1:5] == mixed[1:5]
+    # An unknown command is named alone, as sent, not the whole line upper-cased.
+    assert unknown.startswith("NG request: unknown command 'HELLO'; use LOCALIZE"), unknown
+
+
+def test_a_second_auth_is_checked(guarded):
+    client = LineClient(guarded.tcp_port)
+    try:
+        assert client.send(f"AUTH {TOKEN}") == "OK\r\n"
+        wrong = client.send("AUTH wrong-" + TOKEN)
+        assert re.fullmatch(r"NG auth: wrong token id=\d+\r\n", wrong), wrong
+        assert client.send("PING") == "OK\r\n"  # the connection goes on
+        assert client.send(f"AUTH {TOKEN}") == "OK\r\n"
+        assert client.send("LOCALIZE - s.png").startswith("OK ")
+    finally:
+        client.close()
+    status, row = get_json(guarded.port, f"/v1/results/{int(wrong.rsplit('=', 1)[1])}", TOKEN)
+    assert status == 200 and row["reason"] == "auth" and row["protocol"] == "tcp"
+
+
+def test_silent_connections_do_not_lock_out_a_robot_with_the_token(guarded):
+    # 70 connections from one address that never send AUTH: those beyond the few awaiting
+    # AUTH per address are refused at once, and hold no slot of the authenticated ones.
+    silent = [connect(guarded.tcp_port) for _ in range(70)]
+    try:
+        with connect(guarded.tcp_port, "127.0.0.2") as robot:
+            robot.sendall(f"AUTH {TOKEN}\nLOCALIZE - s.png\n".encode())
+            assert reply_of(robot) == "OK\r\n"
+            assert reply_of(robot).startswith("OK ")
+        refused, deadline = {}, time.monotonic() + 10
+        while len(refused) < len(silent) - MAX_PENDING_PER_HOST and time.monotonic() < deadline:
+            ready, _, _ = select.select([s for s in silent if s not in refused], [], [], 1)
+            refused.update((s, reply_of(s)) for s in ready)
+        assert len(refused) == len(silent) - MAX_PENDING_PER_HOST
+        busy = f"NG busy: more than {MAX_PENDING_PER_HOST} connections from 127.0.0.1 await AUTH"
+        assert all(r.startswith(busy) for r in refused.values()), set(refused.values())
+        assert all(reply_of(s) == "" for s in refused)  # closed
+    finally:
+        for s in silent:
+            s.close()
+
+
+def test_auth_must_come_within_the_deadline(token_service):
+    def scenario(port: int) -> list[tuple[str, str, float]]:
+        out = []
+        for first in (b"", b"AUTH s3cret"):  # silence, and a first line never ended
+            with connect(port) as s:
+                s.sendall(first)
+                t0 = time.monotonic()
+                reply = reply_of(s)
+                out.append((reply, reply_of(s), time.monotonic() - t0))
+        with connect(port) as s:  # the slots are free again
+            s.sendall(f"AUTH {TOKEN}\nPING\n".encode())
+            out.append((reply_of(s), reply_of(s), 0.0))
+        return out
+
+    *late, fine = serve_during(token_service, scenario, auth_timeout=0.3)
+    for reply, after, waited in late:
+        assert reply.startswith("NG auth: no AUTH <token> line within 0.3 s id=")
+        assert after == "" and 0.2 < waited < 5
+        row = logged(token_service, reply)
+        assert row["status"] == "refused" and row["reason"] == "auth"
+    assert fine == ("OK\r\n", "OK\r\n", 0.0)
+
+
+def test_connections_awaiting_auth_are_capped_per_address_and_in_all(token_service):
+    def scenario(port: int) -> dict[str, str]:
+        held, out = [], {}
+        try:
+            held += [connect(port), connect(port)]  # two await AUTH from 127.0.0.1
+            with connect(port) as s:
+                out["third from one address"] = reply_of(s)
+            robot = connect(port, "127.0.0.2")
+            held.append(robot)
+            robot.sendall(f"AUTH {TOKEN}\nPING\n".encode())
+            out["robot"] = reply_of(robot) + reply_of(robot)
+            with connect(port, "127.0.0.3") as s:  # the one authenticated slot is taken
+                s.sendall(f"AUTH {TOKEN}\n".encode())
+                out["second robot"] = reply_of(s)
+            held += [connect(port, "127.0.0.3"), connect(port, "127.0.0.4")]
+            with connect(port, "127.0.0.5") as s:
+                out["fifth awaiting AUTH"] = reply_of(s)
+        finally:
+            for s in held:
+                s.close()
+        return out
+
+    got = serve_during(
+        token_service,
+        scenario,
+        auth_timeout=30,
+        max_connections=1,
+        max_pending=4,
+        max_pending_per_host=2,
+    )
+    assert got["robot"] == "OK\r\nOK\r\n"
+    expected = {
+        "third from one address": "more than 2 connections from 127.0.0.1 await AUTH; retry",
+        "second robot": "more than 1 connections; retry",
+        "fifth awaiting AUTH": "more than 4 connections await AUTH; retry",
+    }
+    for what, message in expected.items():
+        assert got[what].startswith(f"NG busy: {message} id="), (what, got[what])
+        row = logged(token_service, got[what])
+        assert row["reason"] == "busy" and row["http_status"] == 503 and row["protocol"] == "tcp"
+
+
+def test_a_connection_beyond_the_cap_is_refused_with_a_logged_ng(open_service):
+    def scenario(port: int) -> tuple[str, str, str]:
+        with connect(port) as first:
+            first.sendall(b"PING\n")
+            ok = reply_of(first)
+            with connect(port) as second:
+                busy, after = reply_of(second), reply_of(second)
+        return ok, busy, after
+
+    ok, busy, after = serve_during(open_service, scenario, max_connections=1)
+    assert ok == "OK\r\n" and after == ""
+    assert busy.startswith("NG busy: more than 1 connections; retry id="), busy
+    row = logged(open_service, busy)
+    assert row["status"] == "refused" and row["reason"] == "busy" and row["protocol"] == "tcp"

@@ -68,13 +68,33 @@ def _parse_calibration(text: str) -> tuple[str, Path]:
 
 
 def _read_token(path: Path) -> str:
+    """The token in the file at `path`: its one line, without the whitespace around it
+    (the line end, LF or CRLF) or a UTF-8 byte order mark before it (Windows Notepad
+    writes one).
+
+    Raises
+    ------
+    FgamError
+        A file that cannot be read, or a token shorter than 16 characters or with
+        characters other than printable ASCII (no spaces): one the clients could not send.
+    """
     try:
-        token = path.read_text(encoding="utf-8").strip()
-    except (OSError, UnicodeDecodeError) as exc:
+        token = path.read_text(encoding="utf-8-sig").strip()
+    except OSError as exc:
         raise FgamError(f"token file {str(path)!r} cannot be read: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise FgamError(
+            f"token file {str(path)!r} is not UTF-8 text (save it as ASCII): {exc}"
+        ) from None
     if len(token) < 16 or any(c.isspace() for c in token):
         raise FgamError(
             f"token file {str(path)!r} must hold one token of at least 16 characters, no spaces"
+        )
+    odd = next((c for c in token if not 33 <= ord(c) <= 126), None)
+    if odd is not None:
+        raise FgamError(
+            f"token file {str(path)!r}: the token holds {odd!r} (U+{ord(odd):04X}), which is "
+            "not printable ASCII; use only letters, digits and ASCII punctuation"
         )
     return token
 
