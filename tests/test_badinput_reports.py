@@ -73,7 +73,7 @@ def _not_a_log(tmp_path, kind):
 NOT_A_LOG = {
     "text": "file is not a database",
     "empty": "is not an fgam results log (an empty file)",
-    "other": "is not an fgam results log (a database with no results table)",
+    "other": "is not an fgam results log (a database with no results table; a copy",
     "truncated": "malformed",
 }
 

@@ -134,6 +134,11 @@ def test_results_query(cell, images):
     assert get_json(cell.port, "/v1/results?since=yesterday")[0] == 400
     assert get_json(cell.port, "/v1/results?limit=0")[0] == 422
     assert get_json(cell.port, "/v1/results/999999")[0] == 404
+    for path in ("/v1/results/9223372036854775808", "/v1/results/10000000000000000000/overlay.png"):
+        assert get_json(cell.port, path)[0] == 404, path  # beyond SQLite's ids: no such row
+    assert get_json(cell.port, "/v1/results?since=20991231") == (200, [])  # a date, not 1970
+    status, body = get_json(cell.port, "/v1/results?since=2099")
+    assert status == 400 and body["detail"].startswith("since '2099': a unix time has 10 digits")
 
 
 def test_alarm_is_kept_and_drawn(cell, images):
@@ -292,7 +297,28 @@ def test_token_is_required_but_for_health(guarded, images):
     np.testing.assert_allclose(
         [float(v) for v in reply[1:-1]], np.ravel(body["points_px"]), atol=6e-4
     )
-    assert _auth_refusals(guarded) - before == 2 + 4 + 2
+    # the camera's requests refused are rows; the reads refused are not
+    assert _auth_refusals(guarded) - before == 2 + 2
+
+
+def test_a_log_moved_while_serving_gets_503s_not_another_logs_rows(tmp_path, images):
+    server = Server(tmp_path).start()
+    try:
+        first = post_image(server.port, encode(images[0], ".png"))[2]["id"]
+        (tmp_path / "archive").mkdir()
+        for p in tmp_path.glob("results.sqlite*"):
+            p.rename(tmp_path / "archive" / p.name)
+        for path in (f"/v1/results/{first}", "/v1/results", "/v1/stats"):
+            status, body = get_json(server.port, path)
+            assert status == 503 and body["code"] == "log", (path, body)
+            assert "was moved, deleted or replaced while the server runs" in body["detail"]
+        status, _, reply = post_image(server.port, encode(images[0], ".png"))
+        assert status == 200 and reply["id"] == first + 1  # still logged, to the moved file
+        assert server.alive()
+    finally:
+        server.stop()
+    with sqlite3.connect(tmp_path / "archive" / "results.sqlite") as conn:
+        assert [r[0] for r in conn.execute("SELECT id FROM results")] == [first, first + 1]
 
 
 def test_overload_gets_503_at_once(guarded, images):

@@ -182,6 +182,18 @@ def test_parse_since():
     assert parse_since("2024-01-01T00:00:00") == 1704067200.0
     with pytest.raises(FgamError, match="give a duration"):
         parse_since("last tuesday")
+    # ISO 8601's basic date, not 1970; numbers that cannot be unix seconds refused
+    assert parse_since("20991231") == parse_since("2099-12-31") == 4102358400.0
+    for text, why in (
+        ("2099", "has 10 digits"),
+        ("3600", "has 10 digits"),
+        ("1700000000000", "not milliseconds"),
+        ("nan", "give a duration"),
+    ):
+        with pytest.raises(FgamError, match=why):
+            parse_since(text)
+    with pytest.raises(FgamError, match="^since 'x': give a duration"):
+        parse_since("x", name="since")
 
 
 @pytest.mark.parametrize("threads", [1, physical_cores()])
@@ -269,3 +281,161 @@ def test_runtime_and_stats_do_not_import_the_web_stack():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
+
+
+def test_stats_kept_from_call_to_call_add_only_the_new_rows(tmp_path):
+    from fgam.serve.stats import StatsCache
+
+    log = ResultsLog(tmp_path / "r.sqlite")
+    log.retention = Retention(rows=40)  # pruned below by hand alone, not by its thread
+    cache = StatsCache(log)
+    reasons = [("ok", None), ("alarm", "few_rois"), ("refused", "image"), ("alarm", "rival")]
+    for i in range(60):
+        status, reason = reasons[i % 4]
+        code = 400 if status == "refused" else 200
+        station = None if i % 3 else "a"
+        log.insert(Record(1000.0 + i, "tcp", status, code, station, reason=reason, latency_ms=i))
+        if i % 7 == 0:
+            log.prune()  # rows deleted: the kept counts start over
+        if i % 5 == 0:
+            assert compute_stats(log.reader(), cache=cache) == compute_stats(log.reader())
+    assert compute_stats(log.reader(), cache=cache) == compute_stats(log.reader())
+    assert log.prunes > 0 and cache.upto == _ids(tmp_path / "r.sqlite")[-1] == 60
+    # with `since`, the rows are counted afresh
+    assert compute_stats(log.reader(), since=1050.0, cache=cache)["requests"] == 10
+    log.close()
+
+
+def test_a_moved_log_and_ids_no_row_can_have(tmp_path):
+    log = ResultsLog(tmp_path / "r.sqlite")
+    first = log.insert(_row(1.0))
+    assert log.get(first) is not None
+    for bad in (0, -1, 2**63, 10**20):
+        assert log.get(bad) is None
+    (tmp_path / "archive").mkdir()
+    for p in tmp_path.glob("r.sqlite*"):
+        p.rename(tmp_path / "archive" / p.name)
+    with pytest.raises(FgamError, match="was moved, deleted or replaced while the server runs"):
+        log.get(first)
+    # another log at the path is not read as this one's
+    other = ResultsLog(tmp_path / "r.sqlite")
+    other.insert(_row(2.0, "refused"))
+    with pytest.raises(FgamError, match="moved, deleted or replaced"):
+        log.query()
+    assert log.insert(_row(3.0)) == first + 1  # still written, to the file it opened
+    other.close()
+    log.close()
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root may write any folder")
+def test_a_cleanly_closed_log_in_a_read_only_folder_is_read(tmp_path, capsys):
+    folder = tmp_path / "share"
+    folder.mkdir()
+    log = ResultsLog(folder / "r.sqlite")
+    log.insert(_row(1.0))
+    log.close()
+    assert not (folder / "r.sqlite-wal").exists()
+    (folder / "r.sqlite").chmod(0o444)
+    folder.chmod(0o555)
+    try:
+        assert main(["stats", "--db", str(folder / "r.sqlite")]) == 0
+        assert "requests: 1" in capsys.readouterr().out
+    finally:
+        folder.chmod(0o755)
+
+
+def test_a_copy_without_its_wal_is_named_as_such(tmp_path):
+    conn = sqlite3.connect(tmp_path / "x.sqlite")
+    conn.execute("CREATE TABLE other (a)")
+    conn.commit()
+    conn.close()
+    with pytest.raises(FgamError, match="a copy of a log in use needs its -wal file beside it"):
+        open_readonly(tmp_path / "x.sqlite")
+
+
+def test_a_kept_image_deleted_behind_the_store_is_written_again(tmp_path):
+    store = ImageStore(tmp_path / "kept", cap_bytes=3000)
+    name = store.put("a" * 64, "png", b"12345")
+    (tmp_path / "kept" / name).unlink()  # the folder cleared after a review
+    assert store.put("a" * 64, "png", b"12345") == name
+    assert (tmp_path / "kept" / name).read_bytes() == b"12345" and store.total_bytes == 5
+    (tmp_path / "file").write_bytes(b"")
+    with pytest.raises(FileExistsError, match="is a file"):
+        ImageStore(tmp_path / "file", cap_bytes=10)
+
+
+def test_review_run_again_removes_the_earlier_runs_images(reviewed_log, tmp_path):
+    from fgam.review import write_review
+
+    work, _ = reviewed_log
+    out = tmp_path / "review"
+    first = write_review(work / "r.sqlite", work / "kept", out)
+    assert first.images == 1 and first.removed == 0
+    stale = out / "images" / ("0" * 64 + ".png")
+    stale.write_bytes(b"an image of an earlier review")
+    mine = out / "images" / "notes.txt"
+    mine.write_text("the user's own file")
+    again = write_review(work / "r.sqlite", work / "kept", out)
+    assert again.removed == 1 and not stale.exists() and mine.exists()
+    assert len(list((out / "images").glob("*.png"))) == again.images
+
+
+def test_output_to_a_reader_gone_away_is_no_error(tmp_path):
+    log = ResultsLog(tmp_path / "r.sqlite")
+    log.insert(_row(1.0))
+    log.close()
+    read, write = os.pipe()
+    os.close(read)  # `fgam stats | head -0`
+    out = subprocess.run(
+        [sys.executable, "-m", "fgam.cli", "stats", "--db", str(tmp_path / "r.sqlite")],
+        stdout=write,
+        stderr=subprocess.PIPE,
+        text=True,
+        timeout=60,
+    )
+    os.close(write)
+    assert out.returncode == 0 and out.stderr == ""
+
+
+def test_start_up_errors_name_the_option(tmp_path):
+    afile = tmp_path / "a.png"
+    afile.write_bytes(b"")
+    cases = [
+        ({"keep": afile}, f"--keep {str(afile)!r}: the kept-image folder {str(afile)!r} is a file"),
+        ({"image_dir": afile}, f"--image-dir {str(afile)!r} is not a folder"),
+        ({"image_dir": tmp_path / "none"}, "--image-dir"),
+        ({"calibrations": {"a": tmp_path / "nope.json"}}, "--calibration a: "),
+        ({"db": tmp_path}, f"--db {str(tmp_path)!r} is a folder, not a database file"),
+    ]
+    for fields, message in cases:
+        config = ServeConfig(**{"db": tmp_path / "r.sqlite", **fields})
+        with pytest.raises(FgamError) as err:
+            CellService(config)
+        assert str(err.value).startswith(message), (fields, str(err.value))
+
+
+def test_points_past_the_calibrations_horizon_are_an_alarm_not_millimetres(tmp_path):
+    from fgam.calibration import Calibration, fit_calibration
+
+    # A steep view whose horizon (w = 0) runs down the image at x = 500, the pairs left of it
+    h = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [-1 / 500, 0.0, 1.0]])
+    pixels = np.array([[0, 0], [300, 0], [300, 1024], [0, 1024], [150, 512.0]])
+    w = pixels @ h[2, :2] + h[2, 2]
+    robot = (pixels @ h[:2, :2].T + h[:2, 2]) / w[:, None]
+    path = fit_calibration(pixels, robot).save(tmp_path / "steep.json")
+    calib = Calibration.load(path)
+    service = CellService(ServeConfig(db=tmp_path / "r.sqlite", keep=tmp_path / "kept"))
+    try:
+        gray = scene_images(1)[0]
+        plain = service.localize(encode(gray, ".png"), None, None, "http", "t", time.time(), 0.0)
+        assert plain.payload["ok"] and all(p["x"] > 500 for p in plain.payload["points"])
+        t0 = time.perf_counter()
+        answer = service.localize(encode(gray, ".png"), "s", calib, "http", "t", time.time(), t0)
+    finally:
+        service.close()
+    body = answer.payload
+    assert not body["ok"] and "horizon of the station's calibration" in body["alarm"]
+    assert body["points_mm"] == [[None, None], [None, None]]
+    row = service.log.get(answer.id)
+    assert row["status"] == "alarm" and row["reason"].split(",")[0] == "calibration"
+    assert row["kept"] is not None  # kept, as every alarm's image is

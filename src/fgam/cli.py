@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -438,7 +439,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser(training=_command_of(argv) in TRAINING_COMMANDS)
     args = parser.parse_args(argv)
     try:
-        return int(args.func(args) or 0)
+        status = int(args.func(args) or 0)
+        sys.stdout.flush()  # here, so that a reader gone away is caught below
+        return status
+    except BrokenPipeError:
+        # The reader of the output went away (`fgam stats | head`): not an error to report.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except FgamError as exc:
         # One line; a dataset error adds one line per problem found.
         print(f"fgam {args.command}: error: {str(exc).strip()}", file=sys.stderr)

@@ -40,12 +40,15 @@ class ReviewSummary:
         Record ids of alarms whose kept image is gone (deleted under the disk cap).
     coco : pathlib.Path
         The COCO file.
+    removed : int
+        Images of an earlier review in ``images/`` that this one does not hold, removed.
     """
 
     images: int
     annotations: int
     missing: list[int]
     coco: Path
+    removed: int = 0
 
 
 def _candidate(
@@ -204,5 +207,15 @@ def write_review(
         for dst in written:
             dst.unlink(missing_ok=True)
         raise
+    # An earlier review's images that this one does not hold would be imported with it as
+    # images without a joint: removed (only files named as kept images are).
+    held = {src.name for src in sources}
+    stale = [
+        p
+        for p in (images_dir.iterdir() if images_dir.is_dir() else ())
+        if p.name not in held and kept_file(images_dir, p.name)
+    ]
+    for p in stale:
+        p.unlink(missing_ok=True)
     n_ann = sum(len(r.annotations) for r in records)
-    return ReviewSummary(len(records), n_ann, missing, coco)
+    return ReviewSummary(len(records), n_ann, missing, coco, len(stale))

@@ -145,33 +145,51 @@ def open_readonly(path: str | os.PathLike) -> sqlite3.Connection:
     p = Path(path)
     if not p.is_file():
         raise FgamError(f"results database {str(p)!r} does not exist")
-    conn = None
     try:
-        conn = sqlite3.connect(
-            f"{p.resolve().as_uri()}?mode=ro",
-            uri=True,
-            timeout=10.0,
-            check_same_thread=False,
-            factory=_Reader,
-        )
-        conn.path = p
-        have = {r[1] for r in conn.execute("PRAGMA table_info(results)").fetchall()}
+        conn, have = _connect_readonly(p, immutable=False)
     except sqlite3.DatabaseError as exc:
-        if conn is not None:
-            conn.close()
-        raise FgamError(f"results database {str(p)!r}: {exc}") from None
+        # A log in WAL mode needs its folder writable even to be read (SQLite makes its
+        # -shm file there). A log closed cleanly (no -wal file) is read as it is.
+        wal = p.with_name(p.name + "-wal")
+        if "readonly" not in str(exc) or wal.exists() or os.access(p.parent, os.W_OK):
+            raise FgamError(f"results database {str(p)!r}: {exc}") from None
+        try:
+            conn, have = _connect_readonly(p, immutable=True)
+        except sqlite3.DatabaseError as again:
+            raise FgamError(f"results database {str(p)!r}: {again}") from None
     lacking = [c for c in ("id", *_COLUMNS) if c not in have]
     if lacking:
         conn.close()
         # SQLite takes a 0-byte file for an empty database: say what it is instead.
         if not have:
             what = "an empty file" if p.stat().st_size == 0 else "a database with no results table"
+            if what != "an empty file" and not p.with_name(p.name + "-wal").exists():
+                what += "; a copy of a log in use needs its -wal file beside it"
         else:
             more = f" and {len(lacking) - 3} more" if len(lacking) > 3 else ""
             what = f"its results table lacks the column(s) {', '.join(lacking[:3])}{more}"
         raise FgamError(f"{str(p)!r} is not an fgam results log ({what})")
     conn.row_factory = _row_dict
     return conn
+
+
+def _connect_readonly(p: Path, immutable: bool) -> tuple[sqlite3.Connection, set[str]]:
+    """A read-only connection to `p` and the columns of its ``results`` table (none where
+    it has no such table); ``immutable``: SQLite takes the file as unchanging, so it
+    needs no lock and no -shm file."""
+    conn = sqlite3.connect(
+        f"{p.resolve().as_uri()}?mode=ro{'&immutable=1' if immutable else ''}",
+        uri=True,
+        timeout=10.0,
+        check_same_thread=False,
+        factory=_Reader,
+    )
+    conn.path = p
+    try:
+        return conn, {r[1] for r in conn.execute("PRAGMA table_info(results)").fetchall()}
+    except sqlite3.DatabaseError:
+        conn.close()
+        raise
 
 
 @contextmanager
@@ -227,6 +245,19 @@ class Retention:
         return max(1, min(PRUNE_EVERY, self.rows // 8))
 
 
+MAX_ID = 2**63 - 1
+"""The largest id SQLite gives a row."""
+
+
+def _identity(path: Path) -> tuple[int, int] | None:
+    """``(device, inode)`` of the file at `path`, or None where there is none."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return (st.st_dev, st.st_ino)
+
+
 PRUNE_EVERY = 256
 """Most inserts between two prunes of a log with a retention limit."""
 PRUNE_INTERVAL_S = 60.0
@@ -273,8 +304,10 @@ class ResultsLog:
         except sqlite3.DatabaseError as exc:
             raise FgamError(f"results database {str(self.path)!r}: {exc}") from None
         self._conn = conn
+        self._identity = _identity(self.path)
         self._lock = threading.Lock()
         self.retention = retention or Retention()
+        self.prunes = 0
         self._since_prune = 0
         self._wake = threading.Event()
         self._closing = False
@@ -310,6 +343,8 @@ class ResultsLog:
             deleted += n
             if n < PRUNE_BATCH:
                 break
+        if deleted:
+            self.prunes += 1
         return deleted
 
     def _delete(self, where: str, arg: float) -> int:
@@ -350,11 +385,26 @@ class ResultsLog:
         return record.id
 
     def reader(self) -> sqlite3.Connection:
-        """A fresh read-only connection (close it after use)."""
+        """A fresh read-only connection (close it after use).
+
+        Raises
+        ------
+        FgamError
+            The file at the log's path is no longer the one this log writes (moved,
+            deleted or replaced while the server runs), or cannot be read.
+        """
+        if _identity(self.path) != self._identity:
+            raise FgamError(
+                f"the results log {str(self.path)!r} was moved, deleted or replaced while "
+                "the server runs; new rows still go to the file it opened: restart the "
+                "server to log to that path again"
+            )
         return open_readonly(self.path)
 
     def get(self, record_id: int) -> dict[str, Any] | None:
-        """The row with `record_id`, or None."""
+        """The row with `record_id`, or None (also for an id no row can have)."""
+        if not 1 <= record_id <= MAX_ID:
+            return None
         with reading(self.reader()) as conn:
             return conn.execute("SELECT * FROM results WHERE id = ?", (record_id,)).fetchone()
 

@@ -24,11 +24,12 @@ from fgam.serve.models import (
     StatsResponse,
 )
 from fgam.serve.service import CellService, Refused
-from fgam.serve.stats import compute_stats, parse_since
+from fgam.serve.stats import parse_since
 
 __all__ = [
     "get_service",
     "require_token",
+    "token_refusal",
     "build_routers",
     "localize_response",
     "refusal_response",
@@ -62,19 +63,35 @@ async def _logged(service: CellService, exc: Refused, request: Request, **kw: An
     return exc
 
 
-async def require_token(request: Request, service: Service) -> None:
-    """Auth: ``Authorization: Bearer <token>``, compared in constant time (when configured)."""
+def token_refusal(request: Request, service: CellService) -> Refused | None:
+    """The 401 for a request without the server's token (``Authorization: Bearer <token>``,
+    compared in constant time), or None where it has it or the server has none."""
     token = service.config.token
     if token is None:
-        return
+        return None
     scheme, _, value = request.headers.get("authorization", "").partition(" ")
     if scheme.lower() != "bearer" or not value.strip():
-        exc = Refused(401, "auth", "this server needs 'Authorization: Bearer <token>'")
-    elif not hmac.compare_digest(value.strip().encode(), token.encode()):
-        exc = Refused(401, "auth", "wrong token")
-    else:
-        return
-    raise await _logged(service, exc, request, station=request.query_params.get("station"))
+        return Refused(401, "auth", "this server needs 'Authorization: Bearer <token>'")
+    if not hmac.compare_digest(value.strip().encode(), token.encode()):
+        return Refused(401, "auth", "wrong token")
+    return None
+
+
+async def require_token(request: Request, service: Service) -> None:
+    """Auth for the reading endpoints. Their refusals are not rows of the results log,
+    which records the camera's requests: an operators' page opened without its token asks
+    twice a second."""
+    exc = token_refusal(request, service)
+    if exc is not None:
+        raise exc
+
+
+async def _from_log(fn: Any, *args: Any) -> Any:
+    """``fn(*args)`` on a thread; the log unreadable (moved, corrupt) is a 503."""
+    try:
+        return await run_in_threadpool(fn, *args)
+    except FgamError as exc:
+        raise Refused(503, "log", str(exc)) from None
 
 
 async def _read_body(request: Request, limit: int, length: int | None) -> bytes | bytearray:
@@ -158,7 +175,9 @@ async def localize_response(request: Request, station: str | None) -> Response:
     """
     arrived, t0 = time.time(), time.perf_counter()
     service: CellService = request.app.state.service
-    await require_token(request, service)
+    refusal = token_refusal(request, service)
+    if refusal is not None:
+        raise await _logged(service, refusal, request, station=station, arrived=arrived)
     limit = service.config.max_body_bytes
     try:
         name, calib = service.station(station)
@@ -255,12 +274,20 @@ def _localize_router() -> APIRouter:
     return router
 
 
+def _since(text: str | None) -> float | None:
+    """The ``since`` query parameter as unix time (400 where it is none)."""
+    try:
+        return None if text is None else parse_since(text, name="since")
+    except FgamError as exc:
+        raise Refused(400, "request", str(exc)) from None
+
+
 def _results_router() -> APIRouter:
     router = APIRouter(tags=["results"], dependencies=[Depends(require_token)])
 
     @router.get("/v1/results/{record_id}", response_model=ResultRow, responses=_ERRORS)
     async def result(record_id: int, service: Service) -> Any:
-        row = await run_in_threadpool(service.log.get, record_id)
+        row = await _from_log(service.log.get, record_id)
         if row is None:
             raise Refused(404, "not_found", f"no record {record_id}")
         return row
@@ -276,11 +303,8 @@ def _results_router() -> APIRouter:
             raise Refused(
                 400, "request", f"status must be one of {', '.join(STATUSES)} or answered"
             )
-        try:
-            start = parse_since(since) if since is not None else None
-        except FgamError as exc:
-            raise Refused(400, "request", str(exc)) from None
-        return await run_in_threadpool(service.log.query, start, status, limit)
+        start = _since(since)
+        return await _from_log(service.log.query, start, status, limit)
 
     @router.get(
         "/v1/results/{record_id}/overlay.png",
@@ -288,7 +312,7 @@ def _results_router() -> APIRouter:
         response_class=Response,
     )
     async def overlay(record_id: int, service: Service) -> Response:
-        png = await run_in_threadpool(service.overlay_png, record_id)
+        png = await _from_log(service.overlay_png, record_id)
         if png is None:
             raise Refused(
                 404, "not_found", f"no image for record {record_id} (not kept, or not found)"
@@ -307,11 +331,8 @@ def _stats_router() -> APIRouter:
         since: str | None = Query(None, description="30m, 2h, 1d, ISO 8601 or unix seconds"),
         window: int = Query(1000, ge=1, le=100000, description="latency over the last N"),
     ) -> Any:
-        try:
-            start = parse_since(since) if since is not None else None
-        except FgamError as exc:
-            raise Refused(400, "request", str(exc)) from None
-        figures = await run_in_threadpool(compute_stats, service.log.reader(), start, window)
+        start = _since(since)
+        figures = await _from_log(service.stats, start, window)
         return {
             **figures,
             "last_id": service.last_id(),

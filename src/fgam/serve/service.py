@@ -10,13 +10,14 @@ Every request, answered or refused, becomes one row of the log, committed before
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 import re
 import sqlite3
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -24,13 +25,14 @@ import cv2
 import numpy as np
 
 from fgam.attention import ROI, physical_cores
-from fgam.calibration import Calibration
+from fgam.calibration import Calibration, CalibrationError
 from fgam.draw import draw_result
 from fgam.errors import FgamError, InvalidImage
 from fgam.localizer import Localizer, Point, Rejection, Result
 from fgam.serve.affinity import CoreSteering
 from fgam.serve.decode import MAX_PIXELS, UnsupportedFormat, decode_image
 from fgam.serve.log import Record, ResultsLog, Retention
+from fgam.serve.stats import StatsCache, compute_stats
 from fgam.serve.store import ImageStore
 
 __all__ = [
@@ -147,9 +149,17 @@ def localizer_threads(config: ServeConfig) -> int:
     return config.threads or max(1, physical_cores() // max(1, config.workers))
 
 
-def alarm_reasons(result: Result) -> list[str]:
-    """Short codes of why a result is an alarm: the safeguards' reasons and ``few_rois``."""
-    codes: list[str] = []
+#: The alarm of a result whose points the station's calibration cannot map.
+BEYOND_CALIBRATION = (
+    "a point lies on or beyond the horizon of the station's calibration: no robot "
+    "coordinates (check the calibration against this camera's view)"
+)
+
+
+def alarm_reasons(result: Result, beyond_calibration: bool = False) -> list[str]:
+    """Short codes of why a result is an alarm: the safeguards' reasons, ``few_rois``, and
+    ``calibration`` for points the station's calibration cannot map."""
+    codes: list[str] = ["calibration"] if beyond_calibration else []
     if len(result.rois) < result.k:
         codes.append("few_rois")
     for rej in result.rejected:
@@ -216,23 +226,33 @@ class CellService:
         for name in config.calibrations:
             if not _STATION.match(name):
                 raise FgamError(f"station name {name!r}: use 1-64 letters, digits, '_', '.' or '-'")
-        self.calibrations: dict[str, Calibration] = {
-            name: Calibration.load(path) for name, path in config.calibrations.items()
-        }
+        self.calibrations: dict[str, Calibration] = {}
+        for name, path in config.calibrations.items():
+            try:
+                self.calibrations[name] = Calibration.load(path)
+            except CalibrationError as exc:
+                raise CalibrationError(f"--calibration {name}: {exc}") from None
         self.localizer = Localizer.load(config.model, threads=localizer_threads(config))
         self.image_dir = None
         if config.image_dir is not None:
             self.image_dir = Path(os.path.realpath(config.image_dir))
             if not self.image_dir.is_dir():
-                raise FgamError(f"image folder {str(config.image_dir)!r} does not exist")
-        self.store = (
-            ImageStore(config.keep, config.keep_max_bytes) if config.keep is not None else None
-        )
+                what = "is not a folder" if self.image_dir.exists() else "does not exist"
+                raise FgamError(f"--image-dir {str(config.image_dir)!r} {what}")
+        self.store = None
+        if config.keep is not None:
+            try:
+                self.store = ImageStore(config.keep, config.keep_max_bytes)
+            except OSError as exc:
+                raise FgamError(f"--keep {str(config.keep)!r}: {exc.strerror or exc}") from None
+        if Path(config.db).is_dir():
+            raise FgamError(f"--db {str(config.db)!r} is a folder, not a database file")
         self.log = ResultsLog(
             config.db,
             durable=config.durable,
             retention=Retention(config.retain_rows, config.retain_days),
         )
+        self.stats_cache = StatsCache(self.log)
         self.capacity = config.workers + config.queue
         self.pool = ThreadPoolExecutor(config.workers, thread_name_prefix="fgam-localize")
         # The SHA-256 of a body runs beside its localizing while a core is left over by
@@ -434,8 +454,14 @@ class CellService:
         t3 = time.perf_counter()
         px = [[p.x, p.y] for p in result.points]
         mm = None
+        beyond = False  # a point the calibration cannot map (on or past its horizon)
         if calibration is not None:
             mm = calibration.to_robot(np.asarray(px).reshape(-1, 2)).tolist() if px else []
+            beyond = not np.isfinite(mm).all() if mm else False
+            if beyond:
+                mm = [[v if math.isfinite(v) else None for v in xy] for xy in mm]
+                alarm = BEYOND_CALIBRATION if result.ok else f"{result.alarm}; {BEYOND_CALIBRATION}"
+                result = replace(result, ok=False, alarm=alarm)
         t4 = time.perf_counter()
         digest = hashing.result() if hashing is not None else _sha256(data)
         t_hash = time.perf_counter()
@@ -469,7 +495,7 @@ class CellService:
             http_status=200,
             station=station,
             client=client,
-            reason=None if result.ok else ",".join(alarm_reasons(result)),
+            reason=None if result.ok else ",".join(alarm_reasons(result, beyond)),
             message=result.alarm,
             sha256=digest,
             image_format=image.format,
@@ -553,6 +579,11 @@ class CellService:
                 self._localizing -= 1
 
     # -- overlays --------------------------------------------------------------------------
+
+    def stats(self, since: float | None = None, window: int = 1000) -> dict[str, Any]:
+        """:func:`fgam.serve.stats.compute_stats` of the log; without `since`, only the rows
+        added since the previous call are read."""
+        return compute_stats(self.log.reader(), since, window, self.stats_cache)
 
     def last_id(self) -> int | None:
         """Id of the last answered request of this process."""

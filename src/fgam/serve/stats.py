@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import re
 import sqlite3
+import threading
 import time
 from collections import Counter
 from datetime import datetime, timezone
@@ -15,36 +16,70 @@ import numpy as np
 from fgam.errors import FgamError
 from fgam.serve.log import reading
 
-__all__ = ["compute_stats", "format_stats", "parse_since"]
+__all__ = ["StatsCache", "compute_stats", "format_stats", "parse_since"]
 
 _DURATION = re.compile(r"^(\d+(?:\.\d+)?)([smhd])$")
 _UNIT_S = {"s": 1.0, "m": 60.0, "h": 3600.0, "d": 86400.0}
 
 
-def parse_since(text: str, now: float | None = None) -> float:
-    """A start time as unix seconds from ``"30m"``, ``"2h"``, ``"1d"`` (ago), ISO 8601 or unix.
+#: The earliest unix time taken as one (2001-09-09, the first of 10 digits): a shorter
+#: number is more likely a date (``20991231``), a year or a duration without its unit.
+MIN_UNIX_TIME = 1e9
+#: The latest (5138-11-16, the first of 12 digits): a larger one is likely milliseconds.
+MAX_UNIX_TIME = 1e11
+
+
+def parse_since(text: str, now: float | None = None, name: str = "--since") -> float:
+    """A start time as unix seconds from ``"30m"``, ``"2h"``, ``"1d"`` (ago), an ISO 8601
+    date or time (UTC where it names no zone), or unix seconds (10 or 11 digits).
+
+    Parameters
+    ----------
+    text : str
+        The time.
+    now : float, optional
+        Unix time the durations count back from (default: now).
+    name : str
+        What the errors call the value (the option, or the query parameter).
 
     Raises
     ------
     FgamError
         Anything else, with the accepted forms.
+
+    Examples
+    --------
+    >>> parse_since("2h", now=10000.0), parse_since("1700000000")
+    (2800.0, 1700000000.0)
+    >>> parse_since("20991231") == parse_since("2099-12-31")
+    True
     """
     text = text.strip()
     m = _DURATION.match(text)
     if m:
         return (time.time() if now is None else now) - float(m.group(1)) * _UNIT_S[m.group(2)]
+    forms = "give a duration (30m, 2h, 1d), an ISO 8601 date or time, or unix seconds"
     try:
         value = float(text)
-        if math.isfinite(value):
-            return value
     except ValueError:
-        pass
+        value = None
+    if value is not None and not (len(text) == 8 and text.isdigit()):  # 20991231: a date
+        if not math.isfinite(value):
+            raise FgamError(f"{name} {text!r}: {forms}")
+        if value < MIN_UNIX_TIME:
+            raise FgamError(
+                f"{name} {text!r}: a unix time has 10 digits (this one is before 2001); {forms}"
+            )
+        if value > MAX_UNIX_TIME:
+            raise FgamError(f"{name} {text!r}: give unix seconds, not milliseconds")
+        return value
     try:
-        dt = datetime.fromisoformat(text)
+        if len(text) == 8 and text.isdigit():  # ISO 8601's basic form (Python 3.10 lacks it)
+            dt = datetime.strptime(text, "%Y%m%d")
+        else:
+            dt = datetime.fromisoformat(text)
     except ValueError:
-        raise FgamError(
-            f"--since {text!r}: give a duration (30m, 2h, 1d), an ISO 8601 time or unix seconds"
-        ) from None
+        raise FgamError(f"{name} {text!r}: {forms}") from None
     if dt.tzinfo is None:
         dt = dt.replace(tzinfo=timezone.utc)
     return dt.timestamp()
@@ -54,8 +89,54 @@ def _split(reason: str | None) -> list[str]:
     return [r for r in (reason or "").split(",") if r]
 
 
+class StatsCache:
+    """The counts of a log's rows up to an id, so that :func:`compute_stats` adds only the
+    rows since (the operators' page asks every second; a year's log holds millions).
+
+    Parameters
+    ----------
+    log : ResultsLog
+        The log whose ``prunes`` say when rows were deleted: the counts then start over.
+    """
+
+    def __init__(self, log: Any):
+        self.log = log
+        self.lock = threading.Lock()
+        self.prunes = -1
+        self.upto = 0
+        self.groups: dict[tuple[str, str | None], list[float]] = {}
+        self.stations: Counter[str | None] = Counter()
+
+    def update(self, conn: sqlite3.Connection) -> None:
+        """Add the rows after :attr:`upto` (all of them after a prune); under :attr:`lock`."""
+        if self.prunes != self.log.prunes:
+            self.prunes, self.upto = self.log.prunes, 0
+            self.groups, self.stations = {}, Counter()
+        top = conn.execute("SELECT max(id) FROM results").fetchone()[0] or 0
+        if top <= self.upto:
+            return
+        span = [self.upto, top]
+        for status, reason, n, t0, t1 in conn.execute(
+            "SELECT status, reason, count(*), min(time), max(time) FROM results "
+            "WHERE id > ? AND id <= ? GROUP BY status, reason",
+            span,
+        ):
+            g = self.groups.setdefault((status, reason), [0, math.inf, -math.inf])
+            g[0], g[1], g[2] = g[0] + n, min(g[1], t0), max(g[2], t1)
+        for station, n in conn.execute(
+            "SELECT station, count(*) FROM results WHERE id > ? AND id <= ? "
+            "AND status != 'refused' GROUP BY station",
+            span,
+        ):
+            self.stations[station] += n
+        self.upto = top
+
+
 def compute_stats(
-    conn: sqlite3.Connection, since: float | None = None, window: int = 1000
+    conn: sqlite3.Connection,
+    since: float | None = None,
+    window: int = 1000,
+    cache: StatsCache | None = None,
 ) -> dict[str, Any]:
     """Statistics of a results log (closes `conn`).
 
@@ -67,6 +148,9 @@ def compute_stats(
         Unix time: count only rows from then on.
     window : int
         Latency percentiles over the last `window` answered requests (in `since`).
+    cache : StatsCache, optional
+        Counts kept from the previous call on the same log, used where `since` is None:
+        only the rows added since are read.
 
     Returns
     -------
@@ -86,17 +170,23 @@ def compute_stats(
         where, args = " WHERE time >= ?", [float(since)]
     conn.row_factory = None
     with reading(conn):
-        rows = conn.execute(
-            f"SELECT status, reason, count(*), min(time), max(time) FROM results{where} "
-            "GROUP BY status, reason",
-            args,
-        ).fetchall()
-        stations = conn.execute(
-            f"SELECT station, count(*) FROM results{where}"
-            + (" AND" if where else " WHERE")
-            + " status != 'refused' GROUP BY station",
-            args,
-        ).fetchall()
+        if cache is not None and since is None:
+            with cache.lock:
+                cache.update(conn)
+                rows = [(st, r, g[0], g[1], g[2]) for (st, r), g in cache.groups.items()]
+                stations = list(cache.stations.items())
+        else:
+            rows = conn.execute(
+                f"SELECT status, reason, count(*), min(time), max(time) FROM results{where} "
+                "GROUP BY status, reason",
+                args,
+            ).fetchall()
+            stations = conn.execute(
+                f"SELECT station, count(*) FROM results{where}"
+                + (" AND" if where else " WHERE")
+                + " status != 'refused' GROUP BY station",
+                args,
+            ).fetchall()
         lat_where = where + (" AND" if where else " WHERE") + " status != 'refused'"
         latencies = conn.execute(
             f"SELECT latency_ms FROM results{lat_where} ORDER BY id DESC LIMIT ?",

@@ -43,6 +43,8 @@ class ImageStore:
         if cap_bytes <= 0:
             raise ValueError(f"the kept-image cap must be > 0 bytes, got {cap_bytes}")
         self.folder = Path(folder)
+        if self.folder.exists() and not self.folder.is_dir():
+            raise FileExistsError(f"the kept-image folder {str(folder)!r} is a file")
         self.folder.mkdir(parents=True, exist_ok=True)
         self.cap_bytes = int(cap_bytes)
         self._lock = threading.Lock()
@@ -75,7 +77,10 @@ class ImageStore:
             return None
         with self._lock:
             if name in self._files:
-                return name
+                if (self.folder / name).is_file():
+                    return name
+                # deleted behind the store's back (a folder cleared after a review)
+                self._total -= self._files.pop(name)
             atomic_write_bytes(self.folder / name, data)
             self._files[name] = len(data)
             self._total += len(data)
