@@ -11,7 +11,7 @@ import pytest
 
 from fgam.dataset import load_coco
 from fgam.errors import InvalidModel
-from fgam.imageio import as_gray, read_image, to_uint8, used_bit_depth
+from fgam.imageio import as_gray, camera_bit_depth, read_image, to_uint8, used_bit_depth
 from fgam.modeldir import default_model_dir, load_model_dir, parse_config, save_model_dir
 from fgam.serve.decode import decode_image
 from fgam.synth import write_synthetic_dataset
@@ -36,8 +36,11 @@ def test_to_uint8_scales_at_the_cameras_depth_and_clips_nothing():
     assert used_bit_depth(dark) == 11
     assert to_uint8(dark).tolist() == [[0, 125, 249]]  # each image at its own depth
     assert to_uint8(dark, 12).tolist() == [[0, 62, 125]]
-    # more bits used than the camera's: scaled by its own, so nothing clips
-    assert to_uint8(np.array([[0, 32768, 65535]], np.uint16), 12).tolist() == [[0, 128, 255]]
+    # beyond the camera's depth (a hot pixel): clipped, the rest keeps its gain
+    assert to_uint8(np.array([[0, 2000, 4095, 65535]], np.uint16), 12).tolist() == [
+        [0, 125, 255, 255]
+    ]
+    assert [camera_bit_depth(b) for b in (8, 9, 11, 12, 13, 16)] == [8, 10, 12, 12, 14, 16]
     eight = np.array([[0, 7, 255]], np.uint8)
     assert to_uint8(eight, 12) is eight
     for bad in (7, 17):
@@ -58,7 +61,7 @@ def test_a_dataset_reads_its_16_bit_images_at_the_most_bits_any_uses(tmp_path):
     np.testing.assert_array_equal(
         dark, np.rint(originals[1].astype(np.uint16) * 8 * (255 / 4095)).astype(np.uint8)
     )
-    # read alone, at its own depth (11), it would be stretched back to the 8-bit range
+    # read alone, at its own used depth (11), it would be stretched to the 8-bit range
     own = read_image(dataset.path(dataset.images[1]))
     assert np.abs(own.astype(int) - originals[1]).max() <= 1
     np.testing.assert_array_equal(eight, originals[2])
@@ -112,7 +115,7 @@ def test_evaluate_reads_16_bit_images_at_the_models_depth(tmp_path):
     data = write_synthetic_dataset(tmp_path / "g", 4, seed=9, glare=1.0)
     _as_16_bit(data, [8] * 4)  # a dark 12-bit set: its own files reach 11 bits at most
     dataset = load_coco(data)
-    assert dataset.bit_depth == 11
+    assert dataset.bit_depth == 12  # a 12-bit camera's, read at half the 8-bit range
     model = tmp_path / "m"
     shutil.copytree(default_model_dir(), model)
     doc = json.loads((model / "fgam.json").read_text())
@@ -126,3 +129,15 @@ def test_evaluate_reads_16_bit_images_at_the_models_depth(tmp_path):
         clipped[depth] = sum(e.labels for e in fgam.by_exposure if e.share != "0 %")
     # at 11 bits the glare reaches the clip level; at the model's 12, half as bright, not
     assert clipped[None] > 0 and clipped[12] == 0
+
+
+def test_a_hot_pixel_does_not_change_the_gain_of_the_image(tmp_path, scenes):
+    dark = scenes[1].image.astype(np.uint16) * 8  # an 11-bit-bright image of a 12-bit camera
+    hot = dark.copy()
+    hot[0, 0] = 4095
+    np.testing.assert_array_equal(to_uint8(hot, 12)[1:], to_uint8(dark, 12)[1:])
+    assert to_uint8(hot, 12)[0, 0] == 255
+    # a dark training set of a 12-bit camera is read as 12-bit, as its brighter images are
+    data = write_synthetic_dataset(tmp_path / "s", 2, seed=5)
+    _as_16_bit(data, [8, 8])
+    assert load_coco(data).bit_depth == 12

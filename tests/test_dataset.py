@@ -265,3 +265,19 @@ def test_a_windows_file_name_gets_a_hint_where_the_file_is(tmp_path):
     assert "does not exist" in found
     assert "(file names are '/'-separated: 'img/0.png' exists)" in found
     assert "does not exist" in absent and "separated" not in absent
+
+
+def test_a_cvat_export_finds_its_images_beside_the_annotations_folder(tmp_path):
+    for subset in ("default", None):
+        export = tmp_path / (subset or "flat")
+        images = export / "images" / subset if subset else export / "images"
+        names = _write_images(images, 2)  # img/0.png, img/1.png under images/[subset/]
+        (export / "annotations").mkdir()
+        path = export / "annotations" / f"person_keypoints_{subset or 'x'}.json"
+        path.write_text(json.dumps(_doc(names)))
+        data = load_coco(path)
+        assert data.root == images and data.read(data.images[1]).shape == (H, W)
+    # beside the file, the file's own folder wins
+    own = tmp_path / "flat" / "annotations"
+    _write_images(own, 2)
+    assert load_coco(own / "person_keypoints_x.json").root == own

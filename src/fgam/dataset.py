@@ -1,7 +1,8 @@
 """COCO keypoints datasets: load and check, save, split.
 
 The format is the one CVAT and Label Studio export: ``images`` (``id``, ``file_name``
-relative to the JSON file, ``height``, ``width``), ``annotations`` (``id``, ``image_id``,
+relative to the JSON file's folder, or as CVAT exports them to ``images/<subset>/`` beside
+its ``annotations/`` folder; ``height``, ``width``), ``annotations`` (``id``, ``image_id``,
 ``category_id``, ``bbox`` ``[x, y, w, h]`` = the ROI, ``keypoints`` ``[x, y, v]`` = the one
 point inside it) and ``categories`` (e.g. ``{"id": 1, "name": "joint", "keypoints":
 ["tip"]}``). Points follow OpenCV: ``x`` = column, ``y`` = row, pixel centres at integers,
@@ -28,15 +29,15 @@ Images without annotations are allowed (scenes with nothing to find).
 
 Image files are read with OpenCV and returned as uint8 2-D arrays: colour is converted to
 grey; 16-bit images are scaled as ``round(v * 255 / (2**b - 1))`` by one bit depth ``b``
-for the whole dataset, :attr:`Dataset.bit_depth`: the bits its 16-bit images use
-(:func:`fgam.imageio.used_bit_depth`, the smallest ``b >= 8`` with ``max < 2**b``), the
-largest over its files, which :func:`load_coco` finds as it checks them. So 10-, 12- and
-16-bit data fill the 8-bit range, and one camera's images keep one gain: the detector
-sees grey levels as they are (``I / 255``), and the clip level of the safeguards is a
-grey level, so a gain that changed with each image's brightest pixel would change what
-both see. A model keeps the depth it was trained at (``bit_depth`` in ``fgam.json``) and
-reads 16-bit images at it (:func:`fgam.imageio.to_uint8`; an image using more bits is
-scaled by its own). Rounding loses less than half a grey level.
+for the whole dataset, :attr:`Dataset.bit_depth`, which :func:`load_coco` finds as it
+checks the files: the camera depth (10, 12, 14 or 16; :func:`fgam.imageio.camera_bit_depth`)
+that holds the most bits any of its 16-bit images uses (:func:`fgam.imageio.used_bit_depth`).
+So 10-, 12- and 16-bit data fill the 8-bit range, and one camera's images keep one gain:
+the detector sees grey levels as they are (``I / 255``), and the clip level of the
+safeguards is a grey level, so a gain that changed with each image's brightest pixel
+would change what both see. A model keeps the depth it was trained at (``bit_depth`` in
+``fgam.json``) and reads 16-bit images at it (:func:`fgam.imageio.to_uint8`: a value
+beyond it is clipped). Rounding loses less than half a grey level.
 """
 
 from __future__ import annotations
@@ -54,7 +55,7 @@ import numpy as np
 
 from fgam._atomic import atomic_write_text
 from fgam.errors import DatasetError, InvalidImage
-from fgam.imageio import read_gray, read_image, used_bit_depth
+from fgam.imageio import camera_bit_depth, read_gray, read_image, used_bit_depth
 
 __all__ = [
     "CATEGORY",
@@ -135,9 +136,9 @@ class Dataset:
         The COCO ``info`` block (empty if the file had none).
     bit_depth : int or None
         The bits per pixel that 16-bit images are read at (see the module docstring):
-        the largest any of its 16-bit files uses, as :func:`load_coco` found it, or a
-        model's; None where it holds no 16-bit file or its files were not read (each
-        16-bit image then at its own).
+        its camera's, as :func:`load_coco` found it from its 16-bit files, or a model's;
+        None where it holds no 16-bit file or its files were not read (each 16-bit image
+        then at its own).
     """
 
     root: Path
@@ -215,13 +216,40 @@ def _image_tag(img: dict | None, image_id: Any = None) -> str:
     return f"image {img.get('id')!r} {str(img.get('file_name'))!r}"
 
 
+def image_root(path: Path, names: list[Any]) -> Path:
+    """The folder that a COCO file's ``file_name`` values are relative to: its own, or,
+    as CVAT exports, ``../images/<subset>`` or ``../images`` beside its ``annotations/``
+    folder, where the images lie there and not beside the file.
+
+    The folder that holds the most of the first :data:`ROOT_SAMPLE` names wins; the
+    file's own folder where none holds more.
+    """
+    own = path.parent
+    sample = [n for n in names if isinstance(n, str) and n][:ROOT_SAMPLE]
+    images = own.parent / "images"
+    if own.name != "annotations" or not sample or not images.is_dir():
+        return own
+    subset = path.stem.rsplit("_", 1)[-1]  # person_keypoints_<subset>.json
+    best, found = own, sum((own / n).is_file() for n in sample)
+    for folder in (images / subset, images):
+        n = sum((folder / name).is_file() for name in sample)
+        if n > found:
+            best, found = folder, n
+    return best
+
+
+#: Image names :func:`image_root` looks for in each folder it tries.
+ROOT_SAMPLE = 20
+
+
 def load_coco(path: str | os.PathLike, check_files: bool = True) -> Dataset:
     """Load a COCO keypoints JSON file and check all of it.
 
     Parameters
     ----------
     path : path
-        The JSON file; ``file_name`` values are relative to its folder.
+        The JSON file; ``file_name`` values are relative to its folder (or to the images
+        folder of a CVAT export, :func:`image_root`).
     check_files : bool
         Also open every image file and compare its size with the record (the default),
         and find the dataset's ``bit_depth``.
@@ -252,7 +280,7 @@ def load_coco(path: str | os.PathLike, check_files: bool = True) -> Dataset:
             problems.append(f"{path}: '{key}' must be a list, got {type(value).__name__}")
             value = []
         lists[key] = value
-    root = path.parent
+    root = image_root(path, [i.get("file_name") for i in lists["images"] if isinstance(i, dict)])
 
     categories: dict[int, dict] = {}
     for i, cat in enumerate(lists["categories"]):
@@ -449,6 +477,7 @@ def load_coco(path: str | os.PathLike, check_files: bool = True) -> Dataset:
         for img in images.values()
     ]
     info = doc.get("info") if isinstance(doc.get("info"), dict) else {}
+    depth = None if depth is None else camera_bit_depth(depth)
     return Dataset(root, records, list(categories.values()), dict(info), depth)
 
 

@@ -22,7 +22,9 @@ __all__ = [
     "ImageLike",
     "MAX_FILE_BYTES",
     "MAX_PIXELS",
+    "CAMERA_DEPTHS",
     "as_gray",
+    "camera_bit_depth",
     "gray_bmp",
     "header_size",
     "read_gray",
@@ -246,15 +248,36 @@ def used_bit_depth(image: np.ndarray) -> int:
     return max(8, int(image.max()).bit_length() if image.size else 0)
 
 
+#: The bits per pixel cameras of more than 8 bits give (stored in 16-bit files).
+CAMERA_DEPTHS = (10, 12, 14, 16)
+
+
+def camera_bit_depth(used: int) -> int:
+    """The camera depth that images using `used` bits come from: 8 for data of 8 bits
+    (an 8-bit camera's, stored in 16-bit files), else the smallest of
+    :data:`CAMERA_DEPTHS` that holds them (a 12-bit camera's images that stay below 2048
+    use 11 bits).
+
+    Examples
+    --------
+    >>> camera_bit_depth(8), camera_bit_depth(11), camera_bit_depth(12), camera_bit_depth(13)
+    (8, 12, 12, 14)
+    """
+    if used <= 8:
+        return 8
+    return next(d for d in CAMERA_DEPTHS if d >= used)
+
+
 def to_uint8(image: np.ndarray, bit_depth: int | None = None) -> np.ndarray:
     """Convert a uint8 or uint16 gray image to uint8.
 
     A 16-bit image is scaled as ``round(v * 255 / (2**b - 1))``, where ``b`` is the
-    camera's `bit_depth` or, where the image uses more bits (:func:`used_bit_depth`), that:
-    so 10-, 12- and 16-bit data fill the 8-bit range, and nothing the camera measured is
-    clipped. Without `bit_depth`, ``b`` is the image's own used depth, which makes a dark
-    image brighter than a bright one of the same camera; :func:`read_image` and the
-    localizer are given the depth of the model's training images.
+    camera's `bit_depth`: so 10-, 12- and 16-bit data fill the 8-bit range, and one
+    camera's images keep one gain. A value above ``2**b - 1`` (a hot pixel, or a camera
+    of more bits than the model was trained on) is clipped to 255, as the camera clips.
+    Without `bit_depth`, ``b`` is the image's own used depth (:func:`used_bit_depth`),
+    which makes a dark image brighter than a bright one of the same camera; the localizer
+    reads at its model's depth, :class:`fgam.dataset.Dataset` at its images'.
 
     Parameters
     ----------
@@ -276,14 +299,19 @@ def to_uint8(image: np.ndarray, bit_depth: int | None = None) -> np.ndarray:
     >>> dark = np.array([[0, 1000, 2000]], np.uint16)
     >>> to_uint8(dark).tolist(), to_uint8(dark, bit_depth=12).tolist()
     ([[0, 125, 249]], [[0, 62, 125]])
+    >>> to_uint8(np.array([[4095, 9000]], np.uint16), bit_depth=12).tolist()
+    [[255, 255]]
     """
     if bit_depth is not None and not 8 <= bit_depth <= 16:
         raise ValueError(f"bit_depth must be 8 to 16, got {bit_depth!r}")
     if image.dtype == np.uint8:
         return image
     if image.dtype == np.uint16:
-        bits = max(used_bit_depth(image), bit_depth or 8)
-        return np.rint(image * (255.0 / (2**bits - 1))).astype(np.uint8)
+        bits = used_bit_depth(image) if bit_depth is None else bit_depth
+        scaled = image * (255.0 / (2**bits - 1))
+        if bit_depth is not None and bits < 16:
+            np.minimum(scaled, 255.0, out=scaled)
+        return np.rint(scaled).astype(np.uint8)
     raise InvalidImage(f"pixel type {image.dtype} is not supported (8 or 16 bit only)")
 
 

@@ -328,10 +328,11 @@ class ModelConfig:
     template's NCC at the point (``glare_ncc``); models of formats 5 and 6 hold the NCC
     floor there.
 
-    `bit_depth` is the bits per pixel that the training set's 16-bit images used (the
-    largest over them): 16-bit images are read at it (:func:`fgam.imageio.to_uint8`), so
-    that the camera's grey levels keep the gain the model learned them at. None (8-bit
-    training images, models written before it): each 16-bit image at its own.
+    `bit_depth` is the camera depth of the training set's 16-bit images (10, 12, 14 or 16,
+    the smallest that holds the most bits they use): 16-bit images are read at it, a value
+    beyond it clipped (:func:`fgam.imageio.to_uint8`), so that the camera's grey levels
+    keep the gain the model learned them at. None (8-bit training images, models written
+    before it): each 16-bit image at its own.
     """
 
     arch: str
