@@ -1,6 +1,8 @@
 import json
+import re
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -22,6 +24,9 @@ def test_version():
     out = run("--version")
     assert out.returncode == 0
     assert out.stdout.strip() == f"fgam {__version__}"
+    # the package's metadata says the same (a newer build must install over an older one)
+    pyproject = (Path(__file__).parents[1] / "pyproject.toml").read_text()
+    assert re.search(r'^version = "([^"]+)"$', pyproject, re.M).group(1) == __version__
 
 
 def test_help_lists_every_command():

@@ -64,3 +64,15 @@ def test_localize_warns_once_per_size_when_the_camera_is_not_the_models(tmp_path
     assert main(["localize", str(tiny)]) == 2
     err = capsys.readouterr().err.splitlines()
     assert len(err) == 1 and "smaller than 40x40" in err[0], err
+
+
+def test_evaluate_warns_when_the_images_are_not_the_models_camera(tmp_path, capsys):
+    from fgam.synth import write_synthetic_dataset
+
+    data = write_synthetic_dataset(tmp_path / "s", 2, seed=3, size=(512, 640))
+    assert main(["evaluate", "--data", str(data), "--no-references"]) == 0
+    err = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
+    assert err == [
+        "fgam evaluate: warning: 2 of the 2 images are 512x640, the model was trained on "
+        "1024x1280 images: expect alarms (train a model on this camera's images)"
+    ]

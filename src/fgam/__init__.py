@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Any
 
 from fgam.errors import DatasetError, FgamError, InvalidImage, InvalidModel
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 _LAZY = {
     "localize": "fgam.localizer",

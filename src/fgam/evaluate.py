@@ -14,7 +14,9 @@ import argparse
 import json
 import math
 import re
+import sys
 import time
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -843,9 +845,17 @@ def _write_report(
 
 def evaluate_command(args: argparse.Namespace) -> int:
     """``fgam evaluate``: print table I for a test set."""
+    from fgam.cli import camera_mismatch
+
     dataset = load_coco(args.data)
     _check_images(dataset, args.data)
     localizer = Localizer.load(args.model)
+    sizes = Counter((r.height, r.width) for r in dataset.images)
+    for size, n in sorted(sizes.items()):
+        warning = camera_mismatch(size, localizer.config.image_size)
+        if warning is not None:
+            what = warning.replace("the image is", f"{n} of the {len(dataset.images)} images are")
+            print(f"fgam evaluate: warning: {what}", file=sys.stderr)
     baseline = Localizer.load(args.baseline) if args.baseline else None
     rows = evaluate(
         dataset,
