@@ -439,3 +439,26 @@ def test_points_past_the_calibrations_horizon_are_an_alarm_not_millimetres(tmp_p
     row = service.log.get(answer.id)
     assert row["status"] == "alarm" and row["reason"].split(",")[0] == "calibration"
     assert row["kept"] is not None  # kept, as every alarm's image is
+
+
+def test_an_image_of_another_size_than_the_stations_lens_model_is_refused(tmp_path):
+    from fgam.calibration import CameraModel, fit_calibration
+    from fgam.serve.service import Refused
+
+    camera = CameraModel(
+        np.array([[600.0, 0, 320], [0, 600, 240], [0, 0, 1]]), np.zeros(5), (480, 640)
+    )
+    pixels = np.array([[0, 0], [600, 0], [600, 400], [0, 400], [300, 200.0]])
+    calib = fit_calibration(pixels, pixels * 0.1, camera=camera)
+    service = CellService(ServeConfig(db=tmp_path / "r.sqlite"))
+    try:
+        data = encode(scene_images(1)[0], ".png")
+        with pytest.raises(Refused) as err:
+            service.localize(data, "s", calib, "http", "t", time.time(), time.perf_counter())
+        assert err.value.status == 400 and err.value.code == "image"
+        assert "the image is 1024x1280 px, the lens model of station 's' was calibrated on " in (
+            err.value.message
+        )
+        assert service.log.get(err.value.record_id)["status"] == "refused"
+    finally:
+        service.close()

@@ -208,6 +208,20 @@ def result_from_dict(d: dict[str, Any]) -> Result:
     )
 
 
+def _check_camera_size(
+    shape: tuple[int, ...], calibration: Calibration | None, station: str | None
+) -> None:
+    """An image of another size than the station's lens model was calibrated on would be
+    undistorted with the wrong camera matrix: refused (InvalidImage)."""
+    camera = None if calibration is None else calibration.camera
+    if camera is not None and tuple(shape[:2]) != tuple(camera.image_size):
+        (h, w), (ch, cw) = shape[:2], camera.image_size
+        raise InvalidImage(
+            f"the image is {h}x{w} px, the lens model of station {station!r} was calibrated "
+            f"on {ch}x{cw} images: its millimetres would be wrong"
+        )
+
+
 class CellService:
     """The shared state of a server: model, calibrations, log, kept images, workers.
 
@@ -432,6 +446,7 @@ class CellService:
         try:
             image = decode_image(data, self.config.max_pixels, self.localizer.config.bit_depth)
             t2 = time.perf_counter()
+            _check_camera_size(image.gray.shape, calibration, station)
             # While the workers localizing leave a core free, the SHA-256 is computed
             # beside localizing (hashlib lets go of the GIL), by a hasher thread that first
             # moves off this thread's core, and waited for when the row is written; else
