@@ -3,26 +3,22 @@
 Usage::
 
     python export/export_onnx.py --checkpoint runs/model/best.pt --out models/default
+
+This runs ``fgam export`` itself: the same options, output, one-line errors and exit
+statuses (2 for bad input or a missing training extra).
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
+from collections.abc import Sequence
 
-from fgam.errors import FgamError
-from fgam.train.cli import add_export_arguments, run_export
+from fgam.cli import main as fgam_main
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_export_arguments(parser)
-    args = parser.parse_args(argv)
-    try:
-        return run_export(args)
-    except FgamError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``fgam export`` with `argv` (default: this script's arguments)."""
+    return fgam_main(["export", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -132,3 +136,38 @@ def test_export_rejects_a_bad_checkpoint(tmp_path):
     state["arch"]["width"] = 0.5
     with pytest.raises(InvalidModel, match="does not match its architecture"):
         export_checkpoint(state, tmp_path / "m")
+
+
+SCRIPT = Path(__file__).resolve().parents[1] / "export" / "export_onnx.py"
+
+
+def _run_script(*args: str, torch_missing: bool = False) -> subprocess.CompletedProcess:
+    """``python export/export_onnx.py ARGS``, where `torch_missing`: in an interpreter
+    where ``import torch`` fails as it does without the train extra."""
+    # A None entry in sys.modules makes `import torch` raise ModuleNotFoundError('torch').
+    guard = "sys.modules['torch'] = None; " if torch_missing else ""
+    code = (
+        f"import runpy, sys; {guard}sys.argv = [{str(SCRIPT)!r}, *sys.argv[1:]]; "
+        "runpy.run_path(sys.argv[0], run_name='__main__')"
+    )
+    cmd = [sys.executable, "-c", code, *args]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+
+
+def test_export_script_without_torch_says_so_in_one_line(tmp_path):
+    done = _run_script(
+        "--checkpoint", str(tmp_path / "best.pt"), "--out", str(tmp_path / "m"), torch_missing=True
+    )
+    assert (done.returncode, done.stdout) == (2, ""), done.stderr
+    assert done.stderr == (
+        "fgam export: error: needs torch; install the training extra with "
+        "`pip install 'fgam[train]'`\n"
+    )
+
+
+def test_export_script_reports_a_missing_checkpoint_in_one_line(tmp_path):
+    missing = tmp_path / "nope.pt"
+    done = _run_script("--checkpoint", str(missing), "--out", str(tmp_path / "m"))
+    assert (done.returncode, done.stdout) == (2, ""), done.stderr
+    assert done.stderr == f"fgam export: error: checkpoint {str(missing)!r} does not exist\n"
+    assert not (tmp_path / "m").exists()

@@ -42,7 +42,10 @@ def test_train_writes_a_complete_model_dir_and_export_rebuilds_it(tmp_path, scen
             "128x160", "--epochs-frozen", "1", "--epochs", "1", "--quiet",
             "--seed", "4"]  # fmt: skip
     assert run_train(_parse(add_train_arguments, argv)) == 0
-    assert capsys.readouterr().out.strip() == str(out)
+    printed, err = capsys.readouterr()
+    assert printed.strip() == str(out)
+    # --quiet drops the progress bar, not the line on the sizes chosen
+    assert "network input 128x160 (given), template 40x30, search margin 20 px" in err
     m = load_model_dir(out)
     config, templates, refiner = m.config, m.templates, m.refiner
     assert config.arch == "fgam" and config.input_size == (128, 160)
@@ -119,6 +122,52 @@ def test_resume_adds_epochs_to_a_finished_run(tmp_path, scenes):
     run_train(_parse(add_train_arguments, [*argv[:-2], "1", "--resume", "--quiet"]))
     assert (out / "loss.csv").read_text().splitlines()[:2] == first.splitlines()[:2]
     assert len((out / "loss.csv").read_text().splitlines()) == 3  # header + 2 epochs
+
+
+def test_help_of_glare_check_and_checkpoint():
+    train = argparse.ArgumentParser()
+    add_train_arguments(train)
+    text = " ".join(train.format_help().split())
+    assert "NCC floor" not in text  # models set no glare floor
+    assert "turned down unless the two agree; the accept rule weighs that match's score" in text
+    export = argparse.ArgumentParser()
+    add_export_arguments(export)
+    text = " ".join(export.format_help().split())
+    assert "best.pt or last.pt" not in text
+    assert "its last.pt is refused unless it holds that same network" in text
+
+
+def test_export_of_last_pt_keeps_the_runs_fit_or_is_refused(tmp_path, scenes, capsys):
+    from fgam.cli import main
+    from fgam.train.checkpoint import load_checkpoint, save_checkpoint
+
+    out = tmp_path / "model"
+    argv = ["--data", str(scenes), "--out", str(out), "--width", "0.25", "--input-size",
+            "64x80", "--epochs-frozen", "1", "--epochs", "0", "--quiet"]  # fmt: skip
+    assert run_train(_parse(add_train_arguments, argv)) == 0
+    capsys.readouterr()
+    model = json.loads((out / "fgam.json").read_text())
+    best, last = load_checkpoint(out / "best.pt"), load_checkpoint(out / "last.pt")
+    assert "verifier" in best["meta"] and "verifier" not in last["meta"]  # fitted in best.pt
+    # One epoch: last.pt holds the best network, so best.pt's fit comes with it.
+    again = tmp_path / "again"
+    assert main(["export", "--checkpoint", str(out / "last.pt"), "--out", str(again)]) == 0
+    assert f"holds the network of {out / 'best.pt'} (epoch 1)" in capsys.readouterr().err
+    assert json.loads((again / "fgam.json").read_text()) == model
+    # Another network in last.pt (a later, worse epoch): refused in one line.
+    weight = next(k for k, v in last["model"].items() if v.is_floating_point())
+    last["model"][weight] = last["model"][weight] + 0.01
+    save_checkpoint(out / "last.pt", {k: v for k, v in last.items() if k != "format"})
+    refused = tmp_path / "refused"
+    assert main(["export", "--checkpoint", str(out / "last.pt"), "--out", str(refused)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("fgam export: error: ")
+    assert "not the one the run fitted its accept rule and safeguards for" in err
+    assert f"export {out / 'best.pt'} (epoch 1) instead" in err
+    assert not refused.exists()
+    # best.pt itself exports as ever
+    assert main(["export", "--checkpoint", str(out / "best.pt"), "--out", str(refused)]) == 0
+    assert json.loads((refused / "fgam.json").read_text()) == model
 
 
 def test_cli_options_and_errors(tmp_path, capsys):
@@ -430,6 +479,21 @@ def test_dataset_warnings_name_images_with_extra_labels_or_another_size(tmp_path
         "2 of 11 images are not 64x64 px like the rest: images/9.png (48x64), "
         "images/10.png (64x48). The network sees every image resized"
     )
+    # Several categories in use are pooled into the one class: named, with their counts.
+    nut = {"id": 2, "name": "nut", "keypoints": ["tip"], "skeleton": []}
+    bolt = {"id": 3, "name": "bolt", "keypoints": ["tip"], "skeleton": []}  # declared, unused
+    recs = [rec(i, 2) for i in range(4)]
+    recs[3] = dataclasses.replace(
+        recs[3], annotations=(dataclasses.replace(recs[3].annotations[0], category_id=2),)
+    )
+    path = save_coco(Dataset(tmp_path, recs, [CATEGORY, nut, bolt]), tmp_path / "cats.json")
+    (pooled,) = dataset_warnings(path)
+    assert pooled.startswith(
+        "the labels use 2 categories, joint (id 1): 6 labels, nut (id 2): 1 label. fgam "
+        "trains one class of points with one keypoint, so they are trained as one class"
+    )
+    one = save_coco(Dataset(tmp_path, recs[:3], [CATEGORY, nut]), tmp_path / "one.json")
+    assert dataset_warnings(one) == []  # nut declared but unused
 
 
 @pytest.mark.parametrize(

@@ -8,6 +8,7 @@ InvalidModel, ValueError) propagate for the caller to report.
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 from pathlib import Path
 
@@ -17,6 +18,7 @@ from fgam.train.options import (
     DEFAULT_INPUT,
     DEFAULT_WIDTH,
     MATCH_MODES,
+    RUN_OPTIONS,
     ExportOptions,
     TrainOptions,
 )
@@ -78,21 +80,29 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--init", type=Path, default=None, help="darknet yolov3-tiny.weights for the front"
     )
+    # Default None: with --resume, what is not given comes from the run (options_from_args).
+    run = "; with --resume, the run's"
     parser.add_argument(
-        "--epochs-frozen", type=int, default=d.epochs_frozen, help="epochs of stage 1 (lr --lr)"
+        "--epochs-frozen",
+        type=int,
+        help=f"epochs of stage 1, at --lr (default {d.epochs_frozen}{run})",
     )
     parser.add_argument(
-        "--epochs", type=int, default=d.epochs, help="epochs of stage 2 (lr --lr-finetune)"
+        "--epochs",
+        type=int,
+        help=f"epochs of stage 2, at --lr-finetune (default {d.epochs}{run})",
     )
-    parser.add_argument("--batch-size", type=int, default=d.batch_size)
-    parser.add_argument("--lr", type=float, default=d.lr)
-    parser.add_argument("--lr-finetune", type=float, default=d.lr_finetune)
+    parser.add_argument("--batch-size", type=int, help=f"(default {d.batch_size}{run})")
+    parser.add_argument("--lr", type=float, help=f"(default {d.lr:g}{run})")
+    parser.add_argument("--lr-finetune", type=float, help=f"(default {d.lr_finetune:g}{run})")
     parser.add_argument("--val-fraction", type=float, default=d.val_fraction)
     parser.add_argument("--seed", type=int, default=d.seed)
     parser.add_argument(
         "--resume",
         action="store_true",
-        help="continue from OUT/last.pt (its architecture, split, anchors and templates)",
+        help="continue the run in OUT/last.pt: its architecture, split, anchors and "
+        "templates, and the epochs, batch size and learning rates not given here "
+        "(--resume --epochs N: N epochs of stage 2 in all)",
     )
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default 2)")
     parser.add_argument(
@@ -127,8 +137,9 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         default=d.glare_check,
         metavar="SHARE",
-        help="with plain matching, a point whose patch is at least this share clipped must "
-        "agree with the template clipped alike, whose score must reach the NCC floor "
+        help="with plain matching, a point whose patch is at least this share clipped is "
+        "matched again with the template clipped alike and turned down unless the two "
+        "agree; the accept rule weighs that match's score "
         f"(default {d.glare_check}; 0: never)",
     )
     parser.add_argument("--no-augment", action="store_true", help="train without augmentation")
@@ -139,11 +150,20 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="FRACTION",
         help=f"share of augmented images given glare that clips (default {d.glare_rate}; 0: none)",
     )
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--quiet", action="store_true", help="no progress bar (the sizes chosen are still named)"
+    )
 
 
 def options_from_args(args: argparse.Namespace) -> TrainOptions:
-    """The :class:`TrainOptions` of parsed ``fgam train`` arguments."""
+    """The :class:`TrainOptions` of parsed ``fgam train`` arguments.
+
+    The schedule options left out (None) take their defaults, and a resumed run takes
+    them from its checkpoint (:attr:`TrainOptions.from_run`).
+    """
+    d = TrainOptions(data=Path(), out=Path())
+    given = {name: getattr(args, name) for name in RUN_OPTIONS}
+    schedule = {n: getattr(d, n) if v is None else v for n, v in given.items()}
     return TrainOptions(
         data=args.data,
         out=args.out,
@@ -151,14 +171,11 @@ def options_from_args(args: argparse.Namespace) -> TrainOptions:
         width=args.width,
         input_size=args.input_size,
         init=args.init,
-        epochs_frozen=args.epochs_frozen,
-        epochs=args.epochs,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        lr_finetune=args.lr_finetune,
+        **schedule,
         val_fraction=args.val_fraction,
         seed=args.seed,
         resume=args.resume,
+        from_run=tuple(n for n, v in given.items() if v is None),
         threads=args.threads,
         crop=args.crop,
         template_size=args.template_size,
@@ -183,8 +200,7 @@ def run_train(args: argparse.Namespace) -> int:
         print(f"fgam train: note: {note}", file=sys.stderr)
     out = train_model(options_from_args(args))
     print(out)
-    if not args.quiet:
-        print(f"fgam train: {sizes_summary(out)}", file=sys.stderr)
+    print(f"fgam train: {sizes_summary(out)}", file=sys.stderr)  # --quiet too
     for warning in (schedule_warning(out, args.data), acceptance_warning(out)):
         if warning:
             print(f"fgam train: warning: {warning}", file=sys.stderr)
@@ -279,6 +295,8 @@ def dataset_warnings(data) -> list[str]:
       and leave the others without an alarm.
     - Images of another size than most: every image is resized to the one network input
       and the model records that one size, so the others are seen squeezed or stretched.
+    - Labels of several categories: the model has one class of points with one keypoint,
+      so they are pooled into it.
 
     Parameters
     ----------
@@ -309,17 +327,45 @@ def dataset_warnings(data) -> list[str]:
             "every image resized to one input, so these are squeezed or stretched: train "
             "one model per camera setting"
         )
+    categories = _categories_warning(dataset)
+    if categories:
+        lines.append(categories)
     return lines
+
+
+def _categories_warning(dataset) -> str | None:
+    """A line naming the categories the labels use, with their counts, when several are."""
+    from collections import Counter
+
+    used = Counter(a.category_id for r in dataset.images for a in r.annotations)
+    if len(used) < 2:
+        return None
+    names = {c["id"]: c.get("name") for c in dataset.categories}
+    counts = ", ".join(
+        f"{names.get(i) or '?'} (id {i}): {n} label{'s' if n != 1 else ''}"
+        for i, n in sorted(used.items())
+    )
+    return (
+        f"the labels use {len(used)} categories, {counts}. fgam trains one class of "
+        "points with one keypoint, so they are trained as one class: keep one category "
+        "in the COCO file (and train a model per kind of point) where they differ"
+    )
 
 
 #: ``fgam train`` warns when the best validation loss came in this last share of the
 #: second stage's epochs.
 LATE_BEST_SHARE = 0.2
+#: A second stage shorter than this many epochs never gives that warning.
+LATE_MIN_EPOCHS = 10
 
 
 def schedule_warning(model_dir, data) -> str | None:
     """One line for the line engineer when the detector was likely still improving: its
     best validation loss came in the last :data:`LATE_BEST_SHARE` of the second stage.
+
+    The line gives the command that continues the run for as many epochs of the second
+    stage again; a resumed run keeps its first stage, learning rates and batch size
+    (:attr:`fgam.train.options.TrainOptions.from_run`), so it runs just those.
 
     Parameters
     ----------
@@ -336,13 +382,17 @@ def schedule_warning(model_dir, data) -> str | None:
         total = int(training["epochs_frozen"]) + stage2
     except (KeyError, TypeError, ValueError):
         return None  # a model directory written by another tool
-    if stage2 < 10 or best <= total - LATE_BEST_SHARE * stage2:
+    if stage2 < LATE_MIN_EPOCHS or best <= total - LATE_BEST_SHARE * stage2:
         return None
+    command = shlex.join(
+        ["fgam", "train", "--data", str(data), "--out", str(model_dir), "--resume"]
+        + ["--epochs", str(2 * stage2)]
+    )
     return (
         f"the best validation loss came late in the run (epoch {best} of {total}): the "
-        "detector may still be improving. Continue the run "
-        f"(`fgam train --data {data} --out {model_dir} --resume --epochs {2 * stage2}`: "
-        f"{stage2} more epochs of the second stage) or train again with more epochs "
+        f"detector may still be improving. Continue the run (`{command}`: {stage2} more "
+        f"epoch{'s' if stage2 != 1 else ''} of the second stage, at the run's learning "
+        "rate and batch size) or train again with more epochs "
         "(--epochs-frozen, --epochs), and compare the models with `fgam evaluate` on "
         "images neither was trained on"
     )
@@ -404,7 +454,13 @@ def _negative_place(negative: dict, k: int) -> str:
 
 def add_export_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the options of ``fgam export`` to `parser`."""
-    parser.add_argument("--checkpoint", required=True, type=Path, help="best.pt or last.pt")
+    parser.add_argument(
+        "--checkpoint",
+        required=True,
+        type=Path,
+        help="a run's best.pt, which holds the accept rule and safeguards fitted for its "
+        "network (its last.pt is refused unless it holds that same network)",
+    )
     parser.add_argument("--out", required=True, type=Path, help="model directory to write")
     parser.add_argument(
         "--no-cv2-check", action="store_true", help="skip the OpenCV dnn cross-check"
@@ -413,8 +469,15 @@ def add_export_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run_export(args: argparse.Namespace) -> int:
     """Run ``fgam export``; prints the model directory written."""
-    from fgam.train.export import export_checkpoint
+    from fgam.train.export import export_checkpoint, load_for_export
 
     opts = ExportOptions(args.checkpoint, args.out, check_cv2=not args.no_cv2_check)
-    print(export_checkpoint(opts.checkpoint, opts.out, check_cv2=opts.check_cv2))
+    state, note = load_for_export(opts.checkpoint)
+    if note:
+        print(f"fgam export: note: {note}", file=sys.stderr)
+    out = export_checkpoint(state, opts.out, check_cv2=opts.check_cv2)
+    print(out)
+    warning = acceptance_warning(out)
+    if warning:
+        print(f"fgam export: warning: {warning}", file=sys.stderr)
     return 0

@@ -4,7 +4,8 @@ The ONNX graph has a static input ``image`` of shape ``(1, 1, H, W)`` and one ou
 head (``head_<stride>``, in the order of the strides), opset 17, exported by the
 TorchScript exporter; the upsample is a nearest ``Resize`` with constant scales. Every
 export is checked: :func:`onnx.checker.check_model`, onnxruntime against torch (1e-4) and,
-unless disabled, OpenCV's ``cv2.dnn.readNetFromONNX`` against torch (1e-3).
+unless disabled, OpenCV's ``cv2.dnn.readNetFromONNX`` against torch (1e-3). A checkpoint of
+the training loop beside the run's fitted ``best.pt`` is refused (:func:`load_for_export`).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from fgam.modeldir import ModelConfig, Safeguards, save_model_dir
 from fgam.refine import Refiner
 from fgam.train.checkpoint import load_checkpoint
 from fgam.train.model import ArchConfig, YoloNet, build_model
+from fgam.train.trainer import BEST
 from fgam.verify import Verifier
 
 __all__ = [
@@ -35,6 +37,7 @@ __all__ = [
     "check_onnx",
     "model_from_checkpoint",
     "config_from_checkpoint",
+    "load_for_export",
     "export_checkpoint",
 ]
 
@@ -161,6 +164,68 @@ def config_from_checkpoint(state: dict[str, Any]) -> ModelConfig:
         raise InvalidModel(f"checkpoint metadata is incomplete: {exc}") from exc
 
 
+def _fitted(state: dict[str, Any]) -> bool:
+    """Whether the end of ``fgam train`` fitted the safeguards and accept rule into `state`
+    (it sets ``verifier``, None where no rule came out; the training loop never does)."""
+    return "verifier" in state["meta"]
+
+
+def _same_weights(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    """Whether two checkpoints hold the same network weights."""
+    ma, mb = a["model"], b["model"]
+    return ma.keys() == mb.keys() and all(torch.equal(ma[k], mb[k]) for k in ma)
+
+
+def load_for_export(path: str | os.PathLike) -> tuple[dict[str, Any], str | None]:
+    """Read the checkpoint at `path` for export, refusing one that the run's fit passed by.
+
+    At its end ``fgam train`` fits the safeguards on the detector's boxes, the accept rule
+    and its fill confidence for the best network, and writes them into ``best.pt`` alone:
+    ``last.pt`` and every other checkpoint of the training loop hold none of them, and
+    exported they give a model without the rule (and with other safeguards). Such a
+    checkpoint beside a fitted ``best.pt`` is refused, unless it holds that very network
+    (the last epoch was the best): then the fitted ``best.pt`` is what is exported.
+
+    Parameters
+    ----------
+    path : path
+        A checkpoint file.
+
+    Returns
+    -------
+    state : dict
+        The checkpoint to export.
+    note : str or None
+        A line saying that `state` is the fitted ``best.pt`` beside `path`, else None.
+
+    Raises
+    ------
+    InvalidModel
+        The file is not a readable checkpoint, or it is one of the training loop whose
+        network is not the one the run fitted its accept rule for.
+    """
+    path = Path(path)
+    state = load_checkpoint(path)
+    best_path = path.with_name(BEST)
+    if _fitted(state) or not best_path.is_file() or best_path.resolve() == path.resolve():
+        return state, None
+    best = load_checkpoint(best_path)
+    if not _fitted(best):  # an interrupted run: nothing was fitted for any network
+        return state, None
+    epoch = f"epoch {best.get('best_epoch', '?')}"
+    if _same_weights(state, best):
+        note = (
+            f"{path} holds the network of {best_path} ({epoch}): exported with the accept "
+            "rule and safeguards fitted for it there"
+        )
+        return best, note
+    raise InvalidModel(
+        f"{path} holds the network of epoch {state.get('epoch', '?')}, not the one the run "
+        f"fitted its accept rule and safeguards for: exported, it would lack them; export "
+        f"{best_path} ({epoch}) instead"
+    )
+
+
 def export_checkpoint(
     checkpoint: str | os.PathLike | dict[str, Any],
     out_dir: str | os.PathLike,
@@ -171,7 +236,8 @@ def export_checkpoint(
     Parameters
     ----------
     checkpoint : path or dict
-        A checkpoint file (``best.pt``) or one already loaded.
+        A checkpoint file (``best.pt``; read by :func:`load_for_export`) or one already
+        loaded.
     out_dir : path
         The model directory; other files in it (checkpoints, logs) are left alone.
     check_cv2 : bool
@@ -182,7 +248,7 @@ def export_checkpoint(
     Path
         `out_dir`, ready for :func:`fgam.modeldir.load_model_dir`.
     """
-    state = checkpoint if isinstance(checkpoint, dict) else load_checkpoint(checkpoint)
+    state = checkpoint if isinstance(checkpoint, dict) else load_for_export(checkpoint)[0]
     model = model_from_checkpoint(state)
     config = config_from_checkpoint(state)
     data = onnx_bytes(model)

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 from fgam.glare import GLARE_SHARE
 
@@ -13,6 +14,7 @@ __all__ = [
     "DEFAULT_INPUT",
     "DEFAULT_WIDTH",
     "SIZE_MULTIPLE",
+    "RUN_OPTIONS",
     "TrainOptions",
     "ExportOptions",
 ]
@@ -35,6 +37,9 @@ DEFAULT_WIDTH = {"fgam": 0.5, "yolov3-tiny": 1.0}
 DEFAULT_CROP = {"fgam": (128, 160), "yolov3-tiny": (416, 416)}
 #: Input sides must be multiples of this (the deepest pooling of the architecture).
 SIZE_MULTIPLE = {"fgam": 8, "yolov3-tiny": 32}
+#: The schedule of a run, recorded in its checkpoints (``meta["training"]``), which a
+#: resumed run can take from there (:attr:`TrainOptions.from_run`).
+RUN_OPTIONS = ("epochs_frozen", "epochs", "batch_size", "lr", "lr_finetune")
 
 
 @dataclass
@@ -73,6 +78,11 @@ class TrainOptions:
         Seeds the split, the initialisation, the augmentation and the batch order.
     resume : bool
         Continue from ``out/last.pt`` if it exists.
+    from_run : tuple of str
+        Names of :data:`RUN_OPTIONS` that a resumed run takes from its checkpoint instead
+        of this object (:meth:`resumed`); ``fgam train`` names those its command line
+        leaves out, so ``--resume --epochs N`` keeps the run's first stage, learning
+        rates and batch size. A fresh run uses the values here.
     threads : int or None
         Torch CPU threads; None means 2.
     lambda_coord, lambda_noobj : float
@@ -136,6 +146,7 @@ class TrainOptions:
     val_fraction: float = 0.15
     seed: int = 0
     resume: bool = False
+    from_run: tuple[str, ...] = ()
     threads: int | None = None
     lambda_coord: float = 5.0
     lambda_noobj: float = 0.5
@@ -149,6 +160,19 @@ class TrainOptions:
     match: str = "plain"
     glare_check: float = GLARE_SHARE
     progress: bool = True
+
+    def schedule(self) -> dict[str, Any]:
+        """The :data:`RUN_OPTIONS` of these options, as a checkpoint records them."""
+        return {name: getattr(self, name) for name in RUN_OPTIONS}
+
+    def resumed(self, training: dict[str, Any]) -> TrainOptions:
+        """These options for continuing the run whose summary is `training`.
+
+        Each option named in :attr:`from_run` takes the value the run recorded
+        (``meta["training"]`` of its checkpoint; kept here where it records none).
+        """
+        taken = {n: training[n] for n in self.from_run if training.get(n) is not None}
+        return replace(self, **taken, from_run=())
 
     def resolved_glare_check(self) -> float | None:
         """The model's ``glare_check``: None with masked matching or a share of 0."""
@@ -190,6 +214,9 @@ class TrainOptions:
         `auto` is the input the data asks for (:meth:`resolved_input`); until it is known,
         an automatic input cannot judge whether a crop fits it.
         """
+        unknown = sorted(set(self.from_run) - set(RUN_OPTIONS))
+        if unknown:
+            raise ValueError(f"from_run takes {', '.join(RUN_OPTIONS)}, got {unknown}")
         if self.arch not in ARCHS:
             raise ValueError(f"unknown architecture {self.arch!r}; choose one of {ARCHS}")
         if not (0 < self.resolved_width() <= 4):

@@ -144,11 +144,7 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
             "image_size": list(image_size),
             "seed": options.seed,
             "init": Path(options.init).name if options.init else None,
-            "epochs_frozen": options.epochs_frozen,
-            "epochs": options.epochs,
-            "batch_size": options.batch_size,
-            "lr": options.lr,
-            "lr_finetune": options.lr_finetune,
+            **options.schedule(),
             "crop": list(c) if (c := options.resolved_crop(arch.input_size)) else None,
             "input_size": "given" if options.input_size is not None else "auto",
             "template_size": list(size),
@@ -275,6 +271,24 @@ def _auto_input(dataset: Dataset) -> tuple[int, int] | None:
     return network_input(size, box_scale(boxes))
 
 
+def _resume_schedule(options: TrainOptions, meta: dict[str, Any]) -> TrainOptions:
+    """`options` for continuing the run of `meta`, its schedule taken where not given.
+
+    The options named in ``options.from_run`` come from the run's summary
+    (``meta["training"]``), which then records the schedule the run goes on with, so that
+    the checkpoints written from here on (``last.pt``) resume it as planned.
+
+    Raises
+    ------
+    ValueError
+        The schedule arrived at is inconsistent.
+    """
+    options = options.resumed(meta["training"])
+    options.validate()
+    meta["training"] = {**meta["training"], **options.schedule()}
+    return options
+
+
 def _train(options: TrainOptions, out: Path) -> Path:
     t_start = time.perf_counter()
     dataset = load_coco(options.data)
@@ -283,6 +297,7 @@ def _train(options: TrainOptions, out: Path) -> Path:
         resume_state = load_checkpoint(out / LAST)
         arch = ArchConfig.from_dict(resume_state["arch"])
         meta = resume_state["meta"]
+        options = _resume_schedule(options, meta)
         # read as the run began (runs from before bit_depth: each 16-bit image at its own)
         dataset = replace(dataset, bit_depth=meta.get("bit_depth"))
     else:
@@ -327,8 +342,7 @@ def _train(options: TrainOptions, out: Path) -> Path:
     meta = dict(best["meta"])
     meta["training"] = {
         **meta["training"],
-        "epochs_frozen": options.epochs_frozen,
-        "epochs": options.epochs,
+        **options.schedule(),
         "best_epoch": result.best_epoch,
         "train_seconds": round(result.elapsed, 1),
         "final_train_loss": last["train_loss"],

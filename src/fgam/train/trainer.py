@@ -82,6 +82,17 @@ def _train_mode(model: YoloNet, frozen: bool) -> None:
             block.eval()
 
 
+def _check_resumable(done: int, options: TrainOptions) -> None:
+    """Raise ValueError when a run that has done `done` epochs is asked for fewer."""
+    total = options.epochs_frozen + options.epochs
+    if done > total:
+        raise ValueError(
+            f"the run in {options.out} has done {done} epochs, more than the {total} asked "
+            f"for ({options.epochs_frozen} of stage 1 and {options.epochs} of stage 2): "
+            f"continue it with --epochs {done - options.epochs_frozen} or more"
+        )
+
+
 def train_network(
     model: YoloNet,
     train: Sequence[Sample],
@@ -108,7 +119,13 @@ def train_network(
     pretrained : bool
         Whether the front holds pretrained weights (then stage 1 freezes it).
     resume_state : dict, optional
-        A checkpoint from :func:`fgam.train.checkpoint.load_checkpoint` to continue.
+        A checkpoint from :func:`fgam.train.checkpoint.load_checkpoint` to continue, for
+        the schedule of `options` (its epochs count from the start of the run).
+
+    Raises
+    ------
+    ValueError
+        The checkpoint has done more epochs than `options` ask for in all.
     """
     out = Path(options.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -125,6 +142,7 @@ def train_network(
         best_epoch = int(resume_state.get("best_epoch", -1))
         elapsed = float(resume_state["elapsed"])
         opt_state, opt_stage = resume_state["optimizer"], resume_state["stage"]
+    _check_resumable(start_epoch, options)
     optimizer, stage = None, None
     augment_params = AugmentParams(glare_rate=options.glare_rate)
     crop = options.resolved_crop(model.config.input_size) if options.augment else None
