@@ -327,7 +327,15 @@ def test_a_moved_log_and_ids_no_row_can_have(tmp_path):
     log.close()
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root may write any folder")
+def _read_only(folder) -> bool:
+    """Make `folder` unwritable: its mode for a user, the immutable attribute for root
+    (who may write any folder); False where neither can be had."""
+    if os.geteuid() != 0:
+        folder.chmod(0o555)
+        return True
+    return subprocess.run(["chattr", "+i", str(folder)], capture_output=True).returncode == 0
+
+
 def test_a_cleanly_closed_log_in_a_read_only_folder_is_read(tmp_path, capsys):
     folder = tmp_path / "share"
     folder.mkdir()
@@ -335,12 +343,15 @@ def test_a_cleanly_closed_log_in_a_read_only_folder_is_read(tmp_path, capsys):
     log.insert(_row(1.0))
     log.close()
     assert not (folder / "r.sqlite-wal").exists()
-    (folder / "r.sqlite").chmod(0o444)
-    folder.chmod(0o555)
+    if not _read_only(folder):
+        pytest.skip("no way to make a folder read-only here (chattr)")
     try:
+        assert not os.access(folder, os.W_OK)
         assert main(["stats", "--db", str(folder / "r.sqlite")]) == 0
         assert "requests: 1" in capsys.readouterr().out
     finally:
+        if os.geteuid() == 0:
+            subprocess.run(["chattr", "-i", str(folder)], check=True)
         folder.chmod(0o755)
 
 

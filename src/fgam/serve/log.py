@@ -151,12 +151,12 @@ def open_readonly(path: str | os.PathLike) -> sqlite3.Connection:
         # A log in WAL mode needs its folder writable even to be read (SQLite makes its
         # -shm file there). A log closed cleanly (no -wal file) is read as it is.
         wal = p.with_name(p.name + "-wal")
-        if "readonly" not in str(exc) or wal.exists() or os.access(p.parent, os.W_OK):
+        if wal.exists() or os.access(p.parent, os.W_OK):
             raise FgamError(f"results database {str(p)!r}: {exc}") from None
         try:
             conn, have = _connect_readonly(p, immutable=True)
-        except sqlite3.DatabaseError as again:
-            raise FgamError(f"results database {str(p)!r}: {again}") from None
+        except sqlite3.DatabaseError:
+            raise FgamError(f"results database {str(p)!r}: {exc}") from None
     lacking = [c for c in ("id", *_COLUMNS) if c not in have]
     if lacking:
         conn.close()
