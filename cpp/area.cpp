@@ -71,7 +71,7 @@ void area_avx2(const uint8_t* I, std::ptrdiff_t stride, int H, int W, int fy, in
 
 void area_downscale_u8(const uint8_t* I, std::ptrdiff_t stride, int H, int W, int fy, int fx,
                        float* out, int path) {
-  if (fy < 1 || fx < 1 || fy * fx > kMaxAreaFactor || H < fy || W < fx)
+  if (fy < 1 || fx < 1 || static_cast<long long>(fy) * fx > kMaxAreaFactor || H < fy || W < fx)
     throw std::invalid_argument("area_downscale_u8: bad factors for the image");
   std::vector<uint16_t> cs(static_cast<std::size_t>(W));
 #if FGAM_X86

@@ -117,7 +117,7 @@ py::array_t<float> area_downscale(const py::array_t<uint8_t, py::array::c_style>
                                   int fx, const std::string& path) {
   if (image.ndim() != 2) throw std::invalid_argument("image must be 2-D");
   const int p = path_from_name(path);
-  if (fy < 1 || fx < 1 || fy * fx > fgam::kMaxAreaFactor)
+  if (fy < 1 || fx < 1 || static_cast<long long>(fy) * fx > fgam::kMaxAreaFactor)
     throw std::invalid_argument("factors must be >= 1 with fy * fx <= " +
                                 std::to_string(fgam::kMaxAreaFactor));
   const py::ssize_t H = image.shape(0), W = image.shape(1);

@@ -552,3 +552,33 @@ def test_unpickled_arrays_are_accepted():
     again = locate(img2, [tpl2], [[0, 0, 70, 60]])
     np.testing.assert_array_equal(direct.points, again.points)
     np.testing.assert_array_equal(match_template(img2, tpl2), match_template(img, tpl))
+
+
+def test_arrays_of_the_other_byte_order_are_read_as_their_numbers():
+    from fgam.imageio import as_gray
+
+    rng = np.random.default_rng(3)
+    img = rng.integers(0, 4096, (60, 70)).astype(np.uint16)
+    tpl = img[10:40, 20:40]
+    native = match_template(img, tpl)
+    for dtype in (">u2", ">i2"):
+        swapped = match_template(img.astype(dtype), tpl.astype(dtype))
+        np.testing.assert_array_equal(swapped, native)
+    np.testing.assert_array_equal(
+        as_gray(img.astype(">u2"), bit_depth=12), as_gray(img, bit_depth=12)
+    )
+
+
+def test_rois_far_outside_the_image_are_outside_not_malformed():
+    rng = np.random.default_rng(4)
+    img = rng.integers(0, 256, (80, 80)).astype(np.uint8)
+    tpl = img[10:40, 10:30].copy()
+    for rois in (
+        np.array([[2**63, 0, 2**63 + 100, 10]], np.uint64),
+        np.array([[1e300, 0.0, 2e300, 10.0]]),
+        np.array([[-2e300, 0.0, -1e300, 10.0]]),
+    ):
+        assert locate(img, tpl, rois).status.tolist() == [STATUS_ROI_OUTSIDE], rois
+    for bad in ([[5.7, 0, 5.2, 50]], [[2e300, 0.0, 1e300, 10.0]]):
+        with pytest.raises(ValueError, match=r"ROI 0 \(5.7, 0.0, 5.2, 50.0\)|ROI 0 \(2e\+300"):
+            locate(img, tpl, np.asarray(bad))

@@ -61,6 +61,12 @@ def test_area_downscale_refuses_what_it_cannot_reproduce():
         area_downscale(img, 1, 0)
     with pytest.raises(InvalidImage):
         area_downscale(img.astype(np.float32), 4, 4)
+    # the kernel's own check: factors whose product overflows 32 bits are not let through
+    from fgam import _matcher
+
+    for path in available_paths():
+        with pytest.raises(ValueError, match="fy \\* fx <="):
+            _matcher.area_downscale(img, 46341, 46341, path)
 
 
 @pytest.mark.parametrize("shape", [(1024, 1280), (512, 640), (768, 960), (1000, 1250), (256, 320)])

@@ -66,6 +66,10 @@ def test_the_environment_forces_the_path(monkeypatch):
         kernel_path()
     with pytest.raises(ValueError, match=KERNEL_PATH_ENV):
         locate(img, img[3:9, 4:12], [[0, 0, 20, 20]])
+    from fgam.localizer import Localizer
+
+    with pytest.raises(ValueError, match=KERNEL_PATH_ENV):  # at once, not at some image
+        Localizer.load()
     monkeypatch.delenv(KERNEL_PATH_ENV)
     assert kernel_path() == [p for p in PATHS if p != "avx512bw"][-1]
 

@@ -225,3 +225,11 @@ def test_noisy_labels_still_teach_it_the_true_point():
         (x, y), _ = fit.refiner.refine(img, p, t)
         after.append(np.hypot(x - q[0][0], y - q[0][1]))
     assert np.mean(after) < 0.8 * np.mean(before)
+
+
+def test_a_template_index_out_of_range_is_refused(fitted):
+    images, points, orientations, fit = fitted
+    n = len(orientations)
+    for bad in (-1, n):  # -1: the matcher's "no template"
+        with pytest.raises(ValueError, match=f"template must be an index from 0 to {n - 1}"):
+            fit.refiner.refine(images[0], points[0][0], bad)

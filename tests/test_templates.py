@@ -130,3 +130,15 @@ def test_unit_vector_is_a_normalized_row_bit_for_bit():
             assert abs(u.sum()) < 1e-9 and u @ u == pytest.approx(1.0)
     assert not unit_vector(np.full((40, 30), 9, np.uint8)).any()  # constant: zeros
     assert unit_vector(np.zeros((0, 3))).shape == (0,)
+
+
+def test_cut_patch_far_outside_is_the_border_and_nan_is_refused():
+    img = np.zeros((20, 30), np.uint8)
+    img[:, -1] = 200  # the right-hand border
+    img[:, 0] = 50  # the left-hand one
+    for x, border in ((-1e20, 50), (-1e6, 50), (1e20, 200), (1e6, 200)):
+        patch = cut_patch(img, (x, 10.0), (5, 5))
+        assert np.all(patch == border), (x, np.unique(patch))
+    for bad in ((math.nan, 3.0), (3.0, math.inf)):
+        with pytest.raises(ValueError, match="must be finite"):
+            cut_patch(img, bad, (5, 5))

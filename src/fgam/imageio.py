@@ -409,6 +409,8 @@ def as_gray(
     if isinstance(image, (str, os.PathLike)):
         gray = read_image(image, bit_depth)
     elif isinstance(image, np.ndarray):
+        if not image.dtype.isnative:  # the same numbers in this machine's byte order
+            image = image.astype(image.dtype.newbyteorder("="))
         if image.dtype not in (np.uint8, np.uint16):
             raise InvalidImage(f"image arrays must be uint8 or uint16, got {image.dtype}")
         if image.size == 0:

@@ -14,7 +14,7 @@ from fgam.attention import AttentionModel, preprocess
 from fgam.errors import FgamError, InvalidModel
 from fgam.glare import GlareCheck, GlareMatch
 from fgam.imageio import ImageLike, as_gray
-from fgam.matcher import LocateResult
+from fgam.matcher import LocateResult, kernel_path
 from fgam.modeldir import default_model_dir, load_model_dir
 from fgam.refine import Refiner
 from fgam.safeguards import REASONS, PointEvidence, assess
@@ -98,6 +98,7 @@ class Localizer:
                 f"search_margin must be a number of px from 0 to {MAX_SEARCH_MARGIN}, "
                 f"got {margin!r}"
             )
+        kernel_path()  # a $FGAM_KERNEL_PATH this CPU lacks: said now, not at some image
         shapes = tuple(t.shape for t in self.templates)
         if self.refiner is not None and self.refiner.shapes != shapes:
             raise InvalidModel("the refiner does not fit the templates' shapes")
@@ -130,6 +131,9 @@ class Localizer:
         ------
         InvalidModel
             A missing, corrupt or unknown model directory.
+        ValueError
+            Bad `threads`, `optimization` or `search_margin`, or a ``$FGAM_KERNEL_PATH``
+            that names a kernel path this CPU lacks.
         """
         if model_dir is not None and not str(model_dir).strip():
             raise InvalidModel(

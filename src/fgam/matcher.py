@@ -177,12 +177,13 @@ def _as_plane(array: object, what: str) -> np.ndarray:
         raise InvalidImage(f"{what} must be a 2-D array, got shape {a.shape}")
     if a.size == 0:
         raise InvalidImage(f"{what} is empty (shape {a.shape})")
+    if not a.dtype.isnative:  # the same numbers in this machine's byte order
+        a = a.astype(a.dtype.newbyteorder("="))
     dt = a.dtype
     if dt == np.bool_:
         a = a.astype(np.uint8)
     elif dt.kind == "f" and dt.itemsize == 4:
-        if not dt.isnative:
-            a = a.astype(np.float32)
+        pass
     elif dt == np.uint8:
         pass
     elif any(dt == d for d in _LOSSLESS_TO_FLOAT32):
@@ -347,12 +348,31 @@ def _rois(rois: object) -> np.ndarray:
         if not finite.all():
             bad = int(np.flatnonzero(~finite)[0])
             raise ValueError(f"ROI {bad} has a NaN or inf coordinate: {r[bad].tolist()}")
+        _check_order(r)
         # Rounded outwards, so the ROI covers every pixel it touches.
         r = np.concatenate([np.floor(r[:, :2]), np.ceil(r[:, 2:])], axis=1)
-        r = np.clip(r, -(2.0**62), 2.0**62)
-    elif r.dtype == np.uint64:
-        r = np.minimum(r, np.uint64(2**62))
+        return _clamped(np.clip(r, -(2.0**62), 2.0**62))
+    if r.dtype == np.uint64:
+        _check_order(r)
+        return _clamped(np.minimum(r, np.uint64(2**62)))
     return np.ascontiguousarray(r, dtype=np.int64)
+
+
+def _clamped(r: np.ndarray) -> np.ndarray:
+    """Ordered ROIs clamped to +-2**62 as int64: a box clamped to one line (wholly beyond
+    the image) keeps an extent of one pixel, so it is outside the image, as given, not
+    malformed."""
+    r = np.array(r, dtype=np.int64)
+    r[:, 2:] = np.maximum(r[:, 2:], r[:, :2] + 1)
+    return r
+
+
+def _check_order(r: np.ndarray) -> None:
+    """``x1 > x0`` and ``y1 > y0`` for each ROI, on the coordinates as given."""
+    bad = np.flatnonzero((r[:, 2] <= r[:, 0]) | (r[:, 3] <= r[:, 1]))
+    if bad.size:
+        i = int(bad[0])
+        raise ValueError(f"ROI {i} {tuple(r[i].tolist())} is malformed: need x1 > x0 and y1 > y0")
 
 
 def locate(

@@ -177,6 +177,10 @@ class Refiner:
             The refined point and the length in px of the total correction; None when a
             patch is flat (nothing to learn from).
         """
+        if not 0 <= template < len(self._shapes):
+            raise ValueError(
+                f"template must be an index from 0 to {len(self._shapes) - 1}, got {template}"
+            )
         size = self._shapes[template]
         x, y = float(point[0]), float(point[1])
         for ws, bs in self._stages:

@@ -113,9 +113,20 @@ def cut_patch(image: np.ndarray, point: Sequence[float], size: tuple[int, int]) 
 
     The patch pixel ``(i, j)`` samples the image at ``(x - (w - 1) / 2 + j, y - (h - 1) / 2 + i)``;
     outside the image the border is replicated.
+
+    Raises
+    ------
+    ValueError
+        A point that is not finite.
     """
     h, w = size
-    centre = (float(point[0]), float(point[1]))
+    x, y = float(point[0]), float(point[1])
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise ValueError(f"cut_patch: the point must be finite, got {(x, y)}")
+    # Beyond a patch's size outside the image every sample is the border: the same patch
+    # as further out, which OpenCV's float arithmetic would no longer give.
+    rh, rw = image.shape[0] + h, image.shape[1] + w
+    centre = (min(max(x, -float(rw)), 2.0 * rw), min(max(y, -float(rh)), 2.0 * rh))
     if image.dtype == np.uint8:  # interpolated straight to float32, no copy of the image
         return cv2.getRectSubPix(image, (int(w), int(h)), centre, patchType=cv2.CV_32F)
     src = image if image.dtype == np.float32 else image.astype(np.float32)
