@@ -251,11 +251,10 @@ class Calibration:
             return pts.copy()
         if self.camera is not None:
             pts = self.camera.undistort(pts)
-        h = self.homography
-        w = _denominators(h, pts)
-        seen = self._w_sign * w > self._w_floor
-        out = np.full(pts.shape, np.nan)
-        out[seen] = (pts[seen] @ h[:2, :2].T + h[:2, 2]) / w[seen, None]
+        out = _apply_homography(self.homography, pts)
+        unseen = self._w_sign * _denominators(self.homography, pts) <= self._w_floor
+        if unseen.any():  # OpenCV gives (0, 0) where w ~ 0, and a point past the horizon
+            out[unseen] = np.nan
         return out
 
     def to_dict(self) -> dict[str, Any]:
