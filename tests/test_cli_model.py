@@ -42,7 +42,7 @@ def test_demo_prints_points_and_writes_overlay(tmp_path, capsys):
 def test_localize_warns_once_per_size_when_the_camera_is_not_the_models(tmp_path, capsys):
     import numpy as np
 
-    from fgam.cli import camera_mismatch
+    from fgam.types import camera_mismatch
 
     same, small, other = tmp_path / "same.png", tmp_path / "small.png", tmp_path / "small2.png"
     cv2.imwrite(str(same), np.full((1024, 1280), 80, np.uint8))

@@ -137,6 +137,7 @@ def test_results_query(cell, images):
     for path in ("/v1/results/9223372036854775808", "/v1/results/10000000000000000000/overlay.png"):
         assert get_json(cell.port, path)[0] == 404, path  # beyond SQLite's ids: no such row
     assert get_json(cell.port, "/v1/results?since=20991231") == (200, [])  # a date, not 1970
+    assert get_json(cell.port, "/v1/stats?since=&window=10")[0] == 200  # empty: no limit
     status, body = get_json(cell.port, "/v1/results?since=2099")
     assert status == 400 and body["detail"].startswith("since '2099': a unix time has 10 digits")
 

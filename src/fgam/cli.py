@@ -16,27 +16,12 @@ from fgam.errors import FgamError
 __all__ = ["main", "build_parser", "size_arg"]
 
 
-def camera_mismatch(shape: tuple[int, ...], image_size: tuple[int, int]) -> str | None:
-    """A warning when an image is not of the size the model was trained on, else None.
-
-    The network sees every image resized to its input and the templates match at the
-    image's own scale, so another camera, or this one set to another resolution, gives
-    squeezed or rescaled tips: alarms, at best.
-    """
-    h, w = int(shape[0]), int(shape[1])
-    if (h, w) == tuple(image_size):
-        return None
-    return (
-        f"the image is {h}x{w}, the model was trained on {image_size[0]}x{image_size[1]} "
-        "images: expect alarms (train a model on this camera's images)"
-    )
-
-
 def _cmd_localize(args: argparse.Namespace) -> int:
     from fgam.draw import check_overlay_path, write_overlay
     from fgam.errors import InvalidImage
     from fgam.imageio import as_gray
     from fgam.localizer import Localizer
+    from fgam.types import camera_mismatch
 
     folders = [str(p) for p in args.images if Path(p).is_dir()]
     if folders:
@@ -92,6 +77,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from fgam.imageio import as_gray
     from fgam.localizer import Localizer
     from fgam.synth import render_scene, scene_rng
+    from fgam.types import camera_mismatch
 
     check_overlay_path(args.out)
     loc = Localizer.load(args.model)
@@ -102,6 +88,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         scene = render_scene(scene_rng(args.seed, 0))
         gray, labels = scene.image, [lab.point for lab in scene.labels]
         source = f"synthetic scene (seed {args.seed})"
+    warning = camera_mismatch(gray.shape, loc.config.image_size)
+    if warning is not None:
+        print(f"fgam demo: warning: {warning}", file=sys.stderr)
     cold = loc.localize(gray)  # the first call also warms up onnxruntime
     warm = [loc.localize(gray) for _ in range(DEMO_WARM_CALLS)]
     result = warm[-1]

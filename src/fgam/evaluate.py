@@ -33,7 +33,7 @@ from fgam.localizer import Localizer, Result
 from fgam.matcher import locate
 from fgam.misses import count_causes, format_causes, miss_candidate, miss_causes
 from fgam.safeguards import clipped_shares, overexposed_labels
-from fgam.types import JudgedCandidate, search_window
+from fgam.types import JudgedCandidate, camera_mismatch, search_window
 
 __all__ = [
     "DETECTOR",
@@ -845,8 +845,6 @@ def _write_report(
 
 def evaluate_command(args: argparse.Namespace) -> int:
     """``fgam evaluate``: print table I for a test set."""
-    from fgam.cli import camera_mismatch
-
     dataset = load_coco(args.data)
     _check_images(dataset, args.data)
     localizer = Localizer.load(args.model)

@@ -24,6 +24,7 @@ import numpy as np
 
 __all__ = [
     "FORMAT_VERSION",
+    "camera_mismatch",
     "MAX_SEARCH_MARGIN",
     "ONNX_NAME",
     "Window",
@@ -599,3 +600,19 @@ def _strict(value: Any) -> Any:
     if isinstance(value, (list, tuple)):
         return [_strict(v) for v in value]
     return value
+
+
+def camera_mismatch(shape: tuple[int, ...], image_size: tuple[int, int]) -> str | None:
+    """A warning when an image is not of the size the model was trained on, else None.
+
+    The network sees every image resized to its input and the templates match at the
+    image's own scale, so another camera, or this one set to another resolution, gives
+    squeezed or rescaled tips: alarms, at best.
+    """
+    h, w = int(shape[0]), int(shape[1])
+    if (h, w) == tuple(image_size):
+        return None
+    return (
+        f"the image is {h}x{w}, the model was trained on {image_size[0]}x{image_size[1]} "
+        "images: expect alarms (train a model on this camera's images)"
+    )

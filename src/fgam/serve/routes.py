@@ -275,9 +275,10 @@ def _localize_router() -> APIRouter:
 
 
 def _since(text: str | None) -> float | None:
-    """The ``since`` query parameter as unix time (400 where it is none)."""
+    """The ``since`` query parameter as unix time (None where it is absent or empty; 400
+    where it is no time)."""
     try:
-        return None if text is None else parse_since(text, name="since")
+        return None if text is None or not text.strip() else parse_since(text, name="since")
     except FgamError as exc:
         raise Refused(400, "request", str(exc)) from None
 
