@@ -455,3 +455,20 @@ def test_ransac_inliers_on_one_line_but_one_are_refused():
         match=r"4 of the 5 pairs that agree within 1.0 mm are collinear \(pixel points\)",
     ):
         fit_calibration(pixels, robot)
+
+
+def test_a_file_whose_pairs_lie_on_one_line_but_one_is_refused(tmp_path):
+    pixels = np.array([[0, 0], [100, 0], [200, 0], [300, 0], [0, 100.0]])
+    path = fit_calibration(
+        np.array([[0, 0], [300, 0], [300, 100], [0, 100], [150, 50.0]]),
+        np.array([[0, 0], [30, 0], [30, 10], [0, 10], [15, 5.0]]),
+    ).save(tmp_path / "calib.json")
+    assert Calibration.load(path).rms_mm < 1e-6
+    d = json.loads(path.read_text())  # an old file, fitted before the rule
+    for pair, px in zip(d["pairs"], pixels.tolist(), strict=True):
+        pair["pixel"], pair["robot_mm"] = px, [v / 10 for v in px]
+    path.write_text(json.dumps(d))
+    with pytest.raises(
+        CalibrationError, match="4 of the 5 pixel points of its pairs are collinear"
+    ):
+        Calibration.load(path)

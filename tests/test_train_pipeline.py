@@ -549,3 +549,15 @@ def test_the_tips_look_is_learned_from_visible_labels_alone(scenes):
         np.array_equal(a, b)
         for a, b in zip(meta_all["templates"], meta_dropped["templates"], strict=True)
     )
+
+
+def test_an_out_that_is_a_file_is_refused_before_training(tmp_path, scenes, capsys):
+    from fgam.cli import main
+
+    out = tmp_path / "run.log"
+    out.write_text("a log, not a model folder")
+    code = main(["train", "--data", str(scenes), "--out", str(out), "--epochs-frozen", "1",
+                 "--epochs", "0", "--quiet"])  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and err == [f"fgam train: error: {str(out)!r} exists and is not a directory"]
+    assert out.read_text() == "a log, not a model folder"

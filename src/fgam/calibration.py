@@ -310,6 +310,16 @@ class Calibration:
         calib = cls(h, cam, residuals, rms)
         if _crosses_horizon(h, calib._inlier_points()):
             raise CalibrationError(f"{source}: {_CROSSED}; calibrate again")
+        inliers = [r for r in residuals if r.inlier]
+        for name, pts in (
+            ("pixel", np.array([r.pixel for r in inliers], np.float64).reshape(-1, 2)),
+            ("robot", np.array([r.robot for r in inliers], np.float64).reshape(-1, 2)),
+        ):
+            if len(pts) >= 4 and _all_but_one_collinear(pts):
+                raise CalibrationError(
+                    f"{source}: {_on_one_line(len(pts), f'{name} points of its pairs')}: "
+                    f"{_NO_THREE}; calibrate again"
+                )
         return calib
 
 

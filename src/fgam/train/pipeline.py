@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from fgam._atomic import check_writable
 from fgam.dataset import Dataset, load_coco, split_dataset
 from fgam.errors import DatasetError
 from fgam.glare import GLARE_AGREE, GLARE_RADIUS
@@ -247,11 +248,13 @@ def train_model(options: TrainOptions) -> Path:
         The dataset is invalid or too small.
     InvalidModel
         ``--init`` is not a yolov3-tiny weights file, or a resumed checkpoint is unreadable.
+    InvalidOutput
+        ``options.out`` is a file, or cannot be written (checked first).
     ValueError
         Inconsistent options.
     """
     options.validate()
-    out = Path(options.out)
+    out = check_writable(options.out, directory=True)  # before minutes of training
     threads = torch.get_num_threads()
     torch.set_num_threads(options.threads or 2)
     try:
