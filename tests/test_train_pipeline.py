@@ -260,6 +260,15 @@ def test_init_loads_darknet_weights_and_stage_one_keeps_them(tmp_path, scenes):
         state["model"]["front8.3.1.running_var"].numpy(), convs[4].running_var[:128]
     )
     assert state["meta"]["training"]["init"] == "yolov3-tiny.weights"
+    # resumed without --init, stage 1 goes on with the front frozen, as the run began
+    argv = ["--data", str(scenes), "--out", str(out), "--resume", "--epochs-frozen", "2",
+            "--epochs", "0", "--quiet"]  # fmt: skip
+    run_train(_parse(add_train_arguments, argv))
+    again = load_checkpoint(out / "last.pt")
+    assert again["epoch"] == 2
+    np.testing.assert_array_equal(
+        again["model"]["front4.0.0.weight"].numpy(), state["model"]["front4.0.0.weight"].numpy()
+    )
 
 
 def test_auto_input_follows_the_images_aspect_and_the_boxes_scale(tmp_path, capsys):

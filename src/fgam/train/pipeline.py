@@ -323,10 +323,12 @@ def _train(options: TrainOptions, out: Path) -> Path:
 
     torch.manual_seed(options.seed)
     model = build_model(arch)
-    pretrained = False
-    if options.init is not None:
-        load_pretrained(model, read_darknet_weights(options.init))
-        pretrained = True
+    if resume_state is not None:  # the weights come from the checkpoint; the front is
+        pretrained = meta["training"].get("init") is not None  # frozen as the run began
+    else:
+        pretrained = options.init is not None
+        if pretrained:
+            load_pretrained(model, read_darknet_weights(options.init))
     loss_fn = YoloLoss(
         meta["anchors"],
         arch.strides,
