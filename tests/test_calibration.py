@@ -472,3 +472,10 @@ def test_a_file_whose_pairs_lie_on_one_line_but_one_is_refused(tmp_path):
         CalibrationError, match="4 of the 5 pixel points of its pairs are collinear"
     ):
         Calibration.load(path)
+
+
+def test_a_file_of_a_homography_alone_maps_as_its_negative_does():
+    h = np.array([[0.1, 0.01, 5.0], [-0.02, 0.1, 3.0], [1e-5, 2e-5, 1.0]])
+    px = np.array([[100.0, 200.0], [1200.0, 1000.0]])
+    for scale in (1.0, -3.0):  # the same mapping: a homography is up to scale
+        np.testing.assert_allclose(Calibration(h * scale).to_robot(px), apply(h, px), rtol=1e-9)

@@ -322,6 +322,24 @@ def test_a_log_moved_while_serving_gets_503s_not_another_logs_rows(tmp_path, ima
         assert [r[0] for r in conn.execute("SELECT id FROM results")] == [first, first + 1]
 
 
+def test_a_point_past_the_horizon_is_an_alarm_the_results_endpoints_can_give(tmp_path, images):
+    h = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [-1 / 500, 0.0, 1.0]])  # w = 0 at x = 500
+    pixels = np.array([[0, 0], [300, 0], [300, 1024], [0, 1024], [150, 512.0]])
+    w = pixels @ h[2, :2] + h[2, 2]
+    robot = (pixels @ h[:2, :2].T + h[:2, 2]) / w[:, None]
+    fit_calibration(pixels, robot).save(tmp_path / "steep.json")
+    server = Server(tmp_path, "--calibration", f"s={tmp_path / 'steep.json'}").start()
+    try:
+        status, _, body = post_image(server.port, encode(images[0], ".png"), station="s")
+        assert status == 200 and not body["ok"] and body["points_mm"] == [[None, None]] * 2
+        status, row = get_json(server.port, f"/v1/results/{body['id']}")
+        assert status == 200 and row["points_mm"] == [[None, None]] * 2, row
+        status, rows = get_json(server.port, "/v1/results?limit=1&status=answered")
+        assert status == 200 and rows[0]["reason"].startswith("calibration")
+    finally:
+        server.stop()
+
+
 def test_overload_gets_503_at_once(guarded, images):
     png = encode(images[0], ".png")
     head = (

@@ -376,19 +376,35 @@ def test_a_kept_image_deleted_behind_the_store_is_written_again(tmp_path):
 
 
 def test_review_run_again_removes_the_earlier_runs_images(reviewed_log, tmp_path):
+    import shutil
+
     from fgam.review import write_review
 
     work, _ = reviewed_log
     out = tmp_path / "review"
     first = write_review(work / "r.sqlite", work / "kept", out)
     assert first.images == 1 and first.removed == 0
-    stale = out / "images" / ("0" * 64 + ".png")
-    stale.write_bytes(b"an image of an earlier review")
-    mine = out / "images" / "notes.txt"
-    mine.write_text("the user's own file")
+    # an earlier run that held one more image: review.json lists it, images/ holds it
+    doc = json.loads((out / "review.json").read_text())
+    gone = "0" * 64 + ".png"
+    (out / "images" / gone).write_bytes(b"an image of an earlier review")
+    doc["images"].append({**doc["images"][0], "id": 99, "file_name": f"images/{gone}"})
+    (out / "review.json").write_text(json.dumps(doc))
+    unlisted = out / "images" / ("1" * 64 + ".png")  # not the review's: left alone
+    unlisted.write_bytes(b"put there by hand")
     again = write_review(work / "r.sqlite", work / "kept", out)
-    assert again.removed == 1 and not stale.exists() and mine.exists()
-    assert len(list((out / "images").glob("*.png"))) == again.images
+    assert again.removed == 1 and not (out / "images" / gone).exists() and unlisted.exists()
+    # the server's own --keep folder as the review's images/: nothing of it is deleted
+    cell = tmp_path / "cell"
+    shutil.copytree(work / "kept", cell / "images")
+    (cell / "images" / gone).write_bytes(b"another kept image of the server")
+    write_review(work / "r.sqlite", cell / "images", cell)
+    doc = json.loads((cell / "review.json").read_text())
+    doc["images"].append({**doc["images"][0], "id": 99, "file_name": f"images/{gone}"})
+    (cell / "review.json").write_text(json.dumps(doc))
+    kept = sorted(p.name for p in (cell / "images").iterdir())
+    assert write_review(work / "r.sqlite", cell / "images", cell).removed == 0
+    assert sorted(p.name for p in (cell / "images").iterdir()) == kept
 
 
 def test_output_to_a_reader_gone_away_is_no_error(tmp_path):
@@ -405,7 +421,22 @@ def test_output_to_a_reader_gone_away_is_no_error(tmp_path):
         timeout=60,
     )
     os.close(write)
-    assert out.returncode == 0 and out.stderr == ""
+    # no message; the status of a process that a SIGPIPE ends, as a shell's pipefail expects
+    assert out.returncode == 141 and out.stderr == ""
+    # an alarm whose output was cut is no success either
+    blank = tmp_path / "blank.png"
+    blank.write_bytes(encode(np.full((1024, 1280), 90, np.uint8), ".png"))
+    read, write = os.pipe()
+    os.close(read)
+    out = subprocess.run(
+        [sys.executable, "-m", "fgam.cli", "localize", str(blank)],
+        stdout=write,
+        stderr=subprocess.PIPE,
+        text=True,
+        timeout=120,
+    )
+    os.close(write)
+    assert out.returncode == 141 and out.stderr == ""
 
 
 def test_start_up_errors_name_the_option(tmp_path):

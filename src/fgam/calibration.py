@@ -213,13 +213,17 @@ class Calibration:
     residuals: tuple[PairResidual, ...] = field(default=())
     rms_mm: float = float("nan")
     # The sign of the homography's denominator w at the inlier pairs and the least |w| a
-    # point must have to be mapped (set from the residuals; w > 0 without pairs).
+    # point must have to be mapped (from the pairs; without them, the sign at pixel 0, 0).
     _w_sign: float = field(default=1.0, init=False, repr=False, compare=False)
     _w_floor: float = field(default=0.0, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         w = _denominators(self.homography, self._inlier_points())
-        if len(w) and np.isfinite(w).all() and np.abs(w).max() > 0:
+        if not len(w):  # no pairs (a file written by hand): the sign at the image's corner
+            w = _denominators(self.homography, np.zeros((1, 2)))
+            if np.isfinite(w).all() and w[0] != 0:
+                object.__setattr__(self, "_w_sign", float(np.sign(w[0])))
+        elif np.isfinite(w).all() and np.abs(w).max() > 0:
             big = w[np.argmax(np.abs(w))]
             object.__setattr__(self, "_w_sign", float(np.sign(big)))
             object.__setattr__(self, "_w_floor", float(_HORIZON_RATIO * abs(big)))

@@ -419,6 +419,10 @@ def build_parser(training: bool = True) -> argparse.ArgumentParser:
     return parser
 
 
+#: Exit status of a command whose output's reader went away before it ended.
+BROKEN_PIPE = 141
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``fgam`` command; returns the exit status.
 
@@ -427,14 +431,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser(training=_command_of(argv) in TRAINING_COMMANDS)
     args = parser.parse_args(argv)
+    status = None
     try:
         status = int(args.func(args) or 0)
         sys.stdout.flush()  # here, so that a reader gone away is caught below
         return status
     except BrokenPipeError:
-        # The reader of the output went away (`fgam stats | head`): not an error to report.
+        # The reader of the output went away (`fgam stats | head`): no message, and the
+        # command's own status where it had ended (3 for an alarm), else that of a process
+        # a SIGPIPE ends (128 + 13), as a shell's pipefail expects.
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 0
+        return BROKEN_PIPE if status is None else status
     except FgamError as exc:
         # One line; a dataset error adds one line per problem found.
         print(f"fgam {args.command}: error: {str(exc).strip()}", file=sys.stderr)

@@ -12,6 +12,7 @@ image, the log record, the alarm and each candidate's status and reasons.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import shutil
@@ -100,6 +101,20 @@ def _result_problem(result: Any) -> str | None:
     return None
 
 
+def _earlier_images(out_dir: Path, keep_dir: Path) -> list[Path]:
+    """The kept images in ``out_dir/images`` that the ``review.json`` there lists (an
+    earlier review's); none where that folder is the server's own ``--keep`` folder."""
+    images_dir = out_dir / "images"
+    try:
+        if images_dir.resolve() == keep_dir.resolve():
+            return []
+        doc = json.loads((out_dir / "review.json").read_text(encoding="utf-8"))
+        names = [Path(str(i["file_name"])).name for i in doc["images"]]
+    except (OSError, ValueError, KeyError, TypeError):
+        return []
+    return [p for n in names if (p := kept_file(images_dir, n)) is not None]
+
+
 def write_review(
     db: str | os.PathLike,
     keep: str | os.PathLike,
@@ -142,6 +157,7 @@ def write_review(
     check_writable(images_dir, directory=True)
     check_writable(out_dir / "review.json")
     rows = query_rows(open_readonly(db), since=since, limit=limit, alarms_kept=True)
+    earlier = _earlier_images(out_dir, keep_dir)
     records, missing, notes = [], [], []
     copied: dict[str, int] = {}  # file name in images/ -> its image id
     sources: list[Path] = []  # the kept images to copy, in image id order
@@ -195,6 +211,10 @@ def write_review(
         "missing_images": missing,
     }
     dataset = Dataset(out_dir, records, [dict(CATEGORY)], info)
+    # The images of an earlier review that this one does not hold would be imported with
+    # its COCO file as images without a joint: removed once it is written.
+    held = {src.name for src in sources}
+    stale = [p for p in earlier if p.name not in held]
     written: list[Path] = []  # images this call created, removed again if it fails
     try:
         for src in sources:
@@ -207,14 +227,6 @@ def write_review(
         for dst in written:
             dst.unlink(missing_ok=True)
         raise
-    # An earlier review's images that this one does not hold would be imported with it as
-    # images without a joint: removed (only files named as kept images are).
-    held = {src.name for src in sources}
-    stale = [
-        p
-        for p in (images_dir.iterdir() if images_dir.is_dir() else ())
-        if p.name not in held and kept_file(images_dir, p.name)
-    ]
     for p in stale:
         p.unlink(missing_ok=True)
     n_ann = sum(len(r.annotations) for r in records)

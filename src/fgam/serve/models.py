@@ -49,7 +49,7 @@ class LocalizeResponse(BaseModel):
     station: str | None
     points: list[PointOut]
     points_px: list[list[float]]
-    points_mm: list[list[float]] | None
+    points_mm: list[list[float | None]] | None  # null past the calibration's horizon
     scores: list[float]
     timings_ms: dict[str, Any] = Field(
         description="body (its arrival), queue (waiting for a worker), image_decode, "
@@ -85,7 +85,7 @@ class ResultRow(BaseModel):
     image_format: str | None
     image_bytes: int | None
     points_px: list[list[float]] | None
-    points_mm: list[list[float]] | None
+    points_mm: list[list[float | None]] | None  # null past the calibration's horizon
     scores: list[float] | None
     timings: dict[str, Any] | None
     latency_ms: float | None
