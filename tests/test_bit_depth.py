@@ -141,3 +141,31 @@ def test_a_hot_pixel_does_not_change_the_gain_of_the_image(tmp_path, scenes):
     data = write_synthetic_dataset(tmp_path / "s", 2, seed=5)
     _as_16_bit(data, [8, 8])
     assert load_coco(data).bit_depth == 12
+
+
+def test_a_baseline_model_reads_the_images_at_its_own_depth(tmp_path):
+    from fgam.evaluate import evaluate
+    from fgam.localizer import Localizer
+
+    data = write_synthetic_dataset(tmp_path / "g", 6, seed=9, glare=1.0)
+    _as_16_bit(data, [8] * 6)  # a dark 12-bit set
+    dataset = load_coco(data)
+    doc = json.loads((default_model_dir() / "fgam.json").read_text())
+
+    def model(depth):
+        out = tmp_path / f"m{depth}"
+        shutil.copytree(default_model_dir(), out)
+        (out / "fgam.json").write_text(json.dumps({**doc, "format_version": 8, "bit_depth": depth}))
+        return Localizer.load(out)
+
+    plain, twelve = model(None), model(12)
+
+    def row(rows, name):
+        r = next(r for r in rows if r.model == name)
+        return r.tp, r.fp, r.fn, r.mean_error_px
+
+    both = evaluate(dataset, plain, baseline=twelve, show_progress=False)
+    alone = evaluate(dataset, twelve, show_progress=False)
+    centres = "Modified Tiny-YOLOv3 (box centre)"
+    assert row(both, "Original Tiny-YOLOv3 (box centre)") == row(alone, centres)
+    assert row(both, centres) != row(alone, centres)  # the two depths do see other images

@@ -592,7 +592,11 @@ def evaluate(
             score_image(pts, labels, tol, ms, over, clipped)
         )
         if baseline is not None:
-            pts, ms = _timed(_box_centres, baseline, gray)
+            if baseline.config.bit_depth != localizer.config.bit_depth:  # as it reads files
+                gray_b = replace(dataset, bit_depth=baseline.config.bit_depth).read(rec)
+            else:
+                gray_b = gray
+            pts, ms = _timed(_box_centres, baseline, gray_b)
             models.setdefault("Original Tiny-YOLOv3 (box centre)", []).append(
                 score_image(pts, labels, tol, ms, over, clipped)
             )
