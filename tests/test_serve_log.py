@@ -407,35 +407,33 @@ def test_review_run_again_removes_the_earlier_runs_images(reviewed_log, tmp_path
     assert sorted(p.name for p in (cell / "images").iterdir()) == kept
 
 
+def _into_a_closed_pipe(*args: str) -> subprocess.CompletedProcess:
+    """``fgam ARGS | head -0``: the command, its stdout a pipe nobody reads."""
+    read, write = os.pipe()
+    os.close(read)
+    try:
+        return subprocess.run(
+            [sys.executable, "-m", "fgam.cli", *args],
+            stdout=write,
+            stderr=subprocess.PIPE,
+            text=True,
+            timeout=120,
+        )
+    finally:
+        os.close(write)
+
+
 def test_output_to_a_reader_gone_away_is_no_error(tmp_path):
     log = ResultsLog(tmp_path / "r.sqlite")
     log.insert(_row(1.0))
     log.close()
-    read, write = os.pipe()
-    os.close(read)  # `fgam stats | head -0`
-    out = subprocess.run(
-        [sys.executable, "-m", "fgam.cli", "stats", "--db", str(tmp_path / "r.sqlite")],
-        stdout=write,
-        stderr=subprocess.PIPE,
-        text=True,
-        timeout=60,
-    )
-    os.close(write)
+    out = _into_a_closed_pipe("stats", "--db", str(tmp_path / "r.sqlite"))
     # no message; the status of a process that a SIGPIPE ends, as a shell's pipefail expects
     assert out.returncode == 141 and out.stderr == ""
     # an alarm whose output was cut is no success either
     blank = tmp_path / "blank.png"
     blank.write_bytes(encode(np.full((1024, 1280), 90, np.uint8), ".png"))
-    read, write = os.pipe()
-    os.close(read)
-    out = subprocess.run(
-        [sys.executable, "-m", "fgam.cli", "localize", str(blank)],
-        stdout=write,
-        stderr=subprocess.PIPE,
-        text=True,
-        timeout=120,
-    )
-    os.close(write)
+    out = _into_a_closed_pipe("localize", str(blank))
     assert out.returncode == 141 and out.stderr == ""
 
 
