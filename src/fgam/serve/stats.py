@@ -59,11 +59,12 @@ def parse_since(text: str, now: float | None = None, name: str = "--since") -> f
     if m:
         return (time.time() if now is None else now) - float(m.group(1)) * _UNIT_S[m.group(2)]
     forms = "give a duration (30m, 2h, 1d), an ISO 8601 date or time, or unix seconds"
+    basic_date = len(text) == 8 and text.isdigit()  # 20991231: ISO 8601's basic form
     try:
         value = float(text)
     except ValueError:
         value = None
-    if value is not None and not (len(text) == 8 and text.isdigit()):  # 20991231: a date
+    if value is not None and not basic_date:
         if not math.isfinite(value):
             raise FgamError(f"{name} {text!r}: {forms}")
         if value < MIN_UNIX_TIME:
@@ -74,7 +75,7 @@ def parse_since(text: str, now: float | None = None, name: str = "--since") -> f
             raise FgamError(f"{name} {text!r}: give unix seconds, not milliseconds")
         return value
     try:
-        if len(text) == 8 and text.isdigit():  # ISO 8601's basic form (Python 3.10 lacks it)
+        if basic_date:  # which Python 3.10's fromisoformat lacks
             dt = datetime.strptime(text, "%Y%m%d")
         else:
             dt = datetime.fromisoformat(text)
@@ -115,21 +116,29 @@ class StatsCache:
         top = conn.execute("SELECT max(id) FROM results").fetchone()[0] or 0
         if top <= self.upto:
             return
-        span = [self.upto, top]
-        for status, reason, n, t0, t1 in conn.execute(
-            "SELECT status, reason, count(*), min(time), max(time) FROM results "
-            "WHERE id > ? AND id <= ? GROUP BY status, reason",
-            span,
-        ):
+        groups, stations = _counts(conn, "id > ? AND id <= ?", [self.upto, top])
+        for status, reason, n, t0, t1 in groups:
             g = self.groups.setdefault((status, reason), [0, math.inf, -math.inf])
             g[0], g[1], g[2] = g[0] + n, min(g[1], t0), max(g[2], t1)
-        for station, n in conn.execute(
-            "SELECT station, count(*) FROM results WHERE id > ? AND id <= ? "
-            "AND status != 'refused' GROUP BY station",
-            span,
-        ):
+        for station, n in stations:
             self.stations[station] += n
         self.upto = top
+
+
+def _counts(conn: sqlite3.Connection, where: str | None, args: list) -> tuple[list, list]:
+    """The rows matching `where` (all where None): ``(status, reason, count, first time,
+    last time)`` per status and reason, and ``(station, count)`` of the answered ones."""
+    cond = f" WHERE {where}" if where else ""
+    groups = conn.execute(
+        f"SELECT status, reason, count(*), min(time), max(time) FROM results{cond} "
+        "GROUP BY status, reason",
+        args,
+    ).fetchall()
+    answered = f"{where} AND status != 'refused'" if where else "status != 'refused'"
+    stations = conn.execute(
+        f"SELECT station, count(*) FROM results WHERE {answered} GROUP BY station", args
+    ).fetchall()
+    return groups, stations
 
 
 def compute_stats(
@@ -176,17 +185,7 @@ def compute_stats(
                 rows = [(st, r, g[0], g[1], g[2]) for (st, r), g in cache.groups.items()]
                 stations = list(cache.stations.items())
         else:
-            rows = conn.execute(
-                f"SELECT status, reason, count(*), min(time), max(time) FROM results{where} "
-                "GROUP BY status, reason",
-                args,
-            ).fetchall()
-            stations = conn.execute(
-                f"SELECT station, count(*) FROM results{where}"
-                + (" AND" if where else " WHERE")
-                + " status != 'refused' GROUP BY station",
-                args,
-            ).fetchall()
+            rows, stations = _counts(conn, "time >= ?" if since is not None else None, args)
         lat_where = where + (" AND" if where else " WHERE") + " status != 'refused'"
         latencies = conn.execute(
             f"SELECT latency_ms FROM results{lat_where} ORDER BY id DESC LIMIT ?",
