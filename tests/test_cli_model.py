@@ -19,6 +19,22 @@ def test_localize_json_and_draw(tmp_path, scenes, capsys):
     assert img is not None and img.shape == (1024, 1280, 3)
 
 
+def test_localize_json_gives_a_line_per_image_as_each_is_done(tmp_path, scenes, capsys):
+    first, second, broken = tmp_path / "a.png", tmp_path / "b.png", tmp_path / "c.png"
+    cv2.imwrite(str(first), scenes[0].image)
+    cv2.imwrite(str(second), scenes[1].image)
+    assert main(["localize", str(first), str(second), "--json"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert [json.loads(line)["image"] for line in lines] == [str(first), str(second)]
+    assert all(json.loads(line)["ok"] for line in lines)
+    # A file that turns out unreadable stops the run; the lines before it stand.
+    broken.write_bytes(first.read_bytes()[:200])
+    assert main(["localize", str(first), str(broken), "--json"]) == 2
+    captured = capsys.readouterr()
+    assert [json.loads(line)["image"] for line in captured.out.splitlines()] == [str(first)]
+    assert str(broken) in captured.err and "Traceback" not in captured.err
+
+
 def test_localize_alarm_exit_status(tmp_path, capsys):
     import numpy as np
 

@@ -90,6 +90,7 @@ def test_every_problem_is_reported_with_image_and_annotation(tmp_path):
     anns.append(dict(anns[3], id=23, keypoints=[20.0, "x", 2]))  # non-numeric
     anns.append(dict(anns[3], id=24, keypoints=[20.0, 10.0, 2, 21.0, 10.0, 2]))  # two points
     anns.append(dict(anns[3], id=25, keypoints=[60.0, 10.0, 2], bbox=[0, 0, 50, 40]))
+    anns.append(dict(anns[3], id=26, keypoints=[20.0, 10.0, 2], bbox=[20.0, 10.0, 0, 0]))
     with pytest.raises(DatasetError) as info:
         load_coco(_save(tmp_path, doc))
     problems = info.value.problems
@@ -108,6 +109,7 @@ def test_every_problem_is_reported_with_image_and_annotation(tmp_path):
         ("annotation 23", "finite numbers"),
         ("annotation 24", "2 keypoint(s), category 1 declares 1"),
         ("annotation 25", "outside the 50x40 image"),
+        ("annotation 26", "a point labelled without a box?"),
     ]
     for where, what in expected:
         assert any(where in p and what in p for p in problems), (where, what, problems)

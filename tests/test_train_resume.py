@@ -40,7 +40,8 @@ def test_a_resumed_run_takes_the_schedule_not_given_from_the_run():
     fresh = _options(base)
     assert fresh.schedule() == TrainOptions(data="d.json", out="m").schedule()  # the defaults
     opts = _options([*base, "--resume", "--epochs", "40", "--lr", "0.01"])
-    assert set(opts.from_run) == {"epochs_frozen", "batch_size", "lr_finetune"}
+    sampling = {"seed", "augment", "glare_rate", "crop"}
+    assert set(opts.from_run) == {"epochs_frozen", "batch_size", "lr_finetune", *sampling}
     run = {"epochs_frozen": 100, "epochs": 50, "batch_size": 4, "lr": 2e-3, "lr_finetune": 3e-4}
     resumed = opts.resumed(run)
     assert resumed.schedule() == {**run, "epochs": 40, "lr": 0.01}
@@ -48,7 +49,29 @@ def test_a_resumed_run_takes_the_schedule_not_given_from_the_run():
     # a run recorded without one keeps the default
     assert opts.resumed({"epochs_frozen": 100}).batch_size == fresh.batch_size
     with pytest.raises(ValueError, match="from_run takes"):
-        TrainOptions(data="d", out="m", from_run=("seed",)).validate()
+        TrainOptions(data="d", out="m", from_run=("threads",)).validate()
+
+
+def test_a_resumed_run_draws_its_batches_as_the_run_did():
+    base = ["--data", "d.json", "--out", "m", "--resume"]
+    run = {"seed": 7, "augment": False, "glare_rate": 0.0, "crop": None}
+    resumed = _options(base).resumed(run, (256, 320))
+    assert (resumed.seed, resumed.augment) == (7, False)
+    assert resumed.crop == (256, 320) and resumed.resolved_crop((256, 320)) is None  # whole
+    assert resumed.sampling((256, 320)) == run
+    run = {"seed": 3, "augment": True, "glare_rate": 0.5, "crop": [96, 128]}
+    assert _options(base).resumed(run, (256, 320)).sampling((256, 320)) == run
+    # what the command line gives wins
+    given = _options([*base, "--seed", "1", "--no-augment", "--crop", "64x64"])
+    assert given.from_run == ("epochs_frozen", "epochs", "batch_size", "lr", "lr_finetune",
+                              "glare_rate")  # fmt: skip
+    mine = given.resumed(run, (256, 320))
+    assert (mine.seed, mine.augment, mine.crop, mine.glare_rate) == (1, False, (64, 64), 0.5)
+    # a run recorded before `augment`: a glare rate of 0 may mean no augmentation, so the
+    # command line's (here the default) stays
+    old = _options(base).resumed({"seed": 2, "glare_rate": 0.0, "crop": [96, 128]}, (256, 320))
+    assert (old.seed, old.augment, old.glare_rate) == (2, True, 0.3)
+    assert _options(base).resumed({"glare_rate": 0.2}).glare_rate == 0.2
 
 
 def test_the_printed_resume_command_continues_the_run_as_it_says(tmp_path, monkeypatch, capsys):
@@ -56,7 +79,7 @@ def test_the_printed_resume_command_continues_the_run_as_it_says(tmp_path, monke
     out = tmp_path / "model"
     argv = ["--data", str(scenes), "--out", str(out), "--width", "0.25", "--input-size",
             "64x80", "--epochs-frozen", "2", "--epochs", "1", "--batch-size", "2",
-            "--lr-finetune", "3e-4", "--quiet"]  # fmt: skip
+            "--lr-finetune", "3e-4", "--seed", "5", "--no-augment", "--quiet"]  # fmt: skip
     # A second stage of one epoch, whose end is its best: late, once short ones count.
     monkeypatch.setattr(cli, "LATE_MIN_EPOCHS", 1)
     assert _train(argv) == 0
@@ -80,7 +103,9 @@ def test_the_printed_resume_command_continues_the_run_as_it_says(tmp_path, monke
     # Resumed without --epochs, the finished run has nothing left to do.
     assert _train(["--data", str(scenes), "--out", str(out), "--resume", "--quiet"]) == 0
     assert len(_epochs(out)) == 4
-    assert load_model_dir(out).config.training["epochs"] == 2
+    training = load_model_dir(out).config.training
+    assert training["epochs"] == 2
+    assert (training["seed"], training["augment"], training["glare_rate"]) == (5, False, 0.0)
     # Fewer epochs than the run has done are refused.
     with pytest.raises(ValueError, match="has done 4 epochs, more than the 2 asked for"):
         _train([*command[:-1], "0", "--quiet"])

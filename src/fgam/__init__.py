@@ -21,7 +21,7 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
-from fgam.errors import DatasetError, FgamError, InvalidImage, InvalidModel
+from fgam.errors import DatasetError, FgamError, InvalidArgument, InvalidImage, InvalidModel
 
 __version__ = "0.2.0"
 
@@ -35,7 +35,15 @@ _LAZY = {
     "LocalizationAlarm": "fgam.localizer",
 }
 
-__all__ = ["__version__", "FgamError", "InvalidImage", "InvalidModel", "DatasetError", *_LAZY]
+__all__ = [
+    "__version__",
+    "FgamError",
+    "InvalidArgument",
+    "InvalidImage",
+    "InvalidModel",
+    "DatasetError",
+    *_LAZY,
+]
 
 if TYPE_CHECKING:
     from fgam.localizer import LocalizationAlarm, Localizer, localize  # noqa: F401

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import onnxruntime as ort
 
-from fgam.errors import InvalidModel
+from fgam.errors import InvalidArgument, InvalidModel
 from fgam.matcher import MAX_AREA_FACTOR, area_downscale
 from fgam.types import ROI, ModelConfig, box_iou
 
@@ -240,7 +240,7 @@ class AttentionModel:
         optimization: str = "all",
     ):
         if optimization not in _OPT_LEVELS:
-            raise ValueError(
+            raise InvalidArgument(
                 f"optimization must be one of {sorted(_OPT_LEVELS)}, got {optimization!r}"
             )
         if threads is not None and (
@@ -248,7 +248,9 @@ class AttentionModel:
             or not isinstance(threads, (int, np.integer))
             or not 1 <= threads <= MAX_THREADS
         ):
-            raise ValueError(f"threads must be an integer from 1 to {MAX_THREADS}, got {threads!r}")
+            raise InvalidArgument(
+                f"threads must be an integer from 1 to {MAX_THREADS}, got {threads!r}"
+            )
         self.config = config
         opts = ort.SessionOptions()
         opts.graph_optimization_level = _OPT_LEVELS[optimization]

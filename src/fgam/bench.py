@@ -18,7 +18,7 @@ import onnxruntime as ort
 
 from fgam.attention import _OPT_LEVELS as _ORT_LEVELS  # the localizer's levels
 from fgam.attention import physical_cores
-from fgam.errors import FgamError, InvalidModel
+from fgam.errors import FgamError, InvalidArgument, InvalidModel
 from fgam.localizer import Localizer
 from fgam.matcher import KERNEL_PATH_ENV, available_paths, kernel_path
 
@@ -67,7 +67,7 @@ def percentiles(values: Sequence[float]) -> dict[str, float]:
 
 def _check_count(name: str, value: int, low: int) -> None:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+        raise InvalidArgument(f"{name} must be an integer >= {low}, got {value!r}")
 
 
 def _pace(pause_s: float) -> None:
@@ -77,7 +77,7 @@ def _pace(pause_s: float) -> None:
 
 def _check_pause(pause_s: float) -> None:
     if not (isinstance(pause_s, (int, float)) and math.isfinite(pause_s) and pause_s >= 0):
-        raise ValueError(f"pause_s must be a finite number >= 0, got {pause_s!r}")
+        raise InvalidArgument(f"pause_s must be a finite number >= 0, got {pause_s!r}")
 
 
 def time_localize(
@@ -101,7 +101,7 @@ def time_localize(
     _check_count("runs", runs, 1)
     _check_pause(pause_s)
     if len(images) == 0:
-        raise ValueError("time_localize needs at least one image")
+        raise InvalidArgument("time_localize needs at least one image")
     per_stage: dict[str, list[float]] = {}
     ok = 0
     busy = 0.0
@@ -161,7 +161,7 @@ def time_in_turn(
     """
     _check_count("runs", runs, 1)
     if len(images) == 0:
-        raise ValueError("time_in_turn needs at least one image")
+        raise InvalidArgument("time_in_turn needs at least one image")
     inp = session.get_inputs()[0]
     feed = {inp.name: np.random.default_rng(0).random(inp.shape, dtype=np.float32)}
     session.run(None, feed)
@@ -204,7 +204,7 @@ def memory_profile(
     _check_count("calls", calls, 1)
     _check_count("every", every, 1)
     if len(images) == 0:
-        raise ValueError("memory_profile needs at least one image")
+        raise InvalidArgument("memory_profile needs at least one image")
     localizer.localize(images[0])
     samples = [(0, resident_mb())]
     for i in range(1, calls + 1):
@@ -308,7 +308,9 @@ def load_baseline(
         Without `path`, when the train extra (torch) is not installed.
     """
     if optimization not in _ORT_LEVELS:
-        raise ValueError(f"optimization must be one of {OPTIMIZATION_LEVELS}, got {optimization!r}")
+        raise InvalidArgument(
+            f"optimization must be one of {OPTIMIZATION_LEVELS}, got {optimization!r}"
+        )
     if path is None:
         onnx = _build_baseline(workdir / "yolov3-tiny-416.onnx")
     else:
@@ -364,7 +366,7 @@ def bench_command(args: argparse.Namespace) -> int:
     """
     if getattr(args, "path", None):
         if args.path not in available_paths():
-            raise ValueError(
+            raise InvalidArgument(
                 f"kernel path {args.path!r} is not available here; choose from "
                 f"{', '.join(available_paths())}"
             )

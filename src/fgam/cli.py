@@ -35,7 +35,6 @@ def _cmd_localize(args: argparse.Namespace) -> int:
         check_overlay_path(args.draw)
     loc = Localizer.load(args.model, threads=args.threads)
     status = 0
-    results = []
     warned: set[tuple[int, ...]] = set()
     for image in args.images:
         gray = as_gray(image, loc.min_image_shape, loc.config.bit_depth)
@@ -46,8 +45,10 @@ def _cmd_localize(args: argparse.Namespace) -> int:
         result = loc.localize(gray)
         if not result.ok:
             status = 3
-        if args.json:
-            results.append({"image": str(image), **result.to_dict()})
+        if args.json:  # one line per image, as it is done
+            print(
+                json.dumps({"image": str(image), **result.to_dict()}, allow_nan=False), flush=True
+            )
         else:
             state = "ok" if result.ok else f"ALARM: {result.alarm}"
             print(f"{image}: {state}")
@@ -61,8 +62,6 @@ def _cmd_localize(args: argparse.Namespace) -> int:
             )
         if args.draw:
             write_overlay(args.draw, gray, result)
-    if args.json:
-        print(json.dumps(results if len(results) > 1 else results[0], indent=2))
     return status
 
 
@@ -286,7 +285,11 @@ def build_parser(training: bool = True) -> argparse.ArgumentParser:
     p = sub.add_parser("localize", help="localize the points in images")
     p.add_argument("images", nargs="+", metavar="IMAGE", help="BMP, PNG, TIFF or JPEG files")
     p.add_argument("--model", type=Path, help="model directory (default: the bundled model)")
-    p.add_argument("--json", action="store_true", help="print the results as JSON")
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help="print each image's result as one line of JSON (JSON Lines), as it is done",
+    )
     p.add_argument("--draw", type=Path, metavar="OUT.png", help="write an overlay of the result")
     p.add_argument("--threads", type=_positive_int, help="onnxruntime threads")
     p.set_defaults(func=_cmd_localize)

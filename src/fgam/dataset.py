@@ -54,8 +54,9 @@ from typing import Any
 import numpy as np
 
 from fgam._atomic import atomic_write_text
-from fgam.errors import DatasetError, InvalidImage
+from fgam.errors import DatasetError, InvalidArgument, InvalidImage
 from fgam.imageio import camera_bit_depth, read_gray, read_image, used_bit_depth
+from fgam.types import is_finite_number
 
 __all__ = [
     "CATEGORY",
@@ -204,10 +205,6 @@ DUPLICATE_PX = 2.0
 
 def _is_int(v: Any) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _is_num(v: Any) -> bool:
-    return (isinstance(v, (int, float)) and not isinstance(v, bool)) and math.isfinite(v)
 
 
 def _image_tag(img: dict | None, image_id: Any = None) -> str:
@@ -371,12 +368,18 @@ def load_coco(path: str | os.PathLike, check_files: bool = True) -> Dataset:
             declared = cat.get("keypoints")
             n_kp = len(declared) if isinstance(declared, list) else None
         bbox = ann.get("bbox")
-        if not (isinstance(bbox, list) and len(bbox) == 4 and all(_is_num(v) for v in bbox)):
+        if not (isinstance(bbox, list) and len(bbox) == 4 and all(map(is_finite_number, bbox))):
             problems.append(f"{tag}: 'bbox' must be 4 finite numbers [x, y, w, h], got {bbox!r}")
             ok = False
             bbox = None
         elif bbox[2] <= 0 or bbox[3] <= 0:
-            problems.append(f"{tag}: bbox {bbox} has a non-positive width or height")
+            hint = ""
+            if bbox[2] == 0 and bbox[3] == 0:  # what a point labelled without a box exports
+                hint = (
+                    " (a point labelled without a box?): draw a box around each tip, the"
+                    " ROI the detector learns to find"
+                )
+            problems.append(f"{tag}: bbox {bbox} has a non-positive width or height{hint}")
             ok = False
             bbox = None
         elif img is not None and _is_int(img.get("width")) and _is_int(img.get("height")):
@@ -398,7 +401,7 @@ def load_coco(path: str | os.PathLike, check_files: bool = True) -> Dataset:
         if not (isinstance(kps, list) and kps and len(kps) % 3 == 0):
             problems.append(f"{tag}: 'keypoints' must be a list [x, y, v], got {kps!r}")
             ok = False
-        elif not all(_is_num(v) for v in kps):
+        elif not all(is_finite_number(v) for v in kps):
             problems.append(f"{tag}: 'keypoints' must be finite numbers, got {kps!r}")
             ok = False
         elif n_kp is not None and len(kps) != 3 * n_kp:
@@ -554,9 +557,9 @@ def split_dataset(dataset: Dataset, n_test: int, seed: int) -> tuple[Dataset, Da
     """
     n = len(dataset.images)
     if isinstance(n_test, bool) or not isinstance(n_test, (int, np.integer)):
-        raise ValueError(f"n_test must be an integer, got {n_test!r}")
+        raise InvalidArgument(f"n_test must be an integer, got {n_test!r}")
     if not 1 <= n_test < n:
-        raise ValueError(f"n_test must be between 1 and {n - 1} for {n} images, got {n_test}")
+        raise InvalidArgument(f"n_test must be between 1 and {n - 1} for {n} images, got {n_test}")
     order = np.random.default_rng(seed).permutation(n)
     test_idx = set(int(i) for i in order[:n_test])
     parts = ([], [])

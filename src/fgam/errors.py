@@ -1,17 +1,29 @@
 """Exceptions raised by fgam.
 
 Every error the package raises on purpose derives from :class:`FgamError`, so a
-caller can catch one type; each subclass is also a :class:`ValueError` (or
-:class:`OSError` where a file is involved) for code that expects the builtins.
+caller can catch one type; each subclass is also a :class:`ValueError`, for code that
+expects the builtin. What the operating system refuses (a full disk, a denied permission)
+stays the :class:`OSError` Python raises.
 """
 
 from __future__ import annotations
 
-__all__ = ["FgamError", "InvalidImage", "InvalidModel", "InvalidOutput", "DatasetError"]
+__all__ = [
+    "FgamError",
+    "InvalidArgument",
+    "InvalidImage",
+    "InvalidModel",
+    "InvalidOutput",
+    "DatasetError",
+]
 
 
 class FgamError(Exception):
     """Base class of every error fgam raises on purpose."""
+
+
+class InvalidArgument(FgamError, ValueError):
+    """An argument outside what a function accepts (a value out of range, an unknown name)."""
 
 
 class InvalidImage(FgamError, ValueError):

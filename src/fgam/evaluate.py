@@ -28,7 +28,7 @@ from fgam._atomic import atomic_write_text, check_writable
 from fgam._progress import progress
 from fgam.dataset import Dataset, load_coco
 from fgam.draw import write_overlay
-from fgam.errors import DatasetError
+from fgam.errors import DatasetError, InvalidArgument
 from fgam.localizer import Localizer, Result
 from fgam.matcher import locate
 from fgam.misses import count_causes, format_causes, miss_candidate, miss_causes
@@ -79,7 +79,7 @@ DETECTOR = "FGAM detector (an ROI holds the label)"
 def exposure_class(share: float) -> int:
     """The index in :data:`EXPOSURE_CLASSES` of a clipped share in [0, 1]."""
     if not 0.0 <= share <= 1.0:
-        raise ValueError(f"a clipped share lies in [0, 1], got {share}")
+        raise InvalidArgument(f"a clipped share lies in [0, 1], got {share}")
     return next(i for i, (_, low, high) in enumerate(EXPOSURE_CLASSES) if low < share <= high)
 
 

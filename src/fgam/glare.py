@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from fgam.errors import InvalidArgument
 from fgam.safeguards import saturated_fraction
 
 __all__ = [
@@ -75,7 +76,7 @@ def flatten_brightest(template: np.ndarray, share: float) -> np.ndarray:
            [5, 6, 6, 6, 6]], dtype=uint8)
     """
     if not 0.0 <= share <= 1.0:
-        raise ValueError(f"share must lie in [0, 1], got {share}")
+        raise InvalidArgument(f"share must lie in [0, 1], got {share}")
     t = np.asarray(template)
     if share == 0.0:
         return t

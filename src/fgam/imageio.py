@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from fgam._atomic import atomic_write_bytes
-from fgam.errors import InvalidImage, InvalidOutput
+from fgam.errors import InvalidArgument, InvalidImage, InvalidOutput
 
 __all__ = [
     "ImageLike",
@@ -303,7 +303,7 @@ def to_uint8(image: np.ndarray, bit_depth: int | None = None) -> np.ndarray:
     [[255, 255]]
     """
     if bit_depth is not None and not 8 <= bit_depth <= 16:
-        raise ValueError(f"bit_depth must be 8 to 16, got {bit_depth!r}")
+        raise InvalidArgument(f"bit_depth must be 8 to 16, got {bit_depth!r}")
     if image.dtype == np.uint8:
         return image
     if image.dtype == np.uint16:

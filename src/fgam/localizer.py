@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fgam.attention import AttentionModel, preprocess
-from fgam.errors import FgamError, InvalidModel
+from fgam.errors import FgamError, InvalidArgument, InvalidModel
 from fgam.glare import GlareCheck, GlareMatch
 from fgam.imageio import ImageLike, as_gray
 from fgam.matcher import LocateResult, kernel_path
@@ -94,7 +94,7 @@ class Localizer:
             or not isinstance(margin, (int, float, np.integer, np.floating))
             or not 0 <= margin <= MAX_SEARCH_MARGIN
         ):
-            raise ValueError(
+            raise InvalidArgument(
                 f"search_margin must be a number of px from 0 to {MAX_SEARCH_MARGIN}, "
                 f"got {margin!r}"
             )

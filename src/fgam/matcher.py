@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fgam import _matcher
-from fgam.errors import InvalidImage
+from fgam.errors import InvalidArgument, InvalidImage
 
 __all__ = [
     "STATUS_OK",
@@ -166,7 +166,9 @@ def _check_path(path: str | None) -> str:
             return ""
         what = KERNEL_PATH_ENV
     if path not in available_paths():
-        raise ValueError(f"{what} {path!r} is not available here; choose from {available_paths()}")
+        raise InvalidArgument(
+            f"{what} {path!r} is not available here; choose from {available_paths()}"
+        )
     return path
 
 
@@ -211,7 +213,7 @@ def _templates(template: object) -> tuple[list[np.ndarray], bool]:
     else:
         return [_as_plane(template, "template")], True
     if len(seq) == 0:
-        raise ValueError("no template given (empty sequence)")
+        raise InvalidArgument("no template given (empty sequence)")
     return [_as_plane(t, f"template {i}") for i, t in enumerate(seq)], False
 
 
@@ -221,9 +223,9 @@ def _mask_level(level: object, image: np.ndarray, templates: list[np.ndarray]) -
     if level is None:
         return -1
     if isinstance(level, bool) or not isinstance(level, (int, np.integer)) or not 1 <= level <= 255:
-        raise ValueError(f"mask_level must be an integer in [1, 255] or None, got {level!r}")
+        raise InvalidArgument(f"mask_level must be an integer in [1, 255] or None, got {level!r}")
     if image.dtype != np.uint8 or any(t.dtype != np.uint8 for t in templates):
-        raise ValueError("mask_level needs a uint8 image and uint8 templates")
+        raise InvalidArgument("mask_level needs a uint8 image and uint8 templates")
     return int(level)
 
 
@@ -267,14 +269,16 @@ def area_downscale(image: np.ndarray, fy: int, fx: int, path: str | None = None)
         raise InvalidImage(f"image must be a non-empty 2-D uint8 array, got {a.dtype} {a.shape}")
     for name, f in (("fy", fy), ("fx", fx)):
         if isinstance(f, bool) or not isinstance(f, (int, np.integer)) or f < 1:
-            raise ValueError(f"{name} must be an integer >= 1, got {f!r}")
+            raise InvalidArgument(f"{name} must be an integer >= 1, got {f!r}")
     if (fy, fx) == (2, 2) or fy * fx > MAX_AREA_FACTOR:
-        raise ValueError(
+        raise InvalidArgument(
             f"factors ({fy}, {fx}) are not supported: not (2, 2), and fy * fx at most "
             f"{MAX_AREA_FACTOR}"
         )
     if a.shape[0] % fy or a.shape[1] % fx:
-        raise ValueError(f"image sides {a.shape} are not multiples of the factors ({fy}, {fx})")
+        raise InvalidArgument(
+            f"image sides {a.shape} are not multiples of the factors ({fy}, {fx})"
+        )
     return _matcher.area_downscale(a, int(fy), int(fx), _check_path(path))
 
 
@@ -338,16 +342,16 @@ def _rois(rois: object) -> np.ndarray:
     if r.size == 0 and r.ndim == 1:
         return np.empty((0, 4), dtype=np.int64)
     if r.ndim != 2 or r.shape[1] != 4:
-        raise ValueError(f"rois must have shape (n, 4) as (x0, y0, x1, y1), got {r.shape}")
+        raise InvalidArgument(f"rois must have shape (n, 4) as (x0, y0, x1, y1), got {r.shape}")
     if r.dtype == np.int64 and r.flags.c_contiguous:
         return r
     if r.dtype.kind not in "iuf":
-        raise ValueError(f"rois must be numbers, got dtype {r.dtype}")
+        raise InvalidArgument(f"rois must be numbers, got dtype {r.dtype}")
     if r.dtype.kind == "f":
         finite = np.isfinite(r).all(axis=1)
         if not finite.all():
             bad = int(np.flatnonzero(~finite)[0])
-            raise ValueError(f"ROI {bad} has a NaN or inf coordinate: {r[bad].tolist()}")
+            raise InvalidArgument(f"ROI {bad} has a NaN or inf coordinate: {r[bad].tolist()}")
         _check_order(r)
         # Rounded outwards, so the ROI covers every pixel it touches.
         r = np.concatenate([np.floor(r[:, :2]), np.ceil(r[:, 2:])], axis=1)
@@ -372,7 +376,9 @@ def _check_order(r: np.ndarray) -> None:
     bad = np.flatnonzero((r[:, 2] <= r[:, 0]) | (r[:, 3] <= r[:, 1]))
     if bad.size:
         i = int(bad[0])
-        raise ValueError(f"ROI {i} {tuple(r[i].tolist())} is malformed: need x1 > x0 and y1 > y0")
+        raise InvalidArgument(
+            f"ROI {i} {tuple(r[i].tolist())} is malformed: need x1 > x0 and y1 > y0"
+        )
 
 
 def locate(
@@ -483,27 +489,27 @@ def locate(
         or not isinstance(pool, (int, np.integer))
         or not 1 <= pool <= MAX_POOL
     ):
-        raise ValueError(f"pool must be an integer in [1, {MAX_POOL}], got {pool!r}")
+        raise InvalidArgument(f"pool must be an integer in [1, {MAX_POOL}], got {pool!r}")
     if not isinstance(subpixel, (bool, np.bool_)):
-        raise ValueError(f"subpixel must be a bool, got {subpixel!r}")
+        raise InvalidArgument(f"subpixel must be a bool, got {subpixel!r}")
     if (
         isinstance(preselect, (bool, np.bool_))
         or not isinstance(preselect, (int, np.integer))
         or preselect < 0
     ):
-        raise ValueError(f"preselect must be an integer >= 0, got {preselect!r}")
+        raise InvalidArgument(f"preselect must be an integer >= 0, got {preselect!r}")
     if exclusion is None:
         excl = -1.0
     else:
         excl = float(exclusion)
         if not np.isfinite(excl) or excl < 0:
-            raise ValueError(f"exclusion must be a finite number >= 0, got {exclusion!r}")
+            raise InvalidArgument(f"exclusion must be a finite number >= 0, got {exclusion!r}")
     if (
         isinstance(candidates, bool)
         or not isinstance(candidates, (int, np.integer))
         or not 1 <= candidates <= MAX_CANDIDATES
     ):
-        raise ValueError(
+        raise InvalidArgument(
             f"candidates must be an integer in [1, {MAX_CANDIDATES}], got {candidates!r}"
         )
     level = _mask_level(mask_level, img, templates)

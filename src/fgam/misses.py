@@ -14,6 +14,7 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
+from fgam.errors import InvalidArgument
 from fgam.types import JudgedCandidate, Result
 
 __all__ = [
@@ -144,7 +145,7 @@ def count_causes(causes: Iterable[str]) -> dict[str, int]:
     counts = Counter(causes)
     unknown = set(counts) - set(MISS_CAUSES)
     if unknown:
-        raise ValueError(f"unknown miss cause(s) {sorted(unknown)}")
+        raise InvalidArgument(f"unknown miss cause(s) {sorted(unknown)}")
     return {key: counts.get(key, 0) for key in MISS_CAUSES}
 
 

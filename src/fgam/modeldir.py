@@ -64,7 +64,14 @@ from fgam.errors import InvalidModel
 from fgam.imageio import write_image
 from fgam.matcher import MAX_POOL
 from fgam.refine import Refiner, load_refiner, save_refiner
-from fgam.types import FORMAT_VERSION, MAX_SEARCH_MARGIN, ONNX_NAME, ModelConfig, Safeguards
+from fgam.types import (
+    FORMAT_VERSION,
+    MAX_SEARCH_MARGIN,
+    ONNX_NAME,
+    ModelConfig,
+    Safeguards,
+    is_finite_number,
+)
 from fgam.verify import LEGACY_FEATURES, Verifier, load_context, save_context
 
 __all__ = [
@@ -91,14 +98,6 @@ def _is_int(value: Any) -> bool:
     return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
 
 
-def _is_number(value: Any) -> bool:
-    return (
-        isinstance(value, (int, float, np.integer, np.floating))
-        and not isinstance(value, (bool, np.bool_))
-        and math.isfinite(value)
-    )
-
-
 def _bad(name: str, expected: str, value: Any) -> InvalidModel:
     return InvalidModel(f"{CONFIG_NAME}: {name} must be {expected}, got {value!r}")
 
@@ -112,7 +111,7 @@ def _integer(value: Any, name: str, lo: int, hi: int | None = None) -> int:
 
 def _number(value: Any, name: str, lo: float = -math.inf, hi: float = math.inf) -> Any:
     """`value` itself (an int stays an int) when it is a finite number in [lo, hi]."""
-    if not _is_number(value) or not lo <= value <= hi:
+    if not is_finite_number(value) or not lo <= value <= hi:
         if math.isinf(lo) and math.isinf(hi):
             span = ""
         elif math.isinf(hi):
@@ -167,7 +166,7 @@ def _parse_safeguards(data: Any) -> Safeguards:
         d["offset_mean"] = tuple(float(_number(v, "safeguards.offset_mean")) for v in pair)
     if d.get("refine_max_step") is not None:
         step = d["refine_max_step"]
-        if not _is_number(step) or step <= 0:
+        if not is_finite_number(step) or step <= 0:
             raise _bad("safeguards.refine_max_step", "a positive number or null", step)
         d["refine_max_step"] = float(step)
     if "mask_clipped" in d and not isinstance(d["mask_clipped"], bool):

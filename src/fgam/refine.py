@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from fgam._atomic import atomic_write_with
-from fgam.errors import InvalidModel
+from fgam.errors import InvalidArgument, InvalidModel
 from fgam.matcher import locate
 from fgam.templates import OrientationTemplate, _dihedral, _inverse, cut_patch
 from fgam.types import largest_shape, search_window
@@ -70,16 +70,22 @@ class Refiner:
 
     def __post_init__(self) -> None:
         if not self.weights or len(self.weights) != len(self.biases):
-            raise ValueError("a refiner needs at least one stage, with one bias array per stage")
+            raise InvalidArgument(
+                "a refiner needs at least one stage, with one bias array per stage"
+            )
         shapes = self.shapes
         for s, (ws, b) in enumerate(zip(self.weights, self.biases, strict=True)):
             if tuple(w.shape[1:] for w in ws) != shapes or any(w.shape[0] != 2 for w in ws):
-                raise ValueError(f"stage {s}: weights must be (2, h_t, w_t) for every template")
+                raise InvalidArgument(
+                    f"stage {s}: weights must be (2, h_t, w_t) for every template"
+                )
             if b.shape != (len(shapes), 2):
-                raise ValueError(f"stage {s}: biases must be ({len(shapes)}, 2), got {b.shape}")
+                raise InvalidArgument(
+                    f"stage {s}: biases must be ({len(shapes)}, 2), got {b.shape}"
+                )
         arrays = [a for ws in self.weights for a in ws] + list(self.biases)
         if not all(np.all(np.isfinite(a)) for a in arrays):
-            raise ValueError("refiner weights and biases must be finite")
+            raise InvalidArgument("refiner weights and biases must be finite")
         # What refine computes with, made once: the shapes, and every stage's weights as the
         # float64 (2, h w) matrices and biases the float32 ones are promoted to.
         object.__setattr__(self, "_shapes", shapes)
@@ -178,7 +184,7 @@ class Refiner:
             patch is flat (nothing to learn from).
         """
         if not 0 <= template < len(self._shapes):
-            raise ValueError(
+            raise InvalidArgument(
                 f"template must be an index from 0 to {len(self._shapes) - 1}, got {template}"
             )
         size = self._shapes[template]
@@ -410,9 +416,9 @@ def fit_refiner(
         If the orientations hold no member or the templates disagree with each other.
     """
     if folds < 2:
-        raise ValueError(f"folds must be at least 2, got {folds}")
+        raise InvalidArgument(f"folds must be at least 2, got {folds}")
     if not steps or min(steps) <= 0:
-        raise ValueError(f"steps must be positive, got {steps!r}")
+        raise InvalidArgument(f"steps must be positive, got {steps!r}")
     templates = [np.ascontiguousarray(o.template) for o in orientations]
     shapes = [t.shape for t in templates]
     transforms = [o.transform for o in orientations]
@@ -420,7 +426,7 @@ def fit_refiner(
         _dihedral(np.empty(s), _inverse(t)).shape for s, t in zip(shapes, transforms, strict=True)
     }
     if len(ref_shapes) != 1:
-        raise ValueError("the templates do not share one reference frame")
+        raise InvalidArgument("the templates do not share one reference frame")
     ref_shape = ref_shapes.pop()
     imgs = [np.ascontiguousarray(im) for im in images]
     pts = [np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in points]
@@ -430,7 +436,7 @@ def fit_refiner(
         for i, j in o.members
     ]
     if not tips:
-        raise ValueError("the orientations hold no member tip to learn from")
+        raise InvalidArgument("the orientations hold no member tip to learn from")
     per_tip = max(4, min(int(samples_per_tip), int(max_samples) // len(tips)))
     rng = np.random.default_rng(seed)
     image_ids = sorted({tip.image for tip in tips})

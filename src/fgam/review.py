@@ -25,6 +25,7 @@ from fgam.dataset import CATEGORY, Annotation, Dataset, ImageRecord, save_coco
 from fgam.errors import FgamError
 from fgam.serve.log import open_readonly, query_rows
 from fgam.serve.store import kept_file
+from fgam.types import is_finite_number
 
 __all__ = ["ReviewSummary", "write_review"]
 
@@ -68,10 +69,6 @@ def _candidate(
     return (x0, y0, x1 - x0, y1 - y0), (x, y)
 
 
-def _is_number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-
 def _result_problem(result: Any) -> str | None:
     """What is wrong with a logged ``Result.to_dict()`` for a review, or None."""
     if not isinstance(result, dict):
@@ -80,7 +77,7 @@ def _result_problem(result: Any) -> str | None:
     if not (
         isinstance(size, list)
         and len(size) == 2
-        and all(_is_number(v) and v >= 1 and v == int(v) for v in size)
+        and all(is_finite_number(v) and v >= 1 and v == int(v) for v in size)
     ):
         return f"its result has no valid image_size (got {size!r})"
     for key in ("points", "rejected"):
@@ -91,9 +88,9 @@ def _result_problem(result: Any) -> str | None:
             if not isinstance(c, dict):
                 return f"{key}[{i}] of its result is not a JSON object"
             box = c.get("box")
-            if not (isinstance(box, list) and len(box) == 4 and all(map(_is_number, box))):
+            if not (isinstance(box, list) and len(box) == 4 and all(map(is_finite_number, box))):
                 return f"{key}[{i}] of its result has no valid box (got {box!r})"
-            if any(c.get(k) is not None and not _is_number(c.get(k)) for k in ("x", "y")):
+            if any(c.get(k) is not None and not is_finite_number(c.get(k)) for k in ("x", "y")):
                 return f"{key}[{i}] of its result has a point that is not a number"
             reasons = c.get("reasons", [])
             if not (isinstance(reasons, list) and all(isinstance(r, str) for r in reasons)):

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from fgam.errors import InvalidArgument
 from fgam.search import search_rois
 from fgam.templates import cut_patch, ncc
 from fgam.types import ROI, ModelConfig, Safeguards, centre_range, patch_box
@@ -362,9 +363,9 @@ def calibrate(
                 second = float(res.second_scores[i])
                 ratios.append(second / res.scores[i] if np.isfinite(second) else 0.0)
     if n_points == 0:
-        raise ValueError("cannot fit safeguards: the dataset holds no labelled point")
+        raise InvalidArgument("cannot fit safeguards: the dataset holds no labelled point")
     if not scores:
-        raise ValueError(
+        raise InvalidArgument(
             f"cannot fit safeguards: none of the {n_points} labelled points is matched within "
             f"{tolerance} px by the templates (are the templates from this dataset?)"
         )

@@ -34,6 +34,7 @@ import numpy as np
 
 from fgam._progress import progress
 from fgam.dataset import CATEGORY, Annotation, Dataset, ImageRecord, save_coco
+from fgam.errors import InvalidArgument
 from fgam.imageio import write_image
 from fgam.scenes import plate, shelf
 from fgam.scenes._scene import IMAGE_SIZE, SIDES, Scene, SceneLabel, check_glare, scene_rng
@@ -68,7 +69,7 @@ GLARE_DEFAULT = shelf.LOOKS["standard"].glare
 
 def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> str:
     if value not in choices:
-        raise ValueError(f"{name} must be one of {', '.join(choices)}, got {value!r}")
+        raise InvalidArgument(f"{name} must be one of {', '.join(choices)}, got {value!r}")
     return value
 
 
@@ -131,7 +132,9 @@ def _check_size(size: tuple[int, int]) -> tuple[int, int]:
     image :func:`fgam.imageio.read_image` reads is 8192 x 8192)."""
     h, w = int(size[0]), int(size[1])
     if not (400 <= h <= 8192 and 400 <= w <= 8192):
-        raise ValueError(f"size must be at least (400, 400) and at most (8192, 8192), got {size}")
+        raise InvalidArgument(
+            f"size must be at least (400, 400) and at most (8192, 8192), got {size}"
+        )
     return h, w
 
 
@@ -207,9 +210,9 @@ def write_synthetic_dataset(
         defaults.
     """
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise ValueError(f"n must be a positive integer, got {n!r}")
+        raise InvalidArgument(f"n must be a positive integer, got {n!r}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+        raise InvalidArgument(f"seed must be a non-negative integer, got {seed!r}")
     look_glare = default_glare(family, look)
     glare = look_glare if glare is None else check_glare(glare)
     _check_size(size)  # before any folder is made

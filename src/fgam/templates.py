@@ -47,6 +47,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from fgam.errors import InvalidArgument
+
 __all__ = [
     "DIHEDRAL_NAMES",
     "OrientationTemplate",
@@ -122,7 +124,7 @@ def cut_patch(image: np.ndarray, point: Sequence[float], size: tuple[int, int]) 
     h, w = size
     x, y = float(point[0]), float(point[1])
     if not (math.isfinite(x) and math.isfinite(y)):
-        raise ValueError(f"cut_patch: the point must be finite, got {(x, y)}")
+        raise InvalidArgument(f"cut_patch: the point must be finite, got {(x, y)}")
     # Beyond a patch's size outside the image every sample is the border: the same patch
     # as further out, which OpenCV's float arithmetic would no longer give.
     rh, rw = image.shape[0] + h, image.shape[1] + w
@@ -187,29 +189,33 @@ def _check_inputs(
     images, points, size
 ) -> tuple[list[np.ndarray], list[np.ndarray], tuple[int, int]]:
     if len(images) != len(points):
-        raise ValueError(f"got {len(images)} images but {len(points)} point arrays")
+        raise InvalidArgument(f"got {len(images)} images but {len(points)} point arrays")
     if (
         len(size) != 2
         or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in size)
         or min(size) < 3
     ):
-        raise ValueError(f"size must be two integers >= 3 (height, width), got {size!r}")
+        raise InvalidArgument(f"size must be two integers >= 3 (height, width), got {size!r}")
     imgs, pts = [], []
     for k, (img, p) in enumerate(zip(images, points, strict=True)):
         img = np.asarray(img)
         if img.ndim != 2 or img.dtype != np.uint8 or img.size == 0:
-            raise ValueError(
+            raise InvalidArgument(
                 f"image {k}: expected a non-empty uint8 2-D array, got {img.dtype} {img.shape}"
             )
         p = np.asarray(p, dtype=np.float64)
         if p.size == 0:
             p = p.reshape(0, 2)
         if p.ndim != 2 or p.shape[1] != 2 or not np.all(np.isfinite(p)):
-            raise ValueError(f"points {k}: expected a finite (m, 2) array of (x, y), got {p.shape}")
+            raise InvalidArgument(
+                f"points {k}: expected a finite (m, 2) array of (x, y), got {p.shape}"
+            )
         imgs.append(img)
         pts.append(p)
     if sum(len(p) for p in pts) == 0:
-        raise ValueError("no points: at least one labelled point is needed to build a template")
+        raise InvalidArgument(
+            "no points: at least one labelled point is needed to build a template"
+        )
     return imgs, pts, (int(size[0]), int(size[1]))
 
 

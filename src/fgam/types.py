@@ -25,6 +25,7 @@ import numpy as np
 __all__ = [
     "FORMAT_VERSION",
     "camera_mismatch",
+    "is_finite_number",
     "MAX_SEARCH_MARGIN",
     "ONNX_NAME",
     "Window",
@@ -586,6 +587,16 @@ class Result:
     def to_json(self, **kwargs: Any) -> str:
         """The result as a JSON string (keyword arguments go to :func:`json.dumps`)."""
         return json.dumps(self.to_dict(), allow_nan=False, **kwargs)
+
+
+def is_finite_number(value: Any) -> bool:
+    """True for a finite int or float (NumPy's too) that is not a bool: a number as a JSON
+    file or a caller must give it."""
+    return (
+        isinstance(value, (int, float, np.integer, np.floating))
+        and not isinstance(value, (bool, np.bool_))
+        and math.isfinite(value)
+    )
 
 
 def _strict(value: Any) -> Any:

@@ -55,7 +55,7 @@ from typing import Any
 import numpy as np
 
 from fgam._atomic import atomic_write_with
-from fgam.errors import InvalidModel
+from fgam.errors import InvalidArgument, InvalidModel
 from fgam.glare import flatten_brightest
 from fgam.refine import Refiner
 from fgam.templates import cut_patch, ncc, ncc_with_unit, unit_vector
@@ -446,7 +446,7 @@ class Verifier:
         """
         x = np.atleast_2d(features)[:, self._columns]
         if np.isnan(x).any():
-            raise ValueError("a candidate lacks a feature the rule weighs (NaN)")
+            raise InvalidArgument("a candidate lacks a feature the rule weighs (NaN)")
         design = _design(x, self.mean, self.scale, self.features.index("net_dist"))
         return design @ np.asarray(self.weights) + float(self.bias)
 

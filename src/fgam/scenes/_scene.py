@@ -6,6 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fgam.errors import InvalidArgument
+
 __all__ = ["IMAGE_SIZE", "SIDES", "SceneLabel", "Scene", "scene_rng", "check_glare", "side_of"]
 
 IMAGE_SIZE = (1024, 1280)
@@ -73,16 +75,18 @@ class Scene:
 def scene_rng(seed: int, index: int) -> np.random.Generator:
     """The random generator of scene `index` of the dataset drawn with `seed`."""
     if seed < 0 or index < 0:
-        raise ValueError(f"seed and index must be non-negative, got seed={seed}, index={index}")
+        raise InvalidArgument(
+            f"seed and index must be non-negative, got seed={seed}, index={index}"
+        )
     return np.random.default_rng([int(seed), int(index)])
 
 
 def check_glare(glare: float) -> float:
     """`glare` as a float if it is a probability in ``[0, 1]``; else ValueError."""
     if isinstance(glare, bool) or not isinstance(glare, (int, float, np.integer, np.floating)):
-        raise ValueError(f"glare must be a number in [0, 1], got {glare!r}")
+        raise InvalidArgument(f"glare must be a number in [0, 1], got {glare!r}")
     if not 0.0 <= float(glare) <= 1.0:
-        raise ValueError(f"glare must be in [0, 1], got {glare!r}")
+        raise InvalidArgument(f"glare must be in [0, 1], got {glare!r}")
     return float(glare)
 
 

@@ -13,6 +13,7 @@ import threading
 from pathlib import Path
 
 from fgam._atomic import atomic_write_bytes
+from fgam.errors import InvalidArgument
 
 __all__ = ["ImageStore", "kept_file"]
 
@@ -41,7 +42,7 @@ class ImageStore:
 
     def __init__(self, folder: str | os.PathLike, cap_bytes: int):
         if cap_bytes <= 0:
-            raise ValueError(f"the kept-image cap must be > 0 bytes, got {cap_bytes}")
+            raise InvalidArgument(f"the kept-image cap must be > 0 bytes, got {cap_bytes}")
         self.folder = Path(folder)
         if self.folder.exists() and not self.folder.is_dir():
             raise FileExistsError(f"the kept-image folder {str(folder)!r} is a file")
@@ -72,7 +73,7 @@ class ImageStore:
         """
         name = f"{sha256}.{ext}"
         if not _NAME.match(name):
-            raise ValueError(f"not a kept-image name: {name!r}")
+            raise InvalidArgument(f"not a kept-image name: {name!r}")
         if len(data) > self.cap_bytes:
             return None
         with self._lock:

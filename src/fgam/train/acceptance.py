@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from fgam.attention import AttentionModel
+from fgam.errors import InvalidArgument
 from fgam.refine import Refiner
 from fgam.search import CANDIDATES, search_rois
 from fgam.train.augment import AugmentParams, add_glare
@@ -82,7 +83,7 @@ def point_radius_from_errors(errors: np.ndarray, floor: float = 4.0) -> float:
     """
     errors = np.asarray(errors, np.float64)
     if errors.size == 0:
-        raise ValueError("no network point matched a label")
+        raise InvalidArgument("no network point matched a label")
     return float(max(floor, 1.5 * errors.max() + 2.0))
 
 

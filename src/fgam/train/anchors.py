@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from fgam.errors import InvalidArgument
+
 __all__ = ["iou_wh", "kmeans_anchors", "split_anchors"]
 
 
@@ -58,11 +60,11 @@ def kmeans_anchors(wh: np.ndarray, k: int, seed: int = 0, iterations: int = 300)
     """
     wh = np.asarray(wh, np.float64).reshape(-1, 2)
     if k < 1:
-        raise ValueError(f"k must be >= 1, got {k}")
+        raise InvalidArgument(f"k must be >= 1, got {k}")
     if wh.shape[0] == 0:
-        raise ValueError("k-means anchors need at least one box")
+        raise InvalidArgument("k-means anchors need at least one box")
     if not np.all(np.isfinite(wh)) or np.any(wh <= 0):
-        raise ValueError("box widths and heights must be positive and finite")
+        raise InvalidArgument("box widths and heights must be positive and finite")
     rng = np.random.default_rng(seed)
     distinct = np.unique(wh, axis=0)
     kk = min(k, distinct.shape[0])
@@ -107,7 +109,7 @@ def split_anchors(
     """
     anchors = np.asarray(anchors, np.float64)
     if anchors.shape != (len(strides) * per_head, 2):
-        raise ValueError(f"need {len(strides) * per_head} anchors, got {anchors.shape[0]}")
+        raise InvalidArgument(f"need {len(strides) * per_head} anchors, got {anchors.shape[0]}")
     order = np.argsort(-np.asarray(strides))  # coarsest head first
     groups = [anchors[i * per_head : (i + 1) * per_head] for i in range(len(strides))][::-1]
     heads: list[list[tuple[float, float]]] = [[] for _ in strides]

@@ -15,6 +15,7 @@ from pathlib import Path
 from fgam.cli import size_arg
 from fgam.train.options import (
     ARCHS,
+    DEFAULT_CROP,
     DEFAULT_INPUT,
     DEFAULT_WIDTH,
     MATCH_MODES,
@@ -96,17 +97,23 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lr", type=float, help=f"(default {d.lr:g}{run})")
     parser.add_argument("--lr-finetune", type=float, help=f"(default {d.lr_finetune:g}{run})")
     parser.add_argument("--val-fraction", type=float, default=d.val_fraction)
-    parser.add_argument("--seed", type=int, default=d.seed)
+    parser.add_argument("--seed", type=int, help=f"(default {d.seed}{run})")
     parser.add_argument(
         "--resume",
         action="store_true",
         help="continue the run in OUT/last.pt: its architecture, split, anchors and "
-        "templates, and the epochs, batch size and learning rates not given here "
+        "templates, and the epochs, batch size, learning rates, seed, crop and "
+        "augmentation not given here "
         "(--resume --epochs N: N epochs of stage 2 in all)",
     )
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default 2)")
     parser.add_argument(
-        "--crop", type=size_arg, default=None, metavar="HxW", help="train on random crops"
+        "--crop",
+        type=size_arg,
+        default=None,
+        metavar="HxW",
+        help=f"train on random crops (default {'x'.join(map(str, DEFAULT_CROP['fgam']))} "
+        f"for fgam, the whole input for yolov3-tiny{run})",
     )
     parser.add_argument(
         "--template-size",
@@ -142,13 +149,18 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
         "agree; the accept rule weighs that match's score "
         f"(default {d.glare_check}; 0: never)",
     )
-    parser.add_argument("--no-augment", action="store_true", help="train without augmentation")
+    parser.add_argument(
+        "--no-augment",
+        action="store_true",
+        default=None,
+        help="train without augmentation (with --resume, as the run did unless given)",
+    )
     parser.add_argument(
         "--glare-rate",
         type=float,
-        default=d.glare_rate,
         metavar="FRACTION",
-        help=f"share of augmented images given glare that clips (default {d.glare_rate}; 0: none)",
+        help=f"share of augmented images given glare that clips (default {d.glare_rate}; "
+        f"0: none{run})",
     )
     parser.add_argument(
         "--quiet", action="store_true", help="no progress bar (the sizes chosen are still named)"
@@ -158,12 +170,18 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
 def options_from_args(args: argparse.Namespace) -> TrainOptions:
     """The :class:`TrainOptions` of parsed ``fgam train`` arguments.
 
-    The schedule options left out (None) take their defaults, and a resumed run takes
-    them from its checkpoint (:attr:`TrainOptions.from_run`).
+    The schedule and sampling options left out (None) take their defaults, and a resumed
+    run takes them from its checkpoint (:attr:`TrainOptions.from_run`).
     """
     d = TrainOptions(data=Path(), out=Path())
     given = {name: getattr(args, name) for name in RUN_OPTIONS}
-    schedule = {n: getattr(d, n) if v is None else v for n, v in given.items()}
+    given.update(
+        seed=args.seed,
+        augment=None if args.no_augment is None else not args.no_augment,
+        glare_rate=args.glare_rate,
+        crop=args.crop,
+    )
+    chosen = {n: getattr(d, n) if v is None else v for n, v in given.items()}
     return TrainOptions(
         data=args.data,
         out=args.out,
@@ -171,19 +189,15 @@ def options_from_args(args: argparse.Namespace) -> TrainOptions:
         width=args.width,
         input_size=args.input_size,
         init=args.init,
-        **schedule,
+        **chosen,
         val_fraction=args.val_fraction,
-        seed=args.seed,
         resume=args.resume,
         from_run=tuple(n for n, v in given.items() if v is None),
         threads=args.threads,
-        crop=args.crop,
         template_size=args.template_size,
         preselect=args.preselect,
         match=args.match,
         glare_check=args.glare_check,
-        augment=not args.no_augment,
-        glare_rate=args.glare_rate,
         progress=not args.quiet,
     )
 
@@ -364,8 +378,9 @@ def schedule_warning(model_dir, data) -> str | None:
     best validation loss came in the last :data:`LATE_BEST_SHARE` of the second stage.
 
     The line gives the command that continues the run for as many epochs of the second
-    stage again; a resumed run keeps its first stage, learning rates and batch size
-    (:attr:`fgam.train.options.TrainOptions.from_run`), so it runs just those.
+    stage again; a resumed run keeps its first stage, learning rates, batch size, seed,
+    crop and augmentation (:attr:`fgam.train.options.TrainOptions.from_run`), so it runs
+    just those epochs, drawn as the run drew its batches.
 
     Parameters
     ----------

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from fgam.errors import InvalidArgument
 from fgam.train.anchors import iou_wh
 
 __all__ = ["LossParts", "YoloLoss"]
@@ -84,14 +85,14 @@ class YoloLoss:
         lambda_point: float = 5.0,
     ):
         if keypoints not in (0, 1):
-            raise ValueError(f"keypoints must be 0 or 1, got {keypoints}")
+            raise InvalidArgument(f"keypoints must be 0 or 1, got {keypoints}")
         self.keypoints = keypoints
         self.lambda_point = lambda_point
         if gradient not in ("squared", "darknet"):
-            raise ValueError(f"gradient must be 'squared' or 'darknet', got {gradient!r}")
+            raise InvalidArgument(f"gradient must be 'squared' or 'darknet', got {gradient!r}")
         self.gradient = gradient
         if len(anchors) != len(strides):
-            raise ValueError("anchors must hold one list per stride")
+            raise InvalidArgument("anchors must hold one list per stride")
         self.anchors = [np.asarray(a, np.float64).reshape(-1, 2) for a in anchors]
         self.strides = tuple(strides)
         self.num_classes = num_classes
@@ -132,7 +133,7 @@ class YoloLoss:
         """
         nv = 5 + self.num_classes + 2 * self.keypoints
         if self.keypoints and points is None:
-            raise ValueError("the network predicts keypoints: the loss needs the points")
+            raise InvalidArgument("the network predicts keypoints: the loss needs the points")
         batch = outputs[0].shape[0]
         point = outputs[0].new_zeros(())
         coord = outputs[0].new_zeros(())

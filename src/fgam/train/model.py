@@ -23,6 +23,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from fgam.errors import InvalidArgument
 from fgam.train.options import ARCHS, SIZE_MULTIPLE
 
 __all__ = ["ArchConfig", "ConvBlock", "YoloNet", "build_model", "profile_model"]
@@ -60,19 +61,19 @@ class ArchConfig:
 
     def __post_init__(self) -> None:
         if self.arch not in ARCHS:
-            raise ValueError(f"unknown architecture {self.arch!r}; choose one of {ARCHS}")
+            raise InvalidArgument(f"unknown architecture {self.arch!r}; choose one of {ARCHS}")
         if not self.width > 0:
-            raise ValueError(f"width must be positive, got {self.width}")
+            raise InvalidArgument(f"width must be positive, got {self.width}")
         m = SIZE_MULTIPLE[self.arch]
         h, w = self.input_size
         if h <= 0 or w <= 0 or h % m or w % m:
-            raise ValueError(
+            raise InvalidArgument(
                 f"{self.arch} needs input sides that are multiples of {m}, got {h}x{w}"
             )
         if self.num_anchors < 1 or self.num_classes < 1:
-            raise ValueError("num_anchors and num_classes must be >= 1")
+            raise InvalidArgument("num_anchors and num_classes must be >= 1")
         if self.keypoints not in (0, 1):
-            raise ValueError(f"keypoints must be 0 or 1, got {self.keypoints}")
+            raise InvalidArgument(f"keypoints must be 0 or 1, got {self.keypoints}")
 
     @property
     def strides(self) -> tuple[int, ...]:

@@ -6,6 +6,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from fgam.errors import InvalidArgument
 from fgam.glare import GLARE_SHARE
 
 __all__ = [
@@ -40,6 +41,10 @@ SIZE_MULTIPLE = {"fgam": 8, "yolov3-tiny": 32}
 #: The schedule of a run, recorded in its checkpoints (``meta["training"]``), which a
 #: resumed run can take from there (:attr:`TrainOptions.from_run`).
 RUN_OPTIONS = ("epochs_frozen", "epochs", "batch_size", "lr", "lr_finetune")
+#: How a run draws its training batches, recorded in its checkpoints too (the crop as the
+#: network saw it, the glare rate as applied), which a resumed run takes from there in the
+#: same way.
+SAMPLING_OPTIONS = ("seed", "augment", "glare_rate", "crop")
 
 
 @dataclass
@@ -79,10 +84,11 @@ class TrainOptions:
     resume : bool
         Continue from ``out/last.pt`` if it exists.
     from_run : tuple of str
-        Names of :data:`RUN_OPTIONS` that a resumed run takes from its checkpoint instead
-        of this object (:meth:`resumed`); ``fgam train`` names those its command line
-        leaves out, so ``--resume --epochs N`` keeps the run's first stage, learning
-        rates and batch size. A fresh run uses the values here.
+        Names of :data:`RUN_OPTIONS` and :data:`SAMPLING_OPTIONS` that a resumed run takes
+        from its checkpoint instead of this object (:meth:`resumed`); ``fgam train`` names
+        those its command line leaves out, so ``--resume --epochs N`` keeps the run's
+        first stage, learning rates, batch size, seed, crop and augmentation. A fresh run
+        uses the values here.
     threads : int or None
         Torch CPU threads; None means 2.
     lambda_coord, lambda_noobj : float
@@ -165,13 +171,36 @@ class TrainOptions:
         """The :data:`RUN_OPTIONS` of these options, as a checkpoint records them."""
         return {name: getattr(self, name) for name in RUN_OPTIONS}
 
-    def resumed(self, training: dict[str, Any]) -> TrainOptions:
+    def sampling(self, input_size: tuple[int, int]) -> dict[str, Any]:
+        """The :data:`SAMPLING_OPTIONS` as a checkpoint records them, for a network input of
+        `input_size`: the crop the batches get (None: whole images), and the glare rate
+        applied (0 without augmentation)."""
+        crop = self.resolved_crop(input_size)
+        return {
+            "seed": self.seed,
+            "augment": self.augment,
+            "glare_rate": self.glare_rate if self.augment else 0.0,
+            "crop": list(crop) if crop else None,
+        }
+
+    def resumed(
+        self, training: dict[str, Any], input_size: tuple[int, int] | None = None
+    ) -> TrainOptions:
         """These options for continuing the run whose summary is `training`.
 
         Each option named in :attr:`from_run` takes the value the run recorded
-        (``meta["training"]`` of its checkpoint; kept here where it records none).
+        (``meta["training"]`` of its checkpoint; kept here where it records none). A crop
+        recorded as None (whole images) becomes `input_size`, the run's network input. A
+        run recorded before ``augment`` was gives its glare rate only where it is above 0
+        (0 also stood for no augmentation).
         """
         taken = {n: training[n] for n in self.from_run if training.get(n) is not None}
+        if "crop" in taken:
+            taken["crop"] = tuple(int(v) for v in taken["crop"])
+        elif "crop" in self.from_run and "crop" in training and input_size is not None:
+            taken["crop"] = tuple(input_size)  # whole images
+        if "augment" not in training and not taken.get("glare_rate", 1.0):
+            del taken["glare_rate"]
         return replace(self, **taken, from_run=())
 
     def resolved_glare_check(self) -> float | None:
@@ -214,17 +243,18 @@ class TrainOptions:
         `auto` is the input the data asks for (:meth:`resolved_input`); until it is known,
         an automatic input cannot judge whether a crop fits it.
         """
-        unknown = sorted(set(self.from_run) - set(RUN_OPTIONS))
+        unknown = sorted(set(self.from_run) - set(RUN_OPTIONS) - set(SAMPLING_OPTIONS))
         if unknown:
-            raise ValueError(f"from_run takes {', '.join(RUN_OPTIONS)}, got {unknown}")
+            names = ", ".join(RUN_OPTIONS + SAMPLING_OPTIONS)
+            raise InvalidArgument(f"from_run takes {names}, got {unknown}")
         if self.arch not in ARCHS:
-            raise ValueError(f"unknown architecture {self.arch!r}; choose one of {ARCHS}")
+            raise InvalidArgument(f"unknown architecture {self.arch!r}; choose one of {ARCHS}")
         if not (0 < self.resolved_width() <= 4):
-            raise ValueError(f"width must be positive and at most 4, got {self.width}")
+            raise InvalidArgument(f"width must be positive and at most 4, got {self.width}")
         m = SIZE_MULTIPLE[self.arch]
         h, w = self.resolved_input(auto)
         if h <= 0 or w <= 0 or h % m or w % m:
-            raise ValueError(
+            raise InvalidArgument(
                 f"input size of {self.arch} must be positive multiples of {m}, got {h}x{w}"
             )
         if self.crop is not None:
@@ -232,35 +262,39 @@ class TrainOptions:
             known = self.input_size is not None or auto is not None or self.arch != "fgam"
             inside = not known or (ch <= h and cw <= w)
             if ch <= 0 or cw <= 0 or ch % m or cw % m or not inside:
-                raise ValueError(
+                raise InvalidArgument(
                     f"crop must be positive multiples of {m} within the input {h}x{w}, "
                     f"got {ch}x{cw}"
                 )
         if self.epochs_frozen < 0 or self.epochs < 0 or self.epochs_frozen + self.epochs == 0:
-            raise ValueError("epoch counts must be >= 0 and not both 0")
+            raise InvalidArgument("epoch counts must be >= 0 and not both 0")
         if self.batch_size < 1:
-            raise ValueError(f"batch size must be >= 1, got {self.batch_size}")
+            raise InvalidArgument(f"batch size must be >= 1, got {self.batch_size}")
         for name, lr in (("lr", self.lr), ("lr_finetune", self.lr_finetune)):
             if not (0 < lr < 1e3):  # NaN and infinities too
-                raise ValueError(f"{name} must be a positive learning rate, got {lr}")
+                raise InvalidArgument(f"{name} must be a positive learning rate, got {lr}")
         if not 0.0 < self.val_fraction < 1.0:
-            raise ValueError(f"val_fraction must lie in (0, 1), got {self.val_fraction}")
+            raise InvalidArgument(f"val_fraction must lie in (0, 1), got {self.val_fraction}")
         if self.gradient not in ("darknet", "squared"):
-            raise ValueError(f"gradient must be 'darknet' or 'squared', got {self.gradient!r}")
+            raise InvalidArgument(f"gradient must be 'darknet' or 'squared', got {self.gradient!r}")
         if not 0.0 <= self.glare_rate <= 1.0:
-            raise ValueError(f"glare rate must lie in [0, 1], got {self.glare_rate}")
+            raise InvalidArgument(f"glare rate must lie in [0, 1], got {self.glare_rate}")
         if self.threads is not None and self.threads < 1:
-            raise ValueError(f"threads must be >= 1, got {self.threads}")
+            raise InvalidArgument(f"threads must be >= 1, got {self.threads}")
         if self.preselect < 0:
-            raise ValueError(f"preselect must be >= 0, got {self.preselect}")
+            raise InvalidArgument(f"preselect must be >= 0, got {self.preselect}")
         if self.match not in MATCH_MODES:
-            raise ValueError(f"match must be one of {', '.join(MATCH_MODES)}, got {self.match!r}")
+            raise InvalidArgument(
+                f"match must be one of {', '.join(MATCH_MODES)}, got {self.match!r}"
+            )
         if not 0.0 <= self.glare_check <= 1.0:
-            raise ValueError(f"glare_check must lie in [0, 1] (0: never), got {self.glare_check}")
+            raise InvalidArgument(
+                f"glare_check must lie in [0, 1] (0: never), got {self.glare_check}"
+            )
         if self.template_size is not None:
             th, tw = self.template_size
             if not (8 <= th <= 256 and 8 <= tw <= 256):
-                raise ValueError(f"template sides must lie in [8, 256] px, got {th}x{tw}")
+                raise InvalidArgument(f"template sides must lie in [8, 256] px, got {th}x{tw}")
 
 
 @dataclass

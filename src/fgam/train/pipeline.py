@@ -143,17 +143,15 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
             "n_val": len(val_set.images),
             "n_points": n_points,
             "image_size": list(image_size),
-            "seed": options.seed,
             "init": Path(options.init).name if options.init else None,
             **options.schedule(),
-            "crop": list(c) if (c := options.resolved_crop(arch.input_size)) else None,
+            **options.sampling(arch.input_size),
             "input_size": "given" if options.input_size is not None else "auto",
             "template_size": list(size),
             "template_scale": choice.summary(),
             "preselect": int(options.preselect),
             "match": options.match,
             "glare_check": config.glare_check,
-            "glare_rate": options.glare_rate if options.augment else 0.0,
         },
         "scores": {},
     }
@@ -274,21 +272,25 @@ def _auto_input(dataset: Dataset) -> tuple[int, int] | None:
     return network_input(size, box_scale(boxes))
 
 
-def _resume_schedule(options: TrainOptions, meta: dict[str, Any]) -> TrainOptions:
-    """`options` for continuing the run of `meta`, its schedule taken where not given.
+def _resume_schedule(
+    options: TrainOptions, meta: dict[str, Any], input_size: tuple[int, int]
+) -> TrainOptions:
+    """`options` for continuing the run of `meta` (network input `input_size`), its
+    schedule and sampling taken where not given.
 
     The options named in ``options.from_run`` come from the run's summary
-    (``meta["training"]``), which then records the schedule the run goes on with, so that
-    the checkpoints written from here on (``last.pt``) resume it as planned.
+    (``meta["training"]``), which then records the schedule and sampling the run goes on
+    with, so that the checkpoints written from here on (``last.pt``) resume it as planned.
 
     Raises
     ------
     ValueError
         The schedule arrived at is inconsistent.
     """
-    options = options.resumed(meta["training"])
+    options = options.resumed(meta["training"], input_size)
     options.validate()
-    meta["training"] = {**meta["training"], **options.schedule()}
+    sampling = options.sampling(input_size)
+    meta["training"] = {**meta["training"], **options.schedule(), **sampling}
     return options
 
 
@@ -300,7 +302,7 @@ def _train(options: TrainOptions, out: Path) -> Path:
         resume_state = load_checkpoint(out / LAST)
         arch = ArchConfig.from_dict(resume_state["arch"])
         meta = resume_state["meta"]
-        options = _resume_schedule(options, meta)
+        options = _resume_schedule(options, meta, arch.input_size)
         # read as the run began (runs from before bit_depth: each 16-bit image at its own)
         dataset = replace(dataset, bit_depth=meta.get("bit_depth"))
     else:

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fgam.errors import InvalidArgument
 from fgam.refine import RefinerFit, fit_refiner
 from fgam.templates import OrientationTemplate, cut_patch, find_orientations
 from fgam.train.options import DEFAULT_INPUT, PLAIN_CLIPPED_LIMIT
@@ -110,7 +111,7 @@ def box_scale(boxes: Sequence[Sequence[float]]) -> float:
     """
     sides = [math.sqrt(float(b[2]) * float(b[3])) for b in boxes]
     if not sides:
-        raise ValueError("no labelled box to take the scale from")
+        raise InvalidArgument("no labelled box to take the scale from")
     return float(np.median(sides)) / REFERENCE_BOX
 
 
@@ -153,7 +154,7 @@ def network_input(
     (512, 640)
     """
     if scale <= 0 or not math.isfinite(scale):
-        raise ValueError(f"the boxes' scale must be a positive number, got {scale}")
+        raise InvalidArgument(f"the boxes' scale must be a positive number, got {scale}")
     resolution = default[1] / REFERENCE_IMAGE[1] / scale
     h, w = image_size[0] * resolution, image_size[1] * resolution
     if h * w > MAX_INPUT_PIXELS:

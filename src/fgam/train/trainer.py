@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from fgam._progress import progress
+from fgam.errors import FgamError, InvalidArgument
 from fgam.train.augment import AugmentParams
 from fgam.train.checkpoint import save_checkpoint
 from fgam.train.curves import write_loss_csv, write_loss_png
@@ -86,7 +87,7 @@ def _check_resumable(done: int, options: TrainOptions) -> None:
     """Raise ValueError when a run that has done `done` epochs is asked for fewer."""
     total = options.epochs_frozen + options.epochs
     if done > total:
-        raise ValueError(
+        raise InvalidArgument(
             f"the run in {options.out} has done {done} epochs, more than the {total} asked "
             f"for ({options.epochs_frozen} of stage 1 and {options.epochs} of stage 2): "
             f"continue it with --epochs {done - options.epochs_frozen} or more"
@@ -222,6 +223,6 @@ def train_network(
         save_checkpoint(out / LAST, {**state, "best_val": best_val, "best_epoch": best_epoch})
         write_loss_csv(out / CSV, history)
     if not (out / BEST).is_file():
-        raise FileNotFoundError(f"{out / BEST} is missing: the run has no finished epoch")
+        raise FgamError(f"{out / BEST} is missing: the run has no finished epoch")
     write_loss_png(out / PNG, history)
     return TrainResult(out / BEST, out / LAST, history, best_epoch, best_val, elapsed)
