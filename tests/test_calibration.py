@@ -479,3 +479,125 @@ def test_a_file_of_a_homography_alone_maps_as_its_negative_does():
     px = np.array([[100.0, 200.0], [1200.0, 1000.0]])
     for scale in (1.0, -3.0):  # the same mapping: a homography is up to scale
         np.testing.assert_allclose(Calibration(h * scale).to_robot(px), apply(h, px), rtol=1e-9)
+
+
+def _square_calibration():
+    pixels = np.array([[100, 100], [1100, 120], [1150, 900], [90, 950]], float)
+    return fit_calibration(pixels, pixels * 0.1)
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "message"),
+    [
+        ("pixel", [1, 2, 3], r"pair 1: pixel must be 2 finite numbers, got \[1, 2, 3\]"),
+        ("pixel", [float("nan"), 2], r"pair 1: pixel must be 2 finite numbers, got \[NaN, 2\]"),
+        ("pixel", [1], r"pair 1: pixel must be 2 finite numbers, got \[1\]"),
+        ("robot_mm", [True, 2], r"pair 1: robot_mm must be 2 finite numbers, got \[true, 2\]"),
+        ("robot_mm", ["1", 2], r"pair 1: robot_mm must be 2 finite numbers, got \[\"1\", 2\]"),
+        ("robot_mm", 5, r"pair 1: robot_mm must be 2 finite numbers, got 5"),
+        ("error_mm", "0", r"pair 1: error_mm must be a number, got \"0\""),
+        ("inlier", "false", r"pair 1: inlier must be true or false, got \"false\""),
+    ],
+)
+def test_a_malformed_pair_in_a_file_is_named(tmp_path, key, value, message):
+    d = _square_calibration().to_dict()
+    d["pairs"][0][key] = value
+    path = tmp_path / "calib.json"
+    path.write_text(json.dumps(d))
+    with pytest.raises(CalibrationError, match=r"calib.json': " + message):
+        Calibration.load(path)
+
+
+def test_pairs_that_are_not_a_list_of_objects_are_refused(tmp_path):
+    d = _square_calibration().to_dict()
+    path = tmp_path / "calib.json"
+    for pairs, message in (
+        ({"0": d["pairs"][0]}, "pairs must be a list"),
+        ([[1, 2, 3, 4]], r"pair 1 must be an object, got \[1, 2, 3, 4\]"),
+        ([{"pixel": [1, 2]}], "pair 1 has no 'robot_mm'"),
+    ):
+        path.write_text(json.dumps({**d, "pairs": pairs}))
+        with pytest.raises(CalibrationError, match=message):
+            Calibration.load(path)
+    path.write_text(json.dumps({**d, "pairs": d["pairs"][::-1]}))
+    assert Calibration.load(path).residuals[0].pixel == tuple(d["pairs"][-1]["pixel"])
+
+
+# [] is the README's [(p.x, p.y) for p in result.points] for an alarm without points.
+@pytest.mark.parametrize("empty", [[], (), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2), int)])
+def test_no_points_map_to_an_empty_array(empty):
+    mm = _square_calibration().to_robot(empty)
+    assert mm.shape == (0, 2) and mm.dtype == np.float64
+
+
+@pytest.mark.parametrize(
+    ("points", "message"),
+    [
+        ([("1", "x")], r"got text: \[\('1', 'x'\)\]"),
+        ("12", "got text '12'"),
+        ([(1, 2), (3,)], "got points of different lengths"),
+        ([(1, 2j)], "got complex numbers"),
+        ([(True, False)], "got bools"),
+        (np.array([[True, False]]), "got bools"),
+        ([(1, None)], r"got None \(a NoneType\)"),
+        ({"x": 1, "y": 2}, r"got \{'x': 1, 'y': 2\} \(a dict\)"),
+        ([(10**400, 1)], "finite numbers, got one too large for a float"),
+        ([[]], r"an \(n, 2\) array of \(x, y\), got shape \(1, 0\)"),
+        ([(1.0, float("nan"))], r"finite numbers, got \[1.0, nan\] at index 0"),
+        ([(1, 2), (3, float("inf"))], r"finite numbers, got \[3.0, inf\] at index 1"),
+    ],
+)
+def test_to_robot_refuses_what_is_not_points_of_numbers(points, message):
+    with pytest.raises(CalibrationError, match=r"^points must be .*" + message):
+        _square_calibration().to_robot(points)
+
+
+def test_to_robot_refuses_point_objects_and_says_what_to_pass():
+    from fgam import Point
+
+    point = Point(612.4, 388.1, 0.9, (600, 380, 620, 396), 0.95, 0)
+    calib = _square_calibration()
+    for points in ([point], point):
+        with pytest.raises(CalibrationError, match=r"got a Point: pass its \(x, y\)"):
+            calib.to_robot(points)
+    np.testing.assert_allclose(calib.to_robot([(point.x, point.y)]), [[61.24, 38.81]], atol=1e-9)
+
+
+def test_to_robot_takes_ints_floats_and_numpy_scalars_alike():
+    calib = _square_calibration()
+    want = calib.to_robot(np.array([[100.0, 200.0], [300.0, 400.0]]))
+    for points in (
+        [[100, 200], [300, 400]],
+        [(np.float32(100), np.int64(200)), (300.0, 400)],
+        np.array([[100, 200], [300, 400]], np.int32),
+        np.array([[100, 200], [300, 400]], object),
+    ):
+        np.testing.assert_allclose(calib.to_robot(points), want, rtol=1e-12)
+    np.testing.assert_allclose(calib.to_robot((100, 200)), want[:1], rtol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        (
+            {"camera": "cam.json"},
+            r"camera must be a CameraModel or None, got str 'cam.json' \(load a file with "
+            r"CameraModel.load\)",
+        ),
+        ({"camera": {"camera_matrix": []}}, "camera must be a CameraModel or None, got dict"),
+        ({"ransac_mm": "1"}, "ransac_mm, the RANSAC threshold, must be a number > 0 mm, got '1'"),
+        ({"ransac_mm": True}, "ransac_mm, the RANSAC threshold, must be a number > 0 mm"),
+        ({"ransac_mm": float("nan")}, "ransac_mm, the RANSAC threshold, must be a number > 0"),
+        ({"ransac_mm": 0}, "ransac_mm, the RANSAC threshold, must be a number > 0 mm, got 0"),
+    ],
+)
+def test_fit_calibration_names_a_bad_argument(kwargs, message):
+    pixels = np.array([[100, 100], [1100, 120], [1150, 900], [90, 950], [600, 500]], float)
+    with pytest.raises(CalibrationError, match=message):
+        fit_calibration(pixels, pixels * 0.1, **kwargs)
+
+
+def test_calibrate_camera_names_a_square_size_that_is_not_a_number(tmp_path):
+    for square in ("10", None, -1.0):
+        with pytest.raises(CalibrationError, match="square_mm, the square size, must be a number"):
+            calibrate_camera(tmp_path, "9x6", square)

@@ -20,6 +20,7 @@ import csv
 import io
 import json
 import math
+import numbers
 import os
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -33,6 +34,7 @@ import numpy as np
 from fgam._atomic import atomic_write_text
 from fgam.errors import FgamError
 from fgam.imageio import read_image
+from fgam.types import is_finite_number
 
 __all__ = [
     "CalibrationError",
@@ -66,15 +68,85 @@ class CalibrationError(FgamError, ValueError):
     """Calibration input that cannot give a trustworthy calibration (one line, the reason)."""
 
 
+def _clip(text: str, limit: int = 60) -> str:
+    """`text` cut to `limit` characters (an ellipsis where cut), for an error message."""
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _is_real(value: Any) -> bool:
+    """True for a real number (Python's or NumPy's), not a bool."""
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+
+
 def _points(points: Any, what: str = "points") -> np.ndarray:
-    arr = np.asarray(points, dtype=np.float64)
-    if arr.ndim == 1 and arr.size == 2:
-        arr = arr.reshape(1, 2)
+    """`points` as an ``(n, 2)`` float64 array.
+
+    One ``(x, y)`` gives ``(1, 2)``, an empty sequence ``(0, 2)``. An int or float array is
+    taken as it is (the hot path of :meth:`Calibration.to_robot`); anything else goes
+    through :func:`_real_array`, which refuses text, bools, complex numbers and objects.
+
+    Raises
+    ------
+    CalibrationError
+        Naming `what`: not ``(x, y)`` pairs of real numbers, or a non-finite coordinate.
+    """
+    if isinstance(points, np.ndarray) and points.dtype.kind in "fiu":
+        arr = points.astype(np.float64, copy=False)
+    else:
+        arr = _real_array(points, what)
+    if arr.ndim == 1 and arr.size in (0, 2):
+        arr = arr.reshape(-1, 2)
     if arr.ndim != 2 or arr.shape[1] != 2:
         raise CalibrationError(f"{what} must be an (n, 2) array of (x, y), got shape {arr.shape}")
-    if not np.isfinite(arr).all():
-        raise CalibrationError(f"{what} must be finite numbers")
+    finite = np.isfinite(arr)
+    if not finite.all():
+        i = int(np.flatnonzero(~finite.all(axis=1))[0])
+        raise CalibrationError(f"{what} must be finite numbers, got {arr[i].tolist()} at index {i}")
     return arr
+
+
+def _real_array(points: Any, what: str) -> np.ndarray:
+    """`points`, anything but an int or float array, as a float64 array of its numbers.
+
+    NumPy would read ``"1"`` and ``True`` as 1.0 and fail on the rest with a bare
+    ValueError or TypeError; here all that is a :class:`CalibrationError` naming `what`.
+    """
+    must = f"{what} must be an (n, 2) array of (x, y) numbers"
+    if isinstance(points, (str, bytes)):
+        raise CalibrationError(f"{must}, got text {_clip(repr(points))}")
+    try:
+        arr = np.asarray(points)
+    except ValueError:  # NumPy's error for a ragged sequence
+        raise CalibrationError(
+            f"{must}, got points of different lengths: {_clip(repr(points))}"
+        ) from None
+    except TypeError as exc:
+        raise CalibrationError(f"{must}, got {type(points).__name__}: {exc}") from None
+    kind = arr.dtype.kind
+    if kind in "fiu":
+        return arr.astype(np.float64)
+    if kind == "O":
+        bads = [v for v in arr.flat if not _is_real(v)]
+        if not bads:  # Python numbers NumPy keeps as objects (an int too big for int64)
+            try:
+                return arr.astype(np.float64)
+            except (OverflowError, TypeError, ValueError):
+                raise CalibrationError(
+                    f"{what} must be finite numbers, got one too large for a float"
+                ) from None
+        bad = bads[0]
+        if hasattr(bad, "x") and hasattr(bad, "y"):  # fgam.Point, say
+            raise CalibrationError(
+                f"{must}, got a {type(bad).__name__}: pass its (x, y), e.g. "
+                "[(p.x, p.y) for p in points]"
+            )
+        got = f"{_clip(repr(bad))} (a {type(bad).__name__})"
+    else:
+        got = {"b": "bools", "c": "complex numbers", "S": "bytes", "U": "text"}.get(
+            kind, f"values of dtype {arr.dtype}"
+        )
+        got = f"{got}: {_clip(repr(points))}"
+    raise CalibrationError(f"{must}, got {got}")
 
 
 @dataclass(frozen=True)
@@ -241,6 +313,9 @@ class Calibration:
         Parameters
         ----------
         points : array-like, (n, 2) or (2,)
+            An int or float array, or a sequence of ``(x, y)`` pairs of real numbers (one
+            ``(x, y)`` is one point). An empty sequence gives an empty ``(0, 2)`` result,
+            so ``to_robot([(p.x, p.y) for p in result.points])`` holds for 0 points too.
 
         Returns
         -------
@@ -249,6 +324,15 @@ class Calibration:
             plane gives ``(nan, nan)``: one on or beyond the image's horizon (the line the
             homography sends to infinity), where its denominator is ~0 or of the other sign
             than at the calibration's pairs (no robot point; never a silent ``(0, 0)``).
+            NaN comes out only for such finite pixels; a NaN pixel raises.
+
+        Raises
+        ------
+        CalibrationError
+            `points` not of shape ``(n, 2)`` or ``(2,)``; a value that is not a real number
+            (text, a bool, a complex number, None, an object such as :class:`fgam.Point`:
+            pass its ``(p.x, p.y)``); points of different lengths; a NaN or infinite
+            coordinate.
         """
         pts = _points(points)
         if not len(pts):
@@ -291,22 +375,19 @@ class Calibration:
         Raises
         ------
         CalibrationError
-            A missing, non-JSON or malformed file.
+            A missing, non-JSON or malformed file (naming a malformed pair: its pixel
+            or robot point not 2 finite numbers, say), or one whose pairs are crossed or
+            lie on one line but one.
         """
         source = f"calibration file {str(path)!r}"
         d = _read_json(path)
         with _reading(source, CALIBRATION_FORMAT, d, "calibration"):
             h = np.asarray(d["homography"], dtype=np.float64)
             camera = d.get("camera")
-            residuals = tuple(
-                PairResidual(
-                    tuple(float(v) for v in p["pixel"]),
-                    tuple(float(v) for v in p["robot_mm"]),
-                    float(p["error_mm"]),
-                    bool(p["inlier"]),
-                )
-                for p in d.get("pairs", ())
-            )
+            pairs = d.get("pairs", [])
+            if not isinstance(pairs, list):
+                raise CalibrationError(f"{source}: pairs must be a list, got {_json(pairs)}")
+            residuals = tuple(_pair(p, i, source) for i, p in enumerate(pairs, start=1))
             rms = float(d.get("rms_mm", float("nan")))
         if h.shape != (3, 3) or not np.isfinite(h).all() or abs(np.linalg.det(h)) < 1e-300:
             raise CalibrationError(f"{source} has a malformed homography")
@@ -325,6 +406,50 @@ class Calibration:
                     f"{_NO_THREE}; calibrate again"
                 )
         return calib
+
+
+def _json(value: Any) -> str:
+    """`value` (read from JSON) as the file writes it, clipped for an error message."""
+    return _clip(json.dumps(value))
+
+
+def _pair(p: Any, i: int, source: str) -> PairResidual:
+    """Pair `i` (counted from 1) of a calibration file's ``pairs``.
+
+    Raises
+    ------
+    CalibrationError
+        Naming `source` and the pair: not an object; its ``pixel`` or ``robot_mm`` not 2
+        finite numbers (bools are not numbers); ``error_mm`` not a number; ``inlier`` not
+        true or false.
+    """
+    if not isinstance(p, dict):
+        raise CalibrationError(f"{source}: pair {i} must be an object, got {_json(p)}")
+    for key in ("pixel", "robot_mm", "error_mm", "inlier"):
+        if key not in p:
+            raise CalibrationError(f"{source}: pair {i} has no {key!r}")
+    for key in ("pixel", "robot_mm"):
+        v = p[key]
+        if not (isinstance(v, list) and len(v) == 2 and all(map(is_finite_number, v))):
+            raise CalibrationError(
+                f"{source}: pair {i}: {key} must be 2 finite numbers, got {_json(v)}"
+            )
+    # error_mm is only reported, so a non-finite one (json's NaN) is kept as it is.
+    if not _is_real(p["error_mm"]):
+        raise CalibrationError(
+            f"{source}: pair {i}: error_mm must be a number, got {_json(p['error_mm'])}"
+        )
+    if not isinstance(p["inlier"], bool):
+        raise CalibrationError(
+            f"{source}: pair {i}: inlier must be true or false, got {_json(p['inlier'])}"
+        )
+    pixel, robot = p["pixel"], p["robot_mm"]
+    return PairResidual(
+        (float(pixel[0]), float(pixel[1])),
+        (float(robot[0]), float(robot[1])),
+        float(p["error_mm"]),
+        p["inlier"],
+    )
 
 
 def _read_text(path: str | os.PathLike, what: str = "", encoding: str = "utf-8") -> str:
@@ -524,9 +649,11 @@ def fit_calibration(
     robot : array-like, (n, 2)
         The robot-plane points ``(X, Y)`` in mm of the same marks.
     camera : CameraModel, optional
-        Lens model: the pixels are undistorted before the fit.
+        Lens model: the pixels are undistorted before the fit (a file: pass
+        ``CameraModel.load(path)``).
     ransac_mm : float
-        RANSAC inlier threshold in mm, used when there are more than 4 pairs.
+        RANSAC inlier threshold in mm (a finite number > 0), used when there are more
+        than 4 pairs.
 
     Returns
     -------
@@ -536,15 +663,27 @@ def fit_calibration(
     Raises
     ------
     CalibrationError
-        Fewer than 4 pairs, duplicated points, collinear points (a line holding all of the
+        A `camera` that is not a CameraModel or a `ransac_mm` that is not a number > 0
+        (naming the argument); points that are not ``(x, y)`` pairs of finite numbers;
+        fewer than 4 pairs, duplicated points, collinear points (a line holding all of the
         pairs, or the RANSAC inliers, but one), a degenerate fit, or crossed pairs (a fit
         whose horizon, the line it maps to infinity, runs between the pairs).
     """
+    if camera is not None and not isinstance(camera, CameraModel):
+        hint = (
+            " (load a file with CameraModel.load)" if isinstance(camera, (str, os.PathLike)) else ""
+        )
+        raise CalibrationError(
+            f"camera must be a CameraModel or None, got {type(camera).__name__} "
+            f"{_clip(repr(camera))}{hint}"
+        )
+    if not (is_finite_number(ransac_mm) and ransac_mm > 0):
+        raise CalibrationError(
+            f"ransac_mm, the RANSAC threshold, must be a number > 0 mm, got {ransac_mm!r}"
+        )
     px = _points(pixels, "pixel points")
     mm = _points(robot, "robot points")
     _check_pairs(px, mm)
-    if not (ransac_mm > 0 and math.isfinite(ransac_mm)):
-        raise CalibrationError(f"the RANSAC threshold must be > 0 mm, got {ransac_mm}")
     src = camera.undistort(px) if camera is not None else px
     if len(px) > 4:
         h, mask = cv2.findHomography(
@@ -658,11 +797,14 @@ def calibrate_camera(
     Raises
     ------
     CalibrationError
-        No images, images of different sizes, or fewer than 3 with the board found.
+        A `square_mm` that is not a number > 0, no images, images of different sizes, or
+        fewer than 3 with the board found.
     """
     cols, rows = _parse_board(board)
-    if not (square_mm > 0 and math.isfinite(square_mm)):
-        raise CalibrationError(f"the square size must be > 0 mm, got {square_mm}")
+    if not (is_finite_number(square_mm) and square_mm > 0):
+        raise CalibrationError(
+            f"square_mm, the square size, must be a number > 0 mm, got {square_mm!r}"
+        )
     if isinstance(images, (str, os.PathLike)):
         folder = Path(images)
         if not folder.is_dir():
