@@ -190,17 +190,25 @@ def test_json_is_strict_when_a_rejection_has_no_point(localizer):
 
 
 def test_load_refuses_an_empty_path_and_unbounded_threads():
-    from fgam.errors import InvalidModel
+    from fgam.errors import InvalidArgument, InvalidModel
     from fgam.localizer import Localizer
 
     with pytest.raises(InvalidModel, match="empty path"):
         Localizer.load("")
     for threads in (0, 100000, True, 2.5):
-        with pytest.raises(ValueError, match="threads"):
+        with pytest.raises(InvalidArgument, match="threads"):
             Localizer.load(None, threads=threads)
     for margin in (-1, float("nan"), float("inf"), "20", True, 1e6):
-        with pytest.raises(ValueError, match="search_margin"):
+        with pytest.raises(InvalidArgument, match="search_margin"):
             Localizer.load(None, search_margin=margin)
+    with pytest.raises(InvalidArgument, match="optimization"):
+        Localizer.load(None, optimization="x")
+
+
+def test_repr_names_the_model_in_a_line(localizer):
+    text = repr(localizer)
+    assert text.startswith("Localizer(k=2, templates=8 of 30x40, 40x30 px (HxW)")
+    assert "\n" not in text and len(text) < 200
 
 
 def test_candidates_hold_every_point_with_its_logit(localizer, scenes, rng):

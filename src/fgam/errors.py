@@ -51,3 +51,7 @@ class DatasetError(FgamError, ValueError):
         self.problems = list(problems)
         head = f"{len(self.problems)} problem(s) in the dataset"
         super().__init__(head + ":\n" + "\n".join(f"  - {p}" for p in self.problems))
+
+    def __reduce__(self) -> tuple[type, tuple[list[str]]]:
+        # Rebuilt from the problems, not from the message: a process pool unpickles it.
+        return (type(self), (self.problems,))

@@ -49,6 +49,10 @@ class LocalizationAlarm(FgamError):
         self.result = result
         super().__init__(result.alarm)
 
+    def __reduce__(self) -> tuple[type, tuple[Result]]:
+        # Rebuilt from the result, not from the message: a process pool unpickles it.
+        return (type(self), (self.result,))
+
 
 def _order(points: list[Point]) -> tuple[Point, ...]:
     if len(points) < 2:
@@ -106,6 +110,15 @@ class Localizer:
         self._big = largest_shape(self.templates)
         self._glare = GlareCheck.for_model(self.config, self.templates)
 
+    def __repr__(self) -> str:
+        # The model in a line, not its arrays.
+        shapes = sorted({f"{t.shape[0]}x{t.shape[1]}" for t in self.templates})
+        return (
+            f"Localizer(k={self.k}, templates={len(self.templates)} of "
+            f"{', '.join(shapes)} px (HxW), search_margin={self.search_margin:g}, "
+            f"refiner={self.refiner is not None}, verifier={self.verifier is not None})"
+        )
+
     @classmethod
     def load(
         cls,
@@ -131,9 +144,9 @@ class Localizer:
         ------
         InvalidModel
             A missing, corrupt or unknown model directory.
-        ValueError
+        InvalidArgument
             Bad `threads`, `optimization` or `search_margin`, or a ``$FGAM_KERNEL_PATH``
-            that names a kernel path this CPU lacks.
+            that names a kernel path this CPU lacks (also a :class:`ValueError`).
         """
         if model_dir is not None and not str(model_dir).strip():
             raise InvalidModel(
@@ -251,8 +264,9 @@ class Localizer:
                     found += f" and {len(rois) - sure} down to {cfg.roi_confidence:g}"
                 parts.append(found)
             for rej in rejected:
+                x0, y0, x1, y1 = rej.box
                 parts.append(
-                    f"ROI at ({rej.box[0]:.0f}, {rej.box[1]:.0f}) rejected: "
+                    f"ROI around ({(x0 + x1) / 2:.0f}, {(y0 + y1) / 2:.0f}) rejected: "
                     + "; ".join(REASONS.get(r, r) for r in rej.reasons)
                 )
             alarm = ", ".join(parts[:2]) + ("; " + "; ".join(parts[2:]) if len(parts) > 2 else "")

@@ -125,6 +125,9 @@ class Refused(FgamError):
         super().__init__(message)
         self.status, self.code, self.message, self.record_id = status, code, message, record_id
 
+    def __reduce__(self) -> tuple[type, tuple[int, str, str, int | None]]:
+        return (type(self), (self.status, self.code, self.message, self.record_id))
+
 
 @dataclass(frozen=True)
 class Answer:
