@@ -27,12 +27,19 @@ def test_localize_json_gives_a_line_per_image_as_each_is_done(tmp_path, scenes, 
     lines = capsys.readouterr().out.splitlines()
     assert [json.loads(line)["image"] for line in lines] == [str(first), str(second)]
     assert all(json.loads(line)["ok"] for line in lines)
-    # A file that turns out unreadable stops the run; the lines before it stand.
+    # A file that turns out unreadable is named, with its line, and the others are done.
     broken.write_bytes(first.read_bytes()[:200])
-    assert main(["localize", str(first), str(broken), "--json"]) == 2
+    assert main(["localize", str(first), str(broken), str(second), "--json"]) == 2
     captured = capsys.readouterr()
-    assert [json.loads(line)["image"] for line in captured.out.splitlines()] == [str(first)]
-    assert str(broken) in captured.err and "Traceback" not in captured.err
+    lines = [json.loads(line) for line in captured.out.splitlines()]
+    assert [line["image"] for line in lines] == [str(first), str(broken), str(second)]
+    assert lines[0]["ok"] and lines[2]["ok"] and "could not be decoded" in lines[1]["error"]
+    err = captured.err.strip().splitlines()
+    assert len(err) == 1 and str(broken) in err[0] and "Traceback" not in captured.err
+    # and so in text
+    assert main(["localize", str(broken), str(second)]) == 2
+    captured = capsys.readouterr()
+    assert f"{second}: ok" in captured.out and str(broken) in captured.err
 
 
 def test_localize_alarm_exit_status(tmp_path, capsys):

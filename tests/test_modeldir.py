@@ -292,6 +292,9 @@ def test_truncated_refiner_and_context_files_are_invalid_models(tmp_path):
     _truncate(out / "refine.npz")
     with pytest.raises(InvalidModel, match="refine.npz is not a readable refiner"):
         load_model_dir(out)
+    (out / "refine.npz").write_text("not an archive")
+    with pytest.raises(InvalidModel, match="refine.npz is not a readable refiner: not an .npz"):
+        load_model_dir(out)
 
 
 def test_fill_confidence_round_trips_and_needs_a_rule_and_a_lower_level(tmp_path):

@@ -129,6 +129,8 @@ def test_not_a_database_is_one_error(tmp_path):
         ResultsLog(bad)
     with pytest.raises(FgamError, match="does not exist"):
         open_readonly(tmp_path / "absent.sqlite")
+    with pytest.raises(FgamError, match="is a folder, not a file"):
+        open_readonly(tmp_path)
 
 
 def test_store_deletes_oldest_first_under_the_cap(tmp_path):

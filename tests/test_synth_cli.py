@@ -73,3 +73,34 @@ def test_a_size_out_of_range_leaves_no_folder(tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "at most (8192, 8192)" in err[0]
         assert not out.exists()
+
+
+def test_an_interrupted_run_leaves_no_labels_out_of_step_with_its_images(
+    tmp_path, capsys, monkeypatch
+):
+    import fgam.synth
+
+    out = tmp_path / "d"
+    assert main(["synth", "--out", str(out), "--n", "3", "--seed", "3"]) == 0
+    rendered = []
+
+    def render(*args, **kwargs):  # a run of another seed, stopped at its third image
+        if len(rendered) == 2:
+            raise KeyboardInterrupt
+        rendered.append(1)
+        return render_scene(*args, **kwargs)
+
+    monkeypatch.setattr(fgam.synth, "render_scene", render)
+    assert main(["synth", "--out", str(out), "--n", "3", "--seed", "4"]) == 130
+    # seed 4's first two images over seed 3's, and no annotations.json claiming seed 3's labels
+    assert np.array_equal(
+        cv2.imread(str(out / "images" / "0000.png"), 0), render_scene(scene_rng(4, 0)).image
+    )
+    assert not (out / "annotations.json").exists()
+
+
+def test_a_file_in_the_way_of_the_output_folder_is_named(tmp_path, capsys):
+    (tmp_path / "f").write_text("x")
+    assert main(["synth", "--out", str(tmp_path / "f"), "--n", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is a file, not a folder" in err[0]

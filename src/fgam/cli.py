@@ -34,10 +34,17 @@ def _cmd_localize(args: argparse.Namespace) -> int:
     if args.draw:
         check_overlay_path(args.draw)
     loc = Localizer.load(args.model, threads=args.threads)
-    status = 0
+    status, unreadable = 0, False
     warned: set[tuple[int, ...]] = set()
     for image in args.images:
-        gray = as_gray(image, loc.min_image_shape, loc.config.bit_depth)
+        try:
+            gray = as_gray(image, loc.min_image_shape, loc.config.bit_depth)
+        except InvalidImage as exc:  # named, and the other images still localized
+            print(f"fgam localize: error: {str(exc).strip()}", file=sys.stderr)
+            if args.json:
+                print(json.dumps({"image": str(image), "error": str(exc).strip()}), flush=True)
+            unreadable = True
+            continue
         warning = camera_mismatch(gray.shape, loc.config.image_size)
         if warning is not None and gray.shape not in warned:
             warned.add(gray.shape)
@@ -62,7 +69,7 @@ def _cmd_localize(args: argparse.Namespace) -> int:
             )
         if args.draw:
             write_overlay(args.draw, gray, result)
-    return status
+    return 2 if unreadable else status
 
 
 #: Warm calls that ``fgam demo`` times after the first.
@@ -288,7 +295,8 @@ def build_parser(training: bool = True) -> argparse.ArgumentParser:
     p.add_argument(
         "--json",
         action="store_true",
-        help="print each image's result as one line of JSON (JSON Lines), as it is done",
+        help="print each image's result as one line of JSON (JSON Lines), as it is done; "
+        'an image that cannot be read gives {"image": ..., "error": ...}',
     )
     p.add_argument("--draw", type=Path, metavar="OUT.png", help="write an overlay of the result")
     p.add_argument("--threads", type=_positive_int, help="onnxruntime threads")

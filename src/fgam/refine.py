@@ -559,4 +559,6 @@ def load_refiner(path: str | os.PathLike, shapes: Sequence[tuple[int, int]]) -> 
     except InvalidModel as exc:
         raise InvalidModel(f"{path}: {exc}") from exc
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
-        raise InvalidModel(f"{path} is not a readable refiner: {exc}") from exc
+        # NumPy takes any file that is not an .npz archive for a pickle it refuses to load.
+        why = "not an .npz archive" if "pickled" in str(exc) else str(exc)
+        raise InvalidModel(f"{path} is not a readable refiner: {why}") from exc

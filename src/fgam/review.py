@@ -147,7 +147,8 @@ def write_review(
     """
     keep_dir = Path(keep)
     if not keep_dir.is_dir():
-        raise FgamError(f"keep folder {str(keep_dir)!r} does not exist")
+        what = "is a file, not a folder" if keep_dir.exists() else "does not exist"
+        raise FgamError(f"keep folder {str(keep_dir)!r} {what}")
     out_dir = Path(out)
     images_dir = out_dir / "images"
     check_writable(out_dir, directory=True)

@@ -34,7 +34,7 @@ import numpy as np
 
 from fgam._progress import progress
 from fgam.dataset import CATEGORY, Annotation, Dataset, ImageRecord, save_coco
-from fgam.errors import InvalidArgument
+from fgam.errors import InvalidArgument, InvalidOutput
 from fgam.imageio import write_image
 from fgam.scenes import plate, shelf
 from fgam.scenes._scene import IMAGE_SIZE, SIDES, Scene, SceneLabel, check_glare, scene_rng
@@ -188,7 +188,9 @@ def write_synthetic_dataset(
     Parameters
     ----------
     out_dir : path
-        Output folder (created if needed). Existing files of the same names are replaced.
+        Output folder (created if needed). Existing files of the same names are replaced;
+        an existing ``annotations.json`` is removed before the first image is written, so
+        that an interrupted run leaves no labels out of step with its images.
     n : int
         Number of images (at least 1).
     seed : int
@@ -217,7 +219,11 @@ def write_synthetic_dataset(
     glare = look_glare if glare is None else check_glare(glare)
     _check_size(size)  # before any folder is made
     out = Path(out_dir)
+    for folder in (out, out / "images"):
+        if folder.exists() and not folder.is_dir():
+            raise InvalidOutput(f"{str(folder)!r} is a file, not a folder to write images in")
     (out / "images").mkdir(parents=True, exist_ok=True)
+    (out / "annotations.json").unlink(missing_ok=True)
     records = []
     ann_id = 1
     for i in progress(range(n), desc="synth", enabled=show_progress):

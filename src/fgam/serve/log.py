@@ -144,7 +144,8 @@ def open_readonly(path: str | os.PathLike) -> sqlite3.Connection:
     """
     p = Path(path)
     if not p.is_file():
-        raise FgamError(f"results database {str(p)!r} does not exist")
+        what = "is a folder, not a file" if p.is_dir() else "does not exist"
+        raise FgamError(f"results database {str(p)!r} {what}")
     try:
         conn, have = _connect_readonly(p, immutable=False)
     except sqlite3.DatabaseError as exc:
