@@ -99,3 +99,9 @@ def test_evaluate_warns_when_the_images_are_not_the_models_camera(tmp_path, caps
         "fgam evaluate: warning: 2 of the 2 images are 512x640, the model was trained on "
         "1024x1280 images: expect alarms (train a model on this camera's images)"
     ]
+
+
+def test_localize_names_an_empty_path(capsys):
+    assert main(["localize", ""]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["fgam localize: error: an image path is empty"]

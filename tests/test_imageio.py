@@ -67,7 +67,9 @@ def test_non_contiguous_array_is_accepted(gray):
     "bad, match",
     [
         (np.zeros((4, 4), np.float32), "uint8"),
-        (np.zeros((4, 4, 4), np.uint8), "shape"),
+        (np.zeros((4, 4, 2), np.uint8), "shape"),
+        (np.zeros((4, 4, 5), np.uint8), "shape"),
+        (np.zeros((2, 4, 4, 1), np.uint8), "shape"),
         (np.zeros((4,), np.uint8), "shape"),
         ([[1, 2], [3, 4]], "list"),
         (None, "NoneType"),
@@ -128,11 +130,14 @@ def test_a_header_claiming_a_huge_image_is_refused_before_decoding(tmp_path):
     assert MAX_PIXELS == 64 * 1024 * 1024
 
 
-@pytest.mark.parametrize("ext", [".png", ".bmp", ".tif", ".jpg"])
+@pytest.mark.parametrize("ext", [".png", ".bmp", ".tif", ".jpg", ".gif", ".webp"])
 def test_header_size_reads_every_format(gray, ext):
-    assert header_size(cv2.imencode(ext, gray)[1].tobytes()) == (64, 48)
-    assert header_size(b"GIF89a" + bytes(20)) is None
+    image = np.dstack([gray] * 3) if ext == ".gif" else gray  # OpenCV writes colour GIFs
+    assert header_size(cv2.imencode(ext, image)[1].tobytes()) == (64, 48)
+    assert header_size(cv2.imencode(".pgm", gray)[1].tobytes()) is None  # a format not read
     assert header_size(b"\x89PNG\r\n\x1a\n") is None  # too short to hold the size
+    assert header_size(b"GIF89a\x40") is None
+    assert header_size(b"RIFF\0\0\0\0WEBPVP8 " + bytes(10)) is None
 
 
 @pytest.mark.parametrize("shape", [(0, 0, 3), (0, 0), (0, 7), (7, 0), (0, 5, 3)])
@@ -176,8 +181,8 @@ def test_a_jpeg_with_stray_bytes_before_a_marker_still_gives_its_size(gray):
 def test_a_format_without_a_size_in_its_header_is_held_to_max_pixels(tmp_path, monkeypatch):
     import fgam.imageio
 
-    path = tmp_path / "big.webp"
-    path.write_bytes(cv2.imencode(".webp", np.zeros((40, 50), np.uint8))[1].tobytes())
+    path = tmp_path / "big.pgm"
+    path.write_bytes(cv2.imencode(".pgm", np.zeros((40, 50), np.uint8))[1].tobytes())
     assert header_size(path.read_bytes()) is None
     assert read_image(path).shape == (40, 50)
     monkeypatch.setattr(fgam.imageio, "MAX_PIXELS", 1999)
@@ -225,3 +230,156 @@ def test_a_jpegs_exif_orientation_is_applied_as_the_server_applies_it(tmp_path):
         assert img.shape == expected.shape
         assert np.abs(img.astype(int) - expected).max() < 40
         assert np.array_equal(img, decode_image(path.read_bytes()).gray)
+
+
+def _jpeg_libjpeg_warns_about(gray: np.ndarray, fault: str) -> bytes:
+    """A JPEG of `gray` (one component) that libjpeg decodes with a warning on stderr."""
+    data = bytearray(cv2.imencode(".jpg", gray, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes())
+    if fault == "jfif":  # "Warning: unknown JFIF revision number 7.01"
+        data[data.find(b"JFIF\x00") + 5] = 7
+    else:  # Ss=5 in the scan header: "Invalid SOS parameters for sequential JPEG"
+        data[data.find(b"\xff\xda") + 7] = 5
+    return bytes(data)
+
+
+@pytest.mark.parametrize(
+    "fault, said",
+    [
+        ("jfif", "Warning: unknown JFIF revision number 7.01"),
+        ("sos", "Invalid SOS parameters for sequential JPEG"),
+    ],
+)
+def test_libjpegs_warnings_stay_off_stderr(tmp_path, gray, capfd, caplog, fault, said):
+    path = tmp_path / "warned.jpg"
+    path.write_bytes(_jpeg_libjpeg_warns_about(gray, fault))
+    with caplog.at_level("DEBUG", logger="fgam.imageio"):
+        assert read_image(path).shape == gray.shape
+    assert capfd.readouterr().err == ""
+    assert said in caplog.text
+
+
+def test_opencvs_messages_of_several_lines_stay_off_stderr(tmp_path, capfd):
+    webp = cv2.imencode(".webp", np.zeros((40, 50), np.uint8))[1].tobytes()
+    path = tmp_path / "cut.webp"
+    path.write_bytes(webp[:29])  # OpenCV: "[ERROR: ...", then lines "> ..."
+    with pytest.raises(InvalidImage, match="could not be decoded"):
+        read_image(path)
+    assert capfd.readouterr().err == ""
+
+
+def test_the_decoders_messages_are_told_from_other_lines(capfd):
+    from fgam.imageio import _decoder_messages
+
+    said = (
+        "[ERROR:0@0.1] global loadsave.cpp:1377 imdecode_ can't read header: error: in "
+        "function 'readHeader'\n"
+        "> Buffer is too small (expected: 'm_buf.total() >= WEBP_HEADER_SIZE'), where\n"
+        ">     'm_buf.total()' is 29\n"
+        "\n"
+        "Warning: unknown JFIF revision number 7.01\n"
+        "another thread\n"
+        "    File 'x.py', line 1\n"  # indented, but after a line that is not OpenCV's
+        "Corrupt JPEG data: 116 extraneous bytes before marker 0xd9\n"
+        "Invalid value from another thread\n"
+        "libpng error: PNG input buffer is incomplete\n"
+    )
+    with _decoder_messages() as messages:
+        os.write(2, said.encode())
+    assert messages == [
+        "[ERROR:0@0.1] global loadsave.cpp:1377 imdecode_ can't read header: error: in "
+        "function 'readHeader' > Buffer is too small (expected: 'm_buf.total() >= "
+        "WEBP_HEADER_SIZE'), where > 'm_buf.total()' is 29",
+        "Warning: unknown JFIF revision number 7.01",
+        "Corrupt JPEG data: 116 extraneous bytes before marker 0xd9",
+        "libpng error: PNG input buffer is incomplete",
+    ]
+    assert capfd.readouterr().err == (
+        "another thread\n    File 'x.py', line 1\nInvalid value from another thread\n"
+    )
+
+
+def _gif_claiming(width: int, height: int) -> bytes:
+    """A 1x1 GIF whose logical screen is `width` x `height`."""
+    screen = b"GIF89a" + struct.pack("<HHBBB", width, height, 0x80, 0, 0) + bytes(6)
+    frame = b"," + struct.pack("<HHHHB", 0, 0, 1, 1, 0) + b"\x02\x02D\x01\x00"
+    return screen + frame + b";"
+
+
+def _webp(chunk: bytes, payload: bytes) -> bytes:
+    body = b"WEBP" + chunk + struct.pack("<I", len(payload)) + payload
+    return b"RIFF" + struct.pack("<I", len(body)) + body
+
+
+def _webp_claiming(chunk: bytes, width: int, height: int) -> bytes:
+    """A WebP whose first chunk (VP8X, VP8L or VP8) declares `width` x `height`."""
+    if chunk == b"VP8X":
+        size = (width - 1).to_bytes(3, "little") + (height - 1).to_bytes(3, "little")
+        return _webp(chunk, bytes(4) + size)
+    if chunk == b"VP8L":
+        bits = (width - 1) | (height - 1) << 14
+        return _webp(chunk, b"\x2f" + struct.pack("<I", bits) + bytes(8))
+    return _webp(chunk, bytes(3) + b"\x9d\x01\x2a" + struct.pack("<HH", width, height))
+
+
+@pytest.mark.parametrize(
+    "data, size",
+    [
+        (_gif_claiming(12000, 12000), (12000, 12000)),
+        (_webp_claiming(b"VP8X", 16384, 16384), (16384, 16384)),
+        (_webp_claiming(b"VP8L", 16384, 9000), (16384, 9000)),
+        (_webp_claiming(b"VP8 ", 16383, 16383), (16383, 16383)),
+    ],
+    ids=["gif", "webp-vp8x", "webp-vp8l", "webp-vp8"],
+)
+def test_a_gif_or_webp_claiming_a_huge_image_is_refused_before_decoding(
+    tmp_path, monkeypatch, data, size
+):
+    def no_decoding(*args, **kwargs):
+        raise AssertionError("the file was handed to the decoder")
+
+    path = tmp_path / "huge"
+    path.write_bytes(data)
+    assert header_size(data) == size
+    monkeypatch.setattr(cv2, "imdecode", no_decoding)
+    with pytest.raises(InvalidImage, match=rf"declares {size[0]}x{size[1]} px, more than the"):
+        read_image(path)
+
+
+def test_a_small_gif_or_webp_is_read(tmp_path, gray):
+    path = tmp_path / "crafted.gif"
+    path.write_bytes(_gif_claiming(3, 2))
+    assert read_image(path).shape == (2, 3)
+    path = tmp_path / "g.webp"
+    path.write_bytes(cv2.imencode(".webp", gray, [cv2.IMWRITE_WEBP_QUALITY, 101])[1].tobytes())
+    np.testing.assert_array_equal(read_image(path), gray)  # lossless
+    ramp = np.tile(np.linspace(0, 255, 64).astype(np.uint8), (48, 1))
+    path = tmp_path / "g.gif"  # OpenCV writes colour GIFs, of 256 colours at most
+    path.write_bytes(cv2.imencode(".gif", np.dstack([ramp] * 3))[1].tobytes())
+    out = read_image(path)
+    assert out.shape == ramp.shape and np.abs(out.astype(int) - ramp).mean() < 16
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+def test_one_and_four_channel_arrays_are_read_as_files_are(gray, dtype):
+    image = gray.astype(dtype) * (257 if dtype == np.uint16 else 1)
+    bgr = np.dstack([image, np.roll(image, 1), np.roll(image, 2)])
+    bgra = np.dstack([bgr, np.full_like(image, 7)])  # the alpha plays no part
+    np.testing.assert_array_equal(as_gray(image[:, :, None]), as_gray(image))
+    np.testing.assert_array_equal(as_gray(bgra), as_gray(bgr))
+    assert as_gray(bgra).flags.c_contiguous and as_gray(bgra).shape == gray.shape
+
+
+def test_a_four_channel_array_is_bgra_as_opencv_reads_it(tmp_path, gray):
+    bgra = np.dstack([gray, np.roll(gray, 1), np.roll(gray, 2), np.full_like(gray, 200)])
+    path = tmp_path / "rgba.png"
+    path.write_bytes(cv2.imencode(".png", bgra)[1].tobytes())
+    np.testing.assert_array_equal(as_gray(bgra), read_image(path))
+
+
+def test_an_empty_path_is_not_the_working_directory(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    for path in ("", b""):
+        with pytest.raises(InvalidImage, match=r"^'' is an empty path, not an image file$"):
+            read_image(path)
+    with pytest.raises(InvalidImage, match="empty path"):
+        as_gray("")

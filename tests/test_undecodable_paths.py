@@ -63,3 +63,17 @@ def test_an_extension_that_is_not_ascii_is_a_one_line_error(tmp_path):
     assert out.stderr.startswith("fgam localize: error: cannot write an overlay to ")
     assert len(out.stderr.strip().splitlines()) == 1
     assert os.listdir(tmp_path) == ["d"]
+
+
+def test_localize_keeps_libjpegs_warnings_off_stderr(tmp_path):
+    fgam("synth", "--out", str(tmp_path / "d"), "--n", "1", "--seed", "3")
+    gray = cv2.imdecode(np.fromfile(tmp_path / "d/images/0000.png", np.uint8), 0)
+    jpeg = bytearray(cv2.imencode(".jpg", gray, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes())
+    jpeg[jpeg.find(b"JFIF\x00") + 5] = 7  # libjpeg: "Warning: unknown JFIF revision number 7.01"
+    image = odd(tmp_path, b"warned\xff.jpg")
+    with open(image, "wb") as f:
+        f.write(jpeg)
+    out = fgam("localize", image)
+    assert out.returncode in (0, 3), out.stderr  # 3: an alarm
+    assert "point 1:" in out.stdout
+    assert out.stderr == ""

@@ -23,6 +23,8 @@ def _cmd_localize(args: argparse.Namespace) -> int:
     from fgam.localizer import Localizer
     from fgam.types import camera_mismatch
 
+    if any(not str(p) for p in args.images):
+        raise InvalidImage("an image path is empty")
     folders = [str(p) for p in args.images if Path(p).is_dir()]
     if folders:
         raise InvalidImage(f"not image files but directories: {', '.join(folders)}")

@@ -48,8 +48,66 @@ four-channel image of :data:`MAX_PIXELS`)."""
 
 _log = logging.getLogger(__name__)
 
-# Lines the image libraries under OpenCV write to stderr: libpng, libjpeg, OpenCV's log.
-_DECODER_PREFIXES = ("libpng ", "Corrupt JPEG", "Premature end of JPEG", "[ERROR:", "[ WARN:")
+# OpenCV's log lines (libtiff's messages come through it too); a message of several lines
+# goes on in lines that start with "> " or spaces.
+_OPENCV_LOG_PREFIXES = ("[ERROR:", "[ WARN:")
+# libjpeg's messages (libjpeg-turbo's jerror.h): first the warnings it prints on a file that
+# it still decodes, then the errors a build with libjpeg's own error handler prints.
+_LIBJPEG_PREFIXES = (
+    "Corrupt JPEG data",
+    "Premature end of JPEG file",
+    "Warning: unknown JFIF revision number",
+    "Warning: thumbnail image size does not match",
+    "Invalid SOS parameters for sequential JPEG",
+    "Inconsistent progression sequence",
+    "Unknown Adobe color transform code",
+    "Application transferred too",
+    "Bogus ",
+    "Invalid component ID",
+    "Invalid JPEG file structure",
+    "Invalid progressive",
+    "Invalid scan script",
+    "Invalid restart interval",
+    "Invalid crop request",
+    "Invalid memory pool code",
+    "Invalid color quantization",
+    "Unsupported JPEG",
+    "Unsupported marker type",
+    "Unsupported color conversion",
+    "Not a JPEG file",
+    "Improper call to JPEG library",
+    "JPEG datastream contains no image",
+    "JPEG parameter struct mismatch",
+    "Wrong JPEG library version",
+    "Empty JPEG image",
+    "Empty input file",
+    "Premature end of input file",
+    "Huffman table 0x",
+    "Huffman code size table overflow",
+    "Missing Huffman code table entry",
+    "Quantization table 0x",
+    "Arithmetic table 0x",
+    "Sorry, arithmetic coding",
+    "DCT coefficient",
+    "IDCT output block size",
+    "Sampling factors too large",
+    "Component index ",
+    "Didn't expect more than one scan",
+    "Scan script does not transmit",
+    "Maximum supported image dimension",
+    "Image too wide for this implementation",
+    "Too many color components",
+    "Insufficient memory (case",
+    "Requested feature",
+    "Fractional sampling not implemented",
+    "CCIR601 sampling not implemented",
+    "Suspension not allowed here",
+    "Buffer passed to JPEG library",
+    "Cannot quantize",
+    "Cannot transcode",
+)
+# Lines the image libraries under OpenCV write to stderr: libpng's, libjpeg's, OpenCV's log.
+_DECODER_PREFIXES = ("libpng ", *_LIBJPEG_PREFIXES, *_OPENCV_LOG_PREFIXES)
 # Any depth and colour, turned as the file's EXIF orientation says (as labelling tools show
 # it, and as the server's decoder reads it); IMREAD_UNCHANGED would ignore the orientation.
 _READ_FLAGS = cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR
@@ -102,11 +160,26 @@ def _tiff_size(data: bytes) -> tuple[int, int] | None:
     return (found[256], found[257]) if len(found) == 2 else None
 
 
-def header_size(data: bytes) -> tuple[int, int] | None:
-    """``(width, height)`` that a PNG, BMP, TIFF or JPEG file's header declares.
+def _webp_size(data: bytes) -> tuple[int, int] | None:
+    # The first chunk's size: the canvas (VP8X) or the one frame (VP8, VP8L); or None.
+    chunk = data[12:16]
+    if chunk == b"VP8X" and len(data) >= 30:
+        w, h = int.from_bytes(data[24:27], "little"), int.from_bytes(data[27:30], "little")
+        return w + 1, h + 1
+    if chunk == b"VP8L" and len(data) >= 25 and data[20] == 0x2F:
+        (bits,) = struct.unpack("<I", data[21:25])
+        return (bits & 0x3FFF) + 1, ((bits >> 14) & 0x3FFF) + 1
+    if chunk == b"VP8 " and len(data) >= 30 and data[23:26] == b"\x9d\x01\x2a":
+        w, h = struct.unpack("<HH", data[26:30])
+        return w & 0x3FFF, h & 0x3FFF  # the top 2 bits are a scale, not the size
+    return None
 
-    Reads only the header; None for other formats and for headers too short to hold
-    the size.
+
+def header_size(data: bytes) -> tuple[int, int] | None:
+    """``(width, height)`` that a PNG, BMP, TIFF, JPEG, GIF or WebP file's header declares.
+
+    Reads only the header (a GIF's logical screen, a WebP's canvas or frame); None for
+    other formats and for headers too short or malformed to hold the size.
     """
     if data.startswith(b"\x89PNG\r\n\x1a\n") and len(data) >= 24:
         return struct.unpack(">II", data[16:24])
@@ -117,6 +190,10 @@ def header_size(data: bytes) -> tuple[int, int] | None:
         return _tiff_size(data)
     if data.startswith(b"\xff\xd8\xff"):
         return _jpeg_size(data)
+    if data[:6] in (b"GIF87a", b"GIF89a") and len(data) >= 10:
+        return struct.unpack("<HH", data[6:10])  # frames lie within this screen
+    if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
+        return _webp_size(data)
     return None
 
 
@@ -169,13 +246,33 @@ def gray_bmp(data: bytes | bytearray | memoryview) -> np.ndarray | None:
     return levels[pixels]
 
 
+def _split_messages(text: str, other: list[str]) -> list[str]:
+    """The decoders' messages in `text`, one a message; its other lines go to `other`."""
+    messages: list[str] = []
+    in_log = False  # the last line was (part of) a message of OpenCV's log
+    for line in text.splitlines():
+        if not line.strip():  # the decoders' messages end in blank lines too
+            continue
+        if in_log and line.startswith((">", " ", "\t")):
+            messages[-1] += " " + " ".join(line.split())
+        elif line.startswith(_DECODER_PREFIXES):
+            messages.append(line)
+            in_log = line.startswith(_OPENCV_LOG_PREFIXES)
+        else:
+            other.append(line)
+            in_log = False
+    return messages
+
+
 @contextmanager
 def _decoder_messages() -> Iterator[list[str]]:
     """Collect what the decoders write to file descriptor 2 meanwhile, instead of showing it.
 
     libpng, libjpeg and OpenCV's log print warnings on a slightly corrupt file straight to
-    stderr; they are gathered into the yielded list, for the caller to put in its error.
-    Other lines written to stderr meanwhile (another thread's) are written back after.
+    stderr; they are gathered into the yielded list, for the caller to put in its error,
+    one entry a message (the continuation lines of OpenCV's messages joined to their
+    first line by spaces). Other lines written to stderr meanwhile (another thread's) are
+    written back after.
     """
     lines: list[str] = []
     with _STDERR_LOCK, tempfile.TemporaryFile() as sink:
@@ -191,10 +288,8 @@ def _decoder_messages() -> Iterator[list[str]]:
             os.dup2(saved, 2)
             os.close(saved)
             sink.seek(0)
-            other = []
-            for line in sink.read().decode(errors="replace").splitlines():
-                if line.strip():  # the decoders' messages end in blank lines too
-                    (lines if line.startswith(_DECODER_PREFIXES) else other).append(line)
+            other: list[str] = []
+            lines.extend(_split_messages(sink.read().decode(errors="replace"), other))
             if other:
                 os.write(2, ("\n".join(other) + "\n").encode())
 
@@ -320,7 +415,8 @@ def read_gray(path: str | os.PathLike) -> np.ndarray:
     of the file's own depth, uint8 or uint16 (:func:`read_image` gives uint8).
 
     A JPEG's EXIF orientation is applied, as labelling tools and the cell server apply it.
-    The header's size is checked against :data:`MAX_PIXELS` before decoding. What the
+    The size that the header declares (:func:`header_size`: also a GIF's or WebP's) is
+    checked against :data:`MAX_PIXELS` before decoding, other formats' once decoded. What the
     decoders say of a slightly corrupt file is kept off stderr (and logged at debug level):
     file descriptor 2 is redirected while OpenCV decodes, under a process-wide lock, so
     threads decode files one at a time.
@@ -328,10 +424,12 @@ def read_gray(path: str | os.PathLike) -> np.ndarray:
     Raises
     ------
     InvalidImage
-        The file is missing or unreadable, is larger than :data:`MAX_FILE_BYTES`, is not
-        an image OpenCV can decode, has more than :data:`MAX_PIXELS` pixels, or has an
-        unsupported format or pixel type.
+        The path is empty, the file is missing or unreadable, is larger than
+        :data:`MAX_FILE_BYTES`, is not an image OpenCV can decode, has more than
+        :data:`MAX_PIXELS` pixels, or has an unsupported format or pixel type.
     """
+    if not os.fspath(path):  # Path("") would be the working directory
+        raise InvalidImage("'' is an empty path, not an image file")
     p = Path(path)
     try:
         st = p.stat()
@@ -393,9 +491,11 @@ def as_gray(
     Parameters
     ----------
     image : path or ndarray
-        A file path (see :func:`read_image`), a 2-D gray array, or an ``(H, W, 3)`` BGR array
-        (as OpenCV reads colour images); arrays of uint8, or of uint16 as a camera of more
-        than 8 bits gives them.
+        A file path (see :func:`read_image`), a 2-D or ``(H, W, 1)`` gray array, an
+        ``(H, W, 3)`` BGR array or an ``(H, W, 4)`` BGRA array whose alpha is dropped
+        (channels in the order OpenCV reads colour images in: an RGB array's red and blue
+        would be weighed as blue and red); arrays of uint8, or of uint16 as a camera of
+        more than 8 bits gives them.
     min_size : (int, int)
         Smallest accepted ``(height, width)``.
     bit_depth : int, optional
@@ -417,11 +517,15 @@ def as_gray(
             raise InvalidImage(f"the image array is empty (shape {image.shape})")
         if image.ndim == 2:
             gray = image
-        elif image.ndim == 3 and image.shape[2] == 3:
-            gray = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_BGR2GRAY)
+        elif image.ndim == 3 and image.shape[2] == 1:
+            gray = image[:, :, 0]
+        elif image.ndim == 3 and image.shape[2] in (3, 4):
+            code = cv2.COLOR_BGR2GRAY if image.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
+            gray = cv2.cvtColor(np.ascontiguousarray(image), code)
         else:
             raise InvalidImage(
-                f"image arrays must be 2-D gray or HxWx3 BGR, got shape {image.shape}"
+                "image arrays must be 2-D or HxWx1 gray, HxWx3 BGR or HxWx4 BGRA, "
+                f"got shape {image.shape}"
             )
         gray = np.ascontiguousarray(to_uint8(gray, bit_depth))
     else:

@@ -187,10 +187,10 @@ class Localizer:
         Parameters
         ----------
         image : path or ndarray
-            A file path (BMP, PNG, TIFF, JPEG; 8 or 16 bit), a 2-D gray array or an
-            ``(H, W, 3)`` BGR array, of uint8 or uint16. 16-bit pixels are read at the
-            model's ``bit_depth`` (:func:`fgam.imageio.to_uint8`). Any size; ROIs are
-            mapped back to it.
+            A file path (BMP, PNG, TIFF, JPEG; 8 or 16 bit), a 2-D or ``(H, W, 1)`` gray
+            array, or an ``(H, W, 3)`` BGR or ``(H, W, 4)`` BGRA array, of uint8 or
+            uint16. 16-bit pixels are read at the model's ``bit_depth``
+            (:func:`fgam.imageio.to_uint8`). Any size; ROIs are mapped back to it.
 
         Returns
         -------
