@@ -102,6 +102,44 @@ def test_four_orientations_are_found_and_localized():
     assert np.mean(errors) < 2.5
 
 
+def _turned_bar(degrees: float, tip=(60.0, 60.0), size: int = 120) -> np.ndarray:
+    """A bright 32 px bar from the left ending at `tip`, turned by `degrees` about it."""
+    a = math.radians(degrees)
+    xs = np.arange(size, dtype=np.float64)[None, :] - tip[0]
+    ys = np.arange(size, dtype=np.float64)[:, None] - tip[1]
+    along, across = xs * math.cos(a) - ys * math.sin(a), xs * math.sin(a) + ys * math.cos(a)
+    cov = np.clip(0.5 - np.maximum(np.abs(across) - 16.0, along), 0.0, 1.0)
+    shade = 120.0 + 60.0 * np.cos(np.clip(across / 16.0, -1, 1) * 1.2)
+    return np.rint(30.0 + cov * (shade - 30.0)).astype(np.uint8)
+
+
+def test_tips_that_turn_get_one_template_per_angle():
+    turns = np.linspace(-20, 20, 30)
+    images = [_turned_bar(d) for d in turns]
+    points = [[(60.0, 60.0)]] * len(images)
+    found = find_orientations(images, points)
+    assert len(found) >= 3 and {o.transform for o in found} == {found[0].transform}
+    angles = sorted(o.angle for o in found)
+    assert angles[0] < -10 and angles[-1] > 10  # the turns are followed, in steps
+    members = sorted(m for o in found for m in o.members)
+    assert members == [(i, 0) for i in range(len(images))]  # each tip in one angle's
+    # A new tip turned near the ends is found where it is, closer than one mean finds it.
+    plain = np.mean([cut_patch(im.astype(np.float32), (60.0, 60.0), (40, 30)) for im in images], 0)
+    plain = np.clip(np.rint(plain), 0, 255).astype(np.uint8)
+    for d in (-17.0, 17.0):
+        img = _turned_bar(d, tip=(61.3, 58.6))
+        turned = locate(img, [o.template for o in found], [(20, 20, 100, 100)], pool=1)
+        single = locate(img, [plain], [(20, 20, 100, 100)], pool=1)
+        err = [math.dist(r.points[0], (61.3, 58.6)) for r in (turned, single)]
+        assert err[0] < 1.0 and err[0] < err[1], err
+
+
+def test_tips_that_hardly_turn_keep_one_template():
+    images = [_turned_bar(d) for d in np.linspace(-3, 3, 12)]
+    (found,) = find_orientations(images, [[(60.0, 60.0)]] * 12)
+    assert found.angle == 0.0 and len(found.members) == 12
+
+
 @pytest.mark.parametrize(
     "images, points, size, match",
     [

@@ -31,6 +31,17 @@ left, right, top or bottom of a sleeve), and one average of all of them is a blu
    for rods arriving from the left or right and ``30 x 40`` ones for rods from the top
    or bottom, as in the paper, where the rods are horizontal.
 
+7. Within an orientation the tips may also turn by a few degrees (a part lying askew, a
+   camera on a robot's wrist). Each member's turn is measured against the orientation's
+   mean (the angle, in steps of :data:`TURN_STEP` up to :data:`MAX_TURN`, at which the
+   member turned back best matches the mean of the members turned back), and where the
+   turns spread by more than :data:`TURN_SPREAD` (their standard deviation), one mean
+   blurs the tip: the members, each turned back, are averaged into a sharp mean, and that
+   mean is turned to every :data:`TURN_BIN` across the members' turns (their 5th to 95th
+   percentile), one template per angle, each member counted in the nearest angle's. An
+   angle with fewer members than step 5 asks for is dropped. Tips that turn less keep the
+   one template of step 6.
+
 Mirror images are different orientations unless their means correlate at ``merge_ncc``:
 the two rods ending against one side of a sleeve touch it at mirrored places, so a
 scene with rods from four sides typically yields eight templates.
@@ -57,6 +68,7 @@ __all__ = [
     "build_templates",
     "ncc",
     "ncc_with_unit",
+    "unit_dot",
     "unit_vector",
 ]
 
@@ -88,12 +100,58 @@ class OrientationTemplate:
         ``(image_index, point_index)`` of the patches averaged into the template.
     mean_ncc : float
         Mean NCC of the members with the template (how consistent they are).
+    angle : float
+        Degrees (counter-clockwise on screen) by which the template turns the
+        orientation's mean (step 7 of the module docstring); 0 for an orientation whose
+        tips do not turn.
     """
 
     template: np.ndarray
     transform: int
     members: tuple[tuple[int, int], ...]
     mean_ncc: float
+    angle: float = 0.0
+
+
+#: Degrees of the turns searched for each member of an orientation, and their step.
+MAX_TURN = 30.0
+TURN_STEP = 2.0
+#: An orientation whose members' turns spread by more (standard deviation, degrees) gets one
+#: template per :data:`TURN_BIN` degrees of turn.
+TURN_SPREAD = 5.0
+TURN_BIN = 10.0
+
+
+def _centre_cut(a: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """The `shape` crop of square `a` centred exactly on its centre (sub-pixel where the
+    sides' parities differ)."""
+    c = (a.shape[0] - 1) / 2
+    return cv2.getRectSubPix(a.astype(np.float32), (shape[1], shape[0]), (c, c)).astype(a.dtype)
+
+
+def _turned(a: np.ndarray, degrees: float) -> np.ndarray:
+    """Square `a` turned by `degrees` (counter-clockwise on screen) about its centre."""
+    s = a.shape[0]
+    m = cv2.getRotationMatrix2D(((s - 1) / 2, (s - 1) / 2), float(degrees), 1.0)
+    return cv2.warpAffine(a, m, (s, s), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+def _member_turns(
+    patches: np.ndarray, shape: tuple[int, int], rounds: int = 3
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each square patch's turn from the mean of them all (degrees), and that mean with
+    every patch turned back (step 7 of the module docstring)."""
+    angles = np.arange(-MAX_TURN, MAX_TURN + TURN_STEP / 2, TURN_STEP)
+    turns = np.zeros(len(patches))
+    mean = patches.mean(axis=0)
+    for _ in range(rounds):
+        ref = unit_vector(_centre_cut(mean, shape))
+        for i, patch in enumerate(patches):
+            back = np.stack([_centre_cut(_turned(patch, -a), shape) for a in angles])
+            turns[i] = angles[int(np.argmax(_normalized(back) @ ref))]
+        turns -= np.median(turns)
+        mean = np.mean([_turned(q, -a) for q, a in zip(patches, turns, strict=True)], axis=0)
+    return turns, mean
 
 
 def _dihedral(a: np.ndarray, t: int) -> np.ndarray:
@@ -162,7 +220,14 @@ def ncc_with_unit(a: np.ndarray, unit: np.ndarray) -> float:
 
     For a reference that is scored against many patches: normalise it once.
     """
-    return float(unit_vector(a) @ np.ravel(unit))
+    return unit_dot(unit_vector(a), np.ravel(unit))
+
+
+def unit_dot(a: np.ndarray, b: np.ndarray) -> float:
+    """The dot product of two 1-D float64 vectors, on this thread: BLAS spreads one of more
+    than about 10,000 values (a large template's context) over threads, whose hand-offs
+    cost milliseconds on a busy CPU."""
+    return float(np.einsum("i,i->", a, b))
 
 
 def ncc(a: np.ndarray, b: np.ndarray) -> float:
@@ -307,13 +372,17 @@ def find_orientations(
         kept = kept or members
         if len(kept) < threshold:
             continue
-        mean = stack[kept].mean(axis=0)
         shape = _dihedral(np.empty(ref_shape), t).shape
+        turned = _turned_templates(imgs, pts, owners, kept, shape, threshold)
+        if turned:
+            results.extend((len(m), t, tmpl, m, score, a) for tmpl, m, score, a in turned)
+            continue
+        mean = stack[kept].mean(axis=0)
         template = _crop_centre(mean, shape)
         tmpl_u8 = np.clip(np.rint(template), 0, 255).astype(np.uint8)
         cuts = np.stack([_crop_centre(stack[m], shape) for m in kept])
         score = float(np.mean(_normalized(cuts) @ _normalized(template[None])[0]))
-        results.append((len(kept), t, tmpl_u8, tuple(owners[m] for m in sorted(kept)), score))
+        results.append((len(kept), t, tmpl_u8, tuple(owners[m] for m in sorted(kept)), score, 0.0))
     if not results:
         t, members = max(merged, key=lambda e: len(e[1]))
         mean = stack[members].mean(axis=0)
@@ -321,9 +390,50 @@ def find_orientations(
         cuts = np.stack([_crop_centre(stack[m], template.shape) for m in members])
         score = float(np.mean(_normalized(cuts) @ _normalized(template[None])[0]))
         tmpl_u8 = np.clip(np.rint(template), 0, 255).astype(np.uint8)
-        results.append((len(members), t, tmpl_u8, tuple(owners[m] for m in sorted(members)), score))
-    results.sort(key=lambda r: (-r[0], r[1]))
-    return [OrientationTemplate(np.ascontiguousarray(r[2]), int(r[1]), r[3], r[4]) for r in results]
+        members_of = tuple(owners[m] for m in sorted(members))
+        results.append((len(members), t, tmpl_u8, members_of, score, 0.0))
+    results.sort(key=lambda r: (-r[0], r[1], r[5]))
+    return [
+        OrientationTemplate(np.ascontiguousarray(r[2]), int(r[1]), r[3], r[4], float(r[5]))
+        for r in results
+    ]
+
+
+def _turned_templates(
+    imgs: list[np.ndarray],
+    pts: list[np.ndarray],
+    owners: list[tuple[int, int]],
+    kept: list[int],
+    shape: tuple[int, int],
+    threshold: int,
+) -> list[tuple[np.ndarray, tuple[tuple[int, int], ...], float, float]]:
+    """The turned templates of one orientation (step 7 of the module docstring): for each
+    angle, ``(template, members, mean NCC of the members with it, angle)``; empty where
+    its members turn by :data:`TURN_SPREAD` or less, or too few of them to split."""
+    if len(kept) < 2 * threshold:
+        return []
+    side = int(math.ceil(math.hypot(*shape))) + 2  # a turned crop stays inside the patch
+    patches = np.stack(
+        [cut_patch(imgs[owners[m][0]].astype(np.float32), pts[owners[m][0]][owners[m][1]],
+                   (side, side)) for m in kept]
+    ).astype(np.float64)  # fmt: skip
+    turns, mean = _member_turns(patches, shape)
+    if float(np.std(turns)) <= TURN_SPREAD:
+        return []
+    lo, hi = np.percentile(turns, [5, 95])
+    centres = np.linspace(lo, hi, int(round((hi - lo) / TURN_BIN)) + 1)
+    nearest = np.argmin(np.abs(turns[:, None] - centres[None]), axis=1)
+    out = []
+    for b, angle in enumerate(centres):
+        group = [m for m, near in zip(kept, nearest, strict=True) if near == b]
+        if len(group) < threshold:
+            continue
+        template = _centre_cut(_turned(mean, angle), shape)
+        cuts = np.stack([_centre_cut(patches[kept.index(m)], shape) for m in group])
+        score = float(np.mean(_normalized(cuts) @ _normalized(template[None])[0]))
+        tmpl_u8 = np.ascontiguousarray(np.clip(np.rint(template), 0, 255).astype(np.uint8))
+        out.append((tmpl_u8, tuple(owners[m] for m in sorted(group)), score, float(angle)))
+    return out
 
 
 def build_templates(

@@ -58,7 +58,7 @@ from fgam._atomic import atomic_write_with
 from fgam.errors import InvalidArgument, InvalidModel
 from fgam.glare import flatten_brightest
 from fgam.refine import Refiner
-from fgam.templates import cut_patch, ncc, ncc_with_unit, unit_vector
+from fgam.templates import cut_patch, ncc, ncc_with_unit, unit_dot, unit_vector
 from fgam.types import patch_box
 
 __all__ = [
@@ -342,7 +342,7 @@ def best_context_score(
         patch = unit_vector(cut_patch(gray, point, shape))
         for u in units:
             if u.shape == shape:
-                best = max(best, float(patch @ u.ravel()))
+                best = max(best, unit_dot(patch, u.ravel()))
     return best
 
 

@@ -231,8 +231,10 @@ def sizes_summary(model_dir) -> str:
     """
     from fgam.modeldir import load_model_dir
 
-    config = load_model_dir(model_dir).config
+    files = load_model_dir(model_dir)
+    config = files.config
     training = config.training or {}
+    shapes = ", ".join(sorted({f"{t.shape[0]}x{t.shape[1]}" for t in files.templates}))
     (ih, iw), (th, tw) = config.input_size, config.template_size
     scale = (training.get("template_scale") or {}).get("box_scale")
     boxes = f", boxes' scale {scale:.2f}" if isinstance(scale, (int, float)) else ""
@@ -240,8 +242,9 @@ def sizes_summary(model_dir) -> str:
     image = "x".join(str(v) for v in config.image_size) if config.image_size else "?"
     depth = f", 16-bit images read as {config.bit_depth}-bit" if config.bit_depth else ""
     return (
-        f"{image} images{boxes}: network input {ih}x{iw}{how}, template {th}x{tw}, "
-        f"search margin {config.search_margin} px{depth}"
+        f"{image} images{boxes}: network input {ih}x{iw}{how}, template {th}x{tw} "
+        f"(HxW; {len(files.templates)} of {shapes}), search margin {config.search_margin} px"
+        f"{depth}"
     )
 
 
