@@ -430,6 +430,14 @@ def test_train_warns_when_the_accept_rule_keeps_few_right_points(tmp_path):
         "unlabelled?; images/0003.png (20, 30), detector confidence 0.30, in an image "
         "without labels ("
     ) in warning
+    assert "just beyond the tolerance" not in warning
+    # wrong candidates that lie on labelled tips, just beyond the tolerance: --tol is named
+    for negative, dist in zip(limiting, (10.4, 11.8), strict=True):
+        negative["label_distance_px"] = dist
+    (model / "fgam.json").write_text(json.dumps(data))
+    warning = acceptance_warning(model)
+    assert "They lie on labelled tips, just beyond the tolerance of 7 px" in warning
+    assert "train with --tol at your tolerance" in warning
     data["verifier"], data["context"], data["fill_confidence"] = None, None, None
     data["scores"]["acceptance"] = {"verifier": "not fitted: the detector found no ROI"}
     (model / "fgam.json").write_text(json.dumps(data))

@@ -41,7 +41,9 @@ def test_a_resumed_run_takes_the_schedule_not_given_from_the_run():
     assert fresh.schedule() == TrainOptions(data="d.json", out="m").schedule()  # the defaults
     opts = _options([*base, "--resume", "--epochs", "40", "--lr", "0.01"])
     sampling = {"seed", "augment", "glare_rate", "crop"}
-    assert set(opts.from_run) == {"epochs_frozen", "batch_size", "lr_finetune", *sampling}
+    assert set(opts.from_run) == {
+        "epochs_frozen", "batch_size", "lr_finetune", *sampling, "tolerance"
+    }  # fmt: skip
     run = {"epochs_frozen": 100, "epochs": 50, "batch_size": 4, "lr": 2e-3, "lr_finetune": 3e-4}
     resumed = opts.resumed(run)
     assert resumed.schedule() == {**run, "epochs": 40, "lr": 0.01}
@@ -64,7 +66,7 @@ def test_a_resumed_run_draws_its_batches_as_the_run_did():
     # what the command line gives wins
     given = _options([*base, "--seed", "1", "--no-augment", "--crop", "64x64"])
     assert given.from_run == ("epochs_frozen", "epochs", "batch_size", "lr", "lr_finetune",
-                              "glare_rate")  # fmt: skip
+                              "glare_rate", "tolerance")  # fmt: skip
     mine = given.resumed(run, (256, 320))
     assert (mine.seed, mine.augment, mine.crop, mine.glare_rate) == (1, False, (64, 64), 0.5)
     # a run recorded before `augment`: a glare rate of 0 may mean no augmentation, so the
@@ -79,7 +81,8 @@ def test_the_printed_resume_command_continues_the_run_as_it_says(tmp_path, monke
     out = tmp_path / "model"
     argv = ["--data", str(scenes), "--out", str(out), "--width", "0.25", "--input-size",
             "64x80", "--epochs-frozen", "2", "--epochs", "1", "--batch-size", "2",
-            "--lr-finetune", "3e-4", "--seed", "5", "--no-augment", "--quiet"]  # fmt: skip
+            "--lr-finetune", "3e-4", "--seed", "5", "--no-augment", "--tol", "9",
+            "--quiet"]  # fmt: skip
     # A second stage of one epoch, whose end is its best: late, once short ones count.
     monkeypatch.setattr(cli, "LATE_MIN_EPOCHS", 1)
     assert _train(argv) == 0
@@ -106,6 +109,14 @@ def test_the_printed_resume_command_continues_the_run_as_it_says(tmp_path, monke
     training = load_model_dir(out).config.training
     assert training["epochs"] == 2
     assert (training["seed"], training["augment"], training["glare_rate"]) == (5, False, 0.0)
+    # The run's tolerance, kept, is what its accept rule was fitted by.
+    assert training["tolerance"] == 9.0
+    acceptance = load_model_dir(out).config.scores["acceptance"]
+    assert acceptance["tolerance_px"] == 9.0
+    assert all(n["label_distance_px"] > 9.0 for n in acceptance.get("limiting_negatives", []))
+    # Another tolerance than the run's is refused (the run's templates were fitted by it).
+    with pytest.raises(ValueError, match="tolerance of 9 px, which a resumed run keeps"):
+        _train([*command, "--tol", "12", "--quiet"])
     # Fewer epochs than the run has done are refused.
     with pytest.raises(ValueError, match="has done 4 epochs, more than the 2 asked for"):
         _train([*command[:-1], "0", "--quiet"])

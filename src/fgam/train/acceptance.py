@@ -198,6 +198,7 @@ def fit_acceptance(
     errors_arr = np.asarray(errors)
     errors_arr = errors_arr[errors_arr <= tolerance * 3]  # ROIs on a tip, not elsewhere
     summary: dict[str, Any] = {
+        "tolerance_px": float(tolerance),
         "network_points": int(errors_arr.size),
         "network_error_mean_px": round(float(errors_arr.mean()), 3) if errors_arr.size else None,
         "network_error_max_px": round(float(errors_arr.max()), 3) if errors_arr.size else None,

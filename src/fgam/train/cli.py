@@ -20,6 +20,7 @@ from fgam.train.options import (
     DEFAULT_WIDTH,
     MATCH_MODES,
     RUN_OPTIONS,
+    TOLERANCE,
     ExportOptions,
     TrainOptions,
 )
@@ -163,6 +164,15 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
         f"0: none{run})",
     )
     parser.add_argument(
+        "--tol",
+        type=float,
+        metavar="PX",
+        help=f"a point within this many px of its label is right, any other wrong, where "
+        f"the safeguards and the accept rule are fitted (default {TOLERANCE:g}, the "
+        f"paper's 1 mm at its camera: a finer camera needs more px for the same mm; judge "
+        f"the model with `fgam evaluate --tol` alike{run})",
+    )
+    parser.add_argument(
         "--quiet", action="store_true", help="no progress bar (the sizes chosen are still named)"
     )
 
@@ -180,6 +190,7 @@ def options_from_args(args: argparse.Namespace) -> TrainOptions:
         augment=None if args.no_augment is None else not args.no_augment,
         glare_rate=args.glare_rate,
         crop=args.crop,
+        tolerance=args.tol,
     )
     chosen = {n: getattr(d, n) if v is None else v for n, v in given.items()}
     return TrainOptions(
@@ -444,14 +455,30 @@ def acceptance_warning(model_dir) -> str | None:
         "again with another --seed and compare the models with `fgam evaluate` on images "
         "neither was trained on"
     )
-    limiting = config.scores.get("acceptance", {}).get("limiting_negatives") or []
+    acceptance = config.scores.get("acceptance", {})
+    limiting = acceptance.get("limiting_negatives") or []
     if limiting:
         places = "; ".join(_negative_place(n, config.k) for n in limiting[:3])
         line += (
             f". The wrong candidates that set the threshold: {places} "
             "(all in fgam.json, scores.acceptance.limiting_negatives)"
         )
+        tol = float(acceptance.get("tolerance_px", 7.0))
+        near = [n["label_distance_px"] for n in limiting[:3]]
+        if all(d is not None and d <= NEAR_MISS * tol for d in near):
+            line += (
+                f". They lie on labelled tips, just beyond the tolerance of {tol:g} px: the "
+                "matcher places these tips less precisely than that. Where a point that far "
+                "off is still right on your line (a camera finer than the paper's needs more "
+                "px for its 1 mm), train with --tol at your tolerance and judge with "
+                "`fgam evaluate --tol` alike; else label the points where the tips' look "
+                "fixes them best"
+            )
     return line
+
+
+#: Wrong candidates at most this many tolerances from a label lie on the labelled tip.
+NEAR_MISS = 2.0
 
 
 def _negative_place(negative: dict, k: int) -> str:

@@ -45,6 +45,9 @@ RUN_OPTIONS = ("epochs_frozen", "epochs", "batch_size", "lr", "lr_finetune")
 #: network saw it, the glare rate as applied), which a resumed run takes from there in the
 #: same way.
 SAMPLING_OPTIONS = ("seed", "augment", "glare_rate", "crop")
+#: The distance (px) within which a candidate counts as right, recorded in the checkpoint;
+#: a resumed run keeps the run's (its templates and safeguards were fitted by it).
+TOLERANCE = 7.0
 
 
 @dataclass
@@ -134,6 +137,12 @@ class TrainOptions:
         With plain matching, the clipped share of a point's patch from which it must agree
         with the template clipped alike (:mod:`fgam.glare`; default
         :data:`fgam.glare.GLARE_SHARE`; 0: never). Stored in ``fgam.json``.
+    tolerance : float
+        A candidate within this many px of its label is right, and any other wrong, when
+        the scale, the safeguards and the accept rule are fitted (default
+        :data:`TOLERANCE`, the paper's 1 mm at its camera). A camera that sees the parts
+        finer needs more px for the same mm, and a point as far off counts as right on
+        its line; ``fgam evaluate --tol`` judges by the same.
     progress : bool
         Draw a progress bar on stderr.
     """
@@ -165,6 +174,7 @@ class TrainOptions:
     preselect: int = 2
     match: str = "plain"
     glare_check: float = GLARE_SHARE
+    tolerance: float = TOLERANCE
     progress: bool = True
 
     def schedule(self) -> dict[str, Any]:
@@ -243,9 +253,10 @@ class TrainOptions:
         `auto` is the input the data asks for (:meth:`resolved_input`); until it is known,
         an automatic input cannot judge whether a crop fits it.
         """
-        unknown = sorted(set(self.from_run) - set(RUN_OPTIONS) - set(SAMPLING_OPTIONS))
+        known = (*RUN_OPTIONS, *SAMPLING_OPTIONS, "tolerance")
+        unknown = sorted(set(self.from_run) - set(known))
         if unknown:
-            names = ", ".join(RUN_OPTIONS + SAMPLING_OPTIONS)
+            names = ", ".join(known)
             raise InvalidArgument(f"from_run takes {names}, got {unknown}")
         if self.arch not in ARCHS:
             raise InvalidArgument(f"unknown architecture {self.arch!r}; choose one of {ARCHS}")
@@ -287,6 +298,8 @@ class TrainOptions:
             raise InvalidArgument(
                 f"match must be one of {', '.join(MATCH_MODES)}, got {self.match!r}"
             )
+        if not 0.0 < self.tolerance <= 100.0:  # NaN too
+            raise InvalidArgument(f"tolerance must lie in (0, 100] px, got {self.tolerance}")
         if not 0.0 <= self.glare_check <= 1.0:
             raise InvalidArgument(
                 f"glare_check must lie in [0, 1] (0: never), got {self.glare_check}"

@@ -22,7 +22,7 @@ import torch
 
 from fgam._atomic import check_writable
 from fgam.dataset import Dataset, load_coco, split_dataset
-from fgam.errors import DatasetError
+from fgam.errors import DatasetError, InvalidArgument
 from fgam.glare import GLARE_AGREE, GLARE_RADIUS
 from fgam.modeldir import ModelConfig
 from fgam.train.anchors import kmeans_anchors, split_anchors
@@ -33,7 +33,7 @@ from fgam.train.export import export_checkpoint
 from fgam.train.loss import YoloLoss
 from fgam.train.metrics import detection_scores
 from fgam.train.model import ArchConfig, build_model
-from fgam.train.options import PLAIN_CLIPPED_LIMIT, TrainOptions
+from fgam.train.options import PLAIN_CLIPPED_LIMIT, TOLERANCE, TrainOptions
 from fgam.train.trainer import BEST, LAST, train_network
 
 __all__ = ["train_model"]
@@ -71,6 +71,7 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
         pool=ModelConfig.pool,
         seed=options.seed,
         mask_level=Safeguards(mask_clipped=options.match == "masked").mask_level,
+        tolerance=options.tolerance,
     )
     size = choice.chosen.template_size
     orientations = choice.orientations
@@ -116,7 +117,7 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
         config.safeguards.saturation_fraction = PLAIN_CLIPPED_LIMIT
     refine = choice.refine
     config.safeguards.refine_max_step = refine.max_step
-    safeguards = calibrate(shown, templates, config)
+    safeguards = calibrate(shown, templates, config, tolerance=options.tolerance)
     data = Path(options.data)
     return {
         "anchors": heads,
@@ -152,6 +153,7 @@ def _prepare_meta(dataset, options: TrainOptions, arch: ArchConfig) -> dict[str,
             "preselect": int(options.preselect),
             "match": options.match,
             "glare_check": config.glare_check,
+            "tolerance": float(options.tolerance),
         },
         "scores": {},
     }
@@ -198,9 +200,12 @@ def _fit_on_detections(
         )
         n_points = sum(len(r.annotations) for r in dataset.images)
         meta["scores"]["safeguards_fit"] = "labelled boxes (the detector found too few)"
+        tolerance = float(meta["training"].get("tolerance", TOLERANCE))
         if held >= 0.5 * n_points:
             try:
-                safeguards = calibrate(dataset.visible(), meta["templates"], config, boxes=boxes)
+                safeguards = calibrate(
+                    dataset.visible(), meta["templates"], config, boxes=boxes, tolerance=tolerance
+                )
             except ValueError:
                 pass
             else:
@@ -223,6 +228,7 @@ def _fit_on_detections(
             templates,
             refiner,
             meta["contexts"],
+            tolerance=tolerance,
             seed=seed,
             glare_copies=glare_copies,
         )
@@ -287,6 +293,12 @@ def _resume_schedule(
     ValueError
         The schedule arrived at is inconsistent.
     """
+    run_tolerance = float(meta["training"].get("tolerance", TOLERANCE))
+    if "tolerance" not in options.from_run and options.tolerance != run_tolerance:
+        raise InvalidArgument(
+            f"the run was fitted with a tolerance of {run_tolerance:g} px, which a resumed run "
+            f"keeps; train afresh (without --resume) for {options.tolerance:g} px"
+        )
     options = options.resumed(meta["training"], input_size)
     options.validate()
     sampling = options.sampling(input_size)
