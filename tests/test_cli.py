@@ -209,3 +209,21 @@ def test_unwritable_report_fails_before_the_evaluation(tmp_path, capsys):
     code = main(["evaluate", "--data", str(tmp_path / "absent.json"), "--report", str(blocker)])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and "exists and is not a directory" in err[0]
+
+
+def test_a_long_alarm_is_wrapped_within_the_overlay():
+    import numpy as np
+
+    from fgam.draw import draw_result
+    from fgam.types import Result
+
+    def red_rows(alarm: str) -> np.ndarray:
+        result = Result((), False, alarm, (), (), {"total": 1.0}, (200, 400), 2)
+        img = draw_result(np.full((200, 400), 128, np.uint8), result)
+        red = (img[..., 2] > 150) & (img[..., 1] < 100)  # the banner's alarm text
+        return np.flatnonzero(red.any(axis=1))
+
+    assert red_rows("0 of 2 points found").max() < 26  # one line
+    long = "1 of 2 points found; " + "ROI around (562, 430) rejected: overexposed; " * 6
+    rows = red_rows(long)
+    assert rows.max() > 26 + 3 * 20  # several lines, none cut off at the right edge

@@ -61,8 +61,12 @@ def draw_result(
         cv2.circle(img, (int(round(x)), int(round(y))), 7, _YELLOW, 1, cv2.LINE_AA)
     banner = "OK" if result.ok else f"ALARM: {result.alarm}"
     color = _GREEN if result.ok else _RED
-    cv2.rectangle(img, (0, 0), (img.shape[1], 26), (0, 0, 0), -1)
-    cv2.putText(img, banner[:160], (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.55, color, 1, cv2.LINE_AA)
+    lines = _wrapped(banner, img.shape[1] - 100)  # the time goes on the right of the first
+    cv2.rectangle(img, (0, 0), (img.shape[1], 8 + _LINE_PX * len(lines)), (0, 0, 0), -1)
+    for i, line in enumerate(lines):
+        cv2.putText(
+            img, line, (6, 18 + _LINE_PX * i), cv2.FONT_HERSHEY_SIMPLEX, 0.55, color, 1, cv2.LINE_AA
+        )
     t = result.timings_ms.get("total")
     if t is not None:
         cv2.putText(
@@ -76,6 +80,29 @@ def draw_result(
             cv2.LINE_AA,
         )
     return img
+
+
+#: Height of a banner line, and the most lines a banner takes (the rest cut to "...").
+_LINE_PX = 20
+_MAX_LINES = 6
+
+
+def _wrapped(text: str, width: int) -> list[str]:
+    """`text` in lines at most `width` px wide in the banner's font, at word breaks."""
+
+    def fits(line: str) -> bool:
+        return cv2.getTextSize(line, cv2.FONT_HERSHEY_SIMPLEX, 0.55, 1)[0][0] <= max(width, 60)
+
+    lines: list[str] = []
+    for word in text.split():
+        if lines and fits(f"{lines[-1]} {word}"):
+            lines[-1] += f" {word}"
+        else:
+            lines.append(word)
+    if len(lines) > _MAX_LINES:
+        lines = lines[:_MAX_LINES]
+        lines[-1] += " ..."
+    return lines or [""]
 
 
 def check_overlay_path(path: str | os.PathLike) -> Path:
