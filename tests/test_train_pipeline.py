@@ -45,7 +45,7 @@ def test_train_writes_a_complete_model_dir_and_export_rebuilds_it(tmp_path, scen
     printed, err = capsys.readouterr()
     assert printed.strip() == str(out)
     # --quiet drops the progress bar, not the line on the sizes chosen
-    assert "network input 128x160 (given), template 40x30 (HxW; " in err
+    assert "network input 128x160 (given), template 40x30 (HxW for tips from the left" in err
     m = load_model_dir(out)
     config, templates, refiner = m.config, m.templates, m.refiner
     assert config.arch == "fgam" and config.input_size == (128, 160)
@@ -291,7 +291,7 @@ def test_auto_input_follows_the_images_aspect_and_the_boxes_scale(tmp_path, caps
     out_text, err = capsys.readouterr()
     assert out_text.strip() == str(out)
     summary = f"512x1280 images, boxes' scale {box_scale(boxes):.2f}: network input {h}x{w} (auto)"
-    assert summary in err and "template 40x30 (HxW; " in err
+    assert summary in err and "template 40x30 (HxW for tips from the left" in err
 
 
 def test_k_is_the_number_of_points_the_images_show(tmp_path, scenes):

@@ -254,8 +254,8 @@ def sizes_summary(model_dir) -> str:
     depth = f", 16-bit images read as {config.bit_depth}-bit" if config.bit_depth else ""
     return (
         f"{image} images{boxes}: network input {ih}x{iw}{how}, template {th}x{tw} "
-        f"(HxW; {len(files.templates)} of {shapes}), search margin {config.search_margin} px"
-        f"{depth}"
+        f"(HxW for tips from the left or right; {len(files.templates)} template files of "
+        f"{shapes}), search margin {config.search_margin} px{depth}"
     )
 
 
