@@ -578,3 +578,18 @@ def test_an_out_that_is_a_file_is_refused_before_training(tmp_path, scenes, caps
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and err == [f"fgam train: error: {str(out)!r} exists and is not a directory"]
     assert out.read_text() == "a log, not a model folder"
+
+
+def test_the_sizes_are_named_before_the_network_trains(scenes, tmp_path, capsys, monkeypatch):
+    import fgam.train.pipeline as pipeline
+
+    def stop(*args, **kwargs):
+        raise KeyboardInterrupt  # the engineer, having read the sizes
+
+    monkeypatch.setattr(pipeline, "train_network", stop)
+    argv = ["--data", str(scenes), "--out", str(tmp_path / "m"), "--input-size", "128x160",
+            "--quiet"]  # fmt: skip
+    with pytest.raises(KeyboardInterrupt):
+        run_train(_parse(add_train_arguments, argv))
+    err = capsys.readouterr().err
+    assert "fgam train: " in err and "network input 128x160 (given), template 40x30" in err

@@ -223,9 +223,12 @@ def run_train(args: argparse.Namespace) -> int:
     note = label_count_note(dataset)
     if note:
         print(f"fgam train: note: {note}", file=sys.stderr)
-    out = train_model(options_from_args(args))
+
+    def report(line: str) -> None:  # --quiet too, before the network trains
+        print(f"fgam train: {line}", file=sys.stderr, flush=True)
+
+    out = train_model(options_from_args(args), report)
     print(out)
-    print(f"fgam train: {sizes_summary(out)}", file=sys.stderr)  # --quiet too
     for warning in (schedule_warning(out, args.data), acceptance_warning(out)):
         if warning:
             print(f"fgam train: warning: {warning}", file=sys.stderr)
@@ -233,7 +236,8 @@ def run_train(args: argparse.Namespace) -> int:
 
 
 def sizes_summary(model_dir) -> str:
-    """One line on the sizes ``fgam train`` chose for the camera (or was given).
+    """One line on the sizes ``fgam train`` chose for the camera (or was given), as it
+    printed them (:func:`fgam.train.pipeline.describe_sizes`).
 
     Parameters
     ----------
@@ -241,21 +245,20 @@ def sizes_summary(model_dir) -> str:
         The model directory ``fgam train`` wrote.
     """
     from fgam.modeldir import load_model_dir
+    from fgam.train.pipeline import describe_sizes
 
     files = load_model_dir(model_dir)
     config = files.config
     training = config.training or {}
-    shapes = ", ".join(sorted({f"{t.shape[0]}x{t.shape[1]}" for t in files.templates}))
-    (ih, iw), (th, tw) = config.input_size, config.template_size
-    scale = (training.get("template_scale") or {}).get("box_scale")
-    boxes = f", boxes' scale {scale:.2f}" if isinstance(scale, (int, float)) else ""
-    how = f" ({training['input_size']})" if training.get("input_size") else ""
-    image = "x".join(str(v) for v in config.image_size) if config.image_size else "?"
-    depth = f", 16-bit images read as {config.bit_depth}-bit" if config.bit_depth else ""
-    return (
-        f"{image} images{boxes}: network input {ih}x{iw}{how}, template {th}x{tw} "
-        f"(HxW for tips from the left or right; {len(files.templates)} template files of "
-        f"{shapes}), search margin {config.search_margin} px{depth}"
+    return describe_sizes(
+        config.image_size,
+        (training.get("template_scale") or {}).get("box_scale"),
+        config.input_size,
+        training.get("input_size"),
+        config.template_size,
+        [t.shape for t in files.templates],
+        config.search_margin,
+        config.bit_depth,
     )
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import time
 from collections import Counter
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
@@ -36,7 +37,7 @@ from fgam.train.model import ArchConfig, build_model
 from fgam.train.options import PLAIN_CLIPPED_LIMIT, TOLERANCE, TrainOptions
 from fgam.train.trainer import BEST, LAST, train_network
 
-__all__ = ["train_model"]
+__all__ = ["describe_sizes", "train_model"]
 
 
 def _sha256(path: Path) -> str:
@@ -238,8 +239,49 @@ def _fit_on_detections(
         meta["fill_confidence"] = FILL_CONFIDENCE
 
 
-def train_model(options: TrainOptions) -> Path:
+def describe_sizes(
+    image_size: Sequence[int] | None,
+    box_scale: float | None,
+    input_size: Sequence[int],
+    input_how: str | None,
+    template_size: Sequence[int],
+    template_shapes: Sequence[Sequence[int]],
+    search_margin: int,
+    bit_depth: int | None,
+) -> str:
+    """One line on the sizes chosen for the camera (or given): what ``fgam train`` prints."""
+    (ih, iw), (th, tw) = input_size, template_size
+    shapes = ", ".join(sorted({f"{s[0]}x{s[1]}" for s in template_shapes}))
+    boxes = f", boxes' scale {box_scale:.2f}" if isinstance(box_scale, (int, float)) else ""
+    how = f" ({input_how})" if input_how else ""
+    image = "x".join(str(v) for v in image_size) if image_size else "?"
+    depth = f", 16-bit images read as {bit_depth}-bit" if bit_depth else ""
+    return (
+        f"{image} images{boxes}: network input {ih}x{iw}{how}, template {th}x{tw} "
+        f"(HxW for tips from the left or right; {len(template_shapes)} template files of "
+        f"{shapes}), search margin {search_margin} px{depth}"
+    )
+
+
+def _meta_sizes(meta: dict[str, Any], input_size: Sequence[int]) -> str:
+    training = meta.get("training", {})
+    return describe_sizes(
+        meta.get("image_size"),
+        (training.get("template_scale") or {}).get("box_scale"),
+        input_size,
+        training.get("input_size"),
+        meta["template_size"],
+        [np.shape(t) for t in meta["templates"]],
+        int(meta["search_margin"]),
+        meta.get("bit_depth"),
+    )
+
+
+def train_model(options: TrainOptions, report: Callable[[str], None] | None = None) -> Path:
     """Train the attention network on ``options.data`` and write ``options.out``.
+
+    `report`, when given, is called with :func:`describe_sizes`'s line as soon as the sizes
+    are chosen (or read from the run resumed), before the network trains.
 
     Returns
     -------
@@ -262,7 +304,7 @@ def train_model(options: TrainOptions) -> Path:
     threads = torch.get_num_threads()
     torch.set_num_threads(options.threads or 2)
     try:
-        return _train(options, out)
+        return _train(options, out, report)
     finally:
         torch.set_num_threads(threads)
 
@@ -306,7 +348,7 @@ def _resume_schedule(
     return options
 
 
-def _train(options: TrainOptions, out: Path) -> Path:
+def _train(options: TrainOptions, out: Path, report: Callable[[str], None] | None) -> Path:
     t_start = time.perf_counter()
     dataset = load_coco(options.data)
     resume_state = None
@@ -326,6 +368,8 @@ def _train(options: TrainOptions, out: Path) -> Path:
             input_size=options.resolved_input(auto),
         )
         meta = _prepare_meta(dataset, options, arch)
+    if report is not None:
+        report(_meta_sizes(meta, arch.input_size))
     val_ids = set(meta["val_ids"])
     missing = val_ids - {r.id for r in dataset.images}
     if missing:
