@@ -20,7 +20,6 @@ import csv
 import io
 import json
 import math
-import numbers
 import os
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -34,7 +33,7 @@ import numpy as np
 from fgam._atomic import atomic_write_text
 from fgam.errors import FgamError
 from fgam.imageio import read_image
-from fgam.types import is_finite_number
+from fgam.types import is_finite_number, is_real_number
 
 __all__ = [
     "CalibrationError",
@@ -71,11 +70,6 @@ class CalibrationError(FgamError, ValueError):
 def _clip(text: str, limit: int = 60) -> str:
     """`text` cut to `limit` characters (an ellipsis where cut), for an error message."""
     return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-def _is_real(value: Any) -> bool:
-    """True for a real number (Python's or NumPy's), not a bool."""
-    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
 
 
 def _points(points: Any, what: str = "points") -> np.ndarray:
@@ -126,7 +120,7 @@ def _real_array(points: Any, what: str) -> np.ndarray:
     if kind in "fiu":
         return arr.astype(np.float64)
     if kind == "O":
-        bads = [v for v in arr.flat if not _is_real(v)]
+        bads = [v for v in arr.flat if not is_real_number(v)]
         if not bads:  # Python numbers NumPy keeps as objects (an int too big for int64)
             try:
                 return arr.astype(np.float64)
@@ -435,7 +429,7 @@ def _pair(p: Any, i: int, source: str) -> PairResidual:
                 f"{source}: pair {i}: {key} must be 2 finite numbers, got {_json(v)}"
             )
     # error_mm is only reported, so a non-finite one (json's NaN) is kept as it is.
-    if not _is_real(p["error_mm"]):
+    if not is_real_number(p["error_mm"]):
         raise CalibrationError(
             f"{source}: pair {i}: error_mm must be a number, got {_json(p['error_mm'])}"
         )

@@ -413,10 +413,10 @@ def _turned_templates(
     if len(kept) < 2 * threshold:
         return []
     side = int(math.ceil(math.hypot(*shape))) + 2  # a turned crop stays inside the patch
+    floats = {k: imgs[k].astype(np.float32) for k in sorted({owners[m][0] for m in kept})}
     patches = np.stack(
-        [cut_patch(imgs[owners[m][0]].astype(np.float32), pts[owners[m][0]][owners[m][1]],
-                   (side, side)) for m in kept]
-    ).astype(np.float64)  # fmt: skip
+        [cut_patch(floats[k], pts[k][j], (side, side)) for k, j in (owners[m] for m in kept)]
+    ).astype(np.float64)
     turns, mean = _member_turns(patches, shape)
     if float(np.std(turns)) <= TURN_SPREAD:
         return []
@@ -425,14 +425,15 @@ def _turned_templates(
     nearest = np.argmin(np.abs(turns[:, None] - centres[None]), axis=1)
     out = []
     for b, angle in enumerate(centres):
-        group = [m for m, near in zip(kept, nearest, strict=True) if near == b]
+        group = np.flatnonzero(nearest == b)  # positions in `kept`, ascending
         if len(group) < threshold:
             continue
         template = _centre_cut(_turned(mean, angle), shape)
-        cuts = np.stack([_centre_cut(patches[kept.index(m)], shape) for m in group])
+        cuts = np.stack([_centre_cut(patches[i], shape) for i in group])
         score = float(np.mean(_normalized(cuts) @ _normalized(template[None])[0]))
         tmpl_u8 = np.ascontiguousarray(np.clip(np.rint(template), 0, 255).astype(np.uint8))
-        out.append((tmpl_u8, tuple(owners[m] for m in sorted(group)), score, float(angle)))
+        members = tuple(sorted(owners[kept[i]] for i in group))
+        out.append((tmpl_u8, members, score, float(angle)))
     return out
 
 

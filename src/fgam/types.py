@@ -26,6 +26,7 @@ __all__ = [
     "FORMAT_VERSION",
     "camera_mismatch",
     "is_finite_number",
+    "is_real_number",
     "MAX_SEARCH_MARGIN",
     "ONNX_NAME",
     "Window",
@@ -589,14 +590,18 @@ class Result:
         return json.dumps(self.to_dict(), allow_nan=False, **kwargs)
 
 
-def is_finite_number(value: Any) -> bool:
-    """True for a finite int or float (NumPy's too) that is not a bool: a number as a JSON
-    file or a caller must give it."""
-    return (
-        isinstance(value, (int, float, np.integer, np.floating))
-        and not isinstance(value, (bool, np.bool_))
-        and math.isfinite(value)
+def is_real_number(value: Any) -> bool:
+    """True for an int or float (NumPy's too, NaN and infinities included) that is not a
+    bool."""
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(
+        value, (bool, np.bool_)
     )
+
+
+def is_finite_number(value: Any) -> bool:
+    """True for a finite :func:`is_real_number`: a number as a JSON file or a caller must
+    give it."""
+    return is_real_number(value) and math.isfinite(value)
 
 
 def _strict(value: Any) -> Any:
