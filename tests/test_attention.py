@@ -68,6 +68,21 @@ def test_nms_keeps_best_of_overlapping_boxes():
     assert sorted(nms(boxes, scores, 0.99).tolist()) == [0, 1, 2, 3]
 
 
+@pytest.mark.parametrize("limit", [2, None])  # box by box, and whole arrays at a time
+def test_nms_drops_a_box_whose_point_another_kept_box_has(limit):
+    # Two loose boxes on one tip (IoU 0.47, below the threshold) and one on another tip.
+    boxes = np.array([[0, 0, 80, 80], [20, 20, 100, 100], [300, 0, 380, 80.0]])
+    scores = np.array([0.9, 0.8, 0.7])
+    points = np.array([[50.0, 50.0], [53.0, 54.0], [340.0, 40.0]])
+    assert nms(boxes, scores, 0.5, limit=limit).tolist()[:2] == [0, 1]
+    keep = nms(boxes, scores, 0.5, limit=limit, points=points, point_distance=15.0)
+    assert keep.tolist() == [0, 2]
+    # 5 px apart is two tips for a distance of 5; a box without a point, by its IoU alone.
+    assert nms(boxes, scores, 0.5, limit, points, 5.0).tolist() == [0, 1, 2][: limit or 3]
+    points[1] = np.nan
+    assert nms(boxes, scores, 0.5, limit, points, 15.0).tolist() == [0, 1, 2][: limit or 3]
+
+
 def test_preprocess_resizes_and_normalises():
     img = np.full((100, 125), 255, np.uint8)
     img[:50] = 0
@@ -110,8 +125,14 @@ def test_nms_limit_gives_the_first_of_the_full_result(n):
     boxes = np.concatenate([xy, xy + rng.uniform(5, 30, (n, 2))], axis=1)
     boxes[:4] = boxes[4]  # ties of IoU 1
     scores = rng.uniform(0.5, 1.0, n)
+    points = xy + rng.uniform(0, 5, (n, 2))
     for threshold in (0.0, 0.3, 0.9):
-        full = nms(boxes, scores, threshold)
-        assert len(full) > 3
-        for limit in (0, 1, 3, len(full), len(full) + 5):
-            assert nms(boxes, scores, threshold, limit=limit).tolist() == full[:limit].tolist()
+        for distance in (0.0, 8.0):
+            full = nms(boxes, scores, threshold, points=points, point_distance=distance)
+            assert len(full) > 3
+            kept = points[full]
+            gaps = np.hypot(*(kept[:, None] - kept[None]).transpose(2, 0, 1))
+            assert (gaps[np.triu_indices(len(full), 1)] >= distance).all()
+            for limit in (0, 1, 3, len(full), len(full) + 5):
+                part = nms(boxes, scores, threshold, limit, points, distance)
+                assert part.tolist() == full[:limit].tolist()

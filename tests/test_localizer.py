@@ -1,5 +1,6 @@
 """The localizer with the bundled model, on synthetic scenes it was not trained on."""
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -10,6 +11,7 @@ import numpy as np
 import pytest
 
 import fgam
+from fgam.attention import preprocess
 from fgam.errors import InvalidImage
 from fgam.localizer import LocalizationAlarm, Result
 
@@ -308,3 +310,21 @@ def test_fewer_than_k_rois_at_the_confidence_are_filled_from_below_it(localizer,
     bare_none = _with_confidence(tmp_path, "bare", confidence=above, fill_confidence=None)
     result = bare_none.localize(scene.image)
     assert result.rois == () and f"0 ROI(s) with confidence >= {above:g}" in result.alarm
+
+
+def test_two_rois_on_one_tip_leave_room_for_the_other_tip(localizer, scenes):
+    # An NMS that lets every overlapping box through: the top k boxes by confidence lie on
+    # one tip. The localizer drops a box whose network point another kept box has, so the
+    # k ROIs it searches still hold the k tips.
+    loose = dataclasses.replace(localizer.config, nms_iou=0.999)
+    loc = dataclasses.replace(localizer, config=loose)
+    gray = scenes[0].image
+    outputs = loc.attention.forward(preprocess(gray, loose.input_size))
+    plain = loc.attention.rois_from_outputs(outputs, gray.shape, 0.25, loose.k, 0.999)
+    a, b = (np.array(r.point) for r in plain[:2])
+    assert np.hypot(*(a - b)) < 5  # the test's premise: both on one tip
+    result = loc.localize(gray)
+    assert result.ok, result.alarm
+    labels = np.array([lab.point for lab in scenes[0].labels])
+    found = np.array([(p.x, p.y) for p in result.points])
+    assert (np.hypot(*(labels[:, None] - found[None]).transpose(2, 0, 1)).min(axis=1) < 7).all()

@@ -438,6 +438,15 @@ def test_train_warns_when_the_accept_rule_keeps_few_right_points(tmp_path):
     warning = acceptance_warning(model)
     assert "They lie on labelled tips, just beyond the tolerance of 7 px" in warning
     assert "train with --tol at your tolerance" in warning
+    assert "down to which `fgam localize` searches" not in warning  # boxes of 0.48, 0.3
+    # boxes the runtime never searches: the warning says why they count
+    for negative in limiting:
+        negative["detector_confidence"] = 0.06
+    (model / "fgam.json").write_text(json.dumps(data))
+    warning = acceptance_warning(model)
+    assert (
+        "Their boxes are below the confidence of 0.25 down to which `fgam localize` searches"
+    ) in warning
     data["verifier"], data["context"], data["fill_confidence"] = None, None, None
     data["scores"]["acceptance"] = {"verifier": "not fitted: the detector found no ROI"}
     (model / "fgam.json").write_text(json.dumps(data))

@@ -165,24 +165,40 @@ def decode_heads(
 
 
 def nms(
-    boxes: np.ndarray, scores: np.ndarray, iou_threshold: float, limit: int | None = None
+    boxes: np.ndarray,
+    scores: np.ndarray,
+    iou_threshold: float,
+    limit: int | None = None,
+    points: np.ndarray | None = None,
+    point_distance: float = 0.0,
 ) -> np.ndarray:
     """Greedy non-maximum suppression (section IV-A of the paper).
 
     Returns the indices of the kept boxes, highest score first. A box is discarded when
-    its IoU with an already kept box is above `iou_threshold`. With `limit`, the search
-    stops after that many: the first `limit` of the full result.
+    its IoU with an already kept box is above `iou_threshold`. With `points` (one
+    ``(x, y)`` per box, NaN for a box without one) it is also discarded when its point
+    lies closer than `point_distance` to a kept box's point: two loose boxes on one tip
+    overlap less than the IoU threshold, and would take two of the `limit` places. With
+    `limit`, the search stops after that many: the first `limit` of the full result.
     """
     order = np.argsort(-scores, kind="stable")
+    pts = None
+    if points is not None and point_distance > 0:
+        pts = np.asarray(points, dtype=np.float64)
     if limit is not None and len(order) <= _SCAN_NMS_BOXES:
-        return _nms_scan(np.asarray(boxes, dtype=np.float64), order, iou_threshold, limit)
+        return _nms_scan(
+            np.asarray(boxes, dtype=np.float64), order, iou_threshold, limit, pts, point_distance
+        )
     keep = []
     while order.size and (limit is None or len(keep) < limit):
         i = order[0]
         keep.append(i)
         rest = order[1:]
-        iou = box_iou(boxes[i : i + 1], boxes[rest])[0]
-        order = rest[iou <= iou_threshold]
+        drop = box_iou(boxes[i : i + 1], boxes[rest])[0] > iou_threshold
+        if pts is not None:
+            # NaN points compare False: a box without a point is kept by its IoU alone.
+            drop |= np.hypot(*(pts[rest] - pts[i]).T) < point_distance
+        order = rest[~drop]
     return np.asarray(keep, dtype=np.int64)
 
 
@@ -190,12 +206,22 @@ def nms(
 _SCAN_NMS_BOXES = 64
 
 
-def _nms_scan(boxes: np.ndarray, order: np.ndarray, iou_threshold: float, limit: int) -> np.ndarray:
+def _nms_scan(
+    boxes: np.ndarray,
+    order: np.ndarray,
+    iou_threshold: float,
+    limit: int,
+    points: np.ndarray | None = None,
+    point_distance: float = 0.0,
+) -> np.ndarray:
     """:func:`nms` with a limit, box by box in score order in Python floats: a box is kept if
-    its IoU with every box kept before is at most the threshold, until `limit` are kept. The
-    IoU is :func:`fgam.types.box_iou`'s arithmetic, so the same boxes are kept."""
+    its IoU with every box kept before is at most the threshold (and its point, given
+    `points`, at least `point_distance` from theirs), until `limit` are kept. The IoU is
+    :func:`fgam.types.box_iou`'s arithmetic, so the same boxes are kept."""
     rows = boxes.tolist()
+    where = points.tolist() if points is not None else None
     kept: list[tuple[float, float, float, float, float]] = []
+    kept_points: list[tuple[float, float]] = []
     keep = []
     for i in order.tolist():
         if len(keep) >= limit:
@@ -207,6 +233,11 @@ def _nms_scan(boxes: np.ndarray, order: np.ndarray, iou_threshold: float, limit:
             if inter / max(karea + area - inter, 1e-12) > iou_threshold:
                 break
         else:
+            if where is not None:
+                px, py = where[i]
+                if any(math.hypot(px - qx, py - qy) < point_distance for qx, qy in kept_points):
+                    continue
+                kept_points.append((px, py))
             keep.append(i)
             kept.append((x0, y0, x1, y1, area))
     return np.asarray(keep, dtype=np.int64)
@@ -327,20 +358,29 @@ class AttentionModel:
         confidence: float,
         k: int | None,
         nms_iou: float,
+        point_distance: float = 0.0,
     ) -> list[ROI]:
-        """Decode, threshold, NMS and scale head outputs to full-image ROIs."""
+        """Decode, threshold, NMS and scale head outputs to full-image ROIs.
+
+        A box whose network point lies closer than `point_distance` (full-image px) to
+        that of a box kept before is discarded with the boxes NMS discards (see
+        :func:`nms`).
+        """
         cfg = self.config
         boxes, scores, points = decode_heads(
             outputs, cfg.strides, cfg.anchors, cfg.num_classes, confidence, cfg.keypoints
         )
         if boxes.shape[0] == 0:
             return []
-        keep = nms(boxes, scores, nms_iou, limit=k)
         sy = image_shape[0] / cfg.input_size[0]
         sx = image_shape[1] / cfg.input_size[1]
         scale = np.array([sx, sy, sx, sy])
         # pixel centres: network-input x maps to (x + 0.5) / s_in - 0.5 at full resolution
-        full = ((points[keep] + 0.5) * np.array([sx, sy]) - 0.5).tolist()
+        full_points = (points + 0.5) * np.array([sx, sy]) - 0.5
+        keep = nms(
+            boxes, scores, nms_iou, limit=k, points=full_points, point_distance=point_distance
+        )
+        full = full_points[keep].tolist()
         return [
             ROI(
                 box=tuple(box),

@@ -108,6 +108,10 @@ class Localizer:
             raise InvalidModel("the refiner does not fit the templates' shapes")
         # The largest template extent: search windows hold it, images must too.
         self._big = largest_shape(self.templates)
+        # Two points closer than half the smallest template side are one tip: of two ROIs
+        # whose network points are, the weaker is dropped before the k are taken, and of
+        # two accepted points, the worse match.
+        self._one_tip = 0.5 * min(min(t.shape) for t in self.templates)
         self._glare = GlareCheck.for_model(self.config, self.templates)
 
     def __repr__(self) -> str:
@@ -244,7 +248,7 @@ class Localizer:
         outputs = self.attention.forward(preprocess(gray, cfg.input_size))
         t2 = time.perf_counter()
         rois = self.attention.rois_from_outputs(
-            outputs, gray.shape, cfg.roi_confidence, cfg.k, cfg.nms_iou
+            outputs, gray.shape, cfg.roi_confidence, cfg.k, cfg.nms_iou, self._one_tip
         )
         t3 = time.perf_counter()
         windows, res = self._search(gray, rois)
@@ -410,11 +414,10 @@ class Localizer:
             else:
                 accepted.append((Point(x, y, ev.score, roi.box, roi.confidence, tidx), rej))
         # Two ROIs on one tip: keep the better match, reject the other.
-        min_dist = 0.5 * min(min(t.shape) for t in self.templates)
         accepted.sort(key=lambda pr: -pr[0].score)
         points: list[Point] = []
         for point, rej in accepted:
-            if any(np.hypot(point.x - q.x, point.y - q.y) < min_dist for q in points):
+            if any(np.hypot(point.x - q.x, point.y - q.y) < self._one_tip for q in points):
                 rejected.append(
                     Rejection(rej.box, rej.confidence, rej.x, rej.y, rej.score, ("duplicate",))
                 )

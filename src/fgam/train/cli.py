@@ -466,6 +466,13 @@ def acceptance_warning(model_dir) -> str | None:
             f". The wrong candidates that set the threshold: {places} "
             "(all in fgam.json, scores.acceptance.limiting_negatives)"
         )
+        fill = config.roi_confidence
+        if all(n["detector_confidence"] < fill for n in limiting[:3]):
+            line += (
+                f". Their boxes are below the confidence of {fill:g} down to which `fgam "
+                "localize` searches; they count because on images it was not trained on the "
+                "detector rates such look-alikes higher than on these"
+            )
         tol = float(acceptance.get("tolerance_px", 7.0))
         near = [n["label_distance_px"] for n in limiting[:3]]
         if all(d is not None and d <= NEAR_MISS * tol for d in near):
