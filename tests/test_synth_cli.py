@@ -104,3 +104,20 @@ def test_a_file_in_the_way_of_the_output_folder_is_named(tmp_path, capsys):
     assert main(["synth", "--out", str(tmp_path / "f"), "--n", "1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "is a file, not a folder" in err[0]
+
+
+def test_a_rerun_removes_the_split_files_of_the_labels_it_replaces(tmp_path, capsys):
+    out = tmp_path / "d"
+    assert main(["synth", "--out", str(out), "--n", "3", "--seed", "3"]) == 0
+    assert main(["split", str(out / "annotations.json"), "--test", "1"]) == 0
+    (out / "mine-train.json").write_text("{}")  # a split of the user's own naming stays
+    capsys.readouterr()
+    assert main(["synth", "--out", str(out), "--n", "3", "--seed", "4"]) == 0
+    said = capsys.readouterr().out
+    for part in ("train", "test"):
+        assert not (out / f"annotations-{part}.json").exists()
+        assert f"annotations-{part}.json" in said
+    assert (out / "mine-train.json").exists()
+    # nothing to remove, nothing said
+    assert main(["synth", "--out", str(out), "--n", "1", "--seed", "4"]) == 0
+    assert "removed" not in capsys.readouterr().out

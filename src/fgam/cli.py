@@ -122,8 +122,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_synth(args: argparse.Namespace) -> int:
+    from fgam.dataset import split_paths
     from fgam.synth import IMAGE_SIZE, write_synthetic_dataset
 
+    stale = [p for p in split_paths(Path(args.out) / "annotations.json") if p.is_file()]
     path = write_synthetic_dataset(
         args.out,
         n=args.n,
@@ -134,16 +136,19 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         glare=args.glare,
     )
     print(f"wrote {args.n} images and {path}")
+    if stale:
+        names = " and ".join(str(p) for p in stale)
+        print(f"removed {names}: they were split from the labels this run replaced")
     return 0
 
 
 def _cmd_split(args: argparse.Namespace) -> int:
     from fgam._atomic import check_writable
-    from fgam.dataset import load_coco, save_coco, split_dataset
+    from fgam.dataset import load_coco, save_coco, split_dataset, split_paths
 
-    stem = Path(args.data).with_suffix("")
-    out_train = Path(args.out_train or f"{stem}-train.json")
-    out_test = Path(args.out_test or f"{stem}-test.json")
+    default_train, default_test = split_paths(args.data)
+    out_train = Path(args.out_train) if args.out_train else default_train
+    out_test = Path(args.out_test) if args.out_test else default_test
     paths = [Path(args.data).resolve(), out_train.resolve(), out_test.resolve()]
     if len(set(paths)) < 3:
         raise FgamError(

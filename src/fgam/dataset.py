@@ -66,6 +66,7 @@ __all__ = [
     "load_coco",
     "save_coco",
     "split_dataset",
+    "split_paths",
 ]
 
 CATEGORY: dict[str, Any] = {"id": 1, "name": "joint", "keypoints": ["tip"], "skeleton": []}
@@ -566,6 +567,13 @@ def split_dataset(dataset: Dataset, n_test: int, seed: int) -> tuple[Dataset, Da
     for i, rec in enumerate(dataset.images):
         parts[i in test_idx].append(rec)
     return _with_images(dataset, parts[0]), _with_images(dataset, parts[1])
+
+
+def split_paths(data: str | os.PathLike) -> tuple[Path, Path]:
+    """The files ``fgam split`` writes for the dataset file `data` by default:
+    ``<stem>-train.json`` and ``<stem>-test.json`` beside it."""
+    stem = Path(data).with_suffix("")
+    return Path(f"{stem}-train.json"), Path(f"{stem}-test.json")
 
 
 def _with_images(dataset: Dataset, images: Iterable[ImageRecord]) -> Dataset:

@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 
 from fgam._progress import progress
-from fgam.dataset import CATEGORY, Annotation, Dataset, ImageRecord, save_coco
+from fgam.dataset import CATEGORY, Annotation, Dataset, ImageRecord, save_coco, split_paths
 from fgam.errors import InvalidArgument, InvalidOutput
 from fgam.imageio import write_image
 from fgam.scenes import plate, shelf
@@ -190,7 +190,8 @@ def write_synthetic_dataset(
     out_dir : path
         Output folder (created if needed). Existing files of the same names are replaced;
         an existing ``annotations.json`` is removed before the first image is written, so
-        that an interrupted run leaves no labels out of step with its images.
+        that an interrupted run leaves no labels out of step with its images, and so are
+        the files ``fgam split`` made from it by default (:func:`fgam.dataset.split_paths`).
     n : int
         Number of images (at least 1).
     seed : int
@@ -223,7 +224,9 @@ def write_synthetic_dataset(
         if folder.exists() and not folder.is_dir():
             raise InvalidOutput(f"{str(folder)!r} is a file, not a folder to write images in")
     (out / "images").mkdir(parents=True, exist_ok=True)
-    (out / "annotations.json").unlink(missing_ok=True)
+    # The labels of the images about to be replaced, and the split files made from them.
+    for stale in (out / "annotations.json", *split_paths(out / "annotations.json")):
+        stale.unlink(missing_ok=True)
     records = []
     ann_id = 1
     for i in progress(range(n), desc="synth", enabled=show_progress):
