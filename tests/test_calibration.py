@@ -351,10 +351,10 @@ def test_files_of_another_version_or_an_impossible_camera_are_refused(tmp_path):
     [
         (["--port", "70000"], "argument --port: must be a port from 1 to 65535, got 70000"),
         (["--tcp-port", "0"], "argument --tcp-port: must be a port from 1 to 65535, got 0"),
-        (["--keep-max-mb", "inf"], "argument --keep-max-mb: must be a finite number > 0"),
-        (["--max-body-mb", "nan"], "argument --max-body-mb: must be a finite number > 0"),
+        (["--keep-max-mb", "inf"], "argument --keep-max-mb: must be a positive number, got 'inf'"),
+        (["--max-body-mb", "nan"], "argument --max-body-mb: must be a positive number, got 'nan'"),
         (["--port", "abc"], "argument --port: must be an integer, got 'abc'"),
-        (["--workers", "1.5"], "argument --workers: must be an integer, got '1.5'"),
+        (["--workers", "1.5"], "argument --workers: must be an integer >= 1, got '1.5'"),
     ],
 )
 def test_serve_refuses_ports_and_sizes_out_of_range(capsys, args, message):

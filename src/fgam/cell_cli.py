@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 
+from fgam._argtypes import non_negative_int, number_in, positive_float, positive_int
 from fgam.errors import FgamError
 
 __all__ = ["add_cell_commands"]
+
+_port = number_in(int, 1, 65535, "a port")
 
 _SERVE_MODULES = {"fastapi", "uvicorn", "starlette", "pydantic", "anyio", "h11"}
 
@@ -174,38 +176,6 @@ def _cmd_review(args: argparse.Namespace) -> int:
 # the option ("argument --window: ..."), not the type function.
 
 
-def _convert(kind: type, text: str) -> int | float:
-    try:
-        return kind(text)
-    except ValueError:
-        what = "an integer" if kind is int else "a number"
-        raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}") from None
-
-
-def _non_negative(text: str) -> int:
-    value = _convert(int, text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
-    return value
-
-
-def _positive(kind: type) -> type:
-    def parse(text: str):  # noqa: ANN202
-        value = _convert(kind, text)
-        if not (value > 0 and math.isfinite(value)):
-            raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
-        return value
-
-    return parse
-
-
-def _port(text: str) -> int:
-    value = _convert(int, text)
-    if not 1 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"must be a port from 1 to 65535, got {text}")
-    return value
-
-
 def add_cell_commands(sub: argparse._SubParsersAction) -> None:
     """Add calibrate, calibrate-camera, serve, stats and review to the ``fgam`` subparsers."""
     p = sub.add_parser("calibrate", help="fit the image-to-robot-plane homography (N-point)")
@@ -213,14 +183,14 @@ def add_cell_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, help="calibration JSON to write")
     p.add_argument("--camera", type=Path, help="camera model from `fgam calibrate-camera`")
     p.add_argument(
-        "--ransac-mm", type=_positive(float), default=1.0, help="RANSAC threshold (default 1 mm)"
+        "--ransac-mm", type=positive_float, default=1.0, help="RANSAC threshold (default 1 mm)"
     )
     p.set_defaults(func=_cmd_calibrate)
 
     p = sub.add_parser("calibrate-camera", help="fit the lens model on chessboard images")
     p.add_argument("--images", type=Path, required=True, help="folder of chessboard images")
     p.add_argument("--board", required=True, help="inner corners COLSxROWS, e.g. 9x6")
-    p.add_argument("--square-mm", type=_positive(float), required=True, help="square side, mm")
+    p.add_argument("--square-mm", type=positive_float, required=True, help="square side, mm")
     p.add_argument("--out", type=Path, required=True, help="camera JSON to write")
     p.set_defaults(func=_cmd_calibrate_camera)
 
@@ -242,32 +212,30 @@ def add_cell_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--keep", type=Path, help="folder for the images of alarmed requests")
     p.add_argument("--keep-all", action="store_true", help="keep every image, not only alarms")
     p.add_argument(
-        "--keep-max-mb", type=_positive(float), default=2048.0, help="kept images cap (2048 MB)"
+        "--keep-max-mb", type=positive_float, default=2048.0, help="kept images cap (2048 MB)"
     )
     p.add_argument("--image-dir", type=Path, help="the folder TCP requests read images from")
     p.add_argument("--token-file", type=Path, help="bearer token; required off loopback")
+    p.add_argument("--max-body-mb", type=positive_float, default=32.0, help="largest body (32 MB)")
+    p.add_argument("--workers", type=positive_int, default=2, help="localizing threads (2)")
     p.add_argument(
-        "--max-body-mb", type=_positive(float), default=32.0, help="largest body (32 MB)"
-    )
-    p.add_argument("--workers", type=_positive(int), default=2, help="localizing threads (2)")
-    p.add_argument(
-        "--queue", type=_non_negative, default=16, help="requests queued beyond them (16)"
+        "--queue", type=non_negative_int, default=16, help="requests queued beyond them (16)"
     )
     p.add_argument(
         "--threads",
-        type=_positive(int),
+        type=positive_int,
         help="onnxruntime threads per request (default: the physical cores over --workers)",
     )
     p.add_argument("--durable", action="store_true", help="fsync every row (power-cut safe)")
     p.add_argument(
         "--retain-rows",
-        type=_positive(int),
+        type=positive_int,
         metavar="N",
         help="keep the newest N rows of the log, delete older ones (default: all)",
     )
     p.add_argument(
         "--retain-days",
-        type=_positive(float),
+        type=positive_float,
         metavar="D",
         help="delete log rows older than D days (default: none)",
     )
@@ -276,7 +244,7 @@ def add_cell_commands(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("stats", help="production statistics from a results log")
     p.add_argument("--db", type=Path, required=True, help="results log of `fgam serve`")
     p.add_argument("--since", help="30m, 2h, 1d, an ISO 8601 time or unix seconds")
-    p.add_argument("--window", type=_positive(int), default=1000, help="latency over last N")
+    p.add_argument("--window", type=positive_int, default=1000, help="latency over last N")
     p.add_argument("--json", action="store_true", help="print the figures as JSON")
     p.set_defaults(func=_cmd_stats)
 
@@ -286,6 +254,6 @@ def add_cell_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--since", help="only alarms since: 30m, 2h, 1d, ISO 8601 or unix seconds")
     p.add_argument(
-        "--limit", type=_non_negative, default=0, help="at most this many, newest (0: all)"
+        "--limit", type=non_negative_int, default=0, help="at most this many, newest (0: all)"
     )
     p.set_defaults(func=_cmd_review)

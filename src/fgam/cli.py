@@ -4,16 +4,23 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 from fgam import __version__
+from fgam._argtypes import (
+    fraction,
+    non_negative_int,
+    number_in,
+    positive_float,
+    positive_int,
+    size_arg,
+)
 from fgam.errors import FgamError
 
-__all__ = ["main", "build_parser", "size_arg"]
+__all__ = ["main", "build_parser"]
 
 
 def _cmd_localize(args: argparse.Namespace) -> int:
@@ -192,82 +199,11 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return run_export(args)
 
 
-# The argparse types below raise ArgumentTypeError on every bad value, so that argparse
-# names the option ("argument --seed: must be ..."), not the type function.
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
-    return value
-
-
-def _integer(text: str, low: int) -> int:
-    """`text` as an integer of at least `low`, else an ArgumentTypeError saying so."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer >= {low}, got {text!r}") from None
-    if value < low:
-        raise argparse.ArgumentTypeError(f"must be >= {low}, got {value}")
-    return value
-
-
-def _positive_int(text: str) -> int:
-    return _integer(text, 1)
-
-
-def _non_negative_int(text: str) -> int:
-    return _integer(text, 0)
-
-
-def _number_in(kind: type, low: float, high: float):
-    """An argparse type: a finite `kind` (int or float) from `low` to `high`."""
-    noun = "an integer" if kind is int else "a number"
-    span = f"{low} to {high}" if kind is int else f"{low:g} to {high:g}"
-
-    def parse(text: str) -> int | float:
-        try:
-            value = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"must be {noun}, got {text!r}") from None
-        if not (math.isfinite(value) and low <= value <= high):
-            raise argparse.ArgumentTypeError(f"must be from {span}, got {text}")
-        return value
-
-    return parse
-
-
 #: Most calls per mode ``fgam bench --runs`` and ``--memory-calls`` take.
 BENCH_MAX_RUNS = 100_000
 BENCH_MAX_MEMORY_CALLS = 1_000_000
 #: Longest ``fgam bench --pause-ms`` (a frame period of 1 s).
 BENCH_MAX_PAUSE_MS = 1000.0
-
-
-def size_arg(text: str) -> tuple[int, int]:
-    """An argparse type: ``HEIGHTxWIDTH`` as two integers (e.g. ``256x320``)."""
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected HEIGHTxWIDTH, e.g. 256x320, got {text!r}"
-        ) from None
-    return h, w
-
-
-def _fraction(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number from 0 to 1, got {text!r}") from None
-    if not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be from 0 to 1, got {text}")
-    return value
 
 
 #: Subcommands whose arguments and code live on the training side (``fgam.train``, torch).
@@ -306,25 +242,25 @@ def build_parser(training: bool = True) -> argparse.ArgumentParser:
         'an image that cannot be read gives {"image": ..., "error": ...}',
     )
     p.add_argument("--draw", type=Path, metavar="OUT.png", help="write an overlay of the result")
-    p.add_argument("--threads", type=_positive_int, help="onnxruntime threads")
+    p.add_argument("--threads", type=positive_int, help="onnxruntime threads")
     p.set_defaults(func=_cmd_localize)
 
     p = sub.add_parser("demo", help="localize a sample image with the bundled model")
     p.add_argument("--model", type=Path, help="model directory (default: the bundled model)")
     p.add_argument("--image", type=Path, help="an image of your own instead of a synthetic one")
     p.add_argument(
-        "--seed", type=_non_negative_int, default=2024, help="seed of the synthetic sample scene"
+        "--seed", type=non_negative_int, default=2024, help="seed of the synthetic sample scene"
     )
     p.add_argument("--out", type=Path, default=Path("fgam-demo.png"), help="overlay PNG to write")
     p.set_defaults(func=_cmd_demo)
 
     p = sub.add_parser("synth", help="render a synthetic labelled dataset")
     p.add_argument("--out", type=Path, required=True, help="output directory")
-    p.add_argument("--n", type=_positive_int, default=159, help="number of images")
-    p.add_argument("--seed", type=_non_negative_int, default=0, help="random seed")
+    p.add_argument("--n", type=positive_int, default=159, help="number of images")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="random seed")
     p.add_argument(
         "--glare",
-        type=_fraction,
+        type=fraction,
         metavar="FRACTION",
         help="share of scenes with an overexposed glare, 0 to 1 "
         "(default: the look's, 0.05 standard, 0.8 harsh)",
@@ -353,8 +289,8 @@ def build_parser(training: bool = True) -> argparse.ArgumentParser:
 
     p = sub.add_parser("split", help="split a COCO dataset into train and test files")
     p.add_argument("data", type=Path, help="COCO keypoints JSON")
-    p.add_argument("--test", type=_positive_int, required=True, help="number of test images")
-    p.add_argument("--seed", type=_non_negative_int, default=0, help="random seed")
+    p.add_argument("--test", type=positive_int, required=True, help="number of test images")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="random seed")
     p.add_argument("--out-train", type=Path, help="default: DATA-train.json")
     p.add_argument("--out-test", type=Path, help="default: DATA-test.json")
     p.set_defaults(func=_cmd_split)
@@ -382,7 +318,7 @@ def build_parser(training: bool = True) -> argparse.ArgumentParser:
         help="model directory of an original Tiny-YOLOv3 trained with "
         "`fgam train --arch yolov3-tiny` (adds its row)",
     )
-    p.add_argument("--tol", type=_positive_float, default=7.0, help="tolerance in px (default 7)")
+    p.add_argument("--tol", type=positive_float, default=7.0, help="tolerance in px (default 7)")
     p.add_argument("--report", type=Path, help="directory for the table and failure overlays")
     p.add_argument("--no-references", action="store_true", help="evaluate FGAM alone")
     p.add_argument("--json", action="store_true", help="print the rows as JSON, by exposure too")
@@ -392,14 +328,14 @@ def build_parser(training: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--model", type=Path, help="model directory (default: the bundled model)")
     p.add_argument(
         "--runs",
-        type=_number_in(int, 1, BENCH_MAX_RUNS),
+        type=number_in(int, 1, BENCH_MAX_RUNS),
         default=300,
         help=f"calls per mode, 1 to {BENCH_MAX_RUNS} (default 300)",
     )
-    p.add_argument("--threads", type=_positive_int, help="onnxruntime threads")
+    p.add_argument("--threads", type=positive_int, help="onnxruntime threads")
     p.add_argument(
         "--pause-ms",
-        type=_number_in(float, 0.0, BENCH_MAX_PAUSE_MS),
+        type=number_in(float, 0.0, BENCH_MAX_PAUSE_MS),
         default=33.0,
         help=f"pause before each call of the paced mode, 0 to {BENCH_MAX_PAUSE_MS:g} ms "
         "(default 33, a 30 fps frame period)",
@@ -418,7 +354,7 @@ def build_parser(training: bool = True) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--memory-calls",
-        type=_number_in(int, 0, BENCH_MAX_MEMORY_CALLS),
+        type=number_in(int, 0, BENCH_MAX_MEMORY_CALLS),
         default=0,
         help="also report the resident memory of a fresh process (no torch) that loads the "
         f"model and calls localize this many times, 0 to {BENCH_MAX_MEMORY_CALLS}",

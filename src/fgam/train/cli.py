@@ -12,7 +12,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from fgam.cli import size_arg
+from fgam._argtypes import size_arg
 from fgam.train.options import (
     ARCHS,
     DEFAULT_CROP,
