@@ -259,6 +259,45 @@ def test_review_writes_alarm_images_and_a_coco_file(reviewed_log, tmp_path, caps
     assert info["records"][1] == {"image_id": 1, "record_id": answers[2].id, "repeat": True}
 
 
+def test_the_uncorrected_review_file_is_refused_for_training(reviewed_log, tmp_path, capsys):
+    # Its labels are the model's candidates, wrong ones among them, until a person has
+    # corrected them (in CVAT or Label Studio, whose export has an info block of its own).
+    work, _ = reviewed_log
+    out = tmp_path / "review"
+    assert (
+        main(
+            [
+                "review",
+                "--db",
+                str(work / "r.sqlite"),
+                "--keep",
+                str(work / "kept"),
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    review = out / "review.json"
+    capsys.readouterr()
+    for argv in (
+        ["train", "--data", str(review), "--out", str(tmp_path / "model")],
+        ["evaluate", "--data", str(review)],
+        ["merge", str(review), str(review), "--out", str(tmp_path / "all.json")],
+    ):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert "this is fgam review's file of candidates, right and wrong, to correct" in err
+        assert "use the COCO keypoints file exported from there" in err
+    assert not (tmp_path / "model").exists() and not (tmp_path / "all.json").exists()
+    doc = json.loads(review.read_text())
+    doc["info"] = {"description": "", "contributor": "", "version": ""}  # as CVAT exports
+    corrected = out / "corrected.json"
+    corrected.write_text(json.dumps(doc))
+    assert main(["merge", str(corrected), "--out", str(tmp_path / "all.json")]) == 0
+    assert len(load_coco(tmp_path / "all.json").images) == 1
+
+
 def test_review_and_stats_errors_are_one_line(tmp_path, capsys):
     code = main(
         ["review", "--db", str(tmp_path / "x.sqlite"), "--keep", str(tmp_path)]

@@ -173,6 +173,28 @@ def _cmd_split(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_merge(args: argparse.Namespace) -> int:
+    from fgam._atomic import check_writable
+    from fgam.dataset import check_not_review, load_coco, merge_datasets, save_coco
+
+    out = Path(args.out)
+    if out.resolve() in {Path(d).resolve() for d in args.data}:
+        raise FgamError(f"--out {out} is one of the files to merge: name a new file")
+    check_writable(out)
+    datasets = []
+    for path in args.data:
+        dataset = load_coco(path)
+        check_not_review(dataset, path)
+        datasets.append(dataset)
+    merged = merge_datasets(datasets, out.parent, [str(p) for p in args.data])
+    merged.info = {"description": "fgam merge", "sources": [str(p) for p in args.data]}
+    save_coco(merged, out)
+    parts = ", ".join(f"{len(d.images)} from {p}" for d, p in zip(datasets, args.data, strict=True))
+    labels = sum(len(r.annotations) for r in merged.images)
+    print(f"{len(merged.images)} images ({parts}) and {labels} labels -> {out}")
+    return 0
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from fgam.evaluate import check_report, evaluate_command
 
@@ -294,6 +316,14 @@ def build_parser(training: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--out-train", type=Path, help="default: DATA-train.json")
     p.add_argument("--out-test", type=Path, help="default: DATA-test.json")
     p.set_defaults(func=_cmd_split)
+
+    p = sub.add_parser(
+        "merge",
+        help="merge COCO datasets into one (e.g. a training set and corrected alarm images)",
+    )
+    p.add_argument("data", type=Path, nargs="+", help="COCO keypoints JSON files, in order")
+    p.add_argument("--out", type=Path, required=True, help="the merged COCO file to write")
+    p.set_defaults(func=_cmd_merge)
 
     train = sub.add_parser("train", help="train a model on a COCO dataset (needs the train extra)")
     train.set_defaults(func=_cmd_train)

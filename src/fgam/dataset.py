@@ -46,7 +46,7 @@ import json
 import math
 import os
 from collections import Counter
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -65,6 +65,9 @@ __all__ = [
     "Dataset",
     "load_coco",
     "save_coco",
+    "REVIEW_DESCRIPTION",
+    "check_not_review",
+    "merge_datasets",
     "split_dataset",
     "split_paths",
 ]
@@ -574,6 +577,88 @@ def split_paths(data: str | os.PathLike) -> tuple[Path, Path]:
     ``<stem>-train.json`` and ``<stem>-test.json`` beside it."""
     stem = Path(data).with_suffix("")
     return Path(f"{stem}-train.json"), Path(f"{stem}-test.json")
+
+
+REVIEW_DESCRIPTION = "fgam review: alarm images and their candidates, to correct"
+"""The ``info.description`` of the COCO file ``fgam review`` writes: a file whose labels
+are the model's own candidates, right and wrong, until a person corrects them."""
+
+
+def check_not_review(dataset: Dataset, path: str | os.PathLike) -> None:
+    """Refuse `dataset`, read from `path`, where it is the file ``fgam review`` wrote, not
+    yet corrected: its labels are the model's candidates, wrong ones among them.
+
+    Raises
+    ------
+    DatasetError
+        Where its ``info.description`` is :data:`REVIEW_DESCRIPTION`.
+    """
+    if dataset.info.get("description") == REVIEW_DESCRIPTION:
+        raise DatasetError(
+            [
+                f"{path}: this is fgam review's file of candidates, right and wrong, to "
+                "correct: import it into CVAT or Label Studio, correct the boxes and points, "
+                "and use the COCO keypoints file exported from there (`fgam merge` adds it "
+                "to a training set)"
+            ]
+        )
+
+
+def merge_datasets(
+    datasets: Sequence[Dataset], root: str | os.PathLike, names: Sequence[str] | None = None
+) -> Dataset:
+    """One dataset of the images and labels of `datasets`, in their order.
+
+    Image and annotation ids are numbered afresh from 1. Categories of the same name are
+    one (the first dataset's id); a name new to the ones before gets the next free id.
+    ``file_name`` values are made relative to `root` (the folder of the file it is to be
+    saved in). `names` (one per dataset, e.g. its file) name them in the errors.
+
+    Raises
+    ------
+    DatasetError
+        One image file in more than one dataset, or twice in one, each named.
+    """
+    if not datasets:
+        raise InvalidArgument("no dataset to merge")
+    root = Path(root)
+    categories: list[dict] = []
+    by_name: dict[str, int] = {}
+    images: list[ImageRecord] = []
+    seen: dict[str, int] = {}  # image file -> the dataset (index) that holds it
+    problems: list[str] = []
+    ann_id = 1
+    names = [f"dataset {n + 1}" for n in range(len(datasets))] if names is None else names
+    for n, dataset in enumerate(datasets):
+        ids = {}
+        for cat in dataset.categories:
+            name = str(cat.get("name"))
+            if name not in by_name:
+                by_name[name] = max((c["id"] for c in categories), default=0) + 1
+                categories.append({**cat, "id": by_name[name]})
+            ids[cat["id"]] = by_name[name]
+        for rec in dataset.images:
+            target = os.path.abspath(dataset.path(rec))
+            if target in seen:
+                problems.append(
+                    f"{names[n]}: image {rec.id} {rec.file_name!r} is the file {target!r}, "
+                    f"already in {names[seen[target]]}"
+                )
+                continue
+            seen[target] = n
+            anns = []
+            for a in rec.annotations:
+                anns.append(
+                    replace(a, id=ann_id, image_id=len(images) + 1, category_id=ids[a.category_id])
+                )
+                ann_id += 1
+            relative = Path(os.path.relpath(target, os.path.abspath(root))).as_posix()
+            images.append(
+                replace(rec, id=len(images) + 1, file_name=relative, annotations=tuple(anns))
+            )
+    if problems:
+        raise DatasetError(problems)
+    return Dataset(root, images, categories)
 
 
 def _with_images(dataset: Dataset, images: Iterable[ImageRecord]) -> Dataset:

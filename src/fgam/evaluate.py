@@ -26,7 +26,7 @@ import numpy as np
 
 from fgam._atomic import atomic_write_text, check_writable
 from fgam._progress import progress
-from fgam.dataset import Dataset, load_coco
+from fgam.dataset import Dataset, check_not_review, load_coco
 from fgam.draw import write_overlay
 from fgam.errors import DatasetError, InvalidArgument
 from fgam.localizer import Localizer, Result
@@ -850,6 +850,7 @@ def _write_report(
 def evaluate_command(args: argparse.Namespace) -> int:
     """``fgam evaluate``: print table I for a test set."""
     dataset = load_coco(args.data)
+    check_not_review(dataset, args.data)
     _check_images(dataset, args.data)
     localizer = Localizer.load(args.model)
     sizes = Counter((r.height, r.width) for r in dataset.images)

@@ -5,8 +5,10 @@ alarmed requests to ``review/images/`` and writes ``review/review.json``, a COCO
 file (the category and layout :mod:`fgam.dataset` reads) with one annotation per candidate:
 every ROI the detector found, with the point the matcher put in it (accepted or turned down
 by a safeguard; a ROI where the matcher found no peak gets its box centre). Import it into
-CVAT or Label Studio, correct the boxes and points, export COCO keypoints, and add the
-images to the training set of the next ``fgam train``. The COCO ``info`` block says, per
+CVAT or Label Studio, correct the boxes and points, export COCO keypoints, and add them
+to the training set of the next ``fgam train`` with ``fgam merge`` (which, like ``fgam
+train`` and ``fgam evaluate``, refuses ``review.json`` itself:
+:func:`fgam.dataset.check_not_review`). The COCO ``info`` block says, per
 image, the log record, the alarm and each candidate's status and reasons.
 """
 
@@ -21,7 +23,14 @@ from pathlib import Path
 from typing import Any
 
 from fgam._atomic import atomic_write_with, check_writable
-from fgam.dataset import CATEGORY, Annotation, Dataset, ImageRecord, save_coco
+from fgam.dataset import (
+    CATEGORY,
+    REVIEW_DESCRIPTION,
+    Annotation,
+    Dataset,
+    ImageRecord,
+    save_coco,
+)
 from fgam.errors import FgamError
 from fgam.serve.log import open_readonly, query_rows
 from fgam.serve.store import kept_file
@@ -204,7 +213,7 @@ def write_review(
             }
         )
     info = {
-        "description": "fgam review: alarm images and their candidates, to correct",
+        "description": REVIEW_DESCRIPTION,
         "records": notes,
         "missing_images": missing,
     }

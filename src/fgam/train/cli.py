@@ -215,9 +215,11 @@ def options_from_args(args: argparse.Namespace) -> TrainOptions:
 
 def run_train(args: argparse.Namespace) -> int:
     """Run ``fgam train``; prints the model directory written."""
+    from fgam.dataset import check_not_review
     from fgam.train.pipeline import train_model
 
     dataset = _dataset(args.data)  # read once for both
+    check_not_review(dataset, args.data)
     for warning in dataset_warnings(dataset):
         print(f"fgam train: warning: {warning}", file=sys.stderr)
     note = label_count_note(dataset)

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from fgam._atomic import check_writable
-from fgam.dataset import Dataset, load_coco, split_dataset
+from fgam.dataset import Dataset, check_not_review, load_coco, split_dataset
 from fgam.errors import DatasetError, InvalidArgument
 from fgam.glare import GLARE_AGREE, GLARE_RADIUS
 from fgam.modeldir import ModelConfig
@@ -351,6 +351,7 @@ def _resume_schedule(
 def _train(options: TrainOptions, out: Path, report: Callable[[str], None] | None) -> Path:
     t_start = time.perf_counter()
     dataset = load_coco(options.data)
+    check_not_review(dataset, options.data)
     resume_state = None
     if options.resume and (out / LAST).is_file():
         resume_state = load_checkpoint(out / LAST)
