@@ -273,7 +273,7 @@ def pct(values: list[float], q: float) -> float:
 
 def server_cpu_ms(pid: int) -> tuple[float, float]:
     """CPU time (ms) the server process has used so far: its main thread's (the event loop:
-    HTTP and TCP parsing, the body's arrival, the replies) and all its threads' (Linux's
+    HTTP parsing, the body's arrival, the replies) and all its threads' (Linux's
     per-thread schedstat; NaN where there is none)."""
     main = total = 0
     try:
@@ -536,8 +536,9 @@ def _report(figures: dict) -> None:
         " worker,\n   hash = the wait for the SHA-256 (beside localizing where a core is free,"
         " else its time),\n   log = the row built and committed, rest = the rest inside the"
         " server, front end = round trip\n   minus the server's own time (HTTP parsing and"
-        " routing, event-loop hops, the reply, the\n   client; for TCP also the log's commit:"
-        " the row holds the timings, so not its own commit)"
+        " routing, event-loop hops, the reply, the\n   client; for TCP the line read and the"
+        " reply on the connection's own thread, and the\n   log's commit: the row holds the"
+        " timings, so not its own commit)"
     )
     names = {"hash_wait": "hash", "front_end": "front end"}
     cols = (*STEPS, "rest", "front_end")
@@ -546,7 +547,8 @@ def _report(figures: dict) -> None:
         print(f"  {key:9s} " + "".join(f"{r[c]:12.2f}" for c in cols))
     print(
         "\n   the server's CPU time per request (medians, ms): all its threads; its event"
-        " loop's thread\n   (parsing, the body's arrival, the reply); and all less its own"
+        " loop's thread\n   (HTTP parsing, the body's arrival, the reply; a TCP connection has"
+        " a thread of its own);\n   and all less its own"
         " decode + localize timings\n   (wall times: where those ran slowed by other work, a"
         " lower bound on the rest)"
     )

@@ -5,7 +5,9 @@ import re
 import select
 import socket
 import sqlite3
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
@@ -386,3 +388,61 @@ def test_a_connection_beyond_the_cap_is_refused_with_a_logged_ng(open_service):
     assert busy.startswith("NG busy: more than 1 connections; retry id="), busy
     row = logged(open_service, busy)
     assert row["status"] == "refused" and row["reason"] == "busy" and row["protocol"] == "tcp"
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_connections_localize_at_most_workers_at_once(tmp_path, workers):
+    # Each connection has a thread of its own; the localizing is held to the workers'
+    # slots all the same (counted around the real localizer's calls).
+    (tmp_path / "images").mkdir()
+    cv2.imwrite(str(tmp_path / "images" / "s.png"), scene_images(1)[0])
+    config = ServeConfig(
+        db=tmp_path / "r.sqlite", image_dir=tmp_path / "images", workers=workers, threads=1
+    )
+    service = CellService(config)
+    real, lock, count = service.localizer.localize, threading.Lock(), {"now": 0, "most": 0}
+
+    def counted(image):
+        with lock:
+            count["now"] += 1
+            count["most"] = max(count["most"], count["now"])
+        try:
+            time.sleep(0.05)  # a slow localize: the requests overlap
+            return real(image)
+        finally:
+            with lock:
+                count["now"] -= 1
+
+    service.localizer.localize = counted
+
+    def scenario(port: int) -> list[str]:
+        def one(_: int) -> str:
+            with connect(port) as s:
+                s.sendall(b"LOCALIZE - s.png\n")
+                return reply_of(s)
+
+        with ThreadPoolExecutor(4) as pool:
+            return list(pool.map(one, range(4)))
+
+    try:
+        replies = serve_during(service, scenario)
+    finally:
+        service.close()
+    assert all(r.startswith("OK ") for r in replies), replies
+    assert count["most"] == workers
+
+
+def test_stopping_ends_the_open_connections(open_service):
+    def scenario(port: int) -> socket.socket:
+        s = connect(port)
+        s.sendall(b"PING\n")
+        assert reply_of(s) == "OK\r\n"
+        return s  # left open, silent: the server is stopped meanwhile
+
+    t0 = time.monotonic()
+    s = serve_during(open_service, scenario)
+    try:
+        assert time.monotonic() - t0 < 5  # not the 300 s idle timeout
+        assert reply_of(s) == ""  # closed by the server
+    finally:
+        s.close()

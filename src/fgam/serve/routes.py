@@ -206,7 +206,7 @@ async def localize_response(request: Request, station: str | None) -> Response:
         loop = asyncio.get_running_loop()
         answer = await loop.run_in_executor(
             service.pool,
-            service.localize,
+            service.localize_in_slot,
             data,
             name,
             calib,

@@ -16,7 +16,9 @@ import re
 import sqlite3
 import threading
 import time
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -272,6 +274,9 @@ class CellService:
         self.stats_cache = StatsCache(self.log)
         self.capacity = config.workers + config.queue
         self.pool = ThreadPoolExecutor(config.workers, thread_name_prefix="fgam-localize")
+        # The HTTP front end localizes on the pool's threads, the TCP one on its
+        # connections' threads: both take one of these slots first.
+        self._slots = threading.BoundedSemaphore(config.workers)
         # The SHA-256 of a body runs beside its localizing while a core is left over by
         # the workers localizing at that moment; else in turn (see :meth:`localize`).
         self._cores = physical_cores()
@@ -299,6 +304,18 @@ class CellService:
         """Give back a slot taken by :meth:`try_admit`."""
         with self._lock:
             self._in_flight -= 1
+
+    @contextmanager
+    def worker_slot(self) -> Iterator[None]:
+        """Hold one of the ``workers`` slots: at most that many requests localize at once,
+        over HTTP and TCP together (the wait for one is the request's ``queue`` time)."""
+        with self._slots:
+            yield
+
+    def localize_in_slot(self, *args: Any) -> Answer:
+        """:meth:`localize` (same arguments) in a :meth:`worker_slot`."""
+        with self._slots:
+            return self.localize(*args)
 
     @property
     def in_flight(self) -> int:

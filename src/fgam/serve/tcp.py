@@ -24,13 +24,21 @@ connections that have not yet authenticated are capped apart from the authentica
 (:data:`MAX_PENDING` in all, :data:`MAX_PENDING_PER_HOST` from one address): silent
 connections cannot hold the slots of the robots that know the token. A later ``AUTH`` on
 an authenticated connection is checked too (``NG auth: wrong token``, the connection kept).
+
+Each connection is served on a thread of its own, with blocking reads and writes: a robot
+keeps one connection open and sends one line at a time, and its request is read, localized,
+logged and answered on that thread, with no hand-off to an event loop or a worker pool and
+back (half a millisecond per request on a busy 2-core machine). At most ``--workers``
+requests localize at once, over TCP and HTTP together (:meth:`CellService.worker_slot`).
 """
 
 from __future__ import annotations
 
 import asyncio
 import hmac
-import sys
+import selectors
+import socket
+import threading
 import time
 
 from fgam.calibration import Calibration
@@ -110,25 +118,106 @@ def _token_matches(given: str, token: str) -> bool:
     return hmac.compare_digest(given.strip().encode(), token.encode())
 
 
-def _peer(writer: asyncio.StreamWriter) -> tuple[str, str]:
-    """The client as ``address:port`` (for the log) and its address alone."""
-    peer = writer.get_extra_info("peername")
-    if isinstance(peer, tuple):
-        return f"{peer[0]}:{peer[1]}", str(peer[0])
-    return str(peer), str(peer)
+SEND_TIMEOUT = 30.0
+"""Seconds a reply may take to leave; a client that stops reading loses its connection."""
+
+LINGER_S = 1.0
+"""Seconds a closing connection waits for its client to close too (its unread lines are
+read and dropped, so that the last reply is not lost to a reset)."""
 
 
-async def _read_line(reader: asyncio.StreamReader, timeout: float) -> bytes:
-    """The next line, under a time limit (``asyncio.timeout`` where there is one: unlike
-    ``wait_for`` it reads in this task rather than in a new one per line)."""
-    if sys.version_info >= (3, 11):
-        async with asyncio.timeout(timeout):
-            return await reader.readuntil(b"\n")
-    return await asyncio.wait_for(reader.readuntil(b"\n"), timeout)
+class _Closed(Exception):
+    """The client closed its side; `partial` holds the bytes of a line it never ended."""
+
+    def __init__(self, partial: bytes):
+        self.partial = partial
+
+
+class _TooLong(Exception):
+    """A line longer than :data:`MAX_LINE`."""
+
+
+class _Connection:
+    """A client's socket, read line by line and written reply by reply (blocking)."""
+
+    def __init__(self, sock: socket.socket, peer: object):
+        self.sock = sock
+        if isinstance(peer, tuple):
+            self.client, self.host = f"{peer[0]}:{peer[1]}", str(peer[0])
+        else:
+            self.client = self.host = str(peer)
+        self._buffer = bytearray()
+
+    def readline(self, timeout: float) -> bytes:
+        """The next line, with its ``\\n``, all of it within `timeout` seconds.
+
+        Raises
+        ------
+        TimeoutError, _Closed, _TooLong
+        """
+        deadline = time.monotonic() + timeout
+        while True:
+            end = self._buffer.find(b"\n")
+            if end > MAX_LINE or (end < 0 and len(self._buffer) > MAX_LINE):
+                raise _TooLong
+            if end >= 0:
+                line = bytes(self._buffer[: end + 1])
+                del self._buffer[: end + 1]
+                return line
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TimeoutError
+            self.sock.settimeout(left)
+            chunk = self.sock.recv(65536)  # TimeoutError (socket.timeout) past the deadline
+            if not chunk:
+                raise _Closed(bytes(self._buffer))
+            self._buffer += chunk
+
+    def send(self, reply: bytes) -> None:
+        self.sock.settimeout(SEND_TIMEOUT)
+        self.sock.sendall(reply)
+
+    def close(self) -> None:
+        """Send the end of the stream, read what the client still sends for up to
+        :data:`LINGER_S`, then close: closing a socket with unread bytes would reset the
+        connection, and the client could lose the reply sent last."""
+        try:
+            self.sock.shutdown(socket.SHUT_WR)
+            deadline = time.monotonic() + LINGER_S
+            while (left := deadline - time.monotonic()) > 0:
+                self.sock.settimeout(left)
+                if not self.sock.recv(65536):
+                    break
+        except OSError:
+            pass
+        finally:
+            self.sock.close()
+
+
+def _listeners(host: str, port: int) -> list[socket.socket]:
+    """Listening sockets on every address `host` resolves to, as ``asyncio.start_server``
+    binds them (OSError where none can be bound)."""
+    infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    out: list[socket.socket] = []
+    try:
+        for family, kind, proto, _, address in dict.fromkeys(infos):
+            sock = socket.socket(family, kind, proto)
+            out.append(sock)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            if family == socket.AF_INET6:
+                sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 1)
+            sock.bind(address)
+            sock.listen(128)
+    except OSError:
+        for sock in out:
+            sock.close()
+        raise
+    return out
 
 
 class TcpServer:
-    """Serve the line protocol for `service` on an asyncio event loop.
+    """Serve the line protocol for `service`: a thread accepts, one thread per connection
+    serves it.
 
     Parameters
     ----------
@@ -167,88 +256,141 @@ class TcpServer:
         self.auth_timeout = auth_timeout
         self.max_pending = max_pending
         self.max_pending_per_host = max_pending_per_host
+        self._lock = threading.Lock()  # the counts below, and the connections' set
         self._connections = 0
         self._pending: dict[str, int] = {}  # client address -> connections awaiting AUTH
         self._busy_rows = 0  # NG busy refusals being logged
-        self._server: asyncio.AbstractServer | None = None
+        self._open: set[_Connection] = set()
+        self._threads: set[threading.Thread] = set()
+        self._listening: list[socket.socket] = []
+        self._wake_r: socket.socket | None = None
+        self._wake_w: socket.socket | None = None
+        self._acceptor: threading.Thread | None = None
 
     async def start(self) -> None:
-        """Start listening."""
-        self._server = await asyncio.start_server(
-            self._handle, self.host, self.port, limit=MAX_LINE
-        )
+        """Start listening (OSError where the address cannot be bound)."""
+        self._listening = _listeners(self.host, self.port)
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._acceptor = threading.Thread(target=self._accept, name="fgam-tcp-accept", daemon=True)
+        self._acceptor.start()
 
     async def stop(self) -> None:
-        """Stop listening and close the connections."""
-        if self._server is not None:
-            self._server.close()
-            await self._server.wait_closed()
+        """Stop listening, end the connections and wait for their threads."""
+        if self._acceptor is None:
+            return
+        await asyncio.get_running_loop().run_in_executor(None, self._stop)
 
-    async def _refuse(self, exc: Refused, client: str, station: str | None = None) -> bytes:
+    def _stop(self) -> None:
+        assert self._wake_w is not None and self._acceptor is not None
+        self._wake_w.send(b"x")
+        self._acceptor.join()
+        with self._lock:
+            for conn in self._open:
+                try:
+                    conn.sock.shutdown(socket.SHUT_RDWR)  # its thread's read ends
+                except OSError:
+                    pass
+            threads = list(self._threads)
+        for thread in threads:
+            thread.join(SEND_TIMEOUT)
+        for sock in (*self._listening, self._wake_r, self._wake_w):
+            if sock is not None:
+                sock.close()
+        self._acceptor = None
+
+    def _accept(self) -> None:
+        with selectors.DefaultSelector() as selector:
+            for sock in self._listening:
+                selector.register(sock, selectors.EVENT_READ)
+            selector.register(self._wake_r, selectors.EVENT_READ)
+            while True:
+                for key, _ in selector.select():
+                    if key.fileobj is self._wake_r:
+                        return
+                    try:
+                        sock, peer = key.fileobj.accept()  # type: ignore[union-attr]
+                    except OSError:
+                        continue  # the client went away before it was accepted
+                    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                    conn = _Connection(sock, peer)
+                    thread = threading.Thread(
+                        target=self._handle, args=(conn,), name="fgam-tcp", daemon=True
+                    )
+                    with self._lock:
+                        self._open.add(conn)
+                        self._threads.add(thread)
+                    thread.start()
+
+    def _refuse(self, exc: Refused, client: str, station: str | None = None) -> bytes:
         if exc.record_id is None:
-            loop = asyncio.get_running_loop()
-            await loop.run_in_executor(None, self.service.refuse, exc, "tcp", client, station)
+            self.service.refuse(exc, "tcp", client, station)
         return _ng(exc.code, exc.message, exc.record_id)
 
-    async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        client, host = _peer(writer)
+    def _handle(self, conn: _Connection) -> None:
         try:
             if self.service.config.token is None:
-                await self._admit(reader, writer, client)
+                self._admit(conn)
             else:
-                await self._authenticate(reader, writer, client, host)
-        except (ConnectionError, OSError):
-            pass
+                self._authenticate(conn)
+        except OSError:
+            pass  # the client went away, or the server stops
         finally:
-            await self._close(writer)
+            conn.close()
+            with self._lock:
+                self._open.discard(conn)
+                self._threads.discard(threading.current_thread())
 
-    async def _authenticate(
-        self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, client: str, host: str
-    ) -> None:
+    def _authenticate(self, conn: _Connection) -> None:
         """Hold one of the slots of the connections awaiting AUTH while the first line is
         read and checked; serve the connection once it has authenticated."""
-        full = self._pending_full(host)
+        host = conn.host
+        with self._lock:
+            full = self._pending_full(host)
+            if full is None:
+                self._pending[host] = self._pending.get(host, 0) + 1
         if full is not None:
-            writer.write(await self._busy(full, client))
+            conn.send(self._busy(full, conn.client))
             return
-        self._pending[host] = self._pending.get(host, 0) + 1
         try:
-            authed = await self._first_line(reader, writer, client)
+            authed = self._first_line(conn)
         finally:
-            self._pending[host] -= 1
-            if not self._pending[host]:
-                del self._pending[host]
+            with self._lock:
+                self._pending[host] -= 1
+                if not self._pending[host]:
+                    del self._pending[host]
         if authed:
-            await self._admit(reader, writer, client, b"OK\r\n")
+            self._admit(conn, b"OK\r\n")
 
     def _pending_full(self, host: str) -> str | None:
         """Why a new connection from `host` finds no slot among those awaiting AUTH; None
-        when there is one."""
+        when there is one (called under the lock)."""
         if self._pending.get(host, 0) >= self.max_pending_per_host:
             return f"more than {self.max_pending_per_host} connections from {host} await AUTH"
         if sum(self._pending.values()) >= self.max_pending:
             return f"more than {self.max_pending} connections await AUTH"
         return None
 
-    async def _busy(self, why: str, client: str) -> bytes:
+    def _busy(self, why: str, client: str) -> bytes:
         """``NG busy`` for a connection refused for want of a slot: logged while fewer than
         :data:`MAX_BUSY_ROWS` are, else at once without a row."""
         refusal = Refused(503, "busy", f"{why}; retry")
-        if self._busy_rows >= MAX_BUSY_ROWS:
+        with self._lock:
+            logging = self._busy_rows < MAX_BUSY_ROWS
+            if logging:
+                self._busy_rows += 1
+        if not logging:
             return _ng(refusal.code, refusal.message)
-        self._busy_rows += 1
         try:
-            return await self._refuse(refusal, client)
+            return self._refuse(refusal, client)
         finally:
-            self._busy_rows -= 1
+            with self._lock:
+                self._busy_rows -= 1
 
-    async def _first_line(
-        self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, client: str
-    ) -> bool:
+    def _first_line(self, conn: _Connection) -> bool:
         """Read the first line within the AUTH deadline: True for ``AUTH`` with the right
         token; else False, after the ``NG`` that says why."""
         late = Refused(401, "auth", f"no AUTH <token> line within {self.auth_timeout:g} s")
-        raw = await self._next_line(reader, writer, client, self.auth_timeout, late)
+        raw = self._next_line(conn, self.auth_timeout, late)
         if raw is None:
             return False
         try:
@@ -258,72 +400,61 @@ class TcpServer:
             if not _token_matches(rest, self.service.config.token or ""):
                 raise Refused(401, "auth", "wrong token")
         except Refused as exc:
-            writer.write(await self._refuse(exc, client))
+            conn.send(self._refuse(exc, conn.client))
             return False
         return True
 
-    async def _admit(
-        self,
-        reader: asyncio.StreamReader,
-        writer: asyncio.StreamWriter,
-        client: str,
-        greeting: bytes = b"",
-    ) -> None:
+    def _admit(self, conn: _Connection, greeting: bytes = b"") -> None:
         """Take a connection slot and serve the connection, or refuse it (``NG busy``)."""
-        if self._connections >= self.max_connections:
-            writer.write(await self._busy(f"more than {self.max_connections} connections", client))
+        with self._lock:
+            admitted = self._connections < self.max_connections
+            if admitted:
+                self._connections += 1
+        if not admitted:
+            conn.send(self._busy(f"more than {self.max_connections} connections", conn.client))
             return
-        self._connections += 1
         try:
             if greeting:
-                writer.write(greeting)
-                await writer.drain()
-            await self._serve(reader, writer, client)
+                conn.send(greeting)
+            self._serve(conn)
         finally:
-            self._connections -= 1
+            with self._lock:
+                self._connections -= 1
 
-    async def _serve(
-        self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, client: str
-    ) -> None:
+    def _serve(self, conn: _Connection) -> None:
         """Answer request lines until the client quits, goes silent or breaks the protocol."""
-        while (raw := await self._next_line(reader, writer, client, self.idle_timeout)) is not None:
-            reply, close = await self._line(raw, client)
-            writer.write(reply)
-            await writer.drain()
+        while (raw := self._next_line(conn, self.idle_timeout)) is not None:
+            reply, close = self._line(raw, conn.client)
+            conn.send(reply)
             if close:
                 return
 
-    async def _next_line(
-        self,
-        reader: asyncio.StreamReader,
-        writer: asyncio.StreamWriter,
-        client: str,
-        timeout: float,
-        late: Refused | None = None,
+    def _next_line(
+        self, conn: _Connection, timeout: float, late: Refused | None = None
     ) -> bytes | None:
         """The next line within `timeout`; None when the connection is to end, after the
         ``NG`` that says why (`late` on a timeout; none there by default)."""
         try:
-            return await _read_line(reader, timeout)
-        except asyncio.IncompleteReadError as exc:
+            return conn.readline(timeout)
+        except _Closed as exc:
             refusal = None
             if exc.partial.strip():
                 refusal = Refused(400, "request", "a request line must end with a newline")
-        except asyncio.LimitOverrunError:
+        except _TooLong:
             refusal = Refused(400, "request", f"line longer than {MAX_LINE} bytes")
-        except (TimeoutError, asyncio.TimeoutError):
+        except TimeoutError:
             refusal = late
         if refusal is not None:
-            writer.write(await self._refuse(refusal, client))
+            conn.send(self._refuse(refusal, conn.client))
         return None
 
-    async def _line(self, raw: bytes, client: str) -> tuple[bytes, bool]:
+    def _line(self, raw: bytes, client: str) -> tuple[bytes, bool]:
         """Answer one request line of a connection being served (authenticated, or to a
         server without a token): (reply, close the connection)."""
         try:
             word, rest = _split(_decode(raw))
         except Refused as exc:
-            return await self._refuse(exc, client), False
+            return self._refuse(exc, client), False
         cmd = word.upper()
         if cmd == "PING":
             return b"OK\r\n", False
@@ -333,20 +464,19 @@ class TcpServer:
             token = self.service.config.token
             if token is None or _token_matches(rest, token):
                 return b"OK\r\n", False
-            return await self._refuse(Refused(401, "auth", "wrong token"), client), False
+            return self._refuse(Refused(401, "auth", "wrong token"), client), False
         if cmd != "LOCALIZE":
             what = f"unknown command {_clean(word, 20)!r}" if word else "empty line"
             exc = Refused(400, "request", f"{what}; use LOCALIZE <station> <file>, PING or QUIT")
-            return await self._refuse(exc, client), False
-        return await self._localize(rest, client), False
+            return self._refuse(exc, client), False
+        return self._localize(rest, client), False
 
-    async def _localize(self, rest: str, client: str) -> bytes:
+    def _localize(self, rest: str, client: str) -> bytes:
         arrived, t0 = time.time(), time.perf_counter()
         svc = self.service
         station_arg, name = _split(rest)
         station = None if station_arg in ("", "-") else station_arg
         name = name.strip()
-        loop = asyncio.get_running_loop()
         try:
             if not name:
                 raise Refused(400, "request", "usage: LOCALIZE <station> <file>")
@@ -354,13 +484,12 @@ class TcpServer:
             if not svc.try_admit():
                 raise Refused(503, "busy", "the server is busy; retry in a second")
         except Refused as exc:
-            return await self._refuse(exc, client, station)
+            return self._refuse(exc, client, station)
         try:
-            answer = await loop.run_in_executor(
-                svc.pool, self._run, name, station, calib, client, arrived, t0
-            )
+            with svc.worker_slot():
+                answer = self._run(name, station, calib, client, arrived, t0)
         except Refused as exc:
-            return await self._refuse(exc, client, station)
+            return self._refuse(exc, client, station)
         finally:
             svc.release()
         if not answer.ok:
@@ -377,7 +506,7 @@ class TcpServer:
         arrived: float,
         t0: float,
     ) -> Answer:
-        # On a worker thread: the file is read there, off the event loop.
+        # Once a worker slot is taken: the file is read, then localized.
         t_worker = time.perf_counter()
         svc = self.service
         try:
@@ -387,12 +516,3 @@ class TcpServer:
         return svc.localize(
             data, station, calib, "tcp", client, arrived, t0, time.perf_counter(), t_worker
         )
-
-    @staticmethod
-    async def _close(writer: asyncio.StreamWriter) -> None:
-        try:
-            await writer.drain()
-            writer.close()
-            await writer.wait_closed()
-        except (ConnectionError, OSError):
-            pass
