@@ -29,7 +29,7 @@ from _serve import (  # noqa: E402
 
 from fgam.calibration import Calibration, fit_calibration  # noqa: E402
 from fgam.serve.service import CellService, ServeConfig  # noqa: E402
-from fgam.serve.tcp import MAX_PENDING_PER_HOST, TcpServer  # noqa: E402
+from fgam.serve.tcp import MAX_BUSY_ROWS, MAX_PENDING_PER_HOST, TcpServer  # noqa: E402
 
 TOKEN = "s3cret-token-0123456789"
 
@@ -446,3 +446,23 @@ def test_stopping_ends_the_open_connections(open_service):
         assert reply_of(s) == ""  # closed by the server
     finally:
         s.close()
+
+
+def test_a_flood_of_connections_gets_no_thread_each(token_service):
+    # Beyond the connections served, awaiting AUTH and being refused with a row, a new
+    # connection is answered NG busy at once by the accepting thread.
+    def scenario(port: int) -> tuple[list[str], int]:
+        before = threading.active_count()
+        socks = [connect(port) for _ in range(80)]
+        try:
+            replies = [reply_of(s) for s in socks[1:]]  # the first awaits its AUTH
+            return replies, threading.active_count() - before
+        finally:
+            for s in socks:
+                s.close()
+
+    cap = dict(max_connections=1, max_pending=1, max_pending_per_host=1)
+    replies, threads = serve_during(token_service, scenario, auth_timeout=30, **cap)
+    assert all(r.startswith("NG busy: ") for r in replies), set(replies)
+    assert any("being served or refused; retry\r\n" in r for r in replies)  # turned away
+    assert threads <= 1 + 1 + MAX_BUSY_ROWS  # (+ the acceptor, counted in `before`)

@@ -194,6 +194,18 @@ class _Connection:
             self.sock.close()
 
 
+def _turn_away(sock: socket.socket, threads: int) -> None:
+    """``NG busy`` without a row, from the accepting thread, and close: a flood of
+    connections gets no thread each."""
+    try:
+        sock.setblocking(False)
+        sock.send(_ng("busy", f"{threads} connections are being served or refused; retry"))
+    except OSError:
+        pass
+    finally:
+        sock.close()
+
+
 def _listeners(host: str, port: int) -> list[socket.socket]:
     """Listening sockets on every address `host` resolves to, as ``asyncio.start_server``
     binds them (OSError where none can be bound)."""
@@ -317,9 +329,20 @@ class TcpServer:
                         target=self._handle, args=(conn,), name="fgam-tcp", daemon=True
                     )
                     with self._lock:
-                        self._open.add(conn)
-                        self._threads.add(thread)
-                    thread.start()
+                        crowded = len(self._threads) >= self._most_threads
+                        if not crowded:
+                            self._open.add(conn)
+                            self._threads.add(thread)
+                    if crowded:
+                        _turn_away(sock, len(self._threads))
+                    else:
+                        thread.start()
+
+    @property
+    def _most_threads(self) -> int:
+        """Connection threads at most: those served, those awaiting AUTH, and those
+        answered ``NG busy`` with a row; a connection beyond them is turned away at once."""
+        return self.max_connections + self.max_pending + MAX_BUSY_ROWS
 
     def _refuse(self, exc: Refused, client: str, station: str | None = None) -> bytes:
         if exc.record_id is None:
