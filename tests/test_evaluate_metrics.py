@@ -105,6 +105,14 @@ def test_wrong_candidates_are_those_beyond_the_tolerance_and_the_closest_is_repo
     assert "0.25, lies 2.15 below its threshold 2.40" in format_table([row])
     row.top_wrong_logit = 3.0
     assert "3.00, lies 0.60 above its threshold" in format_table([row])
+    # each against the threshold it had to exceed: the one nearest its own is reported
+    scores[0].wrong_thresholds = [-1.0, 4.0]
+    scores[1].wrong_thresholds = [2.4]
+    row = score_rows("FGAM", scores, ["a", "b"], threshold=2.4)
+    assert (row.top_wrong_logit, row.threshold) == (-1.5, -1.0)
+    assert "closest to being accepted, at logit -1.50, lies 0.50 below its threshold -1.00" in (
+        format_table([row])
+    )
     # The wrong candidates above their own ROI's threshold, and what stopped them.
     from fgam.evaluate import stopped_candidates
 

@@ -107,7 +107,8 @@ class ImageScore:
     its prediction (NaN when missed, or when the model gives no point); `clipped` the
     clipped share of its patch (see :func:`clipped_shares`), empty when not measured;
     `wrong_logits` the accept rule's logits of the wrong candidates it judged (FGAM only,
-    :func:`wrong_candidate_logits`); `stopped` those the rule alone would accept, with what
+    :func:`wrong_candidate_logits`) and `wrong_thresholds` the threshold each had to exceed
+    (empty: the rule's, for all); `stopped` those the rule alone would accept, with what
     turned them down (FGAM only, :func:`stopped_candidates`); `miss_causes` the
     :data:`fgam.misses.MISS_CAUSES` key of each missed label (FGAM only).
     """
@@ -123,6 +124,7 @@ class ImageScore:
     label_errors: list[float] = field(default_factory=list)
     clipped: list[float] = field(default_factory=list)
     wrong_logits: list[float] = field(default_factory=list)
+    wrong_thresholds: list[float] = field(default_factory=list)
     miss_causes: list[str] = field(default_factory=list)
     stopped: list[dict] = field(default_factory=list)
 
@@ -137,8 +139,9 @@ class Row:
     """One row of table I.
 
     For FGAM, `wrong_candidates` counts the wrong candidates its accept rule judged,
-    `top_wrong_logit` is the highest logit among them (None: none) and `threshold` the
-    rule's (None for the other rows, and for a model without a rule); `stopped` lists the
+    `top_wrong_logit` is the logit of the one that came nearest the threshold it had to
+    exceed (None: none) and `threshold` that threshold (the rule's where none was judged;
+    None for the other rows, and for a model without a rule); `stopped` lists the
     wrong candidates the rule alone would accept, each with its image and the other
     safeguards' checks that turned it down (:func:`stopped_candidates`); `misses` counts its
     misses by the stage that lost them (:func:`fgam.misses.count_causes`; empty for the
@@ -416,6 +419,16 @@ def score_rows(
     fp = sum(s.fp for s in scores)
     fn = sum(s.fn for s in scores)
     errors = [e for s in scores for e in s.errors]
+    judged = [
+        (logit, own)
+        for s in scores
+        for logit, own in zip(
+            s.wrong_logits, s.wrong_thresholds or [threshold] * len(s.wrong_logits), strict=True
+        )
+    ]
+    nearest = (None, None)  # a model without a rule
+    if threshold is not None:
+        nearest = max(judged, key=lambda lt: lt[0] - lt[1], default=(None, threshold))
     return Row(
         model=name,
         tp=tp,
@@ -434,8 +447,8 @@ def score_rows(
         fn_overexposed=sum(s.fn_overexposed for s in scores),
         by_exposure=_by_exposure(scores),
         wrong_candidates=sum(len(s.wrong_logits) for s in scores),
-        top_wrong_logit=max((v for s in scores for v in s.wrong_logits), default=None),
-        threshold=threshold,
+        top_wrong_logit=nearest[0],
+        threshold=nearest[1],
         misses=count_causes(c for s in scores for c in s.miss_causes) if causes else {},
         stopped=[c for s in scores for c in s.stopped],
     )
@@ -574,7 +587,9 @@ def evaluate(
         fgam_results.append(result)
         preds = np.array([(p.x, p.y) for p in result.points]).reshape(-1, 2)
         score = score_image(preds, labels, tol, result.timings_ms["total"], over, clipped)
-        score.wrong_logits = wrong_candidate_logits(judged, labels, tol)
+        wrong = wrong_candidates(judged, labels, tol)
+        score.wrong_logits = [c.logit for c in wrong]
+        score.wrong_thresholds = [c.threshold for c in wrong]
         stopped = stopped_candidates(judged, labels, tol)
         score.stopped = [{"image": rec.file_name, **c} for c in stopped]
         missed = [j for j, found in enumerate(score.found) if not found]
@@ -708,7 +723,7 @@ def format_table(rows: Sequence[Row], tol: float = 7.0) -> str:
         else:
             side = threshold_gap(fgam.top_wrong_logit, fgam.threshold)
             foot += (
-                f"{tol:g} px of a label); the highest logit among them, "
+                f"{tol:g} px of a label); the one closest to being accepted, at logit "
                 f"{fgam.top_wrong_logit:.2f}, lies {side} its threshold {fgam.threshold:.2f}.\n"
             )
         if fgam.stopped:

@@ -39,8 +39,12 @@ The fit (:func:`fit_verifier`) takes positives (candidates within the tolerance 
 and negatives (every other candidate: rival peaks in the windows, matches in detector
 boxes that hold no label, peaks on distractors the detector fires on at low confidence),
 cross-validates over whole images, and sets the threshold above every held-out negative
-with a margin, so that the rule gives no false accept in cross-validation. Its figures are
-kept with the rule in the model's ``fgam.json``.
+with a margin, so that the rule gives no false accept in cross-validation. A candidate
+whose patch holds no clipped pixel is held to a threshold of its own, above every held-out
+negative that holds none either (``threshold_unclipped``, never above ``threshold``): the
+wrong candidates of the glare copies, on distractors a laid-over glare has washed out,
+set the threshold for the points under glare, not for every point of a line whose images
+have no glare. Its figures are kept with the rule in the model's ``fgam.json``.
 """
 
 from __future__ import annotations
@@ -404,6 +408,10 @@ class Verifier:
         The features it weighs, in the order of `mean`, `scale` and `weights`:
         :data:`FEATURES`, or :data:`LEGACY_FEATURES` in rules fitted before the glare
         features.
+    threshold_unclipped : float or None
+        The threshold of a candidate whose ``clipped`` feature is 0 (no pixel of its patch
+        clipped), at most `threshold`; None (rules fitted before it, and rules without the
+        ``clipped`` feature): `threshold` for every candidate. See :meth:`thresholds`.
     """
 
     mean: tuple[float, ...]
@@ -416,6 +424,7 @@ class Verifier:
     cv: dict[str, Any] = field(default_factory=dict)
     any_context: bool = False
     features: tuple[str, ...] = FEATURES
+    threshold_unclipped: float | None = None
     unit_contexts: list[np.ndarray] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -435,6 +444,16 @@ class Verifier:
             raise InvalidModel("the verifier's numbers must be finite, its scales positive")
         if not (np.isfinite(self.point_radius) and self.point_radius > 0):
             raise InvalidModel(f"point_radius must be positive, got {self.point_radius}")
+        if self.threshold_unclipped is not None:
+            if "clipped" not in self.features:
+                raise InvalidModel("threshold_unclipped needs a rule with the clipped feature")
+            if not (
+                np.isfinite(self.threshold_unclipped) and self.threshold_unclipped <= self.threshold
+            ):
+                raise InvalidModel(
+                    f"threshold_unclipped must be a number at most threshold "
+                    f"{self.threshold}, got {self.threshold_unclipped}"
+                )
 
     def logit(self, features: np.ndarray) -> np.ndarray:
         """Logits of ``(n, len(FEATURES))`` features (higher: more likely right).
@@ -450,9 +469,18 @@ class Verifier:
         design = _design(x, self.mean, self.scale, self.features.index("net_dist"))
         return design @ np.asarray(self.weights) + float(self.bias)
 
+    def thresholds(self, features: np.ndarray) -> np.ndarray:
+        """The threshold of each of ``(n, len(FEATURES))`` candidates: `threshold`, or
+        `threshold_unclipped` for those whose ``clipped`` feature is 0."""
+        x = np.atleast_2d(features)
+        out = np.full(len(x), self.threshold)
+        if self.threshold_unclipped is not None:
+            out[x[:, FEATURES.index("clipped")] == 0] = self.threshold_unclipped
+        return out
+
     def accepts(self, features: np.ndarray) -> np.ndarray:
         """Boolean ``(n,)``: which candidates the rule accepts."""
-        return self.logit(features) > self.threshold
+        return self.logit(features) > self.thresholds(features)
 
     def to_dict(self) -> dict[str, Any]:
         """The rule as plain JSON types (the context templates are stored apart)."""
@@ -463,6 +491,9 @@ class Verifier:
             "weights": [float(v) for v in self.weights],
             "bias": float(self.bias),
             "threshold": float(self.threshold),
+            "threshold_unclipped": (
+                None if self.threshold_unclipped is None else float(self.threshold_unclipped)
+            ),
             "point_radius": float(self.point_radius),
             "any_context": bool(self.any_context),
             "cv": self.cv,
@@ -488,6 +519,11 @@ class Verifier:
                 cv=dict(data.get("cv", {})),
                 any_context=_flag(data.get("any_context", False)),
                 features=tuple(names),
+                threshold_unclipped=(
+                    None
+                    if data.get("threshold_unclipped") is None
+                    else _number(data["threshold_unclipped"])
+                ),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise InvalidModel(f"verifier is malformed: {exc}") from exc
@@ -728,9 +764,19 @@ def fit_verifier(
     loss, penalty, held = best
     top_negative = float(held[y == 0].max()) if n_neg else float(held[y > 0].min()) - margin
     threshold = top_negative + margin
+    # Candidates without a clipped pixel: above every held-out negative without one.
+    threshold_unclipped = None
+    if "clipped" in names:
+        unclipped = x[:, names.index("clipped")] == 0
+        negatives = held[(y == 0) & unclipped]
+        top = float(negatives.max()) if negatives.size else top_negative
+        threshold_unclipped = min(threshold, top + margin)
+        per_candidate = np.where(unclipped, threshold_unclipped, threshold)
+    else:
+        per_candidate = np.full(len(y), threshold)
     w = _fit_logistic(design, y, penalty, signs=signs)
-    false_accepts = int(np.sum((held > threshold) & (y == 0)))
-    false_rejects = int(np.sum((held <= threshold) & (y > 0)))
+    false_accepts = int(np.sum((held > per_candidate) & (y == 0)))
+    false_rejects = int(np.sum((held <= per_candidate) & (y > 0)))
     cv = {
         "folds": int(folds),
         "images": int(len(images)),
@@ -739,6 +785,9 @@ def fit_verifier(
         "penalty": float(penalty),
         "log_loss": round(loss, 4),
         "threshold": round(threshold, 4),
+        "threshold_unclipped": None
+        if threshold_unclipped is None
+        else round(threshold_unclipped, 4),
         "margin": float(margin),
         "highest_negative_logit": round(top_negative, 4),
         "false_accepts": false_accepts,
@@ -756,6 +805,7 @@ def fit_verifier(
         cv=cv,
         any_context=any_context,
         features=names,
+        threshold_unclipped=threshold_unclipped,
     )
     return VerifierFit(verifier, "fitted", held)
 
