@@ -40,7 +40,19 @@ def test_missing_image_is_one_line_and_exit_2(tmp_path, capsys):
     code = main(["localize", str(tmp_path / "absent.png")])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2
-    assert len(err) == 1 and "not found" in err[0]
+    assert len(err) == 1 and "does not exist" in err[0]
+
+
+def test_a_missing_image_does_not_stop_the_others(tmp_path, capsys, scenes):
+    import cv2
+
+    good = tmp_path / "good.png"
+    cv2.imwrite(str(good), scenes[0].image)
+    code = main(["localize", str(tmp_path / "absent.png"), str(good), "--json"])
+    out = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert code == 2  # one could not be read
+    assert out[0]["image"].endswith("absent.png") and "does not exist" in out[0]["error"]
+    assert out[1]["image"] == str(good) and out[1]["ok"]
 
 
 def test_bad_model_dir_is_one_line_and_exit_2(tmp_path, capsys):
@@ -110,7 +122,7 @@ def test_bad_tolerance_and_a_directory_as_image_are_one_line_errors(tmp_path):
     assert out.returncode == 2 and "positive number" in out.stderr
     out = run("localize", str(tmp_path))
     assert out.returncode == 2
-    assert "not image files but directories" in out.stderr
+    assert "is a directory, not an image file" in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
 
 

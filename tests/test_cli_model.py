@@ -104,4 +104,4 @@ def test_evaluate_warns_when_the_images_are_not_the_models_camera(tmp_path, caps
 def test_localize_names_an_empty_path(capsys):
     assert main(["localize", ""]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == ["fgam localize: error: an image path is empty"]
+    assert err == ["fgam localize: error: '' is an empty path, not an image file"]

@@ -30,14 +30,6 @@ def _cmd_localize(args: argparse.Namespace) -> int:
     from fgam.localizer import Localizer
     from fgam.types import camera_mismatch
 
-    if any(not str(p) for p in args.images):
-        raise InvalidImage("an image path is empty")
-    folders = [str(p) for p in args.images if Path(p).is_dir()]
-    if folders:
-        raise InvalidImage(f"not image files but directories: {', '.join(folders)}")
-    missing = [str(p) for p in args.images if not Path(p).is_file()]
-    if missing:
-        raise InvalidImage(f"image file(s) not found: {', '.join(missing)}")
     if args.draw and len(args.images) > 1:
         raise FgamError("--draw takes one image; localize images one at a time to draw each")
     if args.draw:
@@ -48,7 +40,7 @@ def _cmd_localize(args: argparse.Namespace) -> int:
     for image in args.images:
         try:
             gray = as_gray(image, loc.min_image_shape, loc.config.bit_depth)
-        except InvalidImage as exc:  # named, and the other images still localized
+        except InvalidImage as exc:  # missing or unreadable: named, the others localized
             print(f"fgam localize: error: {str(exc).strip()}", file=sys.stderr)
             if args.json:
                 print(json.dumps({"image": str(image), "error": str(exc).strip()}), flush=True)
