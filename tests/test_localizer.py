@@ -70,6 +70,23 @@ def test_blank_and_noise_images_raise_an_alarm_not_a_point(localizer, rng):
         result = localizer.localize(img)
         assert not result.ok and result.points == ()
         assert "0 of 2 points" in result.alarm
+        assert "overexposed" not in result.alarm and "underexposed" not in result.alarm
+
+
+def test_an_alarm_names_an_image_clipped_or_dark(localizer, scenes):
+    # A scene as a 12-bit camera sends it, passed on wrongly: shifted into the top bits
+    # of 16 and read at 12 (mostly clipped), or cut to its top 8 bits of 16 (dark).
+    level = localizer.config.safeguards.saturation_level
+    twelve = scenes[0].image.astype(np.uint16) << 4
+    for image, said in (
+        (np.minimum(scenes[0].image.astype(np.int32) * 6, 255).astype(np.uint8), "overexposed"),
+        ((twelve >> 8).astype(np.uint8), "underexposed"),
+    ):
+        result = localizer.localize(image)
+        assert not result.ok
+        assert said in result.alarm, result.alarm
+    clipped = np.full((1024, 1280), level, np.uint8)
+    assert f"100% of the image is at the clip level {level}" in localizer.localize(clipped).alarm
 
 
 def test_overexposed_tip_is_an_alarm(localizer, scenes):

@@ -261,6 +261,9 @@ class Localizer:
         alarm = None
         if len(points) != cfg.k:
             parts = [f"{len(points)} of {cfg.k} points found"]
+            exposure = exposure_hint(gray, cfg.safeguards.saturation_level)
+            if exposure is not None:
+                parts[0] += f" ({exposure})"
             if len(rois) < cfg.k:
                 sure = sum(r.confidence >= cfg.confidence for r in rois)
                 found = f"the detector found {sure} ROI(s) with confidence >= {cfg.confidence:g}"
@@ -511,6 +514,32 @@ class Localizer:
         if reasons:
             return None, rej
         return Point(x, y, best.score, roi.box, roi.confidence, best.template), rej
+
+
+#: Share of an image's pixels at the clip level or above from which an alarm says the
+#: image is overexposed.
+OVEREXPOSED_IMAGE = 0.5
+#: Brightest grey level below which an alarm says the image is dark.
+DARK_IMAGE = 64
+
+
+def exposure_hint(gray: np.ndarray, clip_level: int) -> str | None:
+    """What an alarm says of the whole image, from its grey levels alone: most of it
+    clipped (:data:`OVEREXPOSED_IMAGE`), or all of it dark (:data:`DARK_IMAGE`); None
+    where neither. Both are what a 16-bit image read at the wrong bit depth looks like."""
+    clipped = np.count_nonzero(gray >= clip_level) / gray.size
+    if clipped >= OVEREXPOSED_IMAGE:
+        return (
+            f"{clipped:.0%} of the image is at the clip level {clip_level} or above: "
+            "overexposed, or 16-bit pixels read at fewer bits than they use"
+        )
+    brightest = int(gray.max())
+    if brightest < DARK_IMAGE:
+        return (
+            f"the image's brightest grey level is {brightest}: underexposed, or 16-bit "
+            "pixels scaled down too far"
+        )
+    return None
 
 
 _DEFAULT_LOCK = threading.Lock()
