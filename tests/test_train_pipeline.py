@@ -389,6 +389,12 @@ def test_train_warns_when_the_accept_rule_keeps_few_right_points(tmp_path):
     shutil.copytree(default_model_dir(), model)
     assert acceptance_warning(model) is None  # the bundled rule keeps nearly every right one
     data = json.loads((model / "fgam.json").read_text())
+    # a rule that keeps them all, but saw few wrong candidates: said too
+    few = json.loads(json.dumps(data))
+    few["verifier"]["cv"]["negatives"] = 12
+    (model / "fgam.json").write_text(json.dumps(few))
+    assert "the accept rule saw only 12 wrong candidates" in acceptance_warning(model)
+    (model / "fgam.json").write_text(json.dumps(data))
     # The warning reads the recall on the images as labelled, not on their glare copies,
     # which are harder than the line's images.
     assert data["verifier"]["cv"]["recall"] < 0.9 <= data["verifier"]["cv"]["as_labelled"]["recall"]

@@ -12,6 +12,7 @@ from fgam.matcher import locate
 from fgam.verify import (
     FEATURES,
     LEGACY_FEATURES,
+    MIN_THRESHOLD,
     WEIGHT_SIGNS,
     Verifier,
     best_context_score,
@@ -87,7 +88,8 @@ def test_candidates_without_a_clipped_pixel_have_a_threshold_of_their_own(rng):
     v, held, cv = fit.verifier, fit.held_out, fit.verifier.cv
     unclipped = x[:, clip] == 0
     assert v.threshold == pytest.approx(held[y == 0].max() + cv["margin"])
-    assert v.threshold_unclipped == pytest.approx(held[(y == 0) & unclipped].max() + cv["margin"])
+    top_unclipped = held[(y == 0) & unclipped].max() + cv["margin"]
+    assert v.threshold_unclipped == pytest.approx(max(top_unclipped, MIN_THRESHOLD))
     assert v.threshold_unclipped < v.threshold
     assert cv["threshold_unclipped"] == pytest.approx(v.threshold_unclipped, abs=1e-4)
     own = v.thresholds(x)
@@ -135,6 +137,19 @@ def test_the_localizer_holds_each_candidate_to_its_own_threshold(localizer, scen
                 assert c.threshold in (c0.threshold, c0.threshold - 2.0)
                 seen.add(c.threshold == c0.threshold)
     assert seen == {True, False}  # tips with a clipped pixel among these scenes, and without
+
+
+def test_the_threshold_is_never_below_logit_0_however_few_the_wrong_candidates(rng):
+    # Two wrong candidates, far from any right one: the rule scores them very low, and
+    # a threshold a margin above them would accept candidates it finds likelier wrong.
+    x, y, g = _candidates(rng, n_images=20, per_image=2)  # right candidates only
+    x = np.concatenate([x, [[0.2, 0.9, 1.9, -0.2, 1.0, 0.2, 0.0]] * 2])
+    y, g = np.concatenate([y, [0.0, 0.0]]), np.concatenate([g, [100, 101]])
+    v = fit_verifier(x, y, g, 6.0, _contexts()).verifier
+    assert v.cv["highest_negative_logit"] + v.cv["margin"] < MIN_THRESHOLD == v.threshold
+    assert v.threshold_unclipped == MIN_THRESHOLD
+    logits = v.logit(x)
+    assert (logits <= 0).any() and not v.accepts(x)[logits <= 0].any()
 
 
 def test_held_out_folds_cost_recall_when_one_image_holds_a_hard_negative(rng):

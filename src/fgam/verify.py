@@ -39,7 +39,8 @@ The fit (:func:`fit_verifier`) takes positives (candidates within the tolerance 
 and negatives (every other candidate: rival peaks in the windows, matches in detector
 boxes that hold no label, peaks on distractors the detector fires on at low confidence),
 cross-validates over whole images, and sets the threshold above every held-out negative
-with a margin, so that the rule gives no false accept in cross-validation. A candidate
+with a margin, so that the rule gives no false accept in cross-validation, and at logit 0
+at least (:data:`MIN_THRESHOLD`). A candidate
 whose patch holds no clipped pixel is held to a threshold of its own, above every held-out
 negative that holds none either (``threshold_unclipped``, never above ``threshold``): the
 wrong candidates of the glare copies, on distractors a laid-over glare has washed out,
@@ -69,6 +70,7 @@ __all__ = [
     "FEATURES",
     "LEGACY_FEATURES",
     "FILL_MARGIN",
+    "MIN_THRESHOLD",
     "fill_margin",
     "WEIGHT_SIGNS",
     "weight_signs",
@@ -95,6 +97,11 @@ LEGACY_FEATURES = FEATURES[:5]
 
 #: Margin, in logit units, between the highest held-out negative and the threshold.
 LOGIT_MARGIN = 1.0
+
+#: The lowest threshold a fit gives: a candidate the rule finds likelier wrong than right
+#: (logit 0 or below) is never accepted, however few wrong candidates the training images
+#: held to set the threshold.
+MIN_THRESHOLD = 0.0
 
 #: Logit units more that a candidate must clear in the least sure ROI the localizer
 #: searches (a fill ROI at ``ModelConfig.fill_confidence``): such boxes lie on what looks
@@ -763,14 +770,14 @@ def fit_verifier(
             best = (loss, penalty, held)
     loss, penalty, held = best
     top_negative = float(held[y == 0].max()) if n_neg else float(held[y > 0].min()) - margin
-    threshold = top_negative + margin
+    threshold = max(top_negative + margin, MIN_THRESHOLD)
     # Candidates without a clipped pixel: above every held-out negative without one.
     threshold_unclipped = None
     if "clipped" in names:
         unclipped = x[:, names.index("clipped")] == 0
         negatives = held[(y == 0) & unclipped]
         top = float(negatives.max()) if negatives.size else top_negative
-        threshold_unclipped = min(threshold, top + margin)
+        threshold_unclipped = min(threshold, max(top + margin, MIN_THRESHOLD))
         per_candidate = np.where(unclipped, threshold_unclipped, threshold)
     else:
         per_candidate = np.full(len(y), threshold)

@@ -448,7 +448,15 @@ def acceptance_warning(model_dir) -> str | None:
     # On the images as labelled: their glare copies are harder than the line's images.
     recall = cv.get("as_labelled", cv)["recall"] or 0.0
     if recall >= RECALL_WARNING:
-        return None
+        if cv["negatives"] >= FEW_NEGATIVES:
+            return None
+        return (
+            f"the accept rule saw only {cv['negatives']} wrong candidates on the training "
+            "images (few distractors and rival peaks in view), so little tells its threshold "
+            "where right ends and wrong begins: judge the model with `fgam evaluate` on "
+            "images it was not trained on, with the distractors the line has, and look at "
+            "how close their wrong candidates come to being accepted"
+        )
     line = (
         f"at zero false accepts on the training images the accept rule keeps only "
         f"{recall:.0%} of the right candidates (cross-validated, against "
@@ -489,6 +497,10 @@ def acceptance_warning(model_dir) -> str | None:
             )
     return line
 
+
+#: Fewer wrong candidates than this on the training images: the warning says the accept
+#: rule's threshold rests on little.
+FEW_NEGATIVES = 50
 
 #: Wrong candidates at most this many tolerances from a label lie on the labelled tip.
 NEAR_MISS = 2.0
