@@ -68,6 +68,11 @@ CASES = [
         "wall",
     ),
     Case(
+        "benchmarks/refit_rule.py",
+        ("{model}", "{data}/annotations-train.json", "{tmp}/refit"),
+        "without a clipped pixel",
+    ),
+    Case(
         "benchmarks/rescale_coco.py",
         ("--data", "{data}/annotations-test.json", "--scale", "0.5", "--out", "{tmp}/half"),
         "annotations-test.json",

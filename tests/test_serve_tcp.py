@@ -466,3 +466,19 @@ def test_a_flood_of_connections_gets_no_thread_each(token_service):
     assert all(r.startswith("NG busy: ") for r in replies), set(replies)
     assert any("being served or refused; retry\r\n" in r for r in replies)  # turned away
     assert threads <= 1 + 1 + MAX_BUSY_ROWS  # (+ the acceptor, counted in `before`)
+
+
+def test_a_tcp_port_in_use_is_one_line_before_anything_serves(tmp_path, capsys):
+    from fgam.cli import main
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        argv = ["serve", "--port", str(free_port()), "--tcp-port", str(port)]
+        assert main([*argv, "--db", str(tmp_path / "r.sqlite")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        f"fgam serve: error: the server could not listen on TCP port {port} of 127.0.0.1: "
+        "Address already in use"
+    ]

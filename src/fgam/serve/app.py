@@ -37,25 +37,21 @@ def is_loopback(host: str) -> bool:
         return False
 
 
-def create_app(
-    service: CellService, tcp_host: str | None = None, tcp_port: int | None = None
-) -> FastAPI:
-    """The FastAPI app over `service`; with `tcp_port`, its lifespan also runs the TCP server.
+def create_app(service: CellService, tcp: TcpServer | None = None) -> FastAPI:
+    """The FastAPI app over `service`; with `tcp`, its lifespan also runs that TCP server.
 
     Parameters
     ----------
     service : CellService
         Built by the caller (so that a bad model or calibration fails before serving).
-    tcp_host, tcp_port : str, int, optional
-        Where the TCP line protocol listens (None: no TCP server).
+    tcp : TcpServer, optional
+        The TCP line protocol's server over `service` (None: none), bound or not yet.
     """
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        tcp = None
         try:
-            if tcp_port is not None:
-                tcp = TcpServer(service, tcp_host or "127.0.0.1", tcp_port)
+            if tcp is not None:
                 await tcp.start()
             yield
         finally:
@@ -118,7 +114,18 @@ def run_server(
             f"refusing to listen on {host} without a token: pass --token-file "
             "(or bind to 127.0.0.1)"
         )
-    app = create_app(service, host, tcp_port)
+    tcp = None
+    if tcp_port is not None:
+        tcp = TcpServer(service, host, tcp_port)
+        try:
+            tcp.bind()  # before uvicorn starts: a port in use is one line, not a traceback
+        except OSError as exc:
+            service.close()
+            raise FgamError(
+                f"the server could not listen on TCP port {tcp_port} of {host}: "
+                f"{exc.strerror or exc}"
+            ) from None
+    app = create_app(service, tcp)
     config = uvicorn.Config(
         app,
         host=host,
@@ -135,6 +142,8 @@ def run_server(
     except SystemExit:
         server.started = False
     finally:
+        if tcp is not None:
+            tcp.unbind()
         service.close()
     if not server.started:
         where = f"{host}:{port}" + (f" and TCP port {tcp_port}" if tcp_port is not None else "")

@@ -279,9 +279,23 @@ class TcpServer:
         self._wake_w: socket.socket | None = None
         self._acceptor: threading.Thread | None = None
 
+    def bind(self) -> None:
+        """Bind and listen on the address (OSError where it cannot be bound); connections
+        wait in the backlog until :meth:`start`."""
+        if not self._listening:
+            self._listening = _listeners(self.host, self.port)
+
+    def unbind(self) -> None:
+        """Close the listening sockets of a server that was bound but never started."""
+        if self._acceptor is None:
+            for sock in self._listening:
+                sock.close()
+            self._listening = []
+
     async def start(self) -> None:
-        """Start listening (OSError where the address cannot be bound)."""
-        self._listening = _listeners(self.host, self.port)
+        """Start serving, bound first where :meth:`bind` was not called (OSError where the
+        address cannot be bound)."""
+        self.bind()
         self._wake_r, self._wake_w = socket.socketpair()
         self._acceptor = threading.Thread(target=self._accept, name="fgam-tcp-accept", daemon=True)
         self._acceptor.start()
