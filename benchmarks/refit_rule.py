@@ -66,8 +66,7 @@ def main() -> None:
         f"{name} {cv[name]['recall']}" for name in ("as_labelled", "under_glare") if name in cv
     )
     print(
-        f"{args.out}: threshold {cv['threshold']}, without a clipped pixel "
-        f"{cv.get('threshold_unclipped')}; cross-validated recall {cv['recall']} ({parts})"
+        f"{args.out}: threshold {cv['threshold']}; cross-validated recall {cv['recall']} ({parts})"
     )
 
 

@@ -71,19 +71,12 @@ def test_the_fit_names_the_wrong_candidates_that_set_its_threshold(localizer, sc
     cv, limiting = fit.summary["verifier"], fit.summary["limiting_negatives"]
     assert 1 <= len(limiting) <= 5
     assert limiting[0]["logit"] == pytest.approx(cv["highest_negative_logit"], abs=1e-3)
-    # nearest the threshold each was held to first: the two that set the rule's two
-    # thresholds (with a clipped pixel in the patch, and without) lie the margin below
-    gaps = [n["logit"] - n["threshold"] for n in limiting]
-    assert gaps == sorted(gaps, reverse=True)
-    assert gaps[0] == pytest.approx(-cv["margin"], abs=1e-3)
-    assert {n["threshold"] for n in limiting} <= {cv["threshold"], cv["threshold_unclipped"]}
-    if cv["threshold_unclipped"] < cv["threshold"]:
-        assert gaps[1] == pytest.approx(-cv["margin"], abs=1e-3)
-        assert limiting[1]["threshold"] == cv["threshold_unclipped"]
+    logits = [n["logit"] for n in limiting]
+    assert logits == sorted(logits, reverse=True)
     for n in limiting:
         assert n["label_distance_px"] is None or n["label_distance_px"] > 7.0
         assert 0.0 < n["detector_confidence"] <= 1.0
-        assert n["logit"] + cv["margin"] <= n["threshold"] + 1e-3
+        assert n["logit"] + cv["margin"] <= cv["threshold"] + 1e-3
 
 
 def test_a_joint_left_unlabelled_sets_the_threshold_and_is_named_with_its_label_count(

@@ -70,7 +70,7 @@ CASES = [
     Case(
         "benchmarks/refit_rule.py",
         ("{model}", "{data}/annotations-train.json", "{tmp}/refit"),
-        "without a clipped pixel",
+        "cross-validated recall",
     ),
     Case(
         "benchmarks/rescale_coco.py",

@@ -76,69 +76,6 @@ def test_fit_puts_the_threshold_above_every_held_out_negative(rng):
     assert cv["false_rejects"] == int(np.sum(fit.held_out[y == 1] <= v.threshold))
 
 
-def test_candidates_without_a_clipped_pixel_have_a_threshold_of_their_own(rng):
-    # Half the images have no clipped pixel; in one with glare, a wrong candidate half
-    # clipped that looks right sets the threshold of the candidates with clipped pixels.
-    x, y, g = _candidates(rng)
-    clip = FEATURES.index("clipped")
-    x[g % 2 == 0, clip] = 0.0
-    hard = np.array([[0.93, 0.1, 0.1, 0.85, 0.1, 0.93, 0.5]])
-    x, y, g = np.concatenate([x, hard]), np.concatenate([y, [0.0]]), np.concatenate([g, [999]])
-    fit = fit_verifier(x, y, g, 6.0, _contexts())
-    v, held, cv = fit.verifier, fit.held_out, fit.verifier.cv
-    unclipped = x[:, clip] == 0
-    assert v.threshold == pytest.approx(held[y == 0].max() + cv["margin"])
-    top_unclipped = held[(y == 0) & unclipped].max() + cv["margin"]
-    assert v.threshold_unclipped == pytest.approx(max(top_unclipped, MIN_THRESHOLD))
-    assert v.threshold_unclipped < v.threshold
-    assert cv["threshold_unclipped"] == pytest.approx(v.threshold_unclipped, abs=1e-4)
-    own = v.thresholds(x)
-    np.testing.assert_array_equal(own, np.where(unclipped, v.threshold_unclipped, v.threshold))
-    np.testing.assert_array_equal(v.accepts(x), v.logit(x) > own)
-    # zero false accepts in cross-validation, each against its own threshold
-    assert cv["false_accepts"] == int(np.sum((held > own) & (y == 0))) == 0
-    assert cv["false_rejects"] == int(np.sum((held <= own) & (y == 1)))
-    assert cv["false_rejects"] < int(np.sum(held[y == 1] <= v.threshold))
-    # the rule stores it; rules fitted before it hold every candidate to `threshold`
-    back = Verifier.from_dict(v.to_dict(), v.contexts)
-    np.testing.assert_array_equal(back.thresholds(x), own)
-    old = v.to_dict()
-    del old["threshold_unclipped"]
-    assert (Verifier.from_dict(old, v.contexts).thresholds(x) == v.threshold).all()
-    for bad, message in (
-        ({"threshold_unclipped": v.threshold + 1}, "at most threshold"),
-        ({"threshold_unclipped": "1"}, "malformed"),
-        (
-            {
-                "features": list(LEGACY_FEATURES),
-                "mean": v.mean[:5],
-                "scale": v.scale[:5],
-                "weights": [*v.weights[:5], v.weights[-1]],
-            },
-            "needs a rule with the clipped",
-        ),
-    ):
-        with pytest.raises(InvalidModel, match=message):
-            Verifier.from_dict({**v.to_dict(), **bad}, v.contexts)
-
-
-def test_the_localizer_holds_each_candidate_to_its_own_threshold(localizer, scenes):
-    v = localizer.verifier
-    assert v.threshold_unclipped is None  # the bundled rule: one threshold for all
-    lower = dataclasses.replace(
-        localizer, verifier=dataclasses.replace(v, threshold_unclipped=v.threshold - 2.0)
-    )
-    seen = set()
-    for scene in scenes:
-        for c, c0 in zip(
-            lower.inspect(scene.image)[1], localizer.inspect(scene.image)[1], strict=True
-        ):
-            if c.logit is not None:
-                assert c.threshold in (c0.threshold, c0.threshold - 2.0)
-                seen.add(c.threshold == c0.threshold)
-    assert seen == {True, False}  # tips with a clipped pixel among these scenes, and without
-
-
 def test_the_threshold_is_never_below_logit_0_however_few_the_wrong_candidates(rng):
     # Two wrong candidates, far from any right one: the rule scores them very low, and
     # a threshold a margin above them would accept candidates it finds likelier wrong.
@@ -147,7 +84,6 @@ def test_the_threshold_is_never_below_logit_0_however_few_the_wrong_candidates(r
     y, g = np.concatenate([y, [0.0, 0.0]]), np.concatenate([g, [100, 101]])
     v = fit_verifier(x, y, g, 6.0, _contexts()).verifier
     assert v.cv["highest_negative_logit"] + v.cv["margin"] < MIN_THRESHOLD == v.threshold
-    assert v.threshold_unclipped == MIN_THRESHOLD
     logits = v.logit(x)
     assert (logits <= 0).any() and not v.accepts(x)[logits <= 0].any()
 

@@ -449,7 +449,7 @@ class Localizer:
         v = self.verifier
         cfg = self.config
         sg = cfg.safeguards
-        margin = fill_margin(roi.confidence, cfg.confidence, cfg.fill_confidence)
+        threshold = v.threshold + fill_margin(roi.confidence, cfg.confidence, cfg.fill_confidence)
         cands = describe_refined(
             gray,
             refined,
@@ -462,13 +462,10 @@ class Localizer:
         )
         described = [c.features for c in cands if c.features is not None]
         logits = iter(v.logit(np.stack(described)) if described else ())
-        thresholds = iter(v.thresholds(np.stack(described)) + margin if described else ())
         # (candidate, the point it reports, logit (-inf: none), reasons)
         verdicts: list[tuple[Candidate, tuple[float, float], float, list[str]]] = []
         for c in cands:
-            logit, threshold = None, v.threshold + margin  # without features: no logit
-            if c.features is not None:
-                logit, threshold = float(next(logits)), float(next(thresholds))
+            logit = None if c.features is None else float(next(logits))
             checks: tuple[str, ...] | None = None
             final = c.point
             if logit is None:

@@ -520,10 +520,9 @@ class JudgedCandidate:
         has no accept rule or the peak lies beyond the reach of the network's point (never
         accepted).
     threshold : float or None
-        The logit it had to exceed: its own of ``Localizer.verifier.thresholds`` (the
-        rule's ``threshold``, or ``threshold_unclipped`` where no pixel of its patch is
-        clipped), and in an ROI below ``ModelConfig.confidence`` the margin
-        :func:`fgam.verify.fill_margin` more (None without an accept rule).
+        The logit it had to exceed: ``Localizer.verifier.threshold``, and in an ROI below
+        ``ModelConfig.confidence`` the margin :func:`fgam.verify.fill_margin` more (None
+        without an accept rule).
     checks : tuple of str or None
         The keys of :data:`fgam.safeguards.REASONS` for which the safeguards besides the
         rule turn it down (empty: they let it past); None where they did not judge it

@@ -40,12 +40,8 @@ and negatives (every other candidate: rival peaks in the windows, matches in det
 boxes that hold no label, peaks on distractors the detector fires on at low confidence),
 cross-validates over whole images, and sets the threshold above every held-out negative
 with a margin, so that the rule gives no false accept in cross-validation, and at logit 0
-at least (:data:`MIN_THRESHOLD`). A candidate
-whose patch holds no clipped pixel is held to a threshold of its own, above every held-out
-negative that holds none either (``threshold_unclipped``, never above ``threshold``): the
-wrong candidates of the glare copies, on distractors a laid-over glare has washed out,
-set the threshold for the points under glare, not for every point of a line whose images
-have no glare. Its figures are kept with the rule in the model's ``fgam.json``.
+at least (:data:`MIN_THRESHOLD`). Its figures are
+kept with the rule in the model's ``fgam.json``.
 """
 
 from __future__ import annotations
@@ -415,10 +411,6 @@ class Verifier:
         The features it weighs, in the order of `mean`, `scale` and `weights`:
         :data:`FEATURES`, or :data:`LEGACY_FEATURES` in rules fitted before the glare
         features.
-    threshold_unclipped : float or None
-        The threshold of a candidate whose ``clipped`` feature is 0 (no pixel of its patch
-        clipped), at most `threshold`; None (rules fitted before it, and rules without the
-        ``clipped`` feature): `threshold` for every candidate. See :meth:`thresholds`.
     """
 
     mean: tuple[float, ...]
@@ -431,7 +423,6 @@ class Verifier:
     cv: dict[str, Any] = field(default_factory=dict)
     any_context: bool = False
     features: tuple[str, ...] = FEATURES
-    threshold_unclipped: float | None = None
     unit_contexts: list[np.ndarray] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -451,16 +442,6 @@ class Verifier:
             raise InvalidModel("the verifier's numbers must be finite, its scales positive")
         if not (np.isfinite(self.point_radius) and self.point_radius > 0):
             raise InvalidModel(f"point_radius must be positive, got {self.point_radius}")
-        if self.threshold_unclipped is not None:
-            if "clipped" not in self.features:
-                raise InvalidModel("threshold_unclipped needs a rule with the clipped feature")
-            if not (
-                np.isfinite(self.threshold_unclipped) and self.threshold_unclipped <= self.threshold
-            ):
-                raise InvalidModel(
-                    f"threshold_unclipped must be a number at most threshold "
-                    f"{self.threshold}, got {self.threshold_unclipped}"
-                )
 
     def logit(self, features: np.ndarray) -> np.ndarray:
         """Logits of ``(n, len(FEATURES))`` features (higher: more likely right).
@@ -476,18 +457,9 @@ class Verifier:
         design = _design(x, self.mean, self.scale, self.features.index("net_dist"))
         return design @ np.asarray(self.weights) + float(self.bias)
 
-    def thresholds(self, features: np.ndarray) -> np.ndarray:
-        """The threshold of each of ``(n, len(FEATURES))`` candidates: `threshold`, or
-        `threshold_unclipped` for those whose ``clipped`` feature is 0."""
-        x = np.atleast_2d(features)
-        out = np.full(len(x), self.threshold)
-        if self.threshold_unclipped is not None:
-            out[x[:, FEATURES.index("clipped")] == 0] = self.threshold_unclipped
-        return out
-
     def accepts(self, features: np.ndarray) -> np.ndarray:
         """Boolean ``(n,)``: which candidates the rule accepts."""
-        return self.logit(features) > self.thresholds(features)
+        return self.logit(features) > self.threshold
 
     def to_dict(self) -> dict[str, Any]:
         """The rule as plain JSON types (the context templates are stored apart)."""
@@ -498,9 +470,6 @@ class Verifier:
             "weights": [float(v) for v in self.weights],
             "bias": float(self.bias),
             "threshold": float(self.threshold),
-            "threshold_unclipped": (
-                None if self.threshold_unclipped is None else float(self.threshold_unclipped)
-            ),
             "point_radius": float(self.point_radius),
             "any_context": bool(self.any_context),
             "cv": self.cv,
@@ -526,11 +495,6 @@ class Verifier:
                 cv=dict(data.get("cv", {})),
                 any_context=_flag(data.get("any_context", False)),
                 features=tuple(names),
-                threshold_unclipped=(
-                    None
-                    if data.get("threshold_unclipped") is None
-                    else _number(data["threshold_unclipped"])
-                ),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise InvalidModel(f"verifier is malformed: {exc}") from exc
@@ -771,19 +735,9 @@ def fit_verifier(
     loss, penalty, held = best
     top_negative = float(held[y == 0].max()) if n_neg else float(held[y > 0].min()) - margin
     threshold = max(top_negative + margin, MIN_THRESHOLD)
-    # Candidates without a clipped pixel: above every held-out negative without one.
-    threshold_unclipped = None
-    if "clipped" in names:
-        unclipped = x[:, names.index("clipped")] == 0
-        negatives = held[(y == 0) & unclipped]
-        top = float(negatives.max()) if negatives.size else top_negative
-        threshold_unclipped = min(threshold, max(top + margin, MIN_THRESHOLD))
-        per_candidate = np.where(unclipped, threshold_unclipped, threshold)
-    else:
-        per_candidate = np.full(len(y), threshold)
     w = _fit_logistic(design, y, penalty, signs=signs)
-    false_accepts = int(np.sum((held > per_candidate) & (y == 0)))
-    false_rejects = int(np.sum((held <= per_candidate) & (y > 0)))
+    false_accepts = int(np.sum((held > threshold) & (y == 0)))
+    false_rejects = int(np.sum((held <= threshold) & (y > 0)))
     cv = {
         "folds": int(folds),
         "images": int(len(images)),
@@ -792,9 +746,6 @@ def fit_verifier(
         "penalty": float(penalty),
         "log_loss": round(loss, 4),
         "threshold": round(threshold, 4),
-        "threshold_unclipped": None
-        if threshold_unclipped is None
-        else round(threshold_unclipped, 4),
         "margin": float(margin),
         "highest_negative_logit": round(top_negative, 4),
         "false_accepts": false_accepts,
@@ -812,7 +763,6 @@ def fit_verifier(
         cv=cv,
         any_context=any_context,
         features=names,
-        threshold_unclipped=threshold_unclipped,
     )
     return VerifierFit(verifier, "fitted", held)
 

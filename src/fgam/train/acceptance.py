@@ -113,13 +113,8 @@ def limiting_negatives(
     tolerance: float,
     n: int = LIMITING_NEGATIVES,
     label_counts: list[int] | None = None,
-    threshold: np.ndarray | None = None,
 ) -> list[dict[str, Any]]:
     """The `n` wrong candidates with the highest held-out logits, each place once.
-
-    Given `threshold` (each candidate's own), they are ranked by how near their logit
-    comes to it: the highest of the candidates without a clipped pixel and the highest of
-    those with one, which set the rule's two thresholds, come first.
 
     `right` marks the positives (1) among the candidates. A negative within `tolerance`
     of one already named in the same image (the same peak from another search) is
@@ -132,10 +127,7 @@ def limiting_negatives(
     """
     out: list[dict[str, Any]] = []
     named: list[CandidateOrigin] = []
-    gap = held_out if threshold is None else held_out - threshold
-    # Nearest their threshold first, the higher logit first among as near (np.lexsort
-    # sorts by its last key first), then in the fit's order.
-    for i in np.lexsort((-held_out, -np.round(gap, 9))):
+    for i in np.argsort(-held_out, kind="stable"):
         if right[i] > 0:
             continue
         o = origins[i]
@@ -152,7 +144,6 @@ def limiting_negatives(
             "glare_copy": o.copy,
             "point": [round(o.point[0], 2), round(o.point[1], 2)],
             "logit": round(float(held_out[i]), 4),
-            **({} if threshold is None else {"threshold": round(float(threshold[i]), 4)}),
             "detector_confidence": round(o.confidence, 4),
             "label_distance_px": round(dist, 1) if np.isfinite(dist) else None,
         }
@@ -287,8 +278,7 @@ def fit_acceptance(
         return AcceptanceFit(None, summary)
     copies = np.array([o.copy for o in origins])
     right = np.asarray(ys) > 0
-    thresholds = fit.verifier.thresholds(np.asarray(feats))
-    kept = fit.held_out > thresholds
+    kept = fit.held_out > fit.verifier.threshold
     parts = {"as_labelled": copies == 0} | ({"under_glare": copies > 0} if glare_copies else {})
     for name, part in parts.items():
         n_right = int(np.sum(right & part))
@@ -306,6 +296,5 @@ def fit_acceptance(
         names,
         tolerance,
         label_counts=[len(lab) for lab in labels],
-        threshold=thresholds,
     )
     return AcceptanceFit(fit.verifier, summary)

@@ -460,9 +460,8 @@ def acceptance_warning(model_dir) -> str | None:
     line = (
         f"at zero false accepts on the training images the accept rule keeps only "
         f"{recall:.0%} of the right candidates (cross-validated, against "
-        f"{cv['negatives']} wrong ones): expect many alarms. The thresholds follow the "
-        "highest of those wrong candidates (one threshold for points whose patch holds a "
-        "clipped pixel, one for the others). Look at them: a joint left unlabelled counts "
+        f"{cv['negatives']} wrong ones): expect many alarms. The threshold follows the "
+        "highest of those wrong candidates. Look at them: a joint left unlabelled counts "
         "as a wrong one (label it); parts that look like the joint down to their "
         "surroundings hold the threshold up however many images are labelled (fewer of "
         "them in view lowers it). It also moves from one training to the next: train "
