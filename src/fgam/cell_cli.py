@@ -104,6 +104,7 @@ def _read_token(path: Path) -> str:
 def _cmd_serve(args: argparse.Namespace) -> int:
     try:
         from fgam.serve.app import is_loopback, run_server
+        from fgam.serve.memory import keep_freed_memory
         from fgam.serve.service import CellService, ServeConfig
     except ModuleNotFoundError as exc:
         if exc.name in _SERVE_MODULES:
@@ -138,6 +139,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     )
     if args.keep_all and args.keep is None:
         raise FgamError("--keep-all needs --keep DIR")
+    keep_freed_memory()  # request buffers reused, not faulted in afresh (glibc)
     service = CellService(config)
     tcp = None if args.no_tcp else args.tcp_port
     where = f"HTTP http://{args.host}:{args.port}" + (

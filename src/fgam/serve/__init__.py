@@ -10,6 +10,8 @@ Modules, one job each:
 * :mod:`fgam.serve.store` - kept images under a disk cap;
 * :mod:`fgam.serve.decode` - image bodies checked and decoded;
 * :mod:`fgam.serve.affinity` - the hasher thread kept off the localizing worker's core;
+* :mod:`fgam.serve.memory` - the C allocator's thresholds, so that request buffers are
+  reused;
 * :mod:`fgam.serve.stats` - production statistics (``fgam stats``);
 * ``static/`` - the operators' page.
 
