@@ -401,10 +401,15 @@ def test_train_warns_when_the_accept_rule_keeps_few_right_points(tmp_path):
     data["verifier"]["cv"]["as_labelled"]["recall"] = 0.4
     (model / "fgam.json").write_text(json.dumps(data))
     assert "keeps only 40% of the right candidates" in acceptance_warning(model)
+    assert "expect many alarms" in acceptance_warning(model)
     assert "a joint left unlabelled counts as a wrong one" in acceptance_warning(model)
     assert "train again with another --seed" in acceptance_warning(model)
     # rules fitted before the glare copies have one recall
     del data["verifier"]["cv"]["as_labelled"]
+    data["verifier"]["cv"]["recall"] = 0.05
+    (model / "fgam.json").write_text(json.dumps(data))
+    assert "keeps only 5% of the right candidates" in acceptance_warning(model)
+    assert "expect an alarm on nearly every image" in acceptance_warning(model)
     data["verifier"]["cv"]["recall"] = 0.5
     (model / "fgam.json").write_text(json.dumps(data))
     assert "keeps only 50% of the right candidates" in acceptance_warning(model)
@@ -423,6 +428,13 @@ def test_train_warns_when_the_accept_rule_keeps_few_right_points(tmp_path):
         "600 px from a label; "
         "images/0003.png (20, 30), detector confidence 0.30, in an image without labels"
     ) in warning
+    # the highest in a glare copy: --glare-rate 0 is named for a line without glare
+    assert "The highest lies in a copy of its image with a glare laid over it" in warning
+    assert "train with --glare-rate 0" in warning
+    data["scores"]["acceptance"]["limiting_negatives"][0]["glare_copy"] = 0
+    (model / "fgam.json").write_text(json.dumps(data))
+    assert "--glare-rate 0" not in acceptance_warning(model)
+    data["scores"]["acceptance"]["limiting_negatives"][0]["glare_copy"] = 1
     # with the images' label counts (fgam train writes them since), an image holding
     # fewer labels than most (k = 2 here) is pointed out; one without labels is not
     assert data["k"] == 2

@@ -460,7 +460,9 @@ def acceptance_warning(model_dir) -> str | None:
     line = (
         f"at zero false accepts on the training images the accept rule keeps only "
         f"{recall:.0%} of the right candidates (cross-validated, against "
-        f"{cv['negatives']} wrong ones): expect many alarms. The threshold follows the "
+        f"{cv['negatives']} wrong ones): expect "
+        f"{'an alarm on nearly every image' if recall < NEARLY_NONE else 'many alarms'}. "
+        "The threshold follows the "
         "highest of those wrong candidates. Look at them: a joint left unlabelled counts "
         "as a wrong one (label it); parts that look like the joint down to their "
         "surroundings hold the threshold up however many images are labelled (fewer of "
@@ -476,6 +478,13 @@ def acceptance_warning(model_dir) -> str | None:
             f". The wrong candidates that set the threshold: {places} "
             "(all in fgam.json, scores.acceptance.limiting_negatives)"
         )
+        if limiting[0].get("glare_copy"):
+            line += (
+                ". The highest lies in a copy of its image with a glare laid over it, which "
+                "the fit makes to see wrong candidates under glare: where the line's images "
+                "never show glare, train with --glare-rate 0 (no glare in training, no "
+                "copies) and judge the model with `fgam evaluate`"
+            )
         fill = config.roi_confidence
         if all(n["detector_confidence"] < fill for n in limiting[:3]):
             line += (
@@ -496,6 +505,9 @@ def acceptance_warning(model_dir) -> str | None:
             )
     return line
 
+
+#: Below this recall the warning says the model will alarm on nearly every image.
+NEARLY_NONE = 0.1
 
 #: Fewer wrong candidates than this on the training images: the warning says the accept
 #: rule's threshold rests on little.
