@@ -23,7 +23,8 @@ from pathlib import Path
 from fgam._atomic import atomic_write_text
 from fgam.dataset import load_coco
 from fgam.localizer import Localizer
-from fgam.train.acceptance import fit_acceptance
+from fgam.train.acceptance import fit_acceptance, glare_copies
+from fgam.train.options import TrainOptions
 
 
 def main() -> None:
@@ -39,8 +40,7 @@ def main() -> None:
     if localizer.verifier is None:
         parser.error(f"{args.model} has no accept rule to fit again")
     training = meta["training"]
-    # as fgam.train.pipeline: a copy of each image under glare where the run augmented so
-    copies = 1 if training.get("augment", True) and training.get("glare_rate", 0.3) > 0 else 0
+    copies = glare_copies(training.get("glare_rate", TrainOptions.glare_rate))  # as applied
     dataset = load_coco(args.data)
     dataset.bit_depth = localizer.config.bit_depth
     fit = fit_acceptance(

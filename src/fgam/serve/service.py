@@ -314,7 +314,7 @@ class CellService:
 
     def localize_in_slot(self, *args: Any) -> Answer:
         """:meth:`localize` (same arguments) in a :meth:`worker_slot`."""
-        with self._slots:
+        with self.worker_slot():
             return self.localize(*args)
 
     @property

@@ -42,6 +42,7 @@ __all__ = [
     "CandidateOrigin",
     "FILL_CONFIDENCE",
     "fit_acceptance",
+    "glare_copies",
     "limiting_negatives",
     "point_radius_from_errors",
 ]
@@ -73,6 +74,13 @@ class AcceptanceFit:
 
     verifier: Verifier | None
     summary: dict[str, Any]
+
+
+def glare_copies(glare_rate: float) -> int:
+    """Copies of each training image under a laid-over glare that the fit searches: one
+    where the run laid glare over its images (`glare_rate`, as applied: 0 without
+    augmentation), else none."""
+    return 1 if glare_rate > 0 else 0
 
 
 def point_radius_from_errors(errors: np.ndarray, floor: float = 4.0) -> float:

@@ -420,7 +420,9 @@ def _train(options: TrainOptions, out: Path, report: Callable[[str], None] | Non
         "train_detection": detection_scores(model, train, meta["anchors"], k=k),
     }
     # The rule sees glare as the detector did: not at all with glare augmentation off.
-    glare_copies = 1 if options.augment and options.glare_rate > 0 else 0
+    from fgam.train.acceptance import glare_copies as copies_under_glare
+
+    glare_copies = copies_under_glare(options.glare_rate if options.augment else 0.0)
     t_fit = time.perf_counter()
     _fit_on_detections(model, dataset, meta, arch, options.threads or 2, options.seed, glare_copies)
     # The whole run but the export: data, network, scores, templates and the accept rule.
